@@ -1,0 +1,32 @@
+# Two commands for a newcomer: `make reproduce` and `make test`.
+# Both create .venv when it is missing. Override TORCH_SPEC for a GPU build, e.g.
+#   make test TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu126"
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: reproduce test install clean-venv cycles
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet $(TORCH_SPEC)
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+reproduce: $(STAMP)
+	$(BIN)/ems compare --cycle tow1 --cycle tow2 --cycle tow3 --cycle tow4 \
+		--soc0 0.3 --soc0 0.5 --soc0 0.7 --controller thermostat --controller constant:43.1
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+cycles: $(STAMP)
+	$(BIN)/python -m ems.cycles.generate
+
+clean-venv:
+	rm -rf $(VENV)

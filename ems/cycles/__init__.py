@@ -1,0 +1,192 @@
+"""Drive cycles: the built-in synthetic towing cycles and a validating loader for user CSV files.
+
+Two CSV formats (SPEC 6), each with a header row:
+
+* speed-based ``time_s,speed_mps[,towed_mass_kg][,grade_pct]``: the DC-link demand is derived with
+  :func:`ems.physics.traction_demand`;
+* demand-based ``time_s,power_demand_kw``.
+
+Time starts at 0 and rises by the step (1 s by default). The first problem found is reported as an
+:class:`~ems.errors.InputError` naming the file, line and column.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ems.errors import InputError
+from ems.params import MotorParams, SupervisorParams, VehicleParams
+from ems.physics import traction_demand
+
+BUILTIN_CYCLES = ("tow1", "tow2", "tow3", "tow4")
+SPEED_COLUMNS = ("time_s", "speed_mps", "towed_mass_kg", "grade_pct")
+DEMAND_COLUMNS = ("time_s", "power_demand_kw")
+
+
+@dataclass(frozen=True, eq=False)
+class Cycle:
+    """One drive cycle sampled every ``dt_s`` seconds. Arrays are float64 numpy, one entry a step."""
+
+    name: str
+    time_s: np.ndarray
+    power_demand_kw: np.ndarray
+    dt_s: float = 1.0
+    speed_mps: np.ndarray | None = None
+    towed_mass_kg: np.ndarray | None = None
+    grade_pct: np.ndarray | None = None
+    source: str = ""
+
+    def __len__(self) -> int:
+        return len(self.power_demand_kw)
+
+    @property
+    def duration_s(self) -> float:
+        return len(self) * self.dt_s
+
+    @property
+    def demand_energy_MJ(self) -> float:
+        """DC-link traction energy the cycle asks for (MJ)."""
+        return float(self.power_demand_kw.sum() * self.dt_s / 1000.0)
+
+    @property
+    def distance_km(self) -> float:
+        return float(self.speed_mps.sum() * self.dt_s / 1000.0) if self.speed_mps is not None else float("nan")
+
+    def demand_tensor(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(self.power_demand_kw, dtype=dtype, device=device)
+
+
+def available() -> tuple[str, ...]:
+    return BUILTIN_CYCLES
+
+
+def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams = VehicleParams(),
+         motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams()) -> Cycle:
+    """A built-in cycle by name (``tow1``..``tow4``) or a CSV file by path."""
+    name = str(name_or_path)
+    if name in BUILTIN_CYCLES:
+        text = resources.files("ems.cycles").joinpath("data", f"{name}.csv").read_text()
+        return parse_csv(text, source=name, name=name, dt_s=dt_s, vehicle=vehicle, motor=motor, supervisor=supervisor)
+    path = Path(name_or_path)
+    if not path.exists():
+        raise InputError(
+            f"no such cycle file (built-in cycles: {', '.join(BUILTIN_CYCLES)})", source=str(path)
+        )
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read the file as UTF-8 text ({exc.__class__.__name__})", source=str(path)) from None
+    return parse_csv(text, source=str(path), name=path.stem, dt_s=dt_s, vehicle=vehicle, motor=motor,
+                     supervisor=supervisor)
+
+
+def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: VehicleParams = VehicleParams(),
+              motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams()) -> Cycle:
+    """Parse and validate the text of a cycle CSV file (see the module docstring for the formats)."""
+    rows = list(csv.reader(io.StringIO(text)))
+    # keep physical line numbers: csv.reader yields one row per line for these simple files
+    numbered = [(i + 1, row) for i, row in enumerate(rows) if row and any(cell.strip() for cell in row)]
+    if not numbered:
+        raise InputError("empty file: expected a header row", source=source, line=1)
+    header_line, header = numbered[0]
+    header = [h.strip() for h in header]
+    columns = _check_header(header, source, header_line)
+    data = numbered[1:]
+    if len(data) < 2:
+        raise InputError("a cycle needs at least two data rows", source=source, line=header_line + 1)
+
+    values = {c: np.empty(len(data), dtype=np.float64) for c in header}
+    for k, (line, row) in enumerate(data):
+        if len(row) != len(header):
+            raise InputError(f"expected {len(header)} fields ({','.join(header)}), found {len(row)}",
+                             source=source, line=line)
+        for col, cell in zip(header, row):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise InputError(f"non-numeric value {cell.strip()!r}", source=source, line=line, column=col) from None
+            if not math.isfinite(v):
+                raise InputError(f"value {cell.strip()!r} is not a finite number", source=source, line=line,
+                                 column=col)
+            values[col][k] = v
+    lines = [line for line, _ in data]
+
+    time_s = values["time_s"]
+    if abs(time_s[0]) > 1e-9:
+        raise InputError(f"time must start at 0, found {time_s[0]:g}", source=source, line=lines[0], column="time_s")
+    steps = np.diff(time_s)
+    bad = np.flatnonzero(np.abs(steps - dt_s) > 1e-6 * max(dt_s, 1.0))
+    if bad.size:
+        k = int(bad[0]) + 1
+        raise InputError(f"time must rise by the step of {dt_s:g} s, found {time_s[k - 1]:g} -> {time_s[k]:g}",
+                         source=source, line=lines[k], column="time_s")
+
+    max_kw = supervisor.max_demand_kw
+    if columns == "demand":
+        demand = values["power_demand_kw"]
+        _check_range(demand, 0.0, max_kw, "power_demand_kw", "kW", lines, source)
+        return Cycle(name=name, time_s=time_s, power_demand_kw=demand, dt_s=dt_s, source=source)
+
+    speed = values["speed_mps"]
+    _check_range(speed, 0.0, math.inf, "speed_mps", "m/s", lines, source)
+    towed = values.get("towed_mass_kg", np.zeros_like(speed))
+    _check_range(towed, 0.0, math.inf, "towed_mass_kg", "kg", lines, source)
+    grade = values.get("grade_pct", np.zeros_like(speed))
+    _check_range(grade, -30.0, 30.0, "grade_pct", "%", lines, source)
+    if abs(vehicle.dt_s - dt_s) > 1e-12:
+        vehicle = _with_dt(vehicle, dt_s)
+    chain = traction_demand(torch.from_numpy(speed), torch.from_numpy(towed), torch.from_numpy(grade), vehicle, motor)
+    demand = chain.power_demand_kw.numpy()
+    over = np.flatnonzero(demand > max_kw)
+    if over.size:
+        k = int(over[0])
+        raise InputError(
+            f"speed {speed[k]:g} m/s (from {speed[k - 1] if k else speed[k]:g}) implies a DC-link demand of "
+            f"{demand[k]:.1f} kW, outside [0, {max_kw:g}] kW",
+            source=source, line=lines[k], column="speed_mps",
+        )
+    return Cycle(name=name, time_s=time_s, power_demand_kw=demand, dt_s=dt_s, speed_mps=speed, towed_mass_kg=towed,
+                 grade_pct=grade, source=source)
+
+
+def _check_header(header: list[str], source: str, line: int) -> str:
+    if len(set(header)) != len(header):
+        dup = next(h for h in header if header.count(h) > 1)
+        raise InputError("duplicate column", source=source, line=line, column=dup)
+    expected = (f"expected 'time_s,speed_mps[,towed_mass_kg][,grade_pct]' or 'time_s,power_demand_kw'")
+    if "time_s" not in header:
+        raise InputError(f"missing column; {expected}", source=source, line=line, column="time_s")
+    if "power_demand_kw" in header:
+        allowed, kind = DEMAND_COLUMNS, "demand"
+    elif "speed_mps" in header:
+        allowed, kind = SPEED_COLUMNS, "speed"
+    else:
+        raise InputError(f"missing column; {expected}", source=source, line=line, column="speed_mps")
+    for h in header:
+        if h not in allowed:
+            raise InputError(f"unexpected column for a {kind}-based cycle; {expected}", source=source, line=line,
+                             column=h)
+    return kind
+
+
+def _check_range(values: np.ndarray, low: float, high: float, column: str, unit: str, lines: list[int],
+                 source: str) -> None:
+    bad = np.flatnonzero((values < low) | (values > high))
+    if bad.size:
+        k = int(bad[0])
+        bound = f"[{low:g}, {high:g}]" if math.isfinite(high) else f">= {low:g}"
+        raise InputError(f"value {values[k]:g} {unit} outside {bound}", source=source, line=lines[k], column=column)
+
+
+def _with_dt(vehicle: VehicleParams, dt_s: float) -> VehicleParams:
+    from dataclasses import replace
+
+    return replace(vehicle, dt_s=dt_s)

@@ -1,0 +1,32 @@
+"""The one exception type for a user's mistake: it names where the problem is."""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """Bad user input (file, config field or flag). The command line turns it into ``error: ...`` and exit 2.
+
+    ``where`` parts are joined in order, e.g. ``my.csv, line 12, column 'speed_mps'``.
+    """
+
+    def __init__(self, message: str, *, source: str | None = None, line: int | None = None,
+                 column: str | None = None, field: str | None = None):
+        self.message = message
+        self.source = source
+        self.line = line
+        self.column = column
+        self.field = field
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        where = []
+        if self.source is not None:
+            where.append(str(self.source))
+        if self.line is not None:
+            where.append(f"line {self.line}")
+        if self.column is not None:
+            where.append(f"column '{self.column}'")
+        if self.field is not None:
+            where.append(f"field '{self.field}'")
+        prefix = ", ".join(where)
+        return f"{prefix}: {self.message}" if prefix else self.message

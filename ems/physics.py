@@ -1,0 +1,220 @@
+"""Batched physics of the tractor: traction demand, EGU, Rint battery pack, SoC guard, merit function.
+
+One time step is an ordered chain of named sub-steps (FASTSim style):
+
+1. supervisor limits: the SoC guard overrides the EGU command below ``soc_ref``;
+2. battery limits: the cell current limits (3C discharge, 1C charge, and the SoC range) bound the pack power;
+3. power flow: the DC link ``P_egu + P_batt = P_dem - unmet`` closes; demand the pack cannot cover is
+   *unmet*, EGU output the pack cannot absorb is *surplus* and curtailed (the EGU delivers, and burns
+   fuel for, only what the link takes). Both are recorded and flag the step, never hidden.
+
+Every function works on torch tensors of any batch shape, dtype and device.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from ems.params import MotorParams, TractorParams, VehicleParams
+
+RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+
+
+class TractionDemand(NamedTuple):
+    """Per-sample traction chain of a speed trace (all kW except where named)."""
+
+    wheel_power_kw: Tensor
+    trm_power_kw: Tensor
+    trm_speed_rpm: Tensor
+    trm_torque_nm: Tensor
+    trm_loss_kw: Tensor
+    power_demand_kw: Tensor
+
+
+def traction_demand(
+    speed_mps: Tensor,
+    towed_mass_kg: Tensor,
+    grade_pct: Tensor,
+    vehicle: VehicleParams = VehicleParams(),
+    motor: MotorParams = MotorParams(),
+) -> TractionDemand:
+    """DC-link demand of a speed trace sampled every ``vehicle.dt_s`` seconds (backward-facing).
+
+    Sample ``t`` covers the interval from ``t-1`` to ``t``: acceleration is the backward difference,
+    speed the interval mean (the first sample has zero acceleration). Negative wheel power goes to the
+    friction brakes (no regeneration [paper]), so it gives zero demand.
+    """
+    dt = vehicle.dt_s
+    prev = torch.cat([speed_mps[..., :1], speed_mps[..., :-1]], dim=-1)
+    accel = (speed_mps - prev) / dt
+    v_mean = 0.5 * (speed_mps + prev)
+    mass = vehicle.tractor_mass_kg + towed_mass_kg
+    alpha = torch.atan(grade_pct / 100.0)
+    g = vehicle.gravity_m_per_s2
+    force_n = (
+        mass * accel
+        + mass * g * vehicle.rolling_friction * torch.cos(alpha)
+        + 0.5 * vehicle.air_density_kg_per_m3 * vehicle.drag_coefficient * vehicle.frontal_area_m2 * v_mean**2
+        + mass * g * torch.sin(alpha)
+    )
+    wheel_power_kw = force_n * v_mean / 1000.0
+    traction = wheel_power_kw > 0.0
+    trm_power_kw = torch.where(traction, wheel_power_kw / vehicle.driveline_efficiency, torch.zeros_like(wheel_power_kw))
+    trm_speed_rpm = v_mean / vehicle.wheel_radius_m * vehicle.gear_ratio * RPM_PER_RAD_S
+    safe_rpm = torch.where(trm_speed_rpm > 0.0, trm_speed_rpm, torch.ones_like(trm_speed_rpm))
+    trm_torque_nm = torch.where(traction, trm_power_kw * 9550.0 / safe_rpm, torch.zeros_like(trm_power_kw))
+    trm_loss_kw = torch.where(
+        traction,
+        motor.loss_k0_kw + motor.loss_k1_kw_per_nm * trm_torque_nm.abs() + motor.loss_k2_kw_per_nm2 * trm_torque_nm**2,
+        torch.zeros_like(trm_power_kw),
+    )
+    return TractionDemand(
+        wheel_power_kw=wheel_power_kw,
+        trm_power_kw=trm_power_kw,
+        trm_speed_rpm=trm_speed_rpm,
+        trm_torque_nm=trm_torque_nm,
+        trm_loss_kw=trm_loss_kw,
+        power_demand_kw=trm_power_kw + trm_loss_kw,
+    )
+
+
+class PowerFlow(NamedTuple):
+    """Everything one step did, per vehicle. Powers in kW (means over the step), energies in kJ."""
+
+    soc_next: Tensor
+    egu_request_kw: Tensor  # after the SoC guard, before curtailment
+    egu_power_kw: Tensor  # delivered to the DC link
+    fuel_power_kw: Tensor
+    engine_loss_kw: Tensor
+    batt_power_kw: Tensor  # pack terminal power, discharge positive
+    batt_chem_power_kw: Tensor  # V_oc * I of the pack, discharge positive
+    batt_loss_kw: Tensor
+    batt_cell_current_a: Tensor
+    demand_met_kw: Tensor
+    unmet_demand_kw: Tensor
+    egu_surplus_kw: Tensor
+    guard_active: Tensor  # bool
+    flagged: Tensor  # bool: unmet demand or curtailed surplus this step
+
+
+class Powertrain:
+    """The tractor's EGU, pack and supervisor as tensors on one device and dtype.
+
+    ``step`` is the single batched step function shared by every controller, environment and learner.
+    """
+
+    def __init__(self, params: TractorParams = TractorParams(), device=None, dtype=torch.float32):
+        self.params = params
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        bat = params.battery
+        kw = dict(device=self.device, dtype=dtype)
+        self._ocv_V = torch.tensor(bat.ocv_V, **kw)
+        self._resistance_ohm = torch.tensor(bat.resistance_ohm, **kw)
+        self._grid_intervals = len(bat.ocv_V) - 1
+        self.cell_capacity_As = bat.cell_capacity_Ah * 3600.0
+        self.pack_capacity_MJ_nominal = bat.chemical_energy_MJ(1.0, 0.0)
+
+    def to(self, device=None, dtype=None) -> "Powertrain":
+        return Powertrain(self.params, device or self.device, dtype or self.dtype)
+
+    def cell_tables(self, soc: Tensor) -> tuple[Tensor, Tensor]:
+        """Open-circuit voltage (V) and internal resistance (ohm) of one cell at ``soc``."""
+        n = self._grid_intervals
+        x = soc.clamp(0.0, 1.0) * n
+        i = x.floor().clamp(max=n - 1)
+        f = x - i
+        i = i.long()
+        ocv = torch.lerp(self._ocv_V[i], self._ocv_V[i + 1], f)
+        res = torch.lerp(self._resistance_ohm[i], self._resistance_ohm[i + 1], f)
+        return ocv, res
+
+    def fuel_power_kw(self, egu_power_kw: Tensor) -> Tensor:
+        """Fuel power (kW) of the EGU; zero when it is off."""
+        egu = self.params.egu
+        p = egu_power_kw
+        fuel = (egu.fuel_b2_per_kw * p + egu.fuel_b1) * p + egu.fuel_b0_kw
+        return torch.where(p > 0.0, fuel, torch.zeros_like(p))
+
+    def pack_power_limits_kw(self, soc: Tensor, ocv: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
+        """Largest discharge and charge terminal powers (kW, both >= 0) the pack takes for one step."""
+        bat = self.params.battery
+        dt = self.params.vehicle.dt_s
+        cap = self.cell_capacity_As
+        i_dis = torch.minimum(
+            torch.full_like(soc, bat.max_discharge_c_rate * bat.cell_capacity_Ah), soc.clamp(min=0.0) * cap / dt
+        )
+        i_dis = torch.minimum(i_dis, ocv / (2.0 * res))  # never past the Rint maximum-power point
+        i_chg = torch.minimum(
+            torch.full_like(soc, bat.max_charge_c_rate * bat.cell_capacity_Ah), (1.0 - soc).clamp(min=0.0) * cap / dt
+        )
+        scale = bat.n_cells / 1000.0
+        p_dis = (ocv * i_dis - res * i_dis * i_dis) * scale
+        p_chg = (ocv * i_chg + res * i_chg * i_chg) * scale
+        return p_dis, p_chg
+
+    def step(self, soc: Tensor, power_demand_kw: Tensor, egu_command_kw: Tensor) -> PowerFlow:
+        """Advance every vehicle of the batch by one step of ``dt_s`` seconds."""
+        p = self.params
+        bat = p.battery
+        sup = p.supervisor
+        dt = p.vehicle.dt_s
+
+        # 1. supervisor: SoC guard, then the EGU's own range
+        guard_active = soc < sup.soc_ref
+        egu_request = torch.where(guard_active, torch.full_like(egu_command_kw, sup.guard_power_kw), egu_command_kw)
+        egu_request = egu_request.clamp(0.0, p.egu.max_power_kw)
+
+        # 2. battery limits
+        ocv, res = self.cell_tables(soc)
+        p_dis_max, p_chg_max = self.pack_power_limits_kw(soc, ocv, res)
+
+        # 3. power flow at the DC link
+        batt_request = power_demand_kw - egu_request
+        batt_power = torch.minimum(torch.maximum(batt_request, -p_chg_max), p_dis_max)
+        unmet = (batt_request - p_dis_max).clamp(min=0.0)
+        surplus = (-p_chg_max - batt_request).clamp(min=0.0)
+        egu_power = egu_request - surplus
+
+        # Rint cell: P = V I - R I^2, solved in the cancellation-free form I = 2P / (V + sqrt(V^2 - 4RP))
+        p_cell_w = batt_power * (1000.0 / bat.n_cells)
+        disc = (ocv * ocv - 4.0 * res * p_cell_w).clamp(min=0.0)
+        current = 2.0 * p_cell_w / (ocv + torch.sqrt(disc))
+        soc_next = (soc - current * dt / self.cell_capacity_As).clamp(0.0, 1.0)
+
+        scale = bat.n_cells / 1000.0
+        batt_chem = ocv * current * scale
+        batt_loss = res * current * current * scale
+        fuel_power = self.fuel_power_kw(egu_power)
+        return PowerFlow(
+            soc_next=soc_next,
+            egu_request_kw=egu_request,
+            egu_power_kw=egu_power,
+            fuel_power_kw=fuel_power,
+            engine_loss_kw=fuel_power - egu_power,
+            batt_power_kw=batt_chem - batt_loss,
+            batt_chem_power_kw=batt_chem,
+            batt_loss_kw=batt_loss,
+            batt_cell_current_a=current,
+            demand_met_kw=power_demand_kw - unmet,
+            unmet_demand_kw=unmet,
+            egu_surplus_kw=surplus,
+            guard_active=guard_active,
+            flagged=(unmet > 0.0) | (surplus > 0.0),
+        )
+
+    def reward(self, soc: Tensor, flow: PowerFlow) -> Tensor:
+        """Merit function of the step that started at ``soc`` (kW units) [paper, SPEC 2]."""
+        rp = self.params.reward
+        soc_ref = self.params.supervisor.soc_ref
+        loss = flow.engine_loss_kw + flow.batt_loss_kw
+        below = (soc_ref - soc).clamp(min=0.0)
+        return rp.r_ini_kw - loss - rp.mu_soc_kw * below - rp.unmet_penalty * flow.unmet_demand_kw
+
+    def fuel_L(self, fuel_power_kw: Tensor) -> Tensor:
+        """Fuel volume (L) burnt over one step at ``fuel_power_kw``."""
+        return fuel_power_kw * self.params.vehicle.dt_s / 3600.0 / self.params.egu.kw_per_L_per_h
