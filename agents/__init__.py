@@ -1,0 +1,1 @@
+"""Learners: E2E schedules, tabular Q-learning, DQN and the learning automata module (LAM)."""

@@ -1,0 +1,100 @@
+"""The one controller interface, and the rule-based controllers.
+
+A controller maps a batch of vehicle states to a batch of EGU power commands (kW). Rules, the DP policy,
+tabular and neural learners all implement it, so every comparison runs through the same step function.
+The SoC guard is not the controller's business: the powertrain applies it to whatever is commanded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from ems.errors import InputError
+from ems.params import EGUParams
+
+
+@dataclass(frozen=True)
+class ControlInput:
+    """What a controller sees at one step, one entry per vehicle."""
+
+    power_demand_kw: Tensor  # [B]
+    soc: Tensor  # [B]
+    step: Tensor  # [B] int64, index of the step within the cycle
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """Batch of states in, batch of EGU powers out."""
+
+    name: str
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        """Forget any internal state before a new batch of episodes."""
+
+    def __call__(self, obs: ControlInput) -> Tensor:
+        """EGU power command (kW) per vehicle, shape ``[B]``."""
+
+
+class ConstantController:
+    """The EGU held at a fixed power (kW); 0 means engine off."""
+
+    def __init__(self, egu_power_kw: float):
+        self.egu_power_kw = float(egu_power_kw)
+        self.name = f"constant:{self.egu_power_kw:g}"
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        pass
+
+    def __call__(self, obs: ControlInput) -> Tensor:
+        return torch.full_like(obs.soc, self.egu_power_kw)
+
+
+class ThermostatController:
+    """Engine on at ``on_power_kw`` below ``soc_low``, off above ``soc_high``, unchanged in between."""
+
+    def __init__(self, soc_low: float = 0.30, soc_high: float = 0.34, on_power_kw: float = EGUParams().max_power_kw):
+        if not 0.0 <= soc_low < soc_high <= 1.0:
+            raise InputError(f"thermostat needs 0 <= low < high <= 1, got low={soc_low:g}, high={soc_high:g}",
+                             field="thermostat")
+        self.soc_low, self.soc_high, self.on_power_kw = soc_low, soc_high, on_power_kw
+        self.name = f"thermostat:{soc_low:g},{soc_high:g}"
+        self._engine_on: Tensor | None = None
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        self._engine_on = None
+
+    def __call__(self, obs: ControlInput) -> Tensor:
+        on = self._engine_on if self._engine_on is not None else torch.zeros_like(obs.soc, dtype=torch.bool)
+        on = torch.where(obs.soc < self.soc_low, torch.ones_like(on), on)
+        on = torch.where(obs.soc > self.soc_high, torch.zeros_like(on), on)
+        self._engine_on = on
+        return torch.where(on, torch.full_like(obs.soc, self.on_power_kw), torch.zeros_like(obs.soc))
+
+
+def parse_rule_controller(spec: str, egu: EGUParams = EGUParams()) -> Controller:
+    """``thermostat``, ``thermostat:LOW,HIGH[,KW]`` or ``constant:KW``."""
+    name, _, arg = spec.partition(":")
+    try:
+        if name == "thermostat":
+            if not arg:
+                return ThermostatController()
+            parts = [float(x) for x in arg.split(",")]
+            if len(parts) not in (2, 3):
+                raise ValueError
+            return ThermostatController(*parts)
+        if name == "constant":
+            kw = float(arg)
+            if not 0.0 <= kw <= egu.max_power_kw:
+                raise InputError(f"EGU power must lie in [0, {egu.max_power_kw:g}] kW, got {kw:g}",
+                                 field="--controller")
+            return ConstantController(kw)
+    except ValueError as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"cannot read {spec!r}; expected thermostat[:LOW,HIGH[,KW]] or constant:KW",
+                         field="--controller") from None
+    raise InputError(f"unknown controller {spec!r}", field="--controller")

@@ -1,0 +1,128 @@
+"""Whole-cycle metrics (SPEC 4), accumulated step by step on batched tensors.
+
+* OEC (MJ): fuel energy plus the net chemical energy drawn from the pack (``V_oc * I`` summed).
+* energy efficiency: DC-link traction energy delivered / OEC.
+* SoC-corrected OEC [decision]: the raw OEC plus the cost of bringing the pack from its end SoC back to a
+  reference SoC with the EGU at its best efficiency, ``(E_ref - E_end) * (1 / eta_best - 1)``, where
+  ``E_ref - E_end`` is the chemical energy between the two SoCs. A run ending above the reference is
+  credited the same way (FASTSim's SoC correction, with our EGU as the charger).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+from ems.physics import PowerFlow, Powertrain
+
+
+@dataclass
+class CycleMetrics:
+    """Metrics of a batch of whole cycles, one entry per vehicle."""
+
+    oec_MJ: Tensor
+    oec_soc_corrected_MJ: Tensor
+    fuel_L: Tensor
+    fuel_MJ: Tensor
+    batt_chem_MJ: Tensor
+    traction_MJ: Tensor
+    energy_efficiency: Tensor
+    end_soc: Tensor
+    unmet_demand_kWh: Tensor
+    egu_surplus_kWh: Tensor
+    time_below_soc_ref_s: Tensor
+    engine_loss_MJ: Tensor
+    batt_loss_MJ: Tensor
+    flagged_steps: Tensor
+
+    def row(self, i: int = 0) -> dict[str, float]:
+        """Plain floats of vehicle ``i``, for JSON and tables."""
+        return {f.name: float(getattr(self, f.name).reshape(-1)[i]) for f in fields(self)}
+
+    def rows(self) -> list[dict[str, float]]:
+        return [self.row(i) for i in range(self.oec_MJ.numel())]
+
+
+class MetricAccumulator:
+    """Running sums of one batch of episodes; ``add`` once per step, ``result`` at the end."""
+
+    def __init__(self, powertrain: Powertrain, batch_shape, device=None, dtype=torch.float64,
+                 soc_reference: float | None = None):
+        self.powertrain = powertrain
+        self.dt_s = powertrain.params.vehicle.dt_s
+        self.soc_ref = powertrain.params.supervisor.soc_ref
+        self.soc_reference = self.soc_ref if soc_reference is None else soc_reference
+        z = lambda: torch.zeros(batch_shape, device=device, dtype=dtype)  # noqa: E731
+        self.fuel_kJ, self.chem_kJ, self.delivered_kJ = z(), z(), z()
+        self.unmet_kJ, self.surplus_kJ = z(), z()
+        self.engine_loss_kJ, self.batt_loss_kJ = z(), z()
+        self.steps_below_ref, self.flagged_steps = z(), z()
+        self.soc_end = z()
+
+    def reset(self, mask: Tensor | None = None) -> None:
+        """Zero the sums of the vehicles in ``mask`` (all when ``None``)."""
+        for name in ("fuel_kJ", "chem_kJ", "delivered_kJ", "unmet_kJ", "surplus_kJ", "engine_loss_kJ",
+                     "batt_loss_kJ", "steps_below_ref", "flagged_steps", "soc_end"):
+            t = getattr(self, name)
+            if mask is None:
+                t.zero_()
+            else:
+                t.masked_fill_(mask, 0.0)
+
+    def add(self, soc: Tensor, flow: PowerFlow, mask: Tensor | None = None) -> None:
+        """Book one step that started at ``soc``; ``mask`` selects the vehicles that took it."""
+        dt = self.dt_s
+        dtype = self.fuel_kJ.dtype
+        items = (
+            (self.fuel_kJ, flow.fuel_power_kw * dt),
+            (self.chem_kJ, flow.batt_chem_power_kw * dt),
+            (self.delivered_kJ, flow.demand_met_kw * dt),
+            (self.unmet_kJ, flow.unmet_demand_kw * dt),
+            (self.surplus_kJ, flow.egu_surplus_kw * dt),
+            (self.engine_loss_kJ, flow.engine_loss_kw * dt),
+            (self.batt_loss_kJ, flow.batt_loss_kw * dt),
+            (self.steps_below_ref, (soc < self.soc_ref).to(dtype)),
+            (self.flagged_steps, flow.flagged.to(dtype)),
+        )
+        for total, value in items:
+            value = value.to(dtype)
+            total.add_(value if mask is None else torch.where(mask, value, torch.zeros_like(value)))
+        soc_next = flow.soc_next.to(dtype)
+        self.soc_end.copy_(soc_next if mask is None else torch.where(mask, soc_next, self.soc_end))
+
+    def result(self) -> CycleMetrics:
+        pt = self.powertrain
+        egu = pt.params.egu
+        fuel_MJ = self.fuel_kJ / 1000.0
+        chem_MJ = self.chem_kJ / 1000.0
+        oec = fuel_MJ + chem_MJ
+        traction = self.delivered_kJ / 1000.0
+        ref = torch.full_like(self.soc_end, self.soc_reference)
+        ocv_mid, _ = pt.cell_tables(0.5 * (ref + self.soc_end).to(pt.dtype))
+        bat = pt.params.battery
+        gap_MJ = (ref - self.soc_end) * bat.cell_capacity_Ah * 3600.0 * ocv_mid.to(ref.dtype) * bat.n_cells / 1e6
+        corrected = oec + gap_MJ * (1.0 / egu.best_efficiency - 1.0)
+        safe_oec = torch.where(oec > 0, oec, torch.full_like(oec, float("nan")))
+        return CycleMetrics(
+            oec_MJ=oec,
+            oec_soc_corrected_MJ=corrected,
+            fuel_L=self.fuel_kJ / 3600.0 / egu.kw_per_L_per_h,
+            fuel_MJ=fuel_MJ,
+            batt_chem_MJ=chem_MJ,
+            traction_MJ=traction,
+            energy_efficiency=traction / safe_oec,
+            end_soc=self.soc_end.clone(),
+            unmet_demand_kWh=self.unmet_kJ / 3600.0,
+            egu_surplus_kWh=self.surplus_kJ / 3600.0,
+            time_below_soc_ref_s=self.steps_below_ref * self.dt_s,
+            engine_loss_MJ=self.engine_loss_kJ / 1000.0,
+            batt_loss_MJ=self.batt_loss_kJ / 1000.0,
+            flagged_steps=self.flagged_steps.clone(),
+        )
+
+
+def savings(baseline_MJ: Tensor | float, method_MJ: Tensor | float):
+    """Relative energy saving ``(E_base - E_method) / E_base`` [paper]."""
+    return (baseline_MJ - method_MJ) / baseline_MJ

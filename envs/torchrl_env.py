@@ -1,0 +1,194 @@
+"""``SeriesHEVEnv``: the tractor as a natively batched TorchRL environment.
+
+The env is stateless in the TorchRL sense: the per-vehicle state (``soc``, ``step_count``,
+``cycle_offset``) travels in the tensordict, the cycle and the powertrain tables are fixed buffers.
+One episode is one pass through the cycle, starting at each vehicle's ``cycle_offset`` and wrapping
+around; its end is a *truncation*, never a termination. Partial resets follow the ``"_reset"`` mask.
+
+Keys: ``observation`` = ``[P_dem (kW), SoC]`` of the step about to be taken; ``action`` = index of an EGU
+level; ``flow`` = the record of every power flow of the last step (kW), including ``executed_action``,
+the level the SoC guard actually ran (what a learner should update).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+import ems.cycles
+from ems.cycles import Cycle
+from ems.errors import InputError
+from ems.params import TractorParams
+from ems.physics import Powertrain
+from envs.spaces import egu_levels_kw
+
+FLOW_KEYS = ("egu_power_kw", "fuel_power_kw", "engine_loss_kw", "batt_power_kw", "batt_chem_power_kw",
+             "batt_loss_kw", "demand_met_kw", "unmet_demand_kw", "egu_surplus_kw")
+
+
+class SeriesHEVEnv(EnvBase):
+    """Batched series-hybrid tractor on one drive cycle.
+
+    Args:
+        num_envs: vehicles simulated at once (the batch size).
+        cycle: a :class:`~ems.cycles.Cycle`, a built-in name (``tow1``..``tow4``) or a CSV path.
+        soc0: initial SoC, a float or a ``[num_envs]`` tensor.
+        cycle_offset: step at which each vehicle starts the cycle, an int or a ``[num_envs]`` tensor.
+        n_levels: number of EGU levels from 0 to full power (ignored when ``egu_levels`` is given).
+        egu_levels: explicit EGU powers (kW) of the actions.
+        params: the tractor's parameters.
+        device: torch device of every tensor.
+        dtype: float dtype of the physics state (the observation is always float32).
+    """
+
+    batch_locked = True
+
+    def __init__(self, num_envs: int = 1, cycle: Cycle | str = "tow1", soc0=0.5, cycle_offset=0, *,
+                 n_levels: int = 11, egu_levels=None, params: TractorParams = TractorParams(), device=None,
+                 dtype=torch.float32):
+        if num_envs < 1:
+            raise InputError(f"num_envs must be >= 1, got {num_envs}", field="num_envs")
+        super().__init__(device=device or "cpu", batch_size=torch.Size([num_envs]))
+        self.cycle = cycle if isinstance(cycle, Cycle) else ems.cycles.load(cycle)
+        self.params = params
+        self.state_dtype = dtype
+        self.powertrain = Powertrain(params, device=self.device, dtype=dtype)
+        self.demand_kw = self.cycle.demand_tensor(device=self.device, dtype=dtype)
+        self.cycle_steps = len(self.cycle)
+        if egu_levels is None:
+            levels = egu_levels_kw(n_levels, params.egu.max_power_kw, device=self.device, dtype=dtype)
+        else:
+            levels = torch.as_tensor(egu_levels, device=self.device, dtype=dtype).reshape(-1)
+        if levels.numel() < 2 or bool((levels < 0).any()) or bool((levels > params.egu.max_power_kw).any()):
+            raise InputError(f"EGU levels must be >= 2 values in [0, {params.egu.max_power_kw:g}] kW", field="egu_levels")
+        self.egu_levels_kw = levels
+        # the level the SoC guard runs, as an action index (nearest level)
+        self.guard_action = int((levels - params.supervisor.guard_power_kw).abs().argmin())
+        self.set_initial_conditions(soc0, cycle_offset)
+        self._make_spec()
+
+    @property
+    def num_envs(self) -> int:
+        return self.batch_size[0]
+
+    @property
+    def n_actions(self) -> int:
+        return self.egu_levels_kw.numel()
+
+    def set_initial_conditions(self, soc0=None, cycle_offset=None) -> None:
+        """Initial SoC and cycle offset used by the next resets (per env or broadcast)."""
+        n = self.num_envs
+        if soc0 is not None:
+            soc0 = torch.as_tensor(soc0, dtype=self.state_dtype, device=self.device).expand(n).clone()
+            if bool(((soc0 < 0) | (soc0 > 1) | ~torch.isfinite(soc0)).any()):
+                raise InputError("initial SoC must lie in [0, 1]", field="soc0")
+            self.soc0 = soc0
+        if cycle_offset is not None:
+            off = torch.as_tensor(cycle_offset, dtype=torch.long, device=self.device).expand(n).clone()
+            self.cycle_offset = off % self.cycle_steps
+
+    def _make_spec(self) -> None:
+        b = self.batch_size
+        max_kw = self.params.supervisor.max_demand_kw
+        flow = Composite(
+            {k: Unbounded(shape=(*b, 1), dtype=self.state_dtype, device=self.device) for k in FLOW_KEYS},
+            executed_action=Categorical(self.n_actions, shape=b, dtype=torch.long, device=self.device),
+            guard_active=Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device),
+            shape=b, device=self.device,
+        )
+        self.observation_spec = Composite(
+            observation=Bounded(
+                low=torch.tensor([0.0, 0.0], device=self.device).expand(*b, 2),
+                high=torch.tensor([max_kw, 1.0], device=self.device).expand(*b, 2),
+                shape=(*b, 2), dtype=torch.float32, device=self.device,
+            ),
+            soc=Bounded(0.0, 1.0, shape=(*b, 1), dtype=self.state_dtype, device=self.device),
+            step_count=Bounded(0, self.cycle_steps, shape=(*b, 1), dtype=torch.long, device=self.device),
+            cycle_offset=Bounded(0, self.cycle_steps - 1, shape=(*b, 1), dtype=torch.long, device=self.device),
+            flow=flow,
+            shape=b, device=self.device,
+        )
+        self.state_spec = Composite(
+            soc=self.observation_spec["soc"].clone(),
+            step_count=self.observation_spec["step_count"].clone(),
+            cycle_offset=self.observation_spec["cycle_offset"].clone(),
+            shape=b, device=self.device,
+        )
+        self.action_spec = Categorical(self.n_actions, shape=b, dtype=torch.long, device=self.device)
+        self.reward_spec = Unbounded(shape=(*b, 1), dtype=torch.float32, device=self.device)
+        flag = Categorical(2, shape=(*b, 1), dtype=torch.bool, device=self.device)
+        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=b,
+                                   device=self.device)
+
+    def _observation(self, soc, step_count, cycle_offset):
+        idx = (cycle_offset + step_count).remainder(self.cycle_steps)
+        p_dem = self.demand_kw[idx.squeeze(-1)]
+        return torch.stack([p_dem.float(), soc.squeeze(-1).float()], dim=-1)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        b = self.batch_size
+        soc = self.soc0.unsqueeze(-1)
+        step_count = torch.zeros((*b, 1), dtype=torch.long, device=self.device)
+        offset = self.cycle_offset.unsqueeze(-1)
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        if mask is not None and "soc" in tensordict.keys():
+            mask = mask.reshape(*b, 1)
+            soc = torch.where(mask, soc, tensordict["soc"])
+            step_count = torch.where(mask, step_count, tensordict["step_count"])
+            offset = torch.where(mask, offset, tensordict["cycle_offset"])
+        zeros = torch.zeros((*b, 1), dtype=self.state_dtype, device=self.device)
+        flow = {k: zeros.clone() for k in FLOW_KEYS}
+        flow["executed_action"] = torch.zeros(b, dtype=torch.long, device=self.device)
+        flow["guard_active"] = torch.zeros((*b, 1), dtype=torch.bool, device=self.device)
+        done = torch.zeros((*b, 1), dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {
+                "observation": self._observation(soc, step_count, offset),
+                "soc": soc,
+                "step_count": step_count,
+                "cycle_offset": offset,
+                "flow": TensorDict(flow, batch_size=b, device=self.device),
+                "done": done,
+                "terminated": done.clone(),
+                "truncated": done.clone(),
+            },
+            batch_size=b, device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        b = self.batch_size
+        action = tensordict["action"].reshape(b)
+        soc = tensordict["soc"].reshape(b)
+        step_count = tensordict["step_count"]
+        offset = tensordict["cycle_offset"]
+        idx = (offset + step_count).remainder(self.cycle_steps).reshape(b)
+        p_dem = self.demand_kw[idx]
+        flow = self.powertrain.step(soc, p_dem, self.egu_levels_kw[action])
+        reward = self.powertrain.reward(soc, flow)
+        next_count = step_count + 1
+        soc_next = flow.soc_next.unsqueeze(-1)
+        truncated = next_count >= self.cycle_steps
+        executed = torch.where(flow.guard_active, torch.full_like(action, self.guard_action), action)
+        record = {k: getattr(flow, k).unsqueeze(-1) for k in FLOW_KEYS}
+        record["executed_action"] = executed
+        record["guard_active"] = flow.guard_active.unsqueeze(-1)
+        return TensorDict(
+            {
+                "observation": self._observation(soc_next, next_count, offset),
+                "soc": soc_next,
+                "step_count": next_count,
+                "cycle_offset": offset,
+                "flow": TensorDict(record, batch_size=b, device=self.device),
+                "reward": reward.float().unsqueeze(-1),
+                "done": truncated,
+                "terminated": torch.zeros_like(truncated),
+                "truncated": truncated,
+            },
+            batch_size=b, device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        # The environment is deterministic: all randomness belongs to the learners (agents/).
+        return None

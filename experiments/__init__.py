@@ -1,0 +1,1 @@
+"""Entry points: the ``ems`` command line, trainers, studies and reports."""

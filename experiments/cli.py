@@ -1,0 +1,182 @@
+"""The ``ems`` command line.
+
+Exit status 0 on success; 2 with one line ``error: ...`` on stderr for bad input or usage, never a
+traceback for a user mistake (SPEC 6).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import torch
+
+import ems.cycles
+from ems.controllers import Controller, parse_rule_controller
+from ems.errors import InputError
+from ems.params import TractorParams
+from ems.simulate import simulate
+
+log = logging.getLogger("ems")
+
+SIMULATE_KEYS = ("oec_MJ", "oec_soc_corrected_MJ", "fuel_L", "end_soc", "energy_efficiency", "traction_MJ",
+                 "unmet_demand_kWh", "egu_surplus_kWh", "time_below_soc_ref_s", "engine_loss_MJ", "batt_loss_MJ",
+                 "flagged_steps")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage mistake as one ``error:`` line and exit 2."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        raise InputError(message)
+
+
+def probability(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= x <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return x
+
+
+def resolve_controller(spec: str, params: TractorParams = TractorParams()) -> Controller:
+    """A controller from its command-line spec (``thermostat``, ``constant:KW``, ...)."""
+    return parse_rule_controller(spec, params.egu)
+
+
+def _device(text: str | None) -> torch.device:
+    if text is None:
+        return torch.device("cpu")
+    try:
+        dev = torch.device(text)
+    except RuntimeError:
+        raise InputError(f"unknown device {text!r}", field="--device") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError("CUDA was asked for but is not available on this machine", field="--device")
+    return dev
+
+
+def cmd_simulate(args) -> int:
+    cycle = ems.cycles.load(args.cycle)
+    controller = resolve_controller(args.controller)
+    result = simulate(cycle, controller, args.soc0, device=_device(args.device), record_traces=bool(args.plot))
+    row = result.metrics.row(0)
+    out = {"cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
+           **{k: row[k] for k in SIMULATE_KEYS}}
+    if args.plot:
+        from experiments.plots import plot_simulation
+
+        plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}")
+        out["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        width = max(len(k) for k in out)
+        for k, v in out.items():
+            print(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
+    socs = args.soc0 or [0.3, 0.5, 0.7]
+    specs = args.controller or ["thermostat"]
+    controllers = [resolve_controller(s) for s in specs]
+    device = _device(args.device)
+    rows = []
+    for cycle in cycles:
+        for controller in controllers:
+            res = simulate(cycle, controller, torch.tensor(socs, dtype=torch.float64), device=device,
+                           record_traces=False)
+            for soc0, m in zip(socs, res.metrics.rows()):
+                rows.append({"cycle": cycle.name, "soc0": soc0, "controller": controller.name, **m})
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        print(markdown_table(rows))
+    return 0
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = ["cycle", "SoC0", "controller", "OEC (MJ)", "OEC SoC-corr. (MJ)", "fuel (L)", "efficiency (%)",
+            "end SoC (%)", "unmet (kWh)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append(
+            f"| {r['cycle']} | {100 * r['soc0']:.0f} % | {r['controller']} | {r['oec_MJ']:.1f} | "
+            f"{r['oec_soc_corrected_MJ']:.1f} | {r['fuel_L']:.2f} | {100 * r['energy_efficiency']:.2f} | "
+            f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def cmd_cycles(args) -> int:
+    cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
+    rows = [{"cycle": c.name, "duration_s": c.duration_s, "demand_MJ": round(c.demand_energy_MJ, 2),
+             "peak_kw": round(float(c.power_demand_kw.max()), 1), "distance_km": round(c.distance_km, 2)}
+            for c in cycles]
+    if args.plot:
+        from experiments.plots import plot_cycles
+
+        plot_cycles(cycles, args.plot)
+    if args.json:
+        print(json.dumps(rows))
+    else:
+        print("| cycle | duration (min) | demand (MJ) | peak (kW) | distance (km) |\n|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['cycle']} | {r['duration_s'] / 60:.0f} | {r['demand_MJ']:.1f} | {r['peak_kw']:.0f} | "
+                  f"{r['distance_km']:.1f} |")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ems", description="Ensemble RL energy management of a series-hybrid towing tractor.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress messages")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("simulate", help="run one controller over one cycle")
+    p.add_argument("--cycle", default="tow1", help="built-in cycle name (tow1..tow4) or CSV path")
+    p.add_argument("--soc0", type=probability, default=0.5, help="initial SoC in [0, 1]")
+    p.add_argument("--controller", default="thermostat",
+                   help="thermostat[:LOW,HIGH[,KW]] | constant:KW")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", type=Path, help="save power-flow and SoC traces to this PNG")
+    p.add_argument("--device", help="torch device (default cpu)")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("compare", help="table of controllers x cycles x initial SoCs")
+    p.add_argument("--cycle", action="append", help="repeatable; default all built-in cycles")
+    p.add_argument("--soc0", action="append", type=probability, help="repeatable; default 0.3, 0.5, 0.7")
+    p.add_argument("--controller", action="append", help="repeatable; default thermostat")
+    p.add_argument("--json", action="store_true", help="print a JSON list of rows")
+    p.add_argument("--device", help="torch device (default cpu)")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("cycles", help="summary (and plot) of drive cycles")
+    p.add_argument("--cycle", action="append", help="repeatable; default all built-in cycles")
+    p.add_argument("--plot", type=Path, help="save demand and speed of each cycle to this PNG")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_cycles)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

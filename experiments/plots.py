@@ -1,0 +1,69 @@
+"""Figures people would rather look at than read: power flows, SoC traces and the drive cycles."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from ems.cycles import Cycle  # noqa: E402
+from ems.simulate import SimulationResult  # noqa: E402
+from experiments.io import atomic_savefig  # noqa: E402
+
+
+def plot_simulation(result: SimulationResult, cycle: Cycle, path: str | Path, title: str = "", vehicle: int = 0,
+                    soc_ref: float = 0.28) -> Path:
+    """Power flows, losses and SoC of one simulated vehicle, as a PNG."""
+    tr = {k: v[:, vehicle].cpu().numpy() for k, v in result.traces.items()}
+    t_min = cycle.time_s / 60.0
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    ax = axes[0]
+    ax.plot(t_min, tr["power_demand_kw"], lw=0.6, color="0.3", label="demand $P_{dem}$")
+    ax.plot(t_min, tr["egu_power_kw"], lw=0.9, color="tab:red", label="EGU $P_{egu}$")
+    ax.plot(t_min, tr["batt_power_kw"], lw=0.6, color="tab:blue", alpha=0.8, label="battery $P_{batt}$")
+    ax.axhline(0.0, color="k", lw=0.4)
+    ax.set_ylabel("power (kW)")
+    ax.legend(loc="upper right", fontsize=8, ncol=3)
+    ax = axes[1]
+    ax.plot(t_min, tr["engine_loss_kw"], lw=0.7, color="tab:orange", label="engine loss")
+    ax.plot(t_min, tr["batt_loss_kw"], lw=0.7, color="tab:purple", label="battery loss")
+    ax.set_ylabel("loss (kW)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[2]
+    ax.plot(t_min, 100 * tr["soc"], color="tab:green", label="SoC")
+    ax.axhline(100 * soc_ref, color="tab:red", ls="--", lw=0.8, label=f"SoC_ref {100 * soc_ref:g} %")
+    ax.set_ylabel("SoC (%)")
+    ax.set_xlabel("time (min)")
+    ax.legend(loc="upper right", fontsize=8)
+    m = result.metrics.row(vehicle)
+    fig.suptitle(f"{title}  OEC {m['oec_MJ']:.1f} MJ, fuel {m['fuel_L']:.2f} L, "
+                 f"efficiency {100 * m['energy_efficiency']:.2f} %, end SoC {100 * m['end_soc']:.2f} %")
+    fig.tight_layout()
+    out = atomic_savefig(fig, path)
+    plt.close(fig)
+    return out
+
+
+def plot_cycles(cycles: list[Cycle], path: str | Path) -> Path:
+    """Demand and speed of each cycle, one row each, as a PNG."""
+    fig, axes = plt.subplots(len(cycles), 1, figsize=(11, 2.3 * len(cycles)), sharex=True, squeeze=False)
+    for ax, cyc in zip(axes[:, 0], cycles):
+        t_min = cyc.time_s / 60.0
+        ax.plot(t_min, cyc.power_demand_kw, lw=0.5, color="tab:red")
+        ax.set_ylabel("demand (kW)", color="tab:red")
+        ax.set_ylim(0, 260)
+        ax.set_title(f"{cyc.name}: {cyc.duration_s / 60:.0f} min, {cyc.demand_energy_MJ:.1f} MJ demand, "
+                     f"peak {cyc.power_demand_kw.max():.0f} kW", fontsize=9, loc="left")
+        if cyc.speed_mps is not None:
+            ax2 = ax.twinx()
+            ax2.plot(t_min, cyc.speed_mps * 3.6, lw=0.5, color="tab:blue", alpha=0.6)
+            ax2.set_ylabel("speed (km/h)", color="tab:blue")
+            ax2.set_ylim(0, 35)
+    axes[-1, 0].set_xlabel("time (min)")
+    fig.tight_layout()
+    out = atomic_savefig(fig, path)
+    plt.close(fig)
+    return out

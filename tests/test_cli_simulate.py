@@ -1,0 +1,65 @@
+import json
+
+import pytest
+import torch
+
+import ems.cycles as cycles
+from ems.controllers import ThermostatController
+from ems.metrics import MetricAccumulator
+from ems.physics import Powertrain
+from ems.simulate import simulate
+from experiments.cli import main
+
+
+def test_simulate_json_has_the_spec_keys_and_consistent_energy(capsys, tmp_path):
+    png = tmp_path / "trace.png"
+    rc = main(["simulate", "--cycle", "tow2", "--soc0", "0.5", "--controller", "thermostat", "--json",
+               "--plot", str(png)])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("oec_MJ", "fuel_L", "end_soc", "energy_efficiency", "traction_MJ", "unmet_demand_kWh"):
+        assert isinstance(out[key], float)
+    assert out["energy_efficiency"] == pytest.approx(out["traction_MJ"] / out["oec_MJ"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_constant_command_and_bad_values(capsys):
+    assert main(["simulate", "--controller", "constant:20", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["controller"] == "constant:20"
+    for bad in (["--controller", "constant:200"], ["--controller", "constant:x"], ["--soc0", "-0.1"],
+                ["--controller", "thermostat:0.5,0.4"]):
+        assert main(["simulate", *bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1
+
+
+def test_compare_prints_one_row_per_cycle_controller_and_soc(capsys):
+    assert main(["compare", "--cycle", "tow1", "--cycle", "tow3", "--soc0", "0.3", "--soc0", "0.7",
+                 "--controller", "thermostat", "--controller", "constant:0"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| tow")]
+    assert len(lines) == 2 * 2 * 2
+
+
+def test_oec_is_fuel_plus_battery_chemical_energy_and_soc_correction_vanishes_at_reference():
+    cycle = cycles.load("tow1")
+    res = simulate(cycle, ThermostatController(), torch.tensor([0.5]), record_traces=True)
+    m = res.metrics.row()
+    assert m["oec_MJ"] == pytest.approx(m["fuel_MJ"] + m["batt_chem_MJ"])
+    # energy balance: everything in = traction delivered + losses (+ nothing else)
+    assert m["oec_MJ"] == pytest.approx(m["traction_MJ"] + m["engine_loss_MJ"] + m["batt_loss_MJ"], rel=1e-9)
+    # chemical energy drawn equals the SoC swing times the pack's open-circuit energy
+    pack = Powertrain().params.battery
+    assert m["batt_chem_MJ"] == pytest.approx(pack.chemical_energy_MJ(0.5, m["end_soc"]), rel=2e-3)
+    pt = Powertrain(dtype=torch.float64)
+    acc = MetricAccumulator(pt, (1,), soc_reference=m["end_soc"])
+    acc.fuel_kJ += 1000.0
+    acc.soc_end += m["end_soc"]
+    assert float(acc.result().oec_soc_corrected_MJ) == pytest.approx(float(acc.result().oec_MJ))
+
+
+def test_thermostat_keeps_its_band():
+    res = simulate(cycles.load("tow2"), ThermostatController(0.4, 0.45), 0.6, record_traces=True)
+    soc = res.traces["soc"][:, 0]
+    on = res.traces["egu_command_kw"][:, 0] > 0
+    assert not bool(on[soc > 0.45].any())
+    assert bool(on[soc < 0.4].all())

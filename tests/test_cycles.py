@@ -1,0 +1,88 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import ems.cycles as cycles
+from ems.controllers import ConstantController
+from ems.cycles import generate
+from ems.errors import InputError
+from ems.simulate import simulate
+from experiments.cli import main
+
+
+@pytest.mark.parametrize("name", cycles.BUILTIN_CYCLES)
+def test_builtin_cycle_is_a_towing_duty_cycle(name):
+    c = cycles.load(name)
+    assert len(c) >= 1800
+    assert c.power_demand_kw.min() >= 0 and c.power_demand_kw.max() <= 253
+    assert c.speed_mps.max() <= 32 / 3.6 + 5e-4  # 32 km/h, written to the mm/s
+    assert c.towed_mass_kg.max() >= 40e3  # it tows aircraft
+    assert (c.towed_mass_kg == 0).any()  # and drives solo
+    # the paper's energy scale: OEC roughly 100-400 MJ for SoC0 30-70 % (engine only when guarded)
+    res = simulate(c, ConstantController(0.0), torch.tensor([0.3, 0.7], dtype=torch.float64), record_traces=False)
+    oec = res.metrics.oec_MJ
+    assert 100 <= float(oec[1]) < float(oec[0]) <= 420
+
+
+@pytest.mark.parametrize("recipe", generate.RECIPES, ids=lambda r: r.name)
+def test_shipped_cycles_are_what_the_seeded_generator_makes(recipe):
+    shipped = (generate.DATA_DIR / f"{recipe.name}.csv").read_text()
+    assert generate.to_csv(generate.generate(recipe)) == shipped
+
+
+def _write(tmp_path, text, name="bad.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+MALFORMED = {
+    "missing column": ("time_s,towed_mass_kg\n0,0\n1,0\n", 1, "speed_mps"),
+    "unknown column": ("time_s,speed_mps,colour\n0,0,1\n1,0,1\n", 1, "colour"),
+    "non-numeric": ("time_s,speed_mps\n0,0\n1,fast\n2,1\n", 3, "speed_mps"),
+    "nan": ("time_s,speed_mps\n0,0\n1,nan\n2,1\n", 3, "speed_mps"),
+    "negative speed": ("time_s,speed_mps\n0,0\n1,1\n2,-1\n", 4, "speed_mps"),
+    "time not rising by the step": ("time_s,speed_mps\n0,0\n1,1\n3,1\n", 4, "time_s"),
+    "time not starting at 0": ("time_s,speed_mps\n5,0\n6,1\n", 2, "time_s"),
+    "demand above 253 kW": ("time_s,power_demand_kw\n0,10\n1,300\n", 3, "power_demand_kw"),
+    "negative demand": ("time_s,power_demand_kw\n0,10\n1,-3\n", 3, "power_demand_kw"),
+    "speed implying demand above 253 kW": ("time_s,speed_mps,towed_mass_kg\n0,0,0\n1,0,80000\n2,6,80000\n", 4,
+                                           "speed_mps"),
+}
+
+
+@pytest.mark.parametrize("case", MALFORMED, ids=list(MALFORMED))
+def test_malformed_cycle_exits_2_naming_file_line_and_column(tmp_path, capsys, case):
+    text, line, column = MALFORMED[case]
+    path = _write(tmp_path, text)
+    rc = main(["simulate", "--cycle", str(path), "--controller", "thermostat"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith("error: ")
+    assert str(path) in err and f"line {line}" in err and f"column '{column}'" in err
+
+
+def test_wrong_field_count_and_empty_file(tmp_path):
+    with pytest.raises(InputError, match="line 3"):
+        cycles.load(_write(tmp_path, "time_s,speed_mps\n0,0\n1,2,3\n"))
+    with pytest.raises(InputError, match="empty file"):
+        cycles.load(_write(tmp_path, ""))
+
+
+def test_malformed_cycle_through_the_console_script_gives_no_traceback(tmp_path):
+    path = _write(tmp_path, "time_s,speed_mps\n0,0\n1,x\n")
+    proc = subprocess.run([sys.executable, "-m", "experiments.cli", "simulate", "--cycle", str(path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [f"error: {path}, line 3, column 'speed_mps': non-numeric value 'x'"]
+
+
+def test_both_formats_load(tmp_path):
+    speed = cycles.load(_write(tmp_path, "time_s,speed_mps,towed_mass_kg,grade_pct\n0,0,0,0\n1,1,0,0\n2,2,0,1\n"))
+    assert speed.power_demand_kw[0] == 0 and speed.power_demand_kw[2] > speed.power_demand_kw[1] > 0
+    demand = cycles.load(_write(tmp_path, "time_s,power_demand_kw\n0,10\n1,20.5\n", "d.csv"))
+    np.testing.assert_allclose(demand.power_demand_kw, [10, 20.5])
+    assert demand.name == "d"
