@@ -20,7 +20,7 @@ install: $(STAMP)
 
 reproduce: $(STAMP)
 	$(BIN)/ems compare --cycle tow1 --cycle tow2 --cycle tow3 --cycle tow4 \
-		--soc0 0.3 --soc0 0.5 --soc0 0.7 --controller thermostat --controller constant:43.1
+		--soc0 0.3 --soc0 0.5 --soc0 0.7 --controller thermostat --controller constant:0
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
