@@ -6,11 +6,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import ems.cycles
 from ems.cycles import Cycle
 from ems.params import TractorParams
-from ems.physics import Powertrain
-from envs.spaces import egu_levels_kw
+from envs.core import CycleStepper
 
 GYM_ID = "ems/SeriesHEV-v0"
 
@@ -26,11 +24,10 @@ class SeriesHEVGymEnv(gym.Env):
 
     def __init__(self, cycle: Cycle | str = "tow1", soc0: float = 0.5, cycle_offset: int = 0, n_levels: int = 11,
                  params: TractorParams = TractorParams()):
-        self.cycle = cycle if isinstance(cycle, Cycle) else ems.cycles.load(cycle)
+        self.stepper = CycleStepper(cycle, params, n_levels=n_levels, dtype=torch.float64)
+        self.cycle = self.stepper.cycle
         self.params = params
-        self.powertrain = Powertrain(params, dtype=torch.float64)
-        self.demand_kw = self.cycle.demand_tensor(dtype=torch.float64)
-        self.levels_kw = egu_levels_kw(n_levels, params.egu.max_power_kw, dtype=torch.float64)
+        self.demand_kw = self.stepper.demand_kw
         self.default_soc0 = float(soc0)
         self.default_offset = int(cycle_offset)
         high = np.array([params.supervisor.max_demand_kw, 1.0], dtype=np.float32)
@@ -60,11 +57,12 @@ class SeriesHEVGymEnv(gym.Env):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         soc = self._soc
         p_dem = self.demand_kw[self._index()].reshape(1)
-        flow = self.powertrain.step(soc, p_dem, self.levels_kw[a].reshape(1))
-        reward = float(self.powertrain.reward(soc, flow)[0])
+        flow, reward, executed = self.stepper.transition(soc, p_dem, torch.tensor([a]))
+        reward = float(reward[0])
         self._soc = flow.soc_next
         self._k += 1
         truncated = self._k >= len(self.cycle)
         info = {k: float(v[0]) for k, v in flow._asdict().items() if v.dtype != torch.bool}
         info["guard_active"] = bool(flow.guard_active[0])
+        info["executed_action"] = int(executed[0])
         return self._obs(), reward, False, truncated, info

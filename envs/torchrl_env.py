@@ -17,12 +17,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-import ems.cycles
 from ems.cycles import Cycle
 from ems.errors import InputError
 from ems.params import TractorParams
-from ems.physics import Powertrain
-from envs.spaces import egu_levels_kw
+from envs.core import CycleStepper
 
 FLOW_KEYS = ("egu_power_kw", "fuel_power_kw", "engine_loss_kw", "batt_power_kw", "batt_chem_power_kw",
              "batt_loss_kw", "demand_met_kw", "unmet_demand_kw", "egu_surplus_kw")
@@ -51,21 +49,14 @@ class SeriesHEVEnv(EnvBase):
         if num_envs < 1:
             raise InputError(f"num_envs must be >= 1, got {num_envs}", field="num_envs")
         super().__init__(device=device or "cpu", batch_size=torch.Size([num_envs]))
-        self.cycle = cycle if isinstance(cycle, Cycle) else ems.cycles.load(cycle)
+        self.stepper = CycleStepper(cycle, params, n_levels=n_levels, egu_levels=egu_levels, device=self.device,
+                                    dtype=dtype)
+        self.cycle = self.stepper.cycle
         self.params = params
         self.state_dtype = dtype
-        self.powertrain = Powertrain(params, device=self.device, dtype=dtype)
-        self.demand_kw = self.cycle.demand_tensor(device=self.device, dtype=dtype)
-        self.cycle_steps = len(self.cycle)
-        if egu_levels is None:
-            levels = egu_levels_kw(n_levels, params.egu.max_power_kw, device=self.device, dtype=dtype)
-        else:
-            levels = torch.as_tensor(egu_levels, device=self.device, dtype=dtype).reshape(-1)
-        if levels.numel() < 2 or bool((levels < 0).any()) or bool((levels > params.egu.max_power_kw).any()):
-            raise InputError(f"EGU levels must be >= 2 values in [0, {params.egu.max_power_kw:g}] kW", field="egu_levels")
-        self.egu_levels_kw = levels
-        # the level the SoC guard runs, as an action index (nearest level)
-        self.guard_action = int((levels - params.supervisor.guard_power_kw).abs().argmin())
+        self.powertrain = self.stepper.powertrain
+        self.cycle_steps = self.stepper.cycle_steps
+        self.egu_levels_kw = self.stepper.egu_levels_kw
         self.set_initial_conditions(soc0, cycle_offset)
         self._make_spec()
 
@@ -123,8 +114,7 @@ class SeriesHEVEnv(EnvBase):
                                    device=self.device)
 
     def _observation(self, soc, step_count, cycle_offset):
-        idx = (cycle_offset + step_count).remainder(self.cycle_steps)
-        p_dem = self.demand_kw[idx.squeeze(-1)]
+        p_dem = self.stepper.demand(step_count.squeeze(-1), cycle_offset.squeeze(-1))
         return torch.stack([p_dem.float(), soc.squeeze(-1).float()], dim=-1)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
@@ -163,14 +153,11 @@ class SeriesHEVEnv(EnvBase):
         soc = tensordict["soc"].reshape(b)
         step_count = tensordict["step_count"]
         offset = tensordict["cycle_offset"]
-        idx = (offset + step_count).remainder(self.cycle_steps).reshape(b)
-        p_dem = self.demand_kw[idx]
-        flow = self.powertrain.step(soc, p_dem, self.egu_levels_kw[action])
-        reward = self.powertrain.reward(soc, flow)
+        p_dem = self.stepper.demand(step_count.reshape(b), offset.reshape(b))
+        flow, reward, executed = self.stepper.transition(soc, p_dem, action)
         next_count = step_count + 1
         soc_next = flow.soc_next.unsqueeze(-1)
         truncated = next_count >= self.cycle_steps
-        executed = torch.where(flow.guard_active, torch.full_like(action, self.guard_action), action)
         record = {k: getattr(flow, k).unsqueeze(-1) for k in FLOW_KEYS}
         record["executed_action"] = executed
         record["guard_active"] = flow.guard_active.unsqueeze(-1)

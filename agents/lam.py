@@ -1,0 +1,73 @@
+"""The learning automata module (LAM): picks the executed action from the base learners' proposals.
+
+Methods (SPEC 2), each on batched tensors, holding no gradients, for any number of learners ``L``:
+
+* ``maximum``: the proposal with the highest merit by its own learner, ``argmax_i Q_i(s, a_i)``
+  (ties go to the first learner);
+* ``random``: with ``Y ~ U(0, 1)``, learner A if ``Y >= T`` else learner B [paper]; with more than two
+  learners, learner ``floor(Y * L)``;
+* ``weighted``: ``sum_i w_i * P(a_i)`` in power units, snapped to the nearest EGU level (ties to the lower
+  level). For two learners ``w = (mu, 1 - mu)``; ``mu = 1`` is learner A exactly.
+
+The method is itself a per-run tensor, so one batch can compare methods.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import torch
+from torch import Tensor
+
+from ems.errors import InputError
+
+
+class LamMethod(enum.IntEnum):
+    MAXIMUM = 0
+    RANDOM = 1
+    WEIGHTED = 2
+
+    @classmethod
+    def parse(cls, text: str) -> "LamMethod":
+        try:
+            return cls[text.upper()]
+        except KeyError:
+            raise InputError(f"unknown LAM method {text!r}; expected maximum, random or weighted",
+                             field="--lam") from None
+
+
+def snap_to_level(power_kw: Tensor, levels_kw: Tensor) -> Tensor:
+    """Index of the nearest level (the lower one on an exact tie)."""
+    return (power_kw.unsqueeze(-1) - levels_kw).abs().argmin(-1)
+
+
+@torch.no_grad()
+def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Tensor, weights: Tensor,
+            threshold: Tensor, y: Tensor) -> Tensor:
+    """Executed action per run.
+
+    Args:
+        method: ``[R]`` int, a :class:`LamMethod` per run.
+        proposals: ``[R, L]`` action indices proposed by the learners.
+        proposal_q: ``[R, L]`` each learner's own value of its proposal.
+        levels_kw: ``[A]`` EGU power of each action.
+        weights: ``[R, L]`` proportions of the weighted method (rows sum to 1).
+        threshold: ``[R]`` deciding variable T of the random method.
+        y: ``[R]`` the random comparing variable, uniform in [0, 1).
+    """
+    n_learners = proposals.shape[-1]
+    if n_learners == 1:
+        return proposals[..., 0]
+    best = proposal_q.argmax(-1, keepdim=True)
+    a_max = proposals.gather(-1, best).squeeze(-1)
+    if n_learners == 2:
+        a_rand = torch.where(y >= threshold, proposals[..., 0], proposals[..., 1])
+    else:
+        pick = (y * n_learners).long().clamp(max=n_learners - 1).unsqueeze(-1)
+        a_rand = proposals.gather(-1, pick).squeeze(-1)
+    power = levels_kw[proposals[..., 0]] * weights[..., 0]
+    for i in range(1, n_learners):
+        power = power + levels_kw[proposals[..., i]] * weights[..., i]
+    a_weighted = snap_to_level(power, levels_kw)
+    out = torch.where(method == LamMethod.MAXIMUM, a_max, a_weighted)
+    return torch.where(method == LamMethod.RANDOM, a_rand, out)

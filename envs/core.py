@@ -1,0 +1,64 @@
+"""The functional core shared by the TorchRL env, the Gymnasium env and the trainers.
+
+``CycleStepper`` holds one cycle and the powertrain as tensors; ``transition`` is pure: state and action
+tensors in, the step's power flow, reward and executed action out. The wrappers add only bookkeeping,
+so every path through the project runs the same physics.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+import ems.cycles
+from ems.cycles import Cycle
+from ems.errors import InputError
+from ems.params import TractorParams
+from ems.physics import PowerFlow, Powertrain
+from envs.spaces import egu_levels_kw
+
+
+class Transition(NamedTuple):
+    flow: PowerFlow
+    reward: Tensor  # [B], dtype of the physics
+    executed_action: Tensor  # [B] int64: the level the SoC guard really ran
+
+
+class CycleStepper:
+    """One drive cycle, the EGU levels and the powertrain on one device and dtype."""
+
+    def __init__(self, cycle: Cycle | str = "tow1", params: TractorParams = TractorParams(), *, n_levels: int = 11,
+                 egu_levels=None, device=None, dtype=torch.float32):
+        self.cycle = cycle if isinstance(cycle, Cycle) else ems.cycles.load(cycle)
+        self.params = params
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = dtype
+        self.powertrain = Powertrain(params, device=self.device, dtype=dtype)
+        self.demand_kw = self.cycle.demand_tensor(device=self.device, dtype=dtype)
+        self.cycle_steps = len(self.cycle)
+        if egu_levels is None:
+            levels = egu_levels_kw(n_levels, params.egu.max_power_kw, device=self.device, dtype=dtype)
+        else:
+            levels = torch.as_tensor(egu_levels, device=self.device, dtype=dtype).reshape(-1)
+        if levels.numel() < 2 or bool((levels < 0).any()) or bool((levels > params.egu.max_power_kw).any()):
+            raise InputError(f"EGU levels must be >= 2 values in [0, {params.egu.max_power_kw:g}] kW",
+                             field="egu_levels")
+        self.egu_levels_kw = levels
+        self.guard_action = int((levels - params.supervisor.guard_power_kw).abs().argmin())
+
+    @property
+    def n_actions(self) -> int:
+        return self.egu_levels_kw.numel()
+
+    def demand(self, step_count: Tensor | int, cycle_offset: Tensor | int = 0) -> Tensor:
+        """Demand (kW) of the step ``step_count`` of an episode that started at ``cycle_offset``."""
+        idx = torch.as_tensor(cycle_offset, device=self.device) + step_count
+        return self.demand_kw[torch.as_tensor(idx, device=self.device).remainder(self.cycle_steps)]
+
+    def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor) -> Transition:
+        flow = self.powertrain.step(soc, power_demand_kw, self.egu_levels_kw[action])
+        reward = self.powertrain.reward(soc, flow)
+        executed = torch.where(flow.guard_active, torch.full_like(action, self.guard_action), action)
+        return Transition(flow=flow, reward=reward, executed_action=executed)
