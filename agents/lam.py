@@ -43,7 +43,7 @@ def snap_to_level(power_kw: Tensor, levels_kw: Tensor) -> Tensor:
 
 @torch.no_grad()
 def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Tensor, weights: Tensor,
-            threshold: Tensor, y: Tensor) -> Tensor:
+            threshold: Tensor, y: Tensor, methods: frozenset[int] | None = None) -> Tensor:
     """Executed action per run.
 
     Args:
@@ -54,20 +54,29 @@ def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Te
         weights: ``[R, L]`` proportions of the weighted method (rows sum to 1).
         threshold: ``[R]`` deciding variable T of the random method.
         y: ``[R]`` the random comparing variable, uniform in [0, 1).
+        methods: the methods that occur in ``method`` (a speed hint: the others are not computed).
     """
     n_learners = proposals.shape[-1]
     if n_learners == 1:
         return proposals[..., 0]
-    best = proposal_q.argmax(-1, keepdim=True)
-    a_max = proposals.gather(-1, best).squeeze(-1)
-    if n_learners == 2:
-        a_rand = torch.where(y >= threshold, proposals[..., 0], proposals[..., 1])
-    else:
-        pick = (y * n_learners).long().clamp(max=n_learners - 1).unsqueeze(-1)
-        a_rand = proposals.gather(-1, pick).squeeze(-1)
-    power = levels_kw[proposals[..., 0]] * weights[..., 0]
-    for i in range(1, n_learners):
-        power = power + levels_kw[proposals[..., i]] * weights[..., i]
-    a_weighted = snap_to_level(power, levels_kw)
-    out = torch.where(method == LamMethod.MAXIMUM, a_max, a_weighted)
-    return torch.where(method == LamMethod.RANDOM, a_rand, out)
+    methods = frozenset(LamMethod) if methods is None else methods
+    picks = {}
+    if LamMethod.MAXIMUM in methods:
+        best = proposal_q.argmax(-1, keepdim=True)
+        picks[LamMethod.MAXIMUM] = proposals.gather(-1, best).squeeze(-1)
+    if LamMethod.RANDOM in methods:
+        if n_learners == 2:
+            picks[LamMethod.RANDOM] = torch.where(y >= threshold, proposals[..., 0], proposals[..., 1])
+        else:
+            pick = (y * n_learners).long().clamp(max=n_learners - 1).unsqueeze(-1)
+            picks[LamMethod.RANDOM] = proposals.gather(-1, pick).squeeze(-1)
+    if LamMethod.WEIGHTED in methods:
+        power = levels_kw[proposals[..., 0]] * weights[..., 0]
+        for i in range(1, n_learners):
+            power = power + levels_kw[proposals[..., i]] * weights[..., i]
+        picks[LamMethod.WEIGHTED] = snap_to_level(power, levels_kw)
+    order = sorted(picks)
+    out = picks[order[0]]
+    for m in order[1:]:
+        out = torch.where(method == m, picks[m], out)
+    return out

@@ -55,12 +55,31 @@ def hash_keys(seed: Tensor, episode, step, purpose: int, lane=0) -> Tensor:
     return h
 
 
-def uniform(seed: Tensor, episode, step, purpose: int, lane=0, dtype=torch.float32) -> Tensor:
-    """Uniform draws in [0, 1) with 24 bits of resolution (exact in float32 and float64)."""
-    h = hash_keys(seed, episode, step, purpose, lane)
+def to_uniform(h: Tensor, dtype=torch.float32) -> Tensor:
+    """Hash values to uniform draws in [0, 1) with 24 bits of resolution (exact in float32 and float64)."""
     return (h >> 8).to(dtype) * (1.0 / 16777216.0)
+
+
+def uniform(seed: Tensor, episode, step, purpose: int, lane=0, dtype=torch.float32) -> Tensor:
+    """Uniform draws in [0, 1) keyed by (seed, episode, step, purpose, lane)."""
+    return to_uniform(hash_keys(seed, episode, step, purpose, lane), dtype)
 
 
 def integers(seed: Tensor, episode, step, purpose: int, n: int, lane=0) -> Tensor:
     """Uniform integers in [0, n) (n << 2**32, so the modulo bias is negligible)."""
     return hash_keys(seed, episode, step, purpose, lane) % n
+
+
+def step_block(seed: Tensor, episode: int, step_start: int, step_stop: int, purposes_lanes: Tensor) -> Tensor:
+    """Hashes of a block of steps at once: ``[steps, R, K]`` for ``K`` (purpose, lane) pairs.
+
+    Equal, element by element, to :func:`hash_keys` called step by step; computing a block in a few large
+    tensor ops takes the draws off the per-step path.
+    """
+    dev = seed.device
+    h = mix32(seed.long() + _GOLDEN)
+    h = _absorb(h, episode)  # [R]
+    steps = torch.arange(step_start, step_stop, device=dev)
+    h = _absorb(h.unsqueeze(0), steps.unsqueeze(-1)).unsqueeze(-1)  # [T, R, 1]
+    h = _absorb(h, purposes_lanes[:, 0].to(dev))
+    return _absorb(h, purposes_lanes[:, 1].to(dev))

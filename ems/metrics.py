@@ -45,8 +45,15 @@ class CycleMetrics:
         return [self.row(i) for i in range(self.oec_MJ.numel())]
 
 
+_SUMS = ("fuel_kJ", "chem_kJ", "delivered_kJ", "unmet_kJ", "surplus_kJ", "engine_loss_kJ", "batt_loss_kJ",
+         "steps_below_ref", "flagged_steps")
+
+
 class MetricAccumulator:
-    """Running sums of one batch of episodes; ``add`` once per step, ``result`` at the end."""
+    """Running sums of one batch of episodes; ``add`` once per step, ``result`` at the end.
+
+    The sums live in one ``[9, B]`` float64 tensor, so booking a step costs three tensor ops.
+    """
 
     def __init__(self, powertrain: Powertrain, batch_shape, device=None, dtype=torch.float64,
                  soc_reference: float | None = None):
@@ -54,43 +61,24 @@ class MetricAccumulator:
         self.dt_s = powertrain.params.vehicle.dt_s
         self.soc_ref = powertrain.params.supervisor.soc_ref
         self.soc_reference = self.soc_ref if soc_reference is None else soc_reference
-        z = lambda: torch.zeros(batch_shape, device=device, dtype=dtype)  # noqa: E731
-        self.fuel_kJ, self.chem_kJ, self.delivered_kJ = z(), z(), z()
-        self.unmet_kJ, self.surplus_kJ = z(), z()
-        self.engine_loss_kJ, self.batt_loss_kJ = z(), z()
-        self.steps_below_ref, self.flagged_steps = z(), z()
-        self.soc_end = z()
+        self.sums = torch.zeros((len(_SUMS), *torch.Size(batch_shape)), device=device, dtype=dtype)
+        self.soc_end = torch.zeros(batch_shape, device=device, dtype=dtype)
 
-    def reset(self, mask: Tensor | None = None) -> None:
-        """Zero the sums of the vehicles in ``mask`` (all when ``None``)."""
-        for name in ("fuel_kJ", "chem_kJ", "delivered_kJ", "unmet_kJ", "surplus_kJ", "engine_loss_kJ",
-                     "batt_loss_kJ", "steps_below_ref", "flagged_steps", "soc_end"):
-            t = getattr(self, name)
-            if mask is None:
-                t.zero_()
-            else:
-                t.masked_fill_(mask, 0.0)
+    def __getattr__(self, name):
+        if name in _SUMS:
+            return self.sums[_SUMS.index(name)]
+        raise AttributeError(name)
 
-    def add(self, soc: Tensor, flow: PowerFlow, mask: Tensor | None = None) -> None:
-        """Book one step that started at ``soc``; ``mask`` selects the vehicles that took it."""
+    def add(self, soc: Tensor, flow: PowerFlow) -> None:
+        """Book one step that started at ``soc``."""
         dt = self.dt_s
-        dtype = self.fuel_kJ.dtype
-        items = (
-            (self.fuel_kJ, flow.fuel_power_kw * dt),
-            (self.chem_kJ, flow.batt_chem_power_kw * dt),
-            (self.delivered_kJ, flow.demand_met_kw * dt),
-            (self.unmet_kJ, flow.unmet_demand_kw * dt),
-            (self.surplus_kJ, flow.egu_surplus_kw * dt),
-            (self.engine_loss_kJ, flow.engine_loss_kw * dt),
-            (self.batt_loss_kJ, flow.batt_loss_kw * dt),
-            (self.steps_below_ref, (soc < self.soc_ref).to(dtype)),
-            (self.flagged_steps, flow.flagged.to(dtype)),
-        )
-        for total, value in items:
-            value = value.to(dtype)
-            total.add_(value if mask is None else torch.where(mask, value, torch.zeros_like(value)))
-        soc_next = flow.soc_next.to(dtype)
-        self.soc_end.copy_(soc_next if mask is None else torch.where(mask, soc_next, self.soc_end))
+        step = torch.stack((
+            flow.fuel_power_kw * dt, flow.batt_chem_power_kw * dt, flow.demand_met_kw * dt,
+            flow.unmet_demand_kw * dt, flow.egu_surplus_kw * dt, flow.engine_loss_kw * dt, flow.batt_loss_kw * dt,
+            (soc < self.soc_ref).to(soc.dtype), flow.flagged.to(soc.dtype),
+        ))
+        self.sums += step.to(self.sums.dtype)
+        self.soc_end.copy_(flow.soc_next)
 
     def result(self) -> CycleMetrics:
         pt = self.powertrain

@@ -129,8 +129,10 @@ class Powertrain:
         i = x.floor().clamp(max=n - 1)
         f = x - i
         i = i.long()
-        ocv = torch.lerp(self._ocv_V[i], self._ocv_V[i + 1], f)
-        res = torch.lerp(self._resistance_ohm[i], self._resistance_ohm[i + 1], f)
+        # explicit a + f * (b - a) rather than torch.lerp, whose vector and scalar paths may round differently
+        ocv_lo, res_lo = self._ocv_V[i], self._resistance_ohm[i]
+        ocv = ocv_lo + f * (self._ocv_V[i + 1] - ocv_lo)
+        res = res_lo + f * (self._resistance_ohm[i + 1] - res_lo)
         return ocv, res
 
     def fuel_power_kw(self, egu_power_kw: Tensor) -> Tensor:

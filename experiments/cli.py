@@ -45,7 +45,11 @@ def probability(text: str) -> float:
 
 
 def resolve_controller(spec: str, params: TractorParams = TractorParams()) -> Controller:
-    """A controller from its command-line spec (``thermostat``, ``constant:KW``, ...)."""
+    """A controller from its command-line spec (``thermostat``, ``constant:KW``, ``policy:PATH[@RUN]``)."""
+    if spec.startswith("policy:"):
+        from agents.policy import load_policy
+
+        return load_policy(spec[len("policy:"):])
     return parse_rule_controller(spec, params.egu)
 
 
@@ -134,6 +138,88 @@ def cmd_cycles(args) -> int:
     return 0
 
 
+def positive_int(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if x < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return x
+
+
+def nonnegative_int(text: str) -> int:
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if x < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return x
+
+
+def cmd_train(args) -> int:
+    from experiments.config import TrainConfig
+    from experiments.trainer import dump_json, summary_lines, train
+
+    learners = tuple(args.learner or ["exd"])
+    if len(learners) == 1 and (args.lam is not None or args.mu is not None):
+        raise InputError("--lam and --mu combine two or more learners; give a second --learner", field="--lam")
+    fields = dict(learners=learners, episodes=args.episodes, cycle=args.cycle, soc0=args.soc0, lr=args.lr,
+                  lr_schedule=args.lr_schedule, gamma=args.gamma, update=args.update)
+    if args.lam is not None:
+        fields["lam"] = args.lam
+    if args.mu is not None:
+        fields["mu"] = args.mu
+    if args.weights is not None:
+        fields["weights"] = tuple(args.weights)
+    if args.lam_threshold is not None:
+        fields["lam_threshold"] = args.lam_threshold
+    if args.dtype is not None:
+        fields["dtype"] = args.dtype
+    config = TrainConfig(**fields)
+    import ems.cycles
+
+    ems.cycles.load(config.cycle)  # fail early on a bad cycle
+    out = args.out
+    if out is None:
+        import time as _time
+
+        out = Path("runs") / f"{Path(config.cycle).stem}__{'+'.join(learners).replace(':', '')}__{args.seed}__" \
+                             f"{int(_time.time())}"
+    seeds = [args.seed + i for i in range(args.runs)]
+    result = train([config] * args.runs, seeds, out, resume=args.resume, device=_device(args.device),
+                   progress=not args.quiet and not args.json, checkpoint_every=args.checkpoint_every,
+                   tensorboard=not args.no_tensorboard)
+    if args.json:
+        print(dump_json(result))
+    else:
+        print("\n".join(summary_lines(result)))
+        print(f"  output: {out} (policy: {out / 'policy.pt'}, TensorBoard: {out / 'tb'})")
+    return 0
+
+
+def cmd_schedules(args) -> int:
+    from agents.schedules import ScheduleSpec
+
+    names = args.learner or ["exd", "sbd", "rbd"]
+    specs = [ScheduleSpec.parse(n) for n in names]
+    episodes = list(range(1, args.episodes + 1))
+    table = {s.label: [s.value_at(k) for k in episodes] for s in specs}
+    if args.plot:
+        from experiments.plots import plot_schedules
+
+        plot_schedules(episodes, table, args.plot)
+    if args.json:
+        print(json.dumps({"episodes": episodes, "theta": table}))
+    else:
+        marks = [k for k in (1, 10, 20, 40, 60, 80, 100, 125) if k <= args.episodes]
+        print("| K | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))
+        for k in marks:
+            print(f"| {k} | " + " | ".join(f"{table[n][k - 1]:.4g}" for n in table) + " |")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ems", description="Ensemble RL energy management of a series-hybrid towing tractor.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress messages")
@@ -143,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cycle", default="tow1", help="built-in cycle name (tow1..tow4) or CSV path")
     p.add_argument("--soc0", type=probability, default=0.5, help="initial SoC in [0, 1]")
     p.add_argument("--controller", default="thermostat",
-                   help="thermostat[:LOW,HIGH[,KW]] | constant:KW")
+                   help="thermostat[:LOW,HIGH[,KW]] | constant:KW | policy:PATH[@RUN]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", type=Path, help="save power-flow and SoC traces to this PNG")
     p.add_argument("--device", help="torch device (default cpu)")
@@ -156,6 +242,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.add_argument("--device", help="torch device (default cpu)")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("train", help="train tabular Q-learners (optionally a LAM ensemble), many runs at once")
+    p.add_argument("--learner", action="append", help="repeatable, learner A first: exd | sbd | rbd | constant:EPS")
+    p.add_argument("--lam", choices=["maximum", "random", "weighted"], help="ensemble method (default weighted)")
+    p.add_argument("--mu", type=probability, help="weighted LAM: proportion of learner A (default 0.5)")
+    p.add_argument("--weights", type=float, nargs="+", help="weighted LAM: one proportion per learner")
+    p.add_argument("--lam-threshold", type=probability, help="random LAM: deciding variable T (default 0.5)")
+    p.add_argument("--episodes", type=positive_int, default=125)
+    p.add_argument("--runs", type=positive_int, default=1, help="independent runs; run i uses seed S + i")
+    p.add_argument("--seed", type=nonnegative_int, default=0)
+    p.add_argument("--cycle", default="tow1")
+    p.add_argument("--soc0", type=probability, default=0.5)
+    p.add_argument("--lr", type=probability, default=0.5, help="initial learning rate")
+    p.add_argument("--lr-schedule", default="constant", help="constant | exd | sbd | rbd")
+    p.add_argument("--gamma", type=probability, default=0.9, help="discount factor")
+    p.add_argument("--update", choices=["executed", "literal"], default="executed",
+                   help="Q update at the executed action, or the paper's literal Step 3")
+    p.add_argument("--dtype", choices=["float32", "float64"])
+    p.add_argument("--out", type=Path, help="run folder (default runs/CYCLE__LEARNERS__SEED__TIME)")
+    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    p.add_argument("--checkpoint-every", type=positive_int, default=1, help="episodes between checkpoints")
+    p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the per-episode metrics of every run as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--device", help="torch device (default cpu)")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("schedules", help="E2E schedule values (and the paper's Fig. 7 as a PNG)")
+    p.add_argument("--learner", action="append", help="repeatable; default exd, sbd, rbd")
+    p.add_argument("--episodes", type=positive_int, default=125)
+    p.add_argument("--plot", type=Path, help="save the trajectories to this PNG")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_schedules)
 
     p = sub.add_parser("cycles", help="summary (and plot) of drive cycles")
     p.add_argument("--cycle", action="append", help="repeatable; default all built-in cycles")

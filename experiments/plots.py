@@ -67,3 +67,20 @@ def plot_cycles(cycles: list[Cycle], path: str | Path) -> Path:
     out = atomic_savefig(fig, path)
     plt.close(fig)
     return out
+
+
+def plot_schedules(episodes: list[int], theta: dict[str, list[float]], path: str | Path) -> Path:
+    """E2E trajectories theta(K), the paper's Fig. 7."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, values in theta.items():
+        ax.plot(episodes, values, label=name.upper() if ":" not in name else name, lw=1.5)
+    ax.set_xlabel("episode K")
+    ax.set_ylabel(r"exploration probability $\theta$")
+    ax.set_ylim(0, max(max(v) for v in theta.values()) * 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title("E2E schedules")
+    fig.tight_layout()
+    out = atomic_savefig(fig, path)
+    plt.close(fig)
+    return out

@@ -52,8 +52,8 @@ def test_oec_is_fuel_plus_battery_chemical_energy_and_soc_correction_vanishes_at
     assert m["batt_chem_MJ"] == pytest.approx(pack.chemical_energy_MJ(0.5, m["end_soc"]), rel=2e-3)
     pt = Powertrain(dtype=torch.float64)
     acc = MetricAccumulator(pt, (1,), soc_reference=m["end_soc"])
-    acc.fuel_kJ += 1000.0
-    acc.soc_end += m["end_soc"]
+    acc.fuel_kJ.add_(1000.0)
+    acc.soc_end.fill_(m["end_soc"])
     assert float(acc.result().oec_soc_corrected_MJ) == pytest.approx(float(acc.result().oec_MJ))
 
 

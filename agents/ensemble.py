@@ -1,0 +1,97 @@
+"""The ensemble agent: base-learner groups whose proposals the LAM combines into one executed action.
+
+A *group* is any object with ``n_learners``, ``propose(state, theta, explore_u, random_action)`` returning
+``([R, l] proposals, [R, l] own values)``, ``learn(...)``, ``theta(episode)`` and ``state_dict``. Tabular
+learners of one batch form one group with one stacked table; neural learners plug in as further groups
+without any change here.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from typing import NamedTuple
+
+from agents import rng
+from agents.lam import combine
+
+
+class StepDraws(NamedTuple):
+    explore_u: Tensor  # [..., R, L] float64 in [0, 1)
+    random_action: Tensor  # [..., R, L] int64
+    lam_y: Tensor  # [..., R] float64 in [0, 1)
+
+
+class EnsembleAgent:
+    """Groups of base learners plus the LAM's per-run parameters.
+
+    Args:
+        groups: learner groups, in ensemble order (learner A first).
+        lam_method: ``[R]`` :class:`~agents.lam.LamMethod` per run.
+        weights: ``[R, L]`` proportions of the weighted method.
+        threshold: ``[R]`` deciding variable T of the random method.
+        levels_kw: ``[A]`` EGU power of each action.
+    """
+
+    def __init__(self, groups: list, lam_method: Tensor, weights: Tensor, threshold: Tensor, levels_kw: Tensor):
+        self.groups = groups
+        self.lam_method = lam_method
+        self.weights = weights
+        self.threshold = threshold
+        self.levels_kw = levels_kw
+        self.n_learners = sum(g.n_learners for g in groups)
+        self.n_actions = levels_kw.numel()
+        if weights.shape[-1] != self.n_learners:
+            raise ValueError(f"{weights.shape[-1]} LAM weights for {self.n_learners} learners")
+        self.methods_present = frozenset(int(m) for m in lam_method.unique().tolist())
+        self._plan: Tensor | None = None
+
+    def draws(self, seeds: Tensor, episode: int, step_start: int, step_stop: int) -> StepDraws:
+        """Every random number of a block of steps: ``[T, R, L]`` exploration draws and actions, ``[T, R]`` LAM draws."""
+        n = self.n_learners
+        if self._plan is None or self._plan.device != seeds.device:
+            lanes = list(range(n))
+            self._plan = torch.tensor([(int(rng.Purpose.EXPLORE), i) for i in lanes]
+                                      + [(int(rng.Purpose.RANDOM_ACTION), i) for i in lanes]
+                                      + [(int(rng.Purpose.LAM), 0)], device=seeds.device)
+        h = rng.step_block(seeds, episode, step_start, step_stop, self._plan)
+        return StepDraws(explore_u=rng.to_uniform(h[..., :n], torch.float64),
+                         random_action=h[..., n:2 * n] % self.n_actions,
+                         lam_y=rng.to_uniform(h[..., 2 * n], torch.float64))
+
+    def act(self, state: Tensor, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):
+        """Executed action ``[R]`` and the learners' proposals ``[R, L]`` (``theta=None``: greedy learners)."""
+        props, values = [], []
+        start = 0
+        for g in self.groups:
+            stop = start + g.n_learners
+            sl = slice(start, stop)
+            p, v = g.propose(state, None if theta is None else theta[:, sl], explore_u[:, sl], random_action[:, sl])
+            props.append(p)
+            values.append(v)
+            start = stop
+        proposals = props[0] if len(props) == 1 else torch.cat(props, dim=-1)
+        proposal_q = values[0] if len(values) == 1 else torch.cat(values, dim=-1)
+        action = combine(self.lam_method, proposals, proposal_q, self.levels_kw, self.weights, self.threshold, lam_y,
+                         methods=self.methods_present)
+        return action, proposals
+
+    def learn(self, state: Tensor, executed: Tensor, reward: Tensor, next_state: Tensor, lr: Tensor, gamma: Tensor,
+              proposals: Tensor) -> None:
+        start = 0
+        for g in self.groups:
+            stop = start + g.n_learners
+            g.learn(state, executed, reward, next_state, lr, gamma, proposals[:, start:stop])
+            start = stop
+
+    def theta(self, episode: int) -> Tensor:
+        """Exploration probability ``[R, L]`` of every learner at ``episode``."""
+        return torch.cat([g.theta(episode) for g in self.groups], dim=-1)
+
+    def state_dict(self) -> dict:
+        return {f"group{i}": g.state_dict() for i, g in enumerate(self.groups)}
+
+    def load_state_dict(self, state: dict) -> None:
+        for i, g in enumerate(self.groups):
+            g.load_state_dict(state[f"group{i}"])

@@ -1,0 +1,124 @@
+"""A trained tabular ensemble as a :class:`~ems.controllers.Controller` (greedy, no exploration, no learning).
+
+Saved as ``policy.pt``: tensors and plain data only, so it loads with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from agents import rng
+from agents.lam import combine
+from ems.controllers import ControlInput
+from ems.errors import InputError
+from envs.spaces import StateGrid
+
+POLICY_FORMAT = "ems-policy-v1"
+GREEDY_EPISODE = 0  # the episode key of the random LAM's draws when a policy is evaluated
+
+
+class TabularEnsemblePolicy:
+    """Greedy LAM ensemble over tabular Q-tables ``q[run, learner, state, action]``.
+
+    With ``run=None`` vehicle ``b`` of a batch uses run ``b`` (the batch must have one vehicle per run);
+    with ``run=i`` every vehicle uses run ``i``.
+    """
+
+    def __init__(self, q: Tensor, levels_kw: Tensor, grid: StateGrid, lam_method: Tensor, weights: Tensor,
+                 threshold: Tensor, seeds: Tensor, run: int | None = None, name: str = "policy"):
+        self.q, self.levels_kw, self.grid = q, levels_kw, grid
+        self.lam_method, self.weights, self.threshold, self.seeds = lam_method, weights, threshold, seeds
+        self.run = run
+        self.name = name
+        self._select = None
+
+    @property
+    def n_runs(self) -> int:
+        return self.q.shape[0]
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        dev = self.q.device
+        if self.run is None:
+            if batch_size != self.n_runs:
+                raise InputError(f"a batch of {batch_size} vehicles for a policy of {self.n_runs} runs; "
+                                 f"pick one run with policy:PATH@RUN", field="--controller")
+            self._select = torch.arange(self.n_runs, device=dev)
+        else:
+            self._select = torch.full((batch_size,), self.run, dtype=torch.long, device=dev)
+
+    def __call__(self, obs: ControlInput) -> Tensor:
+        sel = self._select
+        state = self.grid.index(obs.power_demand_kw.to(self.q.dtype), obs.soc.to(self.q.dtype)).to(self.q.device)
+        q_s = self.q[sel.unsqueeze(-1), torch.arange(self.q.shape[1], device=sel.device).unsqueeze(0),
+                     state.unsqueeze(-1)]  # [B, L, A]
+        proposals = q_s.argmax(-1)
+        proposal_q = q_s.gather(-1, proposals.unsqueeze(-1)).squeeze(-1)
+        y = rng.uniform(self.seeds[sel], GREEDY_EPISODE, obs.step.to(sel.device), rng.Purpose.LAM, 0,
+                        dtype=torch.float64)
+        action = combine(self.lam_method[sel], proposals, proposal_q, self.levels_kw, self.weights[sel],
+                         self.threshold[sel], y)
+        return self.levels_kw[action].to(obs.soc.dtype).to(obs.soc.device)
+
+    def to_state(self, configs: list[dict]) -> dict:
+        g = self.grid
+        return {
+            "format": POLICY_FORMAT,
+            "q": self.q.cpu(),
+            "levels_kw": self.levels_kw.cpu(),
+            "grid": {"power_bins": g.power_bins, "soc_bins": g.soc_bins, "power_min_kw": g.power_min_kw,
+                     "power_max_kw": g.power_max_kw, "soc_min": g.soc_min, "soc_max": g.soc_max},
+            "lam_method": self.lam_method.cpu(),
+            "weights": self.weights.cpu(),
+            "threshold": self.threshold.cpu(),
+            "seeds": self.seeds.cpu(),
+            "configs": configs,
+        }
+
+    @classmethod
+    def from_state(cls, state: dict, run: int | None = None, device=None, source: str = "policy") -> "TabularEnsemblePolicy":
+        try:
+            if state.get("format") != POLICY_FORMAT:
+                raise KeyError("format")
+            q = state["q"].to(device)
+            pol = cls(q, state["levels_kw"].to(device), StateGrid(**state["grid"]), state["lam_method"].to(device),
+                      state["weights"].to(device), state["threshold"].to(device), state["seeds"].to(device), run=run,
+                      name=f"policy:{source}" + (f"@{run}" if run is not None else ""))
+        except (KeyError, AttributeError, TypeError) as exc:
+            raise InputError(f"not an ems policy file (missing or bad entry {exc})", source=source) from None
+        if run is not None and not 0 <= run < pol.n_runs:
+            raise InputError(f"run {run} is not in this policy ({pol.n_runs} runs)", source=source)
+        return pol
+
+
+def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
+    """``PATH`` (a policy.pt, or a training folder holding one) with an optional ``@RUN`` suffix."""
+    path_text, _, run_text = spec_path.partition("@")
+    path = Path(path_text)
+    if path.is_dir():
+        path = path / "policy.pt"
+    run = 0
+    if run_text:
+        try:
+            run = int(run_text)
+        except ValueError:
+            raise InputError(f"expected policy:PATH@RUN with a whole-number RUN, got {spec_path!r}",
+                             field="--controller") from None
+    if not path.is_file():
+        raise InputError("no such policy file", source=str(path))
+    state = safe_load(path)
+    return TabularEnsemblePolicy.from_state(state, run=run, device=device, source=str(path))
+
+
+def safe_load(path: Path) -> dict:
+    """``torch.load`` with ``weights_only=True``: tensors and plain data only, never pickled code."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a refusal
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise InputError(f"refused to load: not a plain tensor checkpoint ({first[:200]})", source=str(path)) from None
+    if not isinstance(state, dict):
+        raise InputError("refused to load: the file does not hold a dictionary", source=str(path))
+    return state

@@ -1,0 +1,92 @@
+"""Tabular Q-learning base learners, batched over runs and learners in one stacked table.
+
+The table is ``q[run, learner, state, action]``. Reading it at a state is the linear Q-function of the
+one-hot state code, ``one_hot(s) @ Q``, executed as a gather. The update (SPEC 2 [decision]) is
+Q-learning at the *executed* action ``a_final``::
+
+    Q(s, a_final) <- Q(s, a_final) + lr * (r + gamma * max_a' Q(s', a') - Q(s, a_final))
+
+The paper's literal Step 3 is offered as ``update="literal"``: it writes at the learner's own proposal
+``a_i`` with the error measured at ``a_final``, ``Q(s, a_i) <- Q(s, a_i) + lr * (r + gamma * max Q(s') -
+Q(s, a_final))`` (the paper has ``lr = gamma = 1``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from agents.schedules import BatchedSchedule
+
+UPDATES = ("executed", "literal")
+
+
+class TabularLearners:
+    """``L`` epsilon-greedy tabular Q-learners for each of ``R`` runs.
+
+    Args:
+        schedule: E2E schedule of shape ``[R, L]``.
+        n_states, n_actions: table size.
+        lane_offset: index of the first of these learners in the ensemble (keeps random streams apart).
+    """
+
+    kind = "tabular"
+
+    def __init__(self, schedule: BatchedSchedule, n_states: int, n_actions: int, *, lane_offset: int = 0,
+                 update: str = "executed", device=None, dtype=torch.float32):
+        if update not in UPDATES:
+            raise ValueError(f"update must be one of {UPDATES}, got {update!r}")
+        self.schedule = schedule
+        self.n_runs, self.n_learners = schedule.shape
+        self.n_states, self.n_actions = n_states, n_actions
+        self.lane_offset = lane_offset
+        self.update_rule = update
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.q = torch.zeros(self.n_runs, self.n_learners, n_states, n_actions, device=self.device, dtype=dtype)
+        self._runs = torch.arange(self.n_runs, device=self.device).unsqueeze(-1)  # [R, 1]
+        self._learners = torch.arange(self.n_learners, device=self.device).unsqueeze(0)  # [1, L]
+        self._lanes = self._learners + lane_offset
+
+    def values(self, state: Tensor) -> Tensor:
+        """``Q[r, l, s_r, :]`` for every run and learner: ``[R, L, A]``."""
+        return self.q[self._runs, self._learners, state.unsqueeze(-1)]
+
+    def theta(self, episode: int) -> Tensor:
+        return self.schedule(episode)
+
+    def propose(self, state: Tensor, theta: Tensor | None = None, explore_u: Tensor | None = None,
+                random_action: Tensor | None = None):
+        """Epsilon-greedy proposals and each learner's value of its own proposal, both ``[R, L]``.
+
+        A learner explores (takes ``random_action``) when ``explore_u < theta``; with ``theta=None`` it is greedy.
+        """
+        q_s = self.values(state)
+        greedy = q_s.argmax(-1)
+        proposals = greedy if theta is None else torch.where(explore_u < theta, random_action, greedy)
+        return proposals, q_s.gather(-1, proposals.unsqueeze(-1)).squeeze(-1)
+
+    @torch.no_grad()
+    def learn(self, state: Tensor, executed: Tensor, reward: Tensor, next_state: Tensor, lr: Tensor, gamma: Tensor,
+              proposals: Tensor) -> None:
+        """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``)."""
+        q = self.q
+        r, l = self._runs, self._learners
+        s = state.unsqueeze(-1)
+        next_max = q[r, l, next_state.unsqueeze(-1)].amax(-1)
+        target = reward.to(q.dtype).unsqueeze(-1) + gamma.to(q.dtype).unsqueeze(-1) * next_max
+        a_exec = executed.unsqueeze(-1).expand(-1, self.n_learners)
+        current = q[r, l, s, a_exec]
+        lr = lr.to(q.dtype).unsqueeze(-1)
+        if self.update_rule == "executed":
+            q[r, l, s, a_exec] = current + lr * (target - current)
+        else:
+            q[r, l, s, proposals] = q[r, l, s, proposals] + lr * (target - current)
+
+    def state_dict(self) -> dict:
+        return {"q": self.q.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        q = state["q"]
+        if q.shape != self.q.shape:
+            raise ValueError(f"Q-table shape {tuple(q.shape)} does not match {tuple(self.q.shape)}")
+        self.q.copy_(q)

@@ -1,0 +1,219 @@
+"""Typed training configuration, and the batch of runs built from a list of (configuration, seed) pairs."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+
+import torch
+
+from agents.lam import LamMethod
+from agents.schedules import BatchedSchedule, ScheduleSpec
+from ems.errors import InputError
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+# keys that every run of one batch must share (they fix tensor shapes or the loop itself)
+BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype", "update", "learners_count",
+              "r_ini_kw", "mu_soc_kw")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One configuration of the ensemble Q-learning method (SPEC 2). Defaults reproduce the paper's set-up."""
+
+    learners: tuple[str, ...] = ("exd",)
+    """Base learners in ensemble order (learner A first): ``exd``, ``sbd``, ``rbd`` or ``constant:EPS``."""
+    lam: str = "weighted"
+    """LAM method combining two or more learners: ``maximum``, ``random`` or ``weighted``."""
+    mu: float = 0.5
+    """Weighted LAM: proportion of learner A (learner B gets ``1 - mu``)."""
+    weights: tuple[float, ...] | None = None
+    """Weighted LAM with more than two learners: one proportion per learner, summing to 1."""
+    lam_threshold: float = 0.5
+    """Random LAM: deciding variable T (learner A when ``Y >= T``)."""
+    episodes: int = 125
+    """Learning episodes (one pass through the cycle each) [paper: 125]."""
+    cycle: str = "tow1"
+    """Training cycle: a built-in name or a CSV path."""
+    soc0: float = 0.5
+    """Initial SoC of every episode [paper: 50 %]."""
+    lr: float = 0.5
+    """Initial learning rate [paper: 0.5]."""
+    lr_schedule: str = "constant"
+    """Schedule of the learning rate: ``constant`` or an E2E family (``exd``, ``sbd``, ``rbd``) started at ``lr``."""
+    gamma: float = 0.9
+    """Discount factor [decision]."""
+    update: str = "executed"
+    """Q update: ``executed`` (at the executed action, sound Q-learning) or ``literal`` (the paper's Step 3)."""
+    alpha1: float = 0.8
+    """Initial exploration probability of exd/sbd/rbd [paper: 0.8]."""
+    sbd_factor: float = 0.8
+    """SBD drop factor F [decision]."""
+    sbd_episodes: float = 10.0
+    """SBD drop period D in episodes [paper: 10]."""
+    rbd_decay: float = 1.0
+    """RBD decay rate R_decay [decision]."""
+    n_levels: int = 11
+    """EGU power levels from 0 to 86.2 kW (the actions)."""
+    power_bins: int = 20
+    """Tabular bins over the demand range [0, 253] kW."""
+    soc_bins: int = 12
+    """Tabular bins over the SoC range [20 %, 80 %]."""
+    r_ini_kw: float = 0.0
+    """Merit function offset r_ini (kW)."""
+    mu_soc_kw: float = 1000.0
+    """Merit function SoC penalty (kW per unit of SoC below SoC_ref)."""
+    dtype: str = "float32"
+    """Float dtype of the physics and the Q-tables: ``float32`` or ``float64``."""
+
+    def __post_init__(self):
+        self.validate()
+
+    @property
+    def learners_count(self) -> int:
+        return len(self.learners)
+
+    def schedule_specs(self) -> list[ScheduleSpec]:
+        extra = dict(alpha1=self.alpha1, step_factor=self.sbd_factor, step_episodes=self.sbd_episodes,
+                     reciprocal_decay=self.rbd_decay)
+        out = []
+        for name in self.learners:
+            spec = ScheduleSpec.parse(name)
+            out.append(spec if spec.kind == "constant" else replace(spec, **extra))
+        return out
+
+    def lr_spec(self) -> ScheduleSpec:
+        if self.lr_schedule == "constant":
+            return ScheduleSpec(kind="constant", value=self.lr)
+        return replace(ScheduleSpec.parse(self.lr_schedule), alpha1=self.lr, step_factor=self.sbd_factor,
+                       step_episodes=self.sbd_episodes, reciprocal_decay=self.rbd_decay)
+
+    def lam_weights(self) -> tuple[float, ...]:
+        n = len(self.learners)
+        if self.weights is not None:
+            return tuple(self.weights)
+        if n == 1:
+            return (1.0,)
+        if n == 2:
+            return (self.mu, 1.0 - self.mu)
+        return tuple([1.0 / n] * n)
+
+    def validate(self) -> None:
+        def bad(name, message):
+            raise InputError(message, field=name)
+
+        if not self.learners:
+            bad("learners", "at least one learner is needed")
+        for name in self.learners:
+            if name == "dqn":
+                bad("learners", "the dqn learner is not available yet; use exd, sbd, rbd or constant:EPS")
+            ScheduleSpec.parse(name)
+        LamMethod.parse(self.lam)
+        for name in ("mu", "lam_threshold", "soc0", "alpha1", "sbd_factor", "gamma"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                bad(name, f"expected a number in [0, 1], got {v!r}")
+        if not 0.0 < self.lr <= 1.0:
+            bad("lr", f"expected a learning rate in (0, 1], got {self.lr!r}")
+        if self.lr_schedule != "constant":
+            ScheduleSpec.parse(self.lr_schedule)
+        if not (isinstance(self.episodes, int) and self.episodes >= 1):
+            bad("episodes", f"expected a whole number >= 1, got {self.episodes!r}")
+        if self.weights is not None:
+            if len(self.weights) != len(self.learners):
+                bad("weights", f"{len(self.weights)} weights for {len(self.learners)} learners")
+            if any(w < 0 for w in self.weights) or not math.isclose(sum(self.weights), 1.0, abs_tol=1e-9):
+                bad("weights", f"proportions must be >= 0 and sum to 1, got {list(self.weights)}")
+        if self.update not in ("executed", "literal"):
+            bad("update", f"expected executed or literal, got {self.update!r}")
+        if self.dtype not in DTYPES:
+            bad("dtype", f"expected one of {', '.join(DTYPES)}, got {self.dtype!r}")
+        for name in ("n_levels", "power_bins", "soc_bins"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= (2 if name == "n_levels" else 1)):
+                bad(name, f"expected a whole number >= {2 if name == 'n_levels' else 1}, got {v!r}")
+        if self.sbd_episodes <= 0:
+            bad("sbd_episodes", f"expected a number > 0, got {self.sbd_episodes!r}")
+        if self.rbd_decay < 0:
+            bad("rbd_decay", f"expected a number >= 0, got {self.rbd_decay!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["learners"] = list(self.learners)
+        d["weights"] = list(self.weights) if self.weights is not None else None
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "config") -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"unknown key; expected one of {', '.join(sorted(known))}", source=source,
+                             field=unknown[0])
+        data = dict(data)
+        if "learners" in data:
+            if isinstance(data["learners"], str):
+                data["learners"] = [data["learners"]]
+            data["learners"] = tuple(data["learners"])
+        if data.get("weights") is not None:
+            data["weights"] = tuple(float(w) for w in data["weights"])
+        return cls(**data)
+
+    def label(self) -> str:
+        """Short human name, e.g. ``sbd+exd weighted mu=0.9``."""
+        names = "+".join(self.learners)
+        if len(self.learners) == 1:
+            return names
+        if self.lam == "weighted":
+            return f"{names} weighted mu={self.mu:g}" if self.weights is None else f"{names} weighted"
+        return f"{names} {self.lam}"
+
+
+@dataclass
+class RunBatch:
+    """Per-run tensors of one batch: ``R`` runs, each a configuration with its own seed."""
+
+    configs: list[TrainConfig]
+    seeds: torch.Tensor  # [R] int64
+    schedule: BatchedSchedule  # [R, L]
+    lr_schedule: BatchedSchedule  # [R]
+    gamma: torch.Tensor  # [R]
+    soc0: torch.Tensor  # [R]
+    lam_method: torch.Tensor  # [R]
+    weights: torch.Tensor  # [R, L]
+    threshold: torch.Tensor  # [R]
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.configs)
+
+    @property
+    def base(self) -> TrainConfig:
+        return self.configs[0]
+
+    @classmethod
+    def build(cls, configs: list[TrainConfig], seeds: list[int], device=None) -> "RunBatch":
+        if not configs:
+            raise InputError("the batch holds no runs", field="runs")
+        if len(configs) != len(seeds):
+            raise ValueError("one seed per configuration")
+        first = configs[0]
+        for c in configs[1:]:
+            for key in BATCH_KEYS:
+                if getattr(c, key) != getattr(first, key):
+                    raise InputError(f"runs of one batch must share {key!r}: {getattr(first, key)!r} vs "
+                                     f"{getattr(c, key)!r}", field=key)
+        n_learners = len(first.learners)
+        specs = [s for c in configs for s in c.schedule_specs()]
+        dtype = DTYPES[first.dtype]
+        return cls(
+            configs=list(configs),
+            seeds=torch.tensor(seeds, dtype=torch.long, device=device),
+            schedule=BatchedSchedule(specs, shape=(len(configs), n_learners), device=device),
+            lr_schedule=BatchedSchedule([c.lr_spec() for c in configs], device=device),
+            gamma=torch.tensor([c.gamma for c in configs], dtype=dtype, device=device),
+            soc0=torch.tensor([c.soc0 for c in configs], dtype=dtype, device=device),
+            lam_method=torch.tensor([int(LamMethod.parse(c.lam)) for c in configs], device=device),
+            weights=torch.tensor([c.lam_weights() for c in configs], dtype=dtype, device=device),
+            threshold=torch.tensor([c.lam_threshold for c in configs], dtype=torch.float64, device=device),
+        )

@@ -1,0 +1,421 @@
+"""Batched training of tabular LAM ensembles: many runs (seeds x configurations) in one tensor batch.
+
+The loop is step-major: at every time step all runs act, step the physics and update their tables in
+a handful of tensor ops. Runs never interact, and every random number is keyed by the run's own seed,
+so a run gives the same numbers alone or inside any batch.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from agents.ensemble import EnsembleAgent
+from agents.policy import TabularEnsemblePolicy, safe_load
+from agents.tabular import TabularLearners
+from ems.controllers import ThermostatController
+from ems.errors import InputError
+from ems.metrics import MetricAccumulator
+from ems.params import RewardParams, TractorParams
+from ems.simulate import simulate
+from envs.core import CycleStepper
+from envs.spaces import StateGrid
+from experiments.config import DTYPES, RunBatch, TrainConfig
+from experiments.io import atomic_write_bytes, atomic_write_json
+
+log = logging.getLogger("ems.train")
+
+CHECKPOINT_FORMAT = "ems-train-checkpoint-v1"
+RNG_SCHEME = "lowbias32-chain-v1"
+EPISODE_KEYS = ("energy_efficiency", "oec_MJ", "oec_soc_corrected_MJ", "end_soc", "fuel_L", "unmet_demand_kWh",
+                "reward_sum")
+
+
+def tractor_params(config: TrainConfig) -> TractorParams:
+    return replace(TractorParams(), reward=replace(RewardParams(), r_ini_kw=config.r_ini_kw,
+                                                   mu_soc_kw=config.mu_soc_kw))
+
+
+@dataclass
+class TrainResult:
+    batch: RunBatch
+    history: dict[str, torch.Tensor]  # each [episodes, R]
+    theta: torch.Tensor  # [episodes, R, L]
+    greedy: list[dict] = field(default_factory=list)
+    thermostat: dict | None = None
+    wall_s: float = 0.0
+    env_steps: int = 0
+
+    def to_json(self) -> dict:
+        runs = []
+        for i, seed in enumerate(self.batch.seeds.tolist()):
+            eps = [{k: float(self.history[k][e, i]) for k in ("energy_efficiency", "oec_MJ", "end_soc", "fuel_L")}
+                   for e in range(self.history["oec_MJ"].shape[0])]
+            run = {"seed": seed, "config": self.batch.configs[i].label(), "episodes": eps}
+            if self.greedy:
+                run["greedy"] = self.greedy[i]
+            runs.append(run)
+        out = {"config": self.batch.base.to_dict(), "runs": runs}
+        if self.thermostat is not None:
+            out["thermostat"] = self.thermostat
+        out["wall_s"] = self.wall_s
+        out["env_steps_per_s"] = self.env_steps / self.wall_s if self.wall_s > 0 else None
+        return out
+
+
+class Trainer:
+    """The agent, the physics and the per-episode history of one batch of runs."""
+
+    def __init__(self, batch: RunBatch, device=None):
+        cfg = batch.base
+        self.batch = batch
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = DTYPES[cfg.dtype]
+        self.params = tractor_params(cfg)
+        self.stepper = CycleStepper(cfg.cycle, self.params, n_levels=cfg.n_levels, device=self.device,
+                                    dtype=self.dtype)
+        self.grid = StateGrid(power_bins=cfg.power_bins, soc_bins=cfg.soc_bins)
+        self.learners = TabularLearners(batch.schedule, self.grid.n_states, self.stepper.n_actions,
+                                        update=cfg.update, device=self.device, dtype=self.dtype)
+        self.agent = EnsembleAgent([self.learners], batch.lam_method, batch.weights.to(self.dtype),
+                                   batch.threshold, self.stepper.egu_levels_kw)
+        self.episodes_done = 0
+        self.history: dict[str, list[torch.Tensor]] = {k: [] for k in EPISODE_KEYS}
+        self.theta_history: list[torch.Tensor] = []
+
+    @property
+    def n_runs(self) -> int:
+        return self.batch.n_runs
+
+    def run_episode(self, episode: int, explore: bool = True, learn: bool = True) -> dict[str, torch.Tensor]:
+        """One pass through the cycle for every run; ``episode`` is 1-based (it keys schedules and draws)."""
+        b = self.batch
+        stepper, grid, agent = self.stepper, self.grid, self.agent
+        demand = stepper.demand_kw
+        n_steps = stepper.cycle_steps
+        n_runs = self.n_runs
+        soc = b.soc0.clone()
+        seeds = b.seeds
+        lr = b.lr_schedule(episode).to(self.dtype)
+        gamma = b.gamma
+        acc = MetricAccumulator(stepper.powertrain, (n_runs,), device=self.device)
+        reward_sum = torch.zeros(n_runs, dtype=torch.float64, device=self.device)
+        state = grid.index(demand[0].expand(n_runs), soc)
+        theta = agent.theta(episode).to(self.device) if explore else None
+        block = max(1, min(n_steps, (1 << 22) // max(1, n_runs * (2 * agent.n_learners + 1))))
+        for t in range(n_steps):
+            if t % block == 0:
+                draws = agent.draws(seeds, episode, t, min(t + block, n_steps))
+            k = t % block
+            action, proposals = agent.act(state, theta, draws.explore_u[k], draws.random_action[k], draws.lam_y[k])
+            p_dem = demand[t].expand(n_runs)
+            flow, reward, executed = stepper.transition(soc, p_dem, action)
+            soc_next = flow.soc_next
+            next_state = grid.index(demand[(t + 1) % n_steps].expand(n_runs), soc_next)
+            if learn:
+                agent.learn(state, executed, reward, next_state, lr, gamma, proposals)
+            acc.add(soc, flow)
+            reward_sum += reward
+            soc, state = soc_next, next_state
+        m = acc.result()
+        out = {k: getattr(m, k) for k in EPISODE_KEYS if k != "reward_sum"}
+        out["reward_sum"] = reward_sum
+        return out
+
+    def train_episode(self) -> dict[str, torch.Tensor]:
+        episode = self.episodes_done + 1
+        metrics = self.run_episode(episode)
+        for k in EPISODE_KEYS:
+            self.history[k].append(metrics[k].cpu())
+        self.theta_history.append(self.agent.theta(episode).cpu())
+        self.episodes_done = episode
+        return metrics
+
+    def history_tensors(self) -> dict[str, torch.Tensor]:
+        return {k: torch.stack(v) if v else torch.empty(0, self.n_runs) for k, v in self.history.items()}
+
+    def policy(self, run: int | None = None) -> TabularEnsemblePolicy:
+        b = self.batch
+        return TabularEnsemblePolicy(self.learners.q, self.stepper.egu_levels_kw, self.grid, b.lam_method,
+                                     b.weights.to(self.dtype), b.threshold, b.seeds, run=run)
+
+    def evaluate_greedy(self) -> list[dict]:
+        """Frozen greedy policy of every run through :func:`ems.simulate.simulate`."""
+        res = simulate(self.stepper.cycle, self.policy(), self.batch.soc0, params=self.params, device=self.device,
+                       dtype=self.dtype, record_traces=False)
+        return res.metrics.rows()
+
+    # --- checkpoints: tensors and plain data only (weights_only=True) ---------------------------------
+    def checkpoint_state(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "configs": [c.to_dict() for c in self.batch.configs],
+            "seeds": self.batch.seeds.cpu(),
+            "episodes_done": self.episodes_done,
+            "rng": {"scheme": RNG_SCHEME, "next_episode": self.episodes_done + 1},
+            "agent": {k: {kk: vv.cpu() for kk, vv in v.items()} for k, v in self.agent.state_dict().items()},
+            "history": {k: torch.stack(v) if v else torch.empty(0) for k, v in self.history.items()},
+            "theta": torch.stack(self.theta_history) if self.theta_history else torch.empty(0),
+        }
+
+    def load_checkpoint_state(self, state: dict, source: str) -> None:
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise InputError("not an ems training checkpoint", source=source)
+        if state.get("rng", {}).get("scheme") != RNG_SCHEME:
+            raise InputError("checkpoint uses another random-number scheme", source=source)
+        mine = [c.to_dict() for c in self.batch.configs]
+        if state["configs"] != mine or not torch.equal(state["seeds"], self.batch.seeds.cpu()):
+            raise InputError("checkpoint was made with another configuration or other seeds; "
+                             "resume with the same arguments or use another --out", source=source)
+        self.agent.load_state_dict({k: {kk: vv.to(self.device) for kk, vv in v.items()}
+                                    for k, v in state["agent"].items()})
+        self.episodes_done = int(state["episodes_done"])
+        self.history = {k: list(v.unbind(0)) if v.numel() else [] for k, v in state["history"].items()}
+        self.theta_history = list(state["theta"].unbind(0)) if state["theta"].numel() else []
+
+
+def save_checkpoint(trainer: Trainer, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(trainer.checkpoint_state(), buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def save_policy(trainer: Trainer, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(trainer.policy().to_state([c.to_dict() for c in trainer.batch.configs]), buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+class RunLock:
+    """An exclusive lock file in a run folder, so two jobs never write into the same folder."""
+
+    def __init__(self, folder: Path):
+        self.path = Path(folder) / ".lock"
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                if self._stale():
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise InputError("another job is writing into this folder (remove .lock if it is not running)",
+                                 source=str(self.path.parent)) from None
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return self
+        raise InputError("cannot take the folder's lock", source=str(self.path.parent))
+
+    def _stale(self) -> bool:
+        try:
+            pid = int(self.path.read_text().strip() or "0")
+        except (OSError, ValueError):
+            return True
+        if pid <= 0:
+            return True
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            return False
+        return False
+
+    def __exit__(self, *exc):
+        self.path.unlink(missing_ok=True)
+        return False
+
+
+class TensorBoardLog:
+    """One TensorBoard run per configuration; runs of a configuration logged as mean and spread."""
+
+    def __init__(self, folder: Path, batch: RunBatch, purge_step: int | None = None):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.groups: list[tuple[TrainConfig, list[int]]] = []
+        for i, c in enumerate(batch.configs):
+            for cfg, idx in self.groups:
+                if cfg == c:
+                    idx.append(i)
+                    break
+            else:
+                self.groups.append((c, [i]))
+        self.writers = []
+        for k, (cfg, idx) in enumerate(self.groups):
+            name = _slug(cfg.label()) if len(self.groups) > 1 else "."
+            w = SummaryWriter(log_dir=str(folder / name), purge_step=purge_step)
+            if not purge_step:
+                table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k_}|{v}|" for k_, v in cfg.to_dict().items())
+                w.add_text("hyperparameters", table + f"\n|seeds|{[int(batch.seeds[i]) for i in idx]}|")
+            self.writers.append(w)
+
+    def log_episode(self, episode: int, metrics: dict[str, torch.Tensor], theta: torch.Tensor, sps: float,
+                    learner_names: list[list[str]]) -> None:
+        for (cfg, idx), w in zip(self.groups, self.writers):
+            sel = torch.tensor(idx)
+
+            def put(tag, values):
+                v = values[sel].double()
+                w.add_scalar(tag, float(v.mean()), episode)
+                if len(idx) > 1:
+                    w.add_scalar(tag + "_std", float(v.std()), episode)
+
+            put("charts/energy_efficiency", metrics["energy_efficiency"].cpu())
+            put("ems/oec_MJ", metrics["oec_MJ"].cpu())
+            put("ems/oec_soc_corrected_MJ", metrics["oec_soc_corrected_MJ"].cpu())
+            put("ems/end_soc", metrics["end_soc"].cpu())
+            put("ems/fuel_L", metrics["fuel_L"].cpu())
+            put("ems/unmet_demand_kWh", metrics["unmet_demand_kWh"].cpu())
+            put("charts/episodic_return", metrics["reward_sum"].cpu())
+            for j, name in enumerate(learner_names[idx[0]]):
+                w.add_scalar(f"e2e/theta_{j}_{_slug(name)}", float(theta[sel, j].mean()), episode)
+            w.add_scalar("charts/SPS", sps, episode)
+
+    def add_final(self, greedy: list[dict]) -> None:
+        for (cfg, idx), w in zip(self.groups, self.writers):
+            hp = {k: (str(v) if isinstance(v, (list, tuple)) or v is None else v) for k, v in cfg.to_dict().items()}
+            final = {f"hparam/greedy_{k}": sum(greedy[i][k] for i in idx) / len(idx)
+                     for k in ("energy_efficiency", "oec_MJ", "end_soc")}
+            w.add_hparams(hp, final, run_name=".")
+
+    def close(self) -> None:
+        for w in self.writers:
+            w.flush()
+            w.close()
+
+
+def _slug(text: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_.=" else "_" for ch in text)
+
+
+def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = None, *, resume: bool = False,
+          device=None, progress: bool = True, checkpoint_every: int = 1, tensorboard: bool = True,
+          evaluate: bool = True, compare_thermostat: bool = True) -> TrainResult:
+    """Train a batch of runs; with ``out_dir``, log to TensorBoard and checkpoint every ``checkpoint_every`` episodes."""
+    batch = RunBatch.build(configs, seeds, device=device)
+    trainer = Trainer(batch, device=device)
+    episodes = batch.base.episodes
+    if out_dir is None:
+        return _loop(trainer, episodes, None, None, progress, checkpoint_every, evaluate, compare_thermostat)
+    out_dir = Path(out_dir)
+    with RunLock(out_dir):
+        ckpt = out_dir / "checkpoint.pt"
+        if ckpt.exists():
+            if not resume:
+                raise InputError("the folder already holds a training run; add --resume to continue it or "
+                                 "choose another --out", source=str(out_dir))
+            trainer.load_checkpoint_state(safe_load(ckpt), str(ckpt))
+            log.info("resuming %s at episode %d", out_dir, trainer.episodes_done + 1)
+        atomic_write_json(out_dir / "config.json", {"configs": [c.to_dict() for c in configs], "seeds": list(seeds),
+                                                    "environment": environment_info()})
+        tb = TensorBoardLog(out_dir / "tb", batch, purge_step=trainer.episodes_done + 1 if trainer.episodes_done
+                            else None) if tensorboard else None
+        try:
+            result = _loop(trainer, episodes, ckpt, tb, progress, checkpoint_every, evaluate, compare_thermostat)
+        except KeyboardInterrupt:
+            save_checkpoint(trainer, ckpt)
+            if tb is not None:
+                tb.close()
+            raise
+        save_policy(trainer, out_dir / "policy.pt")
+        if tb is not None:
+            if result.greedy:
+                tb.add_final(result.greedy)
+            tb.close()
+        atomic_write_json(out_dir / "result.json", result.to_json())
+        return result
+
+
+def _loop(trainer: Trainer, episodes: int, ckpt: Path | None, tb: TensorBoardLog | None, progress: bool,
+          checkpoint_every: int, evaluate: bool, compare_thermostat: bool) -> TrainResult:
+    names = [list(c.learners) for c in trainer.batch.configs]
+    start = trainer.episodes_done
+    steps_per_episode = trainer.n_runs * trainer.stepper.cycle_steps
+    t0 = time.perf_counter()
+    bar = tqdm(total=episodes, initial=start, desc="train", unit="ep", disable=not progress, leave=False)
+    for _ in range(start, episodes):
+        te = time.perf_counter()
+        metrics = trainer.train_episode()
+        sps = steps_per_episode / max(time.perf_counter() - te, 1e-9)
+        ep = trainer.episodes_done
+        if tb is not None:
+            tb.log_episode(ep, metrics, trainer.theta_history[-1], sps, names)
+        if ckpt is not None and (ep % checkpoint_every == 0 or ep == episodes):
+            save_checkpoint(trainer, ckpt)
+        eff = metrics["energy_efficiency"]
+        bar.set_postfix(eff=f"{100 * float(eff.mean()):.2f}%", sps=f"{sps / 1e3:.0f}k")
+        bar.update(1)
+    bar.close()
+    wall = time.perf_counter() - t0
+    hist = trainer.history_tensors()
+    result = TrainResult(batch=trainer.batch, history=hist,
+                         theta=torch.stack(trainer.theta_history) if trainer.theta_history else torch.empty(0),
+                         wall_s=wall, env_steps=(episodes - start) * steps_per_episode)
+    if evaluate:
+        result.greedy = trainer.evaluate_greedy()
+    if compare_thermostat:
+        cfg = trainer.batch.base
+        res = simulate(trainer.stepper.cycle, ThermostatController(), cfg.soc0, params=trainer.params,
+                       record_traces=False)
+        result.thermostat = res.metrics.row(0)
+    return result
+
+
+def environment_info() -> dict:
+    import platform
+    import subprocess
+
+    info = {"python": platform.python_version(), "torch": torch.__version__, "platform": platform.platform()}
+    for mod in ("torchrl", "tensordict", "numpy", "gymnasium"):
+        try:
+            info[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - versions are informative only
+            info[mod] = None
+    try:
+        info["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                            cwd=Path(__file__).resolve().parent, timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        info["git_commit"] = None
+    return info
+
+
+def summary_lines(result: TrainResult) -> list[str]:
+    """Human summary: learning curve ends, greedy policy beside the thermostat."""
+    h = result.history
+    first = h["energy_efficiency"][: min(10, len(h["energy_efficiency"]))].mean(0)
+    last = h["energy_efficiency"][-min(10, len(h["energy_efficiency"])):].mean(0)
+    n = result.batch.n_runs
+    lines = [f"{result.batch.base.label()}: {n} run(s), {h['oec_MJ'].shape[0]} episodes, "
+             f"{result.env_steps / max(result.wall_s, 1e-9) / 1e3:.0f}k env-steps/s"]
+    lines.append(f"  energy efficiency, mean of first 10 episodes {100 * float(first.mean()):.2f} %, "
+                 f"last 10 {100 * float(last.mean()):.2f} %")
+    if result.greedy:
+        oec = sum(g["oec_MJ"] for g in result.greedy) / n
+        corr = sum(g["oec_soc_corrected_MJ"] for g in result.greedy) / n
+        end = sum(g["end_soc"] for g in result.greedy) / n
+        lines.append(f"  greedy policy:  OEC {oec:.2f} MJ (SoC-corrected {corr:.2f}), end SoC {100 * end:.2f} %")
+    if result.thermostat:
+        t = result.thermostat
+        lines.append(f"  thermostat:     OEC {t['oec_MJ']:.2f} MJ (SoC-corrected {t['oec_soc_corrected_MJ']:.2f}), "
+                     f"end SoC {100 * t['end_soc']:.2f} %")
+    if not math.isfinite(float(last.mean())):
+        lines.append("  warning: non-finite efficiency")
+    return lines
+
+
+def dump_json(result: TrainResult) -> str:
+    return json.dumps(result.to_json())
