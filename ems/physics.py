@@ -24,6 +24,14 @@ from ems.params import MotorParams, TractorParams, VehicleParams
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 
+def _exact_sqrt(x: Tensor) -> Tensor:
+    """Correctly rounded square root. torch's vectorized float32 sqrt is not always correctly rounded, so a
+    batched run could differ from the same run alone; the float64 root rounded back to float32 is exact."""
+    if x.dtype == torch.float64:
+        return torch.sqrt(x)
+    return torch.sqrt(x.double()).to(x.dtype)
+
+
 class TractionDemand(NamedTuple):
     """Per-sample traction chain of a speed trace (all kW except where named)."""
 
@@ -185,7 +193,7 @@ class Powertrain:
         # Rint cell: P = V I - R I^2, solved in the cancellation-free form I = 2P / (V + sqrt(V^2 - 4RP))
         p_cell_w = batt_power * (1000.0 / bat.n_cells)
         disc = (ocv * ocv - 4.0 * res * p_cell_w).clamp(min=0.0)
-        current = 2.0 * p_cell_w / (ocv + torch.sqrt(disc))
+        current = 2.0 * p_cell_w / (ocv + _exact_sqrt(disc))
         soc_next = (soc - current * dt / self.cell_capacity_As).clamp(0.0, 1.0)
 
         scale = bat.n_cells / 1000.0

@@ -35,6 +35,7 @@ log = logging.getLogger("ems.train")
 
 CHECKPOINT_FORMAT = "ems-train-checkpoint-v1"
 RNG_SCHEME = "lowbias32-chain-v1"
+BACKENDS = ("auto", "fused", "general")
 EPISODE_KEYS = ("energy_efficiency", "oec_MJ", "oec_soc_corrected_MJ", "end_soc", "fuel_L", "unmet_demand_kWh",
                 "reward_sum")
 
@@ -74,7 +75,7 @@ class TrainResult:
 class Trainer:
     """The agent, the physics and the per-episode history of one batch of runs."""
 
-    def __init__(self, batch: RunBatch, device=None):
+    def __init__(self, batch: RunBatch, device=None, backend: str = "auto"):
         cfg = batch.base
         self.batch = batch
         self.device = torch.device(device) if device is not None else torch.device("cpu")
@@ -88,12 +89,36 @@ class Trainer:
         self.agent = EnsembleAgent([self.learners], batch.lam_method, batch.weights.to(self.dtype),
                                    batch.threshold, self.stepper.egu_levels_kw)
         self.episodes_done = 0
+        self.backend = self._choose_backend(backend)
         self.history: dict[str, list[torch.Tensor]] = {k: [] for k in EPISODE_KEYS}
         self.theta_history: list[torch.Tensor] = []
 
     @property
     def n_runs(self) -> int:
         return self.batch.n_runs
+
+    def _choose_backend(self, backend: str) -> str:
+        if backend not in BACKENDS:
+            raise InputError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}", field="--backend")
+        if backend == "general":
+            return backend
+        from agents import fused
+
+        ok, why = fused.supported(self)
+        if backend == "fused" and not ok:
+            raise InputError(f"the fused path cannot run this configuration: {why}", field="--backend")
+        if not ok:
+            log.info("general pipeline: %s", why)
+        return "fused" if ok else "general"
+
+    def _metrics_from_sums(self, sums: torch.Tensor, soc_end: torch.Tensor, reward: torch.Tensor) -> dict:
+        acc = MetricAccumulator(self.stepper.powertrain, (self.n_runs,), device=self.device)
+        acc.sums.copy_(sums.T)
+        acc.soc_end.copy_(soc_end)
+        m = acc.result()
+        out = {k: getattr(m, k) for k in EPISODE_KEYS if k != "reward_sum"}
+        out["reward_sum"] = reward.clone()
+        return out
 
     def run_episode(self, episode: int, explore: bool = True, learn: bool = True) -> dict[str, torch.Tensor]:
         """One pass through the cycle for every run; ``episode`` is 1-based (it keys schedules and draws)."""
@@ -132,7 +157,13 @@ class Trainer:
 
     def train_episode(self) -> dict[str, torch.Tensor]:
         episode = self.episodes_done + 1
-        metrics = self.run_episode(episode)
+        if self.backend == "fused":
+            from agents import fused
+
+            sums, soc_end, reward = fused.run_episodes(self, episode, 1)
+            metrics = self._metrics_from_sums(sums[0], soc_end[0], reward[0])
+        else:
+            metrics = self.run_episode(episode)
         for k in EPISODE_KEYS:
             self.history[k].append(metrics[k].cpu())
         self.theta_history.append(self.agent.theta(episode).cpu())
@@ -304,10 +335,14 @@ def _slug(text: str) -> str:
 
 def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = None, *, resume: bool = False,
           device=None, progress: bool = True, checkpoint_every: int = 1, tensorboard: bool = True,
-          evaluate: bool = True, compare_thermostat: bool = True) -> TrainResult:
-    """Train a batch of runs; with ``out_dir``, log to TensorBoard and checkpoint every ``checkpoint_every`` episodes."""
+          evaluate: bool = True, compare_thermostat: bool = True, backend: str = "auto") -> TrainResult:
+    """Train a batch of runs; with ``out_dir``, log to TensorBoard and checkpoint every ``checkpoint_every`` episodes.
+
+    ``backend``: ``fused`` (the Numba kernel), ``general`` (the tensor pipeline) or ``auto`` (fused when the
+    configuration allows).
+    """
     batch = RunBatch.build(configs, seeds, device=device)
-    trainer = Trainer(batch, device=device)
+    trainer = Trainer(batch, device=device, backend=backend)
     episodes = batch.base.episodes
     if out_dir is None:
         return _loop(trainer, episodes, None, None, progress, checkpoint_every, evaluate, compare_thermostat)

@@ -1,0 +1,252 @@
+"""Fused fast path for tabular ensembles: schedules, LAM, physics and Q update in one Numba kernel.
+
+The kernel runs whole episodes per call, in parallel over runs, each run's Q-tables staying in cache
+while it loops over time. It mirrors the general pipeline operation by operation in the same float
+precision and draws the same counter-based random numbers (``agents.rng``), so on the same seeds its
+Q-tables and metrics equal the general pipeline's bit for bit (a test checks it). Anything it does not
+cover (neural learners, a GPU device, float64 Q-tables) goes through the general pipeline.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+import torch
+
+from agents import rng
+
+_M = np.uint64(0xFFFFFFFF)
+_G = np.uint64(0x9E3779B9)
+_C1 = np.uint64(0x7FEB352D)
+_C2 = np.uint64(0x846CA68B)
+N_SUMS = 9  # the order of ems.metrics._SUMS
+
+# indices into the float32 constants vector
+(K_SOC_REF, K_GUARD_KW, K_EGU_MAX, K_IDIS_MAX, K_ICHG_MAX, K_CAP_AS, K_DT, K_SCALE, K_INV_SCALE, K_B2, K_B1, K_B0,
+ K_R_INI, K_MU_SOC, K_UNMET_PEN, K_GRID_N, K_P_MIN, K_P_SCALE, K_S_MIN, K_S_SCALE) = range(20)
+
+
+def physics_constants(powertrain, grid) -> np.ndarray:
+    """The float32 constants of the kernel, each cast exactly as torch casts a Python scalar."""
+    p = powertrain.params
+    bat, egu, sup, rew = p.battery, p.egu, p.supervisor, p.reward
+    values = [0.0] * 20
+    values[K_SOC_REF] = sup.soc_ref
+    values[K_GUARD_KW] = sup.guard_power_kw
+    values[K_EGU_MAX] = egu.max_power_kw
+    values[K_IDIS_MAX] = bat.max_discharge_c_rate * bat.cell_capacity_Ah
+    values[K_ICHG_MAX] = bat.max_charge_c_rate * bat.cell_capacity_Ah
+    values[K_CAP_AS] = powertrain.cell_capacity_As
+    values[K_DT] = p.vehicle.dt_s
+    values[K_SCALE] = bat.n_cells / 1000.0
+    values[K_INV_SCALE] = 1000.0 / bat.n_cells
+    values[K_B2], values[K_B1], values[K_B0] = egu.fuel_b2_per_kw, egu.fuel_b1, egu.fuel_b0_kw
+    values[K_R_INI], values[K_MU_SOC], values[K_UNMET_PEN] = rew.r_ini_kw, rew.mu_soc_kw, rew.unmet_penalty
+    values[K_GRID_N] = len(bat.ocv_V) - 1
+    values[K_P_MIN] = grid.power_min_kw
+    values[K_P_SCALE] = grid.power_bins / (grid.power_max_kw - grid.power_min_kw)
+    values[K_S_MIN] = grid.soc_min
+    values[K_S_SCALE] = grid.soc_bins / (grid.soc_max - grid.soc_min)
+    return np.array(values, dtype=np.float32)
+
+
+@nb.njit(inline="always")
+def _mix32(x):
+    x = x & _M
+    x = x ^ (x >> np.uint64(16))
+    x = (x * _C1) & _M
+    x = x ^ (x >> np.uint64(15))
+    x = (x * _C2) & _M
+    return x ^ (x >> np.uint64(16))
+
+
+@nb.njit(inline="always")
+def _absorb(h, v):
+    return _mix32((h ^ (np.uint64(v) & _M)) + _G)
+
+
+@nb.njit(inline="always")
+def _uniform(h):
+    return np.float64(h >> np.uint64(8)) * (1.0 / 16777216.0)
+
+
+@nb.njit(inline="always")
+def _state_index(p_dem, soc, k, power_bins, soc_bins):
+    pb = np.floor((p_dem - k[K_P_MIN]) * k[K_P_SCALE])
+    sb = np.floor((soc - k[K_S_MIN]) * k[K_S_SCALE])
+    pb = min(max(pb, np.float32(0.0)), np.float32(power_bins - 1))
+    sb = min(max(sb, np.float32(0.0)), np.float32(soc_bins - 1))
+    return np.int64(pb) * soc_bins + np.int64(sb)
+
+
+@nb.njit(inline="always")
+def _step(soc, p_dem, cmd, k, ocv_tab, res_tab, out):
+    """One powertrain step in float32, operation for operation as ``ems.physics.Powertrain.step``."""
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    guard = soc < k[K_SOC_REF]
+    egu_req = k[K_GUARD_KW] if guard else cmd
+    egu_req = min(max(egu_req, zero), k[K_EGU_MAX])
+    n = k[K_GRID_N]
+    x = min(max(soc, zero), one) * n
+    fi = min(np.floor(x), n - one)
+    f = x - fi
+    i = np.int64(fi)
+    ocv = ocv_tab[i] + f * (ocv_tab[i + 1] - ocv_tab[i])
+    res = res_tab[i] + f * (res_tab[i + 1] - res_tab[i])
+    i_dis = min(k[K_IDIS_MAX], (max(soc, zero) * k[K_CAP_AS]) / k[K_DT])
+    i_dis = min(i_dis, ocv / (np.float32(2.0) * res))
+    i_chg = min(k[K_ICHG_MAX], (max(one - soc, zero) * k[K_CAP_AS]) / k[K_DT])
+    p_dis = (ocv * i_dis - (res * i_dis) * i_dis) * k[K_SCALE]
+    p_chg = (ocv * i_chg + (res * i_chg) * i_chg) * k[K_SCALE]
+    batt_req = p_dem - egu_req
+    batt = min(max(batt_req, -p_chg), p_dis)
+    unmet = max(batt_req - p_dis, zero)
+    surplus = max(-p_chg - batt_req, zero)
+    egu = egu_req - surplus
+    p_cell = batt * k[K_INV_SCALE]
+    disc = max(ocv * ocv - (np.float32(4.0) * res) * p_cell, zero)
+    current = (np.float32(2.0) * p_cell) / (ocv + np.float32(np.sqrt(np.float64(disc))))
+    soc_next = min(max(soc - (current * k[K_DT]) / k[K_CAP_AS], zero), one)
+    chem = (ocv * current) * k[K_SCALE]
+    loss_b = ((res * current) * current) * k[K_SCALE]
+    fuel = ((k[K_B2] * egu + k[K_B1]) * egu + k[K_B0]) if egu > zero else zero
+    loss_e = fuel - egu
+    below = max(k[K_SOC_REF] - soc, zero)
+    reward = ((k[K_R_INI] - (loss_e + loss_b)) - k[K_MU_SOC] * below) - k[K_UNMET_PEN] * unmet
+    dt = k[K_DT]
+    out[0] += np.float64(fuel * dt)
+    out[1] += np.float64(chem * dt)
+    out[2] += np.float64((p_dem - unmet) * dt)
+    out[3] += np.float64(unmet * dt)
+    out[4] += np.float64(surplus * dt)
+    out[5] += np.float64(loss_e * dt)
+    out[6] += np.float64(loss_b * dt)
+    out[7] += 1.0 if soc < k[K_SOC_REF] else 0.0
+    out[8] += 1.0 if (unmet > zero or surplus > zero) else 0.0
+    return soc_next, reward, guard
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0, levels, k,
+              ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal,
+              out_sums, out_soc_end, out_reward):
+    n_runs, n_learners, _, n_actions = q.shape
+    n_episodes = theta.shape[0]
+    n_steps = demand.shape[0]
+    for r in nb.prange(n_runs):
+        props = np.empty(n_learners, dtype=np.int64)
+        pq = np.empty(n_learners, dtype=np.float32)
+        h_seed = _mix32(np.uint64(seeds[r]) + _G)
+        for e in range(n_episodes):
+            h_ep = _absorb(h_seed, episode0 + e)
+            soc = soc0[r]
+            sums = out_sums[e, r]
+            reward_sum = 0.0
+            lr_e = lr[e, r]
+            state = _state_index(demand[0], soc, k, power_bins, soc_bins)
+            for t in range(n_steps):
+                h_t = _absorb(h_ep, t)
+                for l in range(n_learners):
+                    row = q[r, l, state]
+                    best = 0
+                    for a in range(1, n_actions):
+                        if row[a] > row[best]:
+                            best = a
+                    a_l = best
+                    if explore:
+                        u = _uniform(_absorb(_absorb(h_t, 1), l))  # Purpose.EXPLORE
+                        if u < theta[e, r, l]:
+                            a_l = np.int64(_absorb(_absorb(h_t, 2), l) % np.uint64(n_actions))  # RANDOM_ACTION
+                    props[l] = a_l
+                    pq[l] = row[a_l]
+                if n_learners == 1:
+                    action = props[0]
+                else:
+                    method = lam_method[r]
+                    if method == 0:  # maximum
+                        best = 0
+                        for l in range(1, n_learners):
+                            if pq[l] > pq[best]:
+                                best = l
+                        action = props[best]
+                    elif method == 1:  # random
+                        y = _uniform(_absorb(_absorb(h_t, 3), 0))  # Purpose.LAM
+                        if n_learners == 2:
+                            action = props[0] if y >= threshold[r] else props[1]
+                        else:
+                            action = props[min(np.int64(y * n_learners), n_learners - 1)]
+                    else:  # weighted
+                        power = levels[props[0]] * weights[r, 0]
+                        for l in range(1, n_learners):
+                            power = power + levels[props[l]] * weights[r, l]
+                        action = 0
+                        gap = abs(power - levels[0])
+                        for a in range(1, n_actions):
+                            g = abs(power - levels[a])
+                            if g < gap:
+                                gap = g
+                                action = a
+                p_dem = demand[t]
+                soc_next, reward, guard = _step(soc, p_dem, levels[action], k, ocv_tab, res_tab, sums)
+                executed = guard_action if guard else action
+                next_state = _state_index(demand[(t + 1) % n_steps], soc_next, k, power_bins, soc_bins)
+                if learn:
+                    for l in range(n_learners):
+                        nrow = q[r, l, next_state]
+                        next_max = nrow[0]
+                        for a in range(1, n_actions):
+                            if nrow[a] > next_max:
+                                next_max = nrow[a]
+                        target = reward + gamma[r] * next_max
+                        current = q[r, l, state, executed]
+                        if literal:
+                            q[r, l, state, props[l]] = q[r, l, state, props[l]] + lr_e * (target - current)
+                        else:
+                            q[r, l, state, executed] = current + lr_e * (target - current)
+                reward_sum += np.float64(reward)
+                soc = soc_next
+                state = next_state
+            out_soc_end[e, r] = np.float64(soc)
+            out_reward[e, r] = reward_sum
+
+
+def supported(trainer) -> tuple[bool, str]:
+    """Whether the fused kernel can run this trainer's batch, and why not."""
+    if trainer.device.type != "cpu":
+        return False, f"device {trainer.device} (the fused kernel runs on the CPU)"
+    if trainer.dtype != torch.float32:
+        return False, "float64 (the fused kernel is float32)"
+    if len(trainer.agent.groups) != 1 or getattr(trainer.agent.groups[0], "kind", "") != "tabular":
+        return False, "non-tabular learners"
+    return True, ""
+
+
+def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, learn: bool = True):
+    """Run ``n_episodes`` episodes starting at 1-based ``episode0`` in place on the trainer's Q-tables.
+
+    Returns ``(sums [E, R, 9] float64, soc_end [E, R], reward_sum [E, R])``.
+    """
+    ok, why = supported(trainer)
+    if not ok:
+        raise ValueError(f"the fused path cannot run this batch: {why}")
+    b = trainer.batch
+    agent = trainer.agent
+    learners = agent.groups[0]
+    pt = trainer.stepper.powertrain
+    n_runs = trainer.n_runs
+    theta = torch.stack([agent.theta(episode0 + e) for e in range(n_episodes)]).numpy()
+    lr = torch.stack([b.lr_schedule(episode0 + e).to(torch.float32) for e in range(n_episodes)]).numpy()
+    q = learners.q.numpy()  # shares memory with the torch table
+    sums = np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64)
+    soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
+    reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
+    _episodes(q, trainer.stepper.demand_kw.numpy(), b.seeds.numpy(), b.soc0.numpy(), b.gamma.numpy(),
+              b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(), theta, lr, episode0,
+              trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
+              pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,
+              trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", sums, soc_end, reward)
+    return torch.from_numpy(sums), torch.from_numpy(soc_end), torch.from_numpy(reward)
+
+
+assert int(rng.Purpose.EXPLORE) == 1 and int(rng.Purpose.RANDOM_ACTION) == 2 and int(rng.Purpose.LAM) == 3
