@@ -5,6 +5,7 @@ Saved as ``policy.pt``: tensors and plain data only, so it loads with ``torch.lo
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import torch
@@ -117,8 +118,11 @@ def safe_load(path: Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure is a refusal
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-        raise InputError(f"refused to load: not a plain tensor checkpoint ({first[:200]})", source=str(path)) from None
+        text = str(exc)
+        found = re.search(r"(?:unsupported|Unsupported global:) GLOBAL ([\w.]+)", text)
+        why = (f"it holds a pickled object ({found.group(1)}), not only tensors and plain data" if found
+               else f"not a readable tensor checkpoint ({exc.__class__.__name__})")
+        raise InputError(f"refused to load: {why}", source=str(path)) from None
     if not isinstance(state, dict):
         raise InputError("refused to load: the file does not hold a dictionary", source=str(path))
     return state

@@ -190,7 +190,7 @@ def cmd_train(args) -> int:
     seeds = [args.seed + i for i in range(args.runs)]
     result = train([config] * args.runs, seeds, out, resume=args.resume, device=_device(args.device),
                    progress=not args.quiet and not args.json, checkpoint_every=args.checkpoint_every,
-                   tensorboard=not args.no_tensorboard)
+                   tensorboard=not args.no_tensorboard, backend=args.backend)
     if args.json:
         print(dump_json(result))
     else:
@@ -264,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     p.add_argument("--checkpoint-every", type=positive_int, default=1, help="episodes between checkpoints")
     p.add_argument("--no-tensorboard", action="store_true")
+    p.add_argument("--backend", choices=["auto", "fused", "general"], default="auto",
+                   help="fused Numba kernel, general tensor pipeline, or auto (fused when possible)")
     p.add_argument("--json", action="store_true", help="print the per-episode metrics of every run as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--device", help="torch device (default cpu)")

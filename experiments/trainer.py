@@ -54,6 +54,7 @@ class TrainResult:
     thermostat: dict | None = None
     wall_s: float = 0.0
     env_steps: int = 0
+    backend: str = ""
 
     def to_json(self) -> dict:
         runs = []
@@ -67,6 +68,7 @@ class TrainResult:
         out = {"config": self.batch.base.to_dict(), "runs": runs}
         if self.thermostat is not None:
             out["thermostat"] = self.thermostat
+        out["backend"] = self.backend
         out["wall_s"] = self.wall_s
         out["env_steps_per_s"] = self.env_steps / self.wall_s if self.wall_s > 0 else None
         return out
@@ -399,7 +401,7 @@ def _loop(trainer: Trainer, episodes: int, ckpt: Path | None, tb: TensorBoardLog
     hist = trainer.history_tensors()
     result = TrainResult(batch=trainer.batch, history=hist,
                          theta=torch.stack(trainer.theta_history) if trainer.theta_history else torch.empty(0),
-                         wall_s=wall, env_steps=(episodes - start) * steps_per_episode)
+                         wall_s=wall, env_steps=(episodes - start) * steps_per_episode, backend=trainer.backend)
     if evaluate:
         result.greedy = trainer.evaluate_greedy()
     if compare_thermostat:
@@ -435,7 +437,7 @@ def summary_lines(result: TrainResult) -> list[str]:
     last = h["energy_efficiency"][-min(10, len(h["energy_efficiency"])):].mean(0)
     n = result.batch.n_runs
     lines = [f"{result.batch.base.label()}: {n} run(s), {h['oec_MJ'].shape[0]} episodes, "
-             f"{result.env_steps / max(result.wall_s, 1e-9) / 1e3:.0f}k env-steps/s"]
+             f"{result.env_steps / max(result.wall_s, 1e-9) / 1e6:.2f} M env-steps/s ({result.backend} backend)"]
     lines.append(f"  energy efficiency, mean of first 10 episodes {100 * float(first.mean()):.2f} %, "
                  f"last 10 {100 * float(last.mean()):.2f} %")
     if result.greedy:

@@ -1,0 +1,183 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import ems.cycles
+from experiments.cli import main
+from experiments.config import TrainConfig
+from experiments.trainer import train
+
+
+@pytest.fixture(scope="module")
+def short_cycle(tmp_path_factory):
+    """Ten minutes of tow1's busiest part as a demand-based cycle."""
+    c = ems.cycles.load("tow1")
+    path = tmp_path_factory.mktemp("cycles") / "short.csv"
+    rows = "".join(f"{t},{c.power_demand_kw[1800 + t]:.3f}\n" for t in range(600))
+    path.write_text("time_s,power_demand_kw\n" + rows)
+    return str(path)
+
+
+def _train_json(capsys, *args):
+    assert main(["train", "--json", "--no-tensorboard", *args]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.mark.parametrize("backend", ["fused", "general"])
+def test_a_run_is_the_same_alone_or_inside_a_batch(capsys, tmp_path, short_cycle, backend):
+    common = ["--learner", "sbd", "--learner", "exd", "--lam", "weighted", "--mu", "0.9", "--episodes", "3",
+              "--cycle", short_cycle, "--backend", backend]
+    alone = _train_json(capsys, *common, "--seed", "3", "--runs", "1", "--out", str(tmp_path / "a"))
+    batch = _train_json(capsys, *common, "--seed", "0", "--runs", "8", "--out", str(tmp_path / "b"))
+    assert alone["runs"][0]["seed"] == batch["runs"][3]["seed"] == 3
+    assert alone["runs"][0]["episodes"] == batch["runs"][3]["episodes"]
+    assert alone["runs"][0]["greedy"] == batch["runs"][3]["greedy"]
+    qa = torch.load(tmp_path / "a" / "policy.pt", weights_only=True)["q"]
+    qb = torch.load(tmp_path / "b" / "policy.pt", weights_only=True)["q"]
+    assert torch.equal(qa[0], qb[3])
+    # different seeds give different runs
+    assert batch["runs"][0]["episodes"] != batch["runs"][1]["episodes"]
+
+
+def test_same_seed_twice_gives_identical_runs(short_cycle):
+    cfg = TrainConfig(learners=("rbd",), episodes=2, cycle=short_cycle)
+    a = train([cfg], [11], progress=False, compare_thermostat=False)
+    b = train([cfg], [11], progress=False, compare_thermostat=False)
+    for k in a.history:
+        assert torch.equal(a.history[k], b.history[k])
+
+
+@pytest.mark.parametrize("lam", ["maximum", "random", "weighted"])
+def test_fused_path_equals_general_pipeline(short_cycle, lam):
+    cfgs = [TrainConfig(learners=("sbd", "exd"), lam=lam, mu=mu, episodes=3, cycle=short_cycle, update=update)
+            for mu in (0.2, 0.9) for update in ("executed", "literal")]
+    seeds = [0, 1, 2, 3]
+    results = {}
+    for backend in ("fused", "general"):
+        from experiments.config import RunBatch
+        from experiments.trainer import Trainer
+
+        runs = []
+        for cfg in cfgs:  # the update rule is batch-wide, so one batch per config
+            tr = Trainer(RunBatch.build([cfg] * 4, seeds), backend=backend)
+            hist = [tr.train_episode() for _ in range(3)]
+            runs.append((tr.learners.q.clone(), hist))
+        results[backend] = runs
+    for (qf, hf), (qg, hg) in zip(results["fused"], results["general"]):
+        assert torch.equal(qf, qg)
+        for ef, eg in zip(hf, hg):
+            for k in ef:
+                assert torch.equal(ef[k], eg[k]), k
+
+
+def test_every_schedule_learns_on_tow1_over_25_seeds(capsys):
+    """SPEC E1 shape: 125 episodes on tow1 from SoC 50 %, 25 seeds each, one batch of 75 runs."""
+    configs, seeds = [], []
+    for name in ("exd", "sbd", "rbd"):
+        configs += [TrainConfig(learners=(name,), episodes=125, cycle="tow1", soc0=0.5)] * 25
+        seeds += list(range(25))
+    result = train(configs, seeds, progress=False)
+    eff = result.history["energy_efficiency"]  # [125, 75]
+    first, last = eff[:10].mean(0), eff[-10:].mean(0)
+    for k, name in enumerate(("exd", "sbd", "rbd")):
+        sel = slice(25 * k, 25 * (k + 1))
+        print(f"{name}: first 10 {100 * float(first[sel].mean()):.2f} %, last 10 {100 * float(last[sel].mean()):.2f} %")
+        assert float(last[sel].mean()) > float(first[sel].mean())
+    greedy_oec = sum(g["oec_MJ"] for g in result.greedy) / len(result.greedy)
+    print(f"greedy OEC {greedy_oec:.2f} MJ beside thermostat {result.thermostat['oec_MJ']:.2f} MJ")
+    assert greedy_oec > 0 and result.thermostat["oec_MJ"] > 0
+
+
+def test_train_prints_the_greedy_policy_beside_the_thermostat(capsys, tmp_path, short_cycle):
+    assert main(["train", "--learner", "exd", "--episodes", "2", "--cycle", short_cycle, "--out",
+                 str(tmp_path / "r"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "greedy policy:  OEC" in out and "thermostat:     OEC" in out
+    # the trained policy runs through the same simulate command
+    assert main(["simulate", "--cycle", short_cycle, "--controller", f"policy:{tmp_path / 'r'}", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["oec_MJ"] > 0
+
+
+def test_tensorboard_tags_read_back(tmp_path, short_cycle):
+    from tbparse import SummaryReader
+
+    cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9, episodes=3, cycle=short_cycle)
+    train([cfg] * 3, [0, 1, 2], tmp_path / "tb_run", progress=False)
+    df = SummaryReader(str(tmp_path / "tb_run" / "tb")).scalars
+    tags = set(df["tag"])
+    for tag in ("charts/energy_efficiency", "charts/energy_efficiency_std", "ems/oec_MJ", "ems/end_soc",
+                "ems/fuel_L", "charts/SPS", "e2e/theta_0_sbd", "e2e/theta_1_exd"):
+        assert tag in tags, tag
+    theta = df[df["tag"] == "e2e/theta_1_exd"].sort_values("step")["value"].tolist()
+    assert theta == pytest.approx([0.8, 0.64, 0.512], rel=1e-6)
+
+
+def _train_cmd(out, cycle, episodes, backend):
+    return [sys.executable, "-m", "experiments.cli", "train", "--learner", "sbd", "--learner", "exd", "--lam",
+            "weighted", "--mu", "0.9", "--episodes", str(episodes), "--runs", "2", "--seed", "4", "--cycle", cycle,
+            "--out", str(out), "--quiet", "--backend", backend]
+
+
+def test_sigkill_then_resume_ends_with_the_same_q_tables(tmp_path, short_cycle):
+    episodes = 8
+    ref = tmp_path / "ref"
+    subprocess.run(_train_cmd(ref, short_cycle, episodes, "fused"), check=True, capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_train_cmd(killed, short_cycle, episodes, "general"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ckpt = killed / "checkpoint.pt"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if ckpt.exists() and torch.load(ckpt, weights_only=True)["episodes_done"] >= 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = torch.load(ckpt, weights_only=True)["episodes_done"]
+    assert 2 <= done < episodes, "the run was not killed part-way"
+    # without --resume the folder is refused; with it the run continues (the general pipeline resumed by the fused
+    # kernel: both give the same numbers)
+    again = subprocess.run(_train_cmd(killed, short_cycle, episodes, "fused"), capture_output=True, text=True)
+    assert again.returncode == 2 and "--resume" in again.stderr
+    subprocess.run(_train_cmd(killed, short_cycle, episodes, "fused") + ["--resume"], check=True, capture_output=True)
+    a = torch.load(ref / "policy.pt", weights_only=True)["q"]
+    b = torch.load(killed / "policy.pt", weights_only=True)["q"]
+    assert torch.equal(a, b)
+    ra = json.loads((ref / "result.json").read_text())
+    rb = json.loads((killed / "result.json").read_text())
+    assert ra["runs"] == rb["runs"]
+
+
+def test_checkpoint_with_pickled_code_is_refused_and_never_runs(tmp_path, short_cycle, capsys):
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    out = tmp_path / "run"
+    out.mkdir()
+    torch.save({"format": "ems-train-checkpoint-v1", "payload": Evil()}, out / "checkpoint.pt")
+    rc = main(["train", "--episodes", "2", "--cycle", short_cycle, "--out", str(out), "--resume", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "refused to load" in err and err.count("\n") == 1
+    assert not marker.exists()
+    torch.save({"q": Evil()}, tmp_path / "policy.pt")
+    assert main(["simulate", "--controller", f"policy:{tmp_path / 'policy.pt'}"]) == 2
+    assert not marker.exists()
+
+
+def test_bad_train_arguments_exit_2(capsys, short_cycle):
+    for bad in (["--learner", "nope"], ["--episodes", "0"], ["--mu", "1.5", "--learner", "sbd", "--learner", "exd"],
+                ["--lam", "weighted"], ["--learner", "sbd", "--learner", "exd", "--weights", "0.5", "0.6"],
+                ["--cycle", "/no/such.csv"], ["--learner", "constant:3"]):
+        assert main(["train", "--quiet", "--no-tensorboard", *bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1, err
