@@ -75,10 +75,47 @@ class ThermostatController:
         return torch.where(on, torch.full_like(obs.soc, self.on_power_kw), torch.zeros_like(obs.soc))
 
 
+class PowerFollowerController:
+    """The EGU follows the demand while it is on: ``clamp(P_dem + charge_kw, min_kw, max_kw)``.
+
+    It switches on below ``soc_low`` or when the demand exceeds ``demand_on_kw``, and off above ``soc_high``
+    (when the demand is below ``demand_on_kw``). The classic rule of series-hybrid buses and tractors.
+    """
+
+    def __init__(self, soc_low: float = 0.30, soc_high: float = 0.40, min_kw: float = 17.24, charge_kw: float = 15.0,
+                 demand_on_kw: float = 150.0, max_kw: float = EGUParams().max_power_kw):
+        if not 0.0 <= soc_low < soc_high <= 1.0:
+            raise InputError(f"power follower needs 0 <= low < high <= 1, got low={soc_low:g}, high={soc_high:g}",
+                             field="follower")
+        self.soc_low, self.soc_high = soc_low, soc_high
+        self.min_kw, self.charge_kw, self.demand_on_kw, self.max_kw = min_kw, charge_kw, demand_on_kw, max_kw
+        self.name = f"follower:{soc_low:g},{soc_high:g}"
+        self._engine_on: Tensor | None = None
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        self._engine_on = None
+
+    def __call__(self, obs: ControlInput) -> Tensor:
+        on = self._engine_on if self._engine_on is not None else torch.zeros_like(obs.soc, dtype=torch.bool)
+        peak = obs.power_demand_kw > self.demand_on_kw
+        on = torch.where((obs.soc < self.soc_low) | peak, torch.ones_like(on), on)
+        on = torch.where((obs.soc > self.soc_high) & ~peak, torch.zeros_like(on), on)
+        self._engine_on = on
+        follow = (obs.power_demand_kw + self.charge_kw).clamp(self.min_kw, self.max_kw)
+        return torch.where(on, follow, torch.zeros_like(follow))
+
+
 def parse_rule_controller(spec: str, egu: EGUParams = EGUParams()) -> Controller:
-    """``thermostat``, ``thermostat:LOW,HIGH[,KW]`` or ``constant:KW``."""
+    """``thermostat``, ``thermostat:LOW,HIGH[,KW]``, ``follower[:LOW,HIGH]`` or ``constant:KW``."""
     name, _, arg = spec.partition(":")
     try:
+        if name == "follower":
+            if not arg:
+                return PowerFollowerController()
+            parts = [float(x) for x in arg.split(",")]
+            if len(parts) != 2:
+                raise ValueError
+            return PowerFollowerController(*parts)
         if name == "thermostat":
             if not arg:
                 return ThermostatController()
@@ -95,6 +132,7 @@ def parse_rule_controller(spec: str, egu: EGUParams = EGUParams()) -> Controller
     except ValueError as exc:
         if isinstance(exc, InputError):
             raise
-        raise InputError(f"cannot read {spec!r}; expected thermostat[:LOW,HIGH[,KW]] or constant:KW",
+        raise InputError(f"cannot read {spec!r}; expected thermostat[:LOW,HIGH[,KW]], follower[:LOW,HIGH] or "
+                         f"constant:KW",
                          field="--controller") from None
     raise InputError(f"unknown controller {spec!r}", field="--controller")

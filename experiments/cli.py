@@ -44,13 +44,38 @@ def probability(text: str) -> float:
     return x
 
 
-def resolve_controller(spec: str, params: TractorParams = TractorParams()) -> Controller:
-    """A controller from its command-line spec (``thermostat``, ``constant:KW``, ``policy:PATH[@RUN]``)."""
-    if spec.startswith("policy:"):
+def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams = TractorParams()) -> Controller:
+    """A controller from its command-line spec.
+
+    ``thermostat[:LOW,HIGH[,KW]]``, ``follower[:LOW,HIGH]``, ``constant:KW``, ``policy:PATH[@RUN]``,
+    ``dp[:GRID_STEP]`` (solved for ``cycle``) and ``ecms[:TARGET_SOC]`` (tuned for ``cycle`` and each ``soc0``).
+    """
+    name, _, arg = spec.partition(":")
+    if name == "policy":
         from agents.policy import load_policy
 
-        return load_policy(spec[len("policy:"):])
+        return load_policy(arg)
+    if name == "dp":
+        from ems import dp
+
+        step = _float_arg(arg, 1e-4, "dp:GRID_STEP")
+        return dp.solve(cycle, params=params, soc_step=step, progress=sys.stderr.isatty()).controller()
+    if name == "ecms":
+        from ems import ecms
+
+        target = _float_arg(arg, params.supervisor.soc_ref, "ecms:TARGET_SOC")
+        s, _ = ecms.tune(cycle, soc0, target_soc=target, params=params)
+        return ecms.ECMSController(s, params=params, name="ecms" if not arg else f"ecms:{target:g}")
     return parse_rule_controller(spec, params.egu)
+
+
+def _float_arg(arg: str, default: float, form: str) -> float:
+    if not arg:
+        return default
+    try:
+        return float(arg)
+    except ValueError:
+        raise InputError(f"cannot read {arg!r}; expected {form}", field="--controller") from None
 
 
 def _device(text: str | None) -> torch.device:
@@ -67,7 +92,7 @@ def _device(text: str | None) -> torch.device:
 
 def cmd_simulate(args) -> int:
     cycle = ems.cycles.load(args.cycle)
-    controller = resolve_controller(args.controller)
+    controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64))
     result = simulate(cycle, controller, args.soc0, device=_device(args.device), record_traces=bool(args.plot))
     row = result.metrics.row(0)
     out = {"cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
@@ -90,15 +115,21 @@ def cmd_compare(args) -> int:
     cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
     socs = args.soc0 or [0.3, 0.5, 0.7]
     specs = args.controller or ["thermostat"]
-    controllers = [resolve_controller(s) for s in specs]
     device = _device(args.device)
+    soc_t = torch.tensor(socs, dtype=torch.float64)
     rows = []
     for cycle in cycles:
-        for controller in controllers:
-            res = simulate(cycle, controller, torch.tensor(socs, dtype=torch.float64), device=device,
-                           record_traces=False)
+        dp_oec = {}
+        for spec in specs:
+            controller = resolve_controller(spec, cycle, soc_t)
+            res = simulate(cycle, controller, soc_t, device=device, record_traces=False)
             for soc0, m in zip(socs, res.metrics.rows()):
+                if spec.startswith("dp"):
+                    dp_oec[soc0] = m["oec_MJ"]
                 rows.append({"cycle": cycle.name, "soc0": soc0, "controller": controller.name, **m})
+        for r in rows:
+            if r["cycle"] == cycle.name and r["soc0"] in dp_oec:
+                r["oec_pct_of_dp"] = 100.0 * r["oec_MJ"] / dp_oec[r["soc0"]]
     if args.json:
         print(json.dumps(rows))
     else:
@@ -107,15 +138,17 @@ def cmd_compare(args) -> int:
 
 
 def markdown_table(rows: list[dict]) -> str:
+    with_dp = any("oec_pct_of_dp" in r for r in rows)
     head = ["cycle", "SoC0", "controller", "OEC (MJ)", "OEC SoC-corr. (MJ)", "fuel (L)", "efficiency (%)",
-            "end SoC (%)", "unmet (kWh)"]
+            "end SoC (%)", "unmet (kWh)"] + (["OEC % of DP"] if with_dp else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        lines.append(
-            f"| {r['cycle']} | {100 * r['soc0']:.0f} % | {r['controller']} | {r['oec_MJ']:.1f} | "
-            f"{r['oec_soc_corrected_MJ']:.1f} | {r['fuel_L']:.2f} | {100 * r['energy_efficiency']:.2f} | "
-            f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} |"
-        )
+        line = (f"| {r['cycle']} | {100 * r['soc0']:.0f} % | {r['controller']} | {r['oec_MJ']:.1f} | "
+                f"{r['oec_soc_corrected_MJ']:.1f} | {r['fuel_L']:.2f} | {100 * r['energy_efficiency']:.2f} | "
+                f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} |")
+        if with_dp:
+            line += f" {r['oec_pct_of_dp']:.1f} |" if "oec_pct_of_dp" in r else " |"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -229,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cycle", default="tow1", help="built-in cycle name (tow1..tow4) or CSV path")
     p.add_argument("--soc0", type=probability, default=0.5, help="initial SoC in [0, 1]")
     p.add_argument("--controller", default="thermostat",
-                   help="thermostat[:LOW,HIGH[,KW]] | constant:KW | policy:PATH[@RUN]")
+                   help="thermostat[:LOW,HIGH[,KW]] | follower[:LOW,HIGH] | constant:KW | dp[:GRID_STEP] | "
+                        "ecms[:TARGET_SOC] | policy:PATH[@RUN]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", type=Path, help="save power-flow and SoC traces to this PNG")
     p.add_argument("--device", help="torch device (default cpu)")
