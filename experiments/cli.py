@@ -223,12 +223,25 @@ def cmd_train(args) -> int:
     seeds = [args.seed + i for i in range(args.runs)]
     result = train([config] * args.runs, seeds, out, resume=args.resume, device=_device(args.device),
                    progress=not args.quiet and not args.json, checkpoint_every=args.checkpoint_every,
-                   tensorboard=not args.no_tensorboard, backend=args.backend)
+                   tensorboard=not args.no_tensorboard, backend=args.engine)
     if args.json:
         print(dump_json(result))
     else:
         print("\n".join(summary_lines(result)))
         print(f"  output: {out} (policy: {out / 'policy.pt'}, TensorBoard: {out / 'tb'})")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from experiments.reproduce import reproduce
+
+    out = args.out or Path("runs") / ("reproduce_quick" if args.quick else "reproduce")
+    reproduce(out, quick=args.quick, progress=not args.quiet, engine=args.engine, resume=args.resume)
+    print(f"report: {out / 'report.md'}")
+    text = (out / "report.md").read_text()
+    start = text.index("## Claims")
+    end = text.index("## E1")
+    print(text[start:end].strip())
     return 0
 
 
@@ -298,12 +311,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     p.add_argument("--checkpoint-every", type=positive_int, default=1, help="episodes between checkpoints")
     p.add_argument("--no-tensorboard", action="store_true")
-    p.add_argument("--backend", choices=["auto", "fused", "general"], default="auto",
+    p.add_argument("--engine", choices=["auto", "fused", "general"], default="auto",
                    help="fused Numba kernel, general tensor pipeline, or auto (fused when possible)")
     p.add_argument("--json", action="store_true", help="print the per-episode metrics of every run as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--device", help="torch device (default cpu)")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("sweep", help="a study file's grid x seeds, trained as batches, with a summary table")
+    p.add_argument("--config", required=True, type=Path, help="study file (.toml, .yaml)")
+    p.add_argument("--out", type=Path, help="study folder (default runs/sweep__NAME)")
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--engine", choices=["auto", "fused", "general"], default="auto")
+    p.add_argument("--episodes", type=positive_int, help="override every configuration's episodes")
+    p.add_argument("--seeds", type=positive_int, help="use only the first N seeds")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=lambda a: __import__("experiments.study", fromlist=["cmd_sweep"]).cmd_sweep(a))
+
+    p = sub.add_parser("reproduce", help="the paper's experiments E1-E6, DP, and report.md")
+    p.add_argument("--quick", action="store_true", help="5 seeds x 30 episodes, coarse DP (about a minute)")
+    p.add_argument("--out", type=Path, help="report folder (default runs/reproduce or runs/reproduce_quick)")
+    p.add_argument("--engine", choices=["auto", "fused", "general"], default="auto")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted reproduction in --out")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_reproduce)
 
     p = sub.add_parser("schedules", help="E2E schedule values (and the paper's Fig. 7 as a PNG)")
     p.add_argument("--learner", action="append", help="repeatable; default exd, sbd, rbd")

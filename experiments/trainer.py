@@ -181,7 +181,20 @@ class Trainer:
                                      b.weights.to(self.dtype), b.threshold, b.seeds, run=run)
 
     def evaluate_greedy(self) -> list[dict]:
-        """Frozen greedy policy of every run through :func:`ems.simulate.simulate`."""
+        """Frozen greedy policy of every run (no exploration, no learning), one pass through the cycle.
+
+        The fused kernel and :func:`ems.simulate.simulate` with :meth:`policy` give the same numbers (tested);
+        the kernel is used when it can run the batch.
+        """
+        if self.backend == "fused":
+            from agents import fused
+            from agents.policy import GREEDY_EPISODE
+
+            sums, soc_end, reward = fused.run_episodes(self, GREEDY_EPISODE, 1, explore=False, learn=False)
+            acc = MetricAccumulator(self.stepper.powertrain, (self.n_runs,), device=self.device)
+            acc.sums.copy_(sums[0].T)
+            acc.soc_end.copy_(soc_end[0])
+            return acc.result().rows()
         res = simulate(self.stepper.cycle, self.policy(), self.batch.soc0, params=self.params, device=self.device,
                        dtype=self.dtype, record_traces=False)
         return res.metrics.rows()
@@ -276,7 +289,7 @@ class RunLock:
 class TensorBoardLog:
     """One TensorBoard run per configuration; runs of a configuration logged as mean and spread."""
 
-    def __init__(self, folder: Path, batch: RunBatch, purge_step: int | None = None):
+    def __init__(self, folder: Path, batch: RunBatch, purge_step: int | None = None, name_runs: bool = False):
         from torch.utils.tensorboard import SummaryWriter
 
         self.groups: list[tuple[TrainConfig, list[int]]] = []
@@ -289,7 +302,7 @@ class TensorBoardLog:
                 self.groups.append((c, [i]))
         self.writers = []
         for k, (cfg, idx) in enumerate(self.groups):
-            name = _slug(cfg.label()) if len(self.groups) > 1 else "."
+            name = _slug(cfg.label()) if (len(self.groups) > 1 or name_runs) else "."
             w = SummaryWriter(log_dir=str(folder / name), purge_step=purge_step)
             if not purge_step:
                 table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k_}|{v}|" for k_, v in cfg.to_dict().items())
@@ -337,11 +350,13 @@ def _slug(text: str) -> str:
 
 def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = None, *, resume: bool = False,
           device=None, progress: bool = True, checkpoint_every: int = 1, tensorboard: bool = True,
-          evaluate: bool = True, compare_thermostat: bool = True, backend: str = "auto") -> TrainResult:
+          evaluate: bool = True, compare_thermostat: bool = True, backend: str = "auto",
+          tb_dir: Path | None = None) -> TrainResult:
     """Train a batch of runs; with ``out_dir``, log to TensorBoard and checkpoint every ``checkpoint_every`` episodes.
 
     ``backend``: ``fused`` (the Numba kernel), ``general`` (the tensor pipeline) or ``auto`` (fused when the
-    configuration allows).
+    configuration allows). ``tb_dir`` puts the TensorBoard runs (one per configuration, named after it) elsewhere
+    than ``out_dir/tb``.
     """
     batch = RunBatch.build(configs, seeds, device=device)
     trainer = Trainer(batch, device=device, backend=backend)
@@ -359,8 +374,9 @@ def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = N
             log.info("resuming %s at episode %d", out_dir, trainer.episodes_done + 1)
         atomic_write_json(out_dir / "config.json", {"configs": [c.to_dict() for c in configs], "seeds": list(seeds),
                                                     "environment": environment_info()})
-        tb = TensorBoardLog(out_dir / "tb", batch, purge_step=trainer.episodes_done + 1 if trainer.episodes_done
-                            else None) if tensorboard else None
+        tb = TensorBoardLog(Path(tb_dir) if tb_dir else out_dir / "tb", batch,
+                            purge_step=trainer.episodes_done + 1 if trainer.episodes_done else None,
+                            name_runs=tb_dir is not None) if tensorboard else None
         try:
             result = _loop(trainer, episodes, ckpt, tb, progress, checkpoint_every, evaluate, compare_thermostat)
         except KeyboardInterrupt:

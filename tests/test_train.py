@@ -33,7 +33,7 @@ def _train_json(capsys, *args):
 @pytest.mark.parametrize("backend", ["fused", "general"])
 def test_a_run_is_the_same_alone_or_inside_a_batch(capsys, tmp_path, short_cycle, backend):
     common = ["--learner", "sbd", "--learner", "exd", "--lam", "weighted", "--mu", "0.9", "--episodes", "3",
-              "--cycle", short_cycle, "--backend", backend]
+              "--cycle", short_cycle, "--engine", backend]
     alone = _train_json(capsys, *common, "--seed", "3", "--runs", "1", "--out", str(tmp_path / "a"))
     batch = _train_json(capsys, *common, "--seed", "0", "--runs", "8", "--out", str(tmp_path / "b"))
     assert alone["runs"][0]["seed"] == batch["runs"][3]["seed"] == 3
@@ -122,7 +122,7 @@ def test_tensorboard_tags_read_back(tmp_path, short_cycle):
 def _train_cmd(out, cycle, episodes, backend):
     return [sys.executable, "-m", "experiments.cli", "train", "--learner", "sbd", "--learner", "exd", "--lam",
             "weighted", "--mu", "0.9", "--episodes", str(episodes), "--runs", "2", "--seed", "4", "--cycle", cycle,
-            "--out", str(out), "--quiet", "--backend", backend]
+            "--out", str(out), "--quiet", "--engine", backend]
 
 
 def test_sigkill_then_resume_ends_with_the_same_q_tables(tmp_path, short_cycle):

@@ -1,0 +1,315 @@
+"""The reproduction report: ``report.md`` with PNG figures and ``results.json``, written atomically."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from agents.schedules import ScheduleSpec
+from experiments.io import atomic_savefig, atomic_write_json, atomic_write_text
+from experiments.stats import band, paired, summarize
+
+PAPER = {
+    "e1_sbd_minus_exd": 1.69, "e1_sbd_minus_rbd": 0.72, "e1_sbd_improvement": 6.21,
+    "e2_w_minus_max": 1.06, "e2_w_minus_random": 5.06, "e3_best_mu": 0.9, "e3_best_eff": 36.98,
+    "e4_w_minus_exd": 1.15, "e4_min_margin": 0.5, "e6_min_saving": 1.04, "e6_max_saving": 2.61,
+}
+ALPHA = 0.05
+
+
+def md_table(headers: list[str], rows: list[list]) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(out)
+
+
+def pct(x: float, nd: int = 2) -> str:
+    return f"{100 * x:.{nd}f}"
+
+
+def ci_pct(s: dict, nd: int = 2) -> str:
+    return f"{100 * s['ci_low']:.{nd}f} .. {100 * s['ci_high']:.{nd}f}"
+
+
+def _figures(out: Path, data: dict) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_dir = out / "figures"
+    names = {}
+
+    def curves(groups: dict[str, dict], title: str, fname: str):
+        fig, ax = plt.subplots(figsize=(7.5, 4.2))
+        for label, d in groups.items():
+            c = np.asarray(d["curve"])
+            m, lo, hi = band(c)
+            k = np.arange(1, len(m) + 1)
+            ax.plot(k, 100 * m, label=label, lw=1.4)
+            ax.fill_between(k, 100 * lo, 100 * hi, alpha=0.25)
+        ax.set_xlabel("episode")
+        ax.set_ylabel("energy efficiency (%)")
+        ax.set_title(title + " (mean and 95 % CI over seeds)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        atomic_savefig(fig, fig_dir / fname)
+        plt.close(fig)
+        names[fname] = f"figures/{fname}"
+
+    curves({k.upper(): v for k, v in data["e1"].items()}, "E1: single learners", "fig6_single_learners.png")
+    curves({k: v for k, v in data["e2"].items()}, "E2: LAM methods (A = SBD, B = EXD)", "fig8_lam_methods.png")
+    best = data["e4"]["best"]
+    curves({best["label"]: best, **{k.upper(): v for k, v in data["e1"].items()}}, "E4: best weighted vs single",
+           "fig9_best_vs_single.png")
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    episodes = np.arange(1, len(data["e1"]["exd"]["curve"]) + 1)
+    for name in ("exd", "sbd", "rbd"):
+        th = np.asarray(data["e1"][name]["theta"])[:, 0]
+        ax.plot(episodes, th, label=name.upper())
+    ax.set_xlabel("episode K")
+    ax.set_ylabel(r"exploration probability $\theta$")
+    ax.set_title("E2E trajectories (as run)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    atomic_savefig(fig, fig_dir / "fig7_e2e.png")
+    plt.close(fig)
+    names["fig7_e2e.png"] = "figures/fig7_e2e.png"
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    mus = [row["mu"] for row in data["e3"]["table"]]
+    means = [100 * row["final"]["mean"] for row in data["e3"]["table"]]
+    err = [100 * (row["final"]["ci_high"] - row["final"]["mean"]) for row in data["e3"]["table"]]
+    ax.errorbar(mus, means, yerr=err, fmt="o-", capsize=3)
+    ax.set_xlabel("proportion of learner A (SBD)")
+    ax.set_ylabel("final energy efficiency (%)")
+    ax.set_title("E3: weighted LAM proportions (95 % CI)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    atomic_savefig(fig, fig_dir / "fig_e3_weights.png")
+    plt.close(fig)
+    names["fig_e3_weights.png"] = "figures/fig_e3_weights.png"
+
+    e5 = data["e5"]
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for label, d in (("EXD", e5["exd"]), ("weighted", e5["wbd"])):
+        t = np.asarray(d["time_s"]) / 60.0
+        m, lo, hi = band(np.asarray(d["cumulative_loss_MJ"]))
+        axes[0].plot(t, m, label=label)
+        axes[0].fill_between(t, lo, hi, alpha=0.25)
+        ms, los, his = band(100 * np.asarray(d["soc"]))
+        axes[1].plot(t, ms, label=label)
+        axes[1].fill_between(t, los, his, alpha=0.25)
+    axes[1].axhline(28.0, color="tab:red", ls="--", lw=0.8, label="SoC_ref")
+    axes[0].set_ylabel("cumulative loss (MJ)")
+    axes[1].set_ylabel("SoC (%)")
+    axes[1].set_xlabel("time (min)")
+    axes[0].legend()
+    axes[1].legend()
+    axes[0].set_title("E5: trained greedy policies on tow1 from SoC 50 % (mean and 95 % CI over seeds)")
+    fig.tight_layout()
+    atomic_savefig(fig, fig_dir / "fig10_realtime.png")
+    plt.close(fig)
+    names["fig10_realtime.png"] = "figures/fig10_realtime.png"
+    return names
+
+
+def robustness_rows(data: dict) -> list[dict]:
+    rows = []
+    for cycle, d in data["e6_raw"].items():
+        for i, soc in enumerate((0.3, 0.5, 0.7)):
+            dp_oec = data["dp"][cycle][f"{soc:g}"]["oec_MJ"]
+            for mode in ("frozen", "online"):
+                exd = np.asarray(d["exd"][f"{mode}_oec_MJ"][i])
+                wbd = np.asarray(d["wbd"][f"{mode}_oec_MJ"][i])
+                sav = summarize((exd - wbd) / exd)
+                test = paired(exd, wbd)
+                rows.append({
+                    "cycle": cycle, "soc0": soc, "mode": mode,
+                    "exd_end_soc": float(np.mean(d["exd"][f"{mode}_end_soc"][i])),
+                    "wbd_end_soc": float(np.mean(d["wbd"][f"{mode}_end_soc"][i])),
+                    "exd_oec_MJ": float(exd.mean()), "wbd_oec_MJ": float(wbd.mean()),
+                    "saving": sav.mean, "saving_ci_low": sav.ci_low, "saving_ci_high": sav.ci_high,
+                    "p_value": test.p_value, "exd_pct_of_dp": 100 * float(exd.mean()) / dp_oec,
+                    "wbd_pct_of_dp": 100 * float(wbd.mean()) / dp_oec, "dp_oec_MJ": dp_oec,
+                })
+    return rows
+
+
+def claims(data: dict, rob: list[dict]) -> list[dict]:
+    e1, e2, e3, e4 = data["e1"], data["e2"], data["e3"], data["e4"]
+    pp = lambda a, b: 100 * (a["final"]["mean"] - b["final"]["mean"])  # noqa: E731 - percentage points
+    sig = lambda key, table: table[key]["p_value"] < ALPHA and table[key]["mean_diff"] > 0  # noqa: E731
+    frozen = [r for r in rob if r["mode"] == "frozen"]
+    savings = [100 * r["saving"] for r in frozen]
+    best_mu = e3["best_mu"]
+    best_row = next(r for r in e3["table"] if r["mu"] == best_mu)
+    tied = [r["mu"] for r in e3["table"]
+            if r["final"]["ci_high"] >= best_row["final"]["ci_low"]]
+    impr = {n: e1[n]["improvement_pct"]["mean"] for n in e1}
+    out = [
+        {"claim": "E1: SBD ends above EXD (pp of efficiency)", "paper": f"+{PAPER['e1_sbd_minus_exd']}",
+         "ours": f"{pp(e1['sbd'], e1['exd']):+.3f} (p={data['e1_pairs']['sbd-exd']['p_value']:.3g})",
+         "supported": sig("sbd-exd", data["e1_pairs"])},
+        {"claim": "E1: SBD ends above RBD (pp)", "paper": f"+{PAPER['e1_sbd_minus_rbd']}",
+         "ours": f"{pp(e1['sbd'], e1['rbd']):+.3f} (p={data['e1_pairs']['sbd-rbd']['p_value']:.3g})",
+         "supported": sig("sbd-rbd", data["e1_pairs"])},
+        {"claim": "E1: SBD improves most from first to last episodes (%)", "paper": f"{PAPER['e1_sbd_improvement']}",
+         "ours": ", ".join(f"{n.upper()} {impr[n]:.2f}" for n in ("sbd", "exd", "rbd")),
+         "supported": impr["sbd"] >= max(impr.values())},
+        {"claim": "E2: weighted ends above maximum (pp)", "paper": f"+{PAPER['e2_w_minus_max']}",
+         "ours": f"{pp(e2['weighted'], e2['maximum']):+.3f} (p={data['e2_pairs']['weighted-maximum']['p_value']:.3g})",
+         "supported": sig("weighted-maximum", data["e2_pairs"])},
+        {"claim": "E2: weighted ends above random (pp)", "paper": f"+{PAPER['e2_w_minus_random']}",
+         "ours": f"{pp(e2['weighted'], e2['random']):+.3f} (p={data['e2_pairs']['weighted-random']['p_value']:.3g})",
+         "supported": sig("weighted-random", data["e2_pairs"])},
+        {"claim": "E3: the best proportion is 90 % SBD / 10 % EXD", "paper": "mu = 0.9",
+         "ours": f"mu = {best_mu:g} (CI overlaps: {', '.join(f'{m:g}' for m in tied)})",
+         "supported": best_mu == PAPER["e3_best_mu"]},
+        {"claim": "E4: best weighted ends above EXD (pp)", "paper": f"+{PAPER['e4_w_minus_exd']}",
+         "ours": f"{100 * e4['pairs']['exd']['mean_diff']:+.3f} (p={e4['pairs']['exd']['p_value']:.3g})",
+         "supported": sig("exd", e4["pairs"])},
+        {"claim": "E4: best weighted beats every single learner by >= 0.5 pp", "paper": ">= 0.5",
+         "ours": ", ".join(f"{n.upper()} {100 * e4['pairs'][n]['mean_diff']:+.3f}" for n in ("exd", "sbd", "rbd")),
+         "supported": all(100 * e4["pairs"][n]["mean_diff"] >= PAPER["e4_min_margin"] and e4["pairs"][n]["p_value"]
+                          < ALPHA for n in ("exd", "sbd", "rbd"))},
+        {"claim": "E5: weighted loses less energy than EXD on the learning cycle (MJ)", "paper": "less loss",
+         "ours": f"EXD {np.mean(data['e5']['exd']['total_loss_MJ']):.2f}, weighted "
+                 f"{np.mean(data['e5']['wbd']['total_loss_MJ']):.2f}",
+         "supported": bool(paired(data["e5"]["exd"]["total_loss_MJ"], data["e5"]["wbd"]["total_loss_MJ"]).mean_diff > 0
+                           and paired(data["e5"]["exd"]["total_loss_MJ"], data["e5"]["wbd"]["total_loss_MJ"]).p_value
+                           < ALPHA)},
+        {"claim": "E6: weighted saves 1.04-2.61 % against EXD on every test case (frozen policy)",
+         "paper": f"{PAPER['e6_min_saving']} .. {PAPER['e6_max_saving']}",
+         "ours": f"{min(savings):.2f} .. {max(savings):.2f}",
+         "supported": all(r["saving"] > 0 and r["p_value"] < ALPHA for r in frozen)},
+        {"claim": "E6: both methods end near SoC_ref = 28 %", "paper": "28.0-28.1 %",
+         "ours": f"{min(min(r['exd_end_soc'], r['wbd_end_soc']) for r in frozen) * 100:.2f} .. "
+                 f"{max(max(r['exd_end_soc'], r['wbd_end_soc']) for r in frozen) * 100:.2f} %",
+         "supported": all(abs(r["exd_end_soc"] - 0.28) < 0.01 and abs(r["wbd_end_soc"] - 0.28) < 0.01 for r in frozen)},
+    ]
+    return out
+
+
+def write_report(out: Path, data: dict, results) -> None:
+    out = Path(out)
+    figs = _figures(out, data)
+    rob = robustness_rows(data)
+    cl = claims(data, rob)
+    b = data["budget"]
+    dp1 = data["dp"]["tow1"]["0.5"]["oec_MJ"]
+    lines = [
+        "# Reproduction of Shuai et al.: ensemble Q-learning with E2E ratio control",
+        "",
+        f"Budget: {b['seeds']} seeds x {b['episodes']} episodes per configuration"
+        f"{' (quick mode)' if b['quick'] else ''}; DP at {100 * b['dp_soc_step']:g} % SoC. Cycles are this "
+        "project's synthetic towing shifts, not the paper's PRDC-1..4, so the paper's numbers are a shape to "
+        "compare with, not values to match. Final efficiency = mean of the last 10 episodes of a run; intervals "
+        "are 95 % Student-t CIs over seeds; p-values are two-sided paired t-tests on common seeds. "
+        f"Wall time {data['timing_s']['total']:.0f} s (training {data['timing_s']['training']:.0f} s).",
+        "",
+        "## Claims",
+        "",
+        md_table(["claim", "paper", "ours", "supported"],
+                 [[c["claim"], c["paper"], c["ours"], "yes" if c["supported"] else "no"] for c in cl]),
+        "",
+        "## E1 and E2: learning curves",
+        "",
+        "### Table E1-E2",
+        "",
+        md_table(["method", "first 10 (%)", "final (%)", "final 95 % CI (%)", "improvement (%)", "greedy OEC (MJ)",
+                  "greedy OEC % of DP"],
+                 [[d["label"], pct(d["first"]["mean"], 3), pct(d["final"]["mean"], 3), ci_pct(d["final"], 3),
+                   f"{d['improvement_pct']['mean']:.2f}", f"{d['greedy_oec_MJ']['mean']:.2f}",
+                   f"{100 * d['greedy_oec_MJ']['mean'] / dp1:.2f}"]
+                  for d in list(data["e1"].values()) + list(data["e2"].values())]),
+        "",
+        f"![E1]({figs['fig6_single_learners.png']})",
+        "",
+        f"![E2E]({figs['fig7_e2e.png']})",
+        "",
+        f"![E2]({figs['fig8_lam_methods.png']})",
+        "",
+        "## E3: weighted proportions (Table 3)",
+        "",
+        "### Table 3",
+        "",
+        md_table(["A (SBD)", "B (EXD)", "final efficiency (%)", "95 % CI (%)", "greedy OEC (MJ)"],
+                 [[f"{100 * r['mu']:.0f} %", f"{100 * (1 - r['mu']):.0f} %", pct(r["final"]["mean"], 3),
+                   ci_pct(r["final"], 3), f"{r['greedy_oec_MJ']['mean']:.2f}"] for r in data["e3"]["table"]]),
+        "",
+        f"Best proportion: mu = {data['e3']['best_mu']:g}.",
+        "",
+        f"![E3]({figs['fig_e3_weights.png']})",
+        "",
+        "## E4: best weighted against single learners",
+        "",
+        "### Table E4",
+        "",
+        md_table(["against", "difference (pp)", "95 % CI (pp)", "p (t-test)", "p (Wilcoxon)"],
+                 [[n.upper(), f"{100 * p['mean_diff']:+.3f}", f"{100 * p['ci_low']:+.3f} .. {100 * p['ci_high']:+.3f}",
+                   f"{p['p_value']:.3g}", f"{p['p_wilcoxon']:.3g}"] for n, p in data["e4"]["pairs"].items()]),
+        "",
+        f"![E4]({figs['fig9_best_vs_single.png']})",
+        "",
+        "## E5: real-time run on the learning cycle",
+        "",
+        f"![E5]({figs['fig10_realtime.png']})",
+        "",
+        "## E6: robustness on the test cycles (Table 4)",
+        "",
+        "`frozen`: the trained greedy policy; `online`: one more episode on the test cycle, still exploring by its "
+        "schedule and updating its tables. Savings are paired over seeds, `(E_EXD - E_WBD) / E_EXD`.",
+        "",
+        "### Table 4",
+        "",
+        md_table(["cycle", "SoC0", "mode", "EXD end SoC (%)", "WBD end SoC (%)", "EXD OEC (MJ)", "WBD OEC (MJ)",
+                  "saving (%)", "saving 95 % CI (%)", "p", "EXD % of DP", "WBD % of DP"],
+                 [[r["cycle"], f"{100 * r['soc0']:.0f} %", r["mode"], pct(r["exd_end_soc"]), pct(r["wbd_end_soc"]),
+                   f"{r['exd_oec_MJ']:.2f}", f"{r['wbd_oec_MJ']:.2f}", pct(r["saving"]),
+                   f"{100 * r['saving_ci_low']:.2f} .. {100 * r['saving_ci_high']:.2f}", f"{r['p_value']:.3g}",
+                   f"{r['exd_pct_of_dp']:.2f}", f"{r['wbd_pct_of_dp']:.2f}"] for r in rob]),
+        "",
+        "## DP optimum",
+        "",
+        "### Table DP",
+        "",
+        md_table(["cycle", "SoC0", "DP OEC (MJ)", "DP end SoC (%)"],
+                 [[c, f"{100 * float(s):.0f} %", f"{v['oec_MJ']:.2f}", pct(v["end_soc"])]
+                  for c, d in data["dp"].items() for s, v in d.items()]),
+        "",
+        "## Set-up",
+        "",
+        md_table(["item", "value"], [[k, v] for k, v in data["environment"].items()]),
+        "",
+    ]
+    results_json = {k: v for k, v in data.items() if k not in ("e5", "e6_raw")}
+    results_json["e5"] = {m: {k: np.asarray(v).tolist() for k, v in d.items() if k in ("oec_MJ", "total_loss_MJ")}
+                          for m, d in data["e5"].items()}
+    results_json["table4"] = rob
+    results_json["claims"] = cl
+    results_json["schedules"] = {n: [ScheduleSpec.parse(n).value_at(k) for k in (1, 10, 60, 125)]
+                                 for n in ("exd", "sbd", "rbd")}
+    atomic_write_json(out / "results.json", _plain(results_json))
+    atomic_write_text(out / "report.md", "\n".join(lines))
+
+
+def _plain(obj):
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj

@@ -1,0 +1,85 @@
+"""Statistics over seeds: mean, spread, 95 % confidence intervals and paired comparisons on common seeds."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy import stats as sps
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Mean, sample standard deviation and Student-t 95 % confidence interval of ``n`` values."""
+
+    mean: float
+    std: float
+    ci_low: float
+    ci_high: float
+    n: int
+
+    @property
+    def half_width(self) -> float:
+        return 0.5 * (self.ci_high - self.ci_low)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def summarize(values, confidence: float = 0.95) -> Summary:
+    x = np.asarray(values, dtype=np.float64).ravel()
+    n = x.size
+    if n == 0:
+        nan = float("nan")
+        return Summary(nan, nan, nan, nan, 0)
+    mean = float(x.mean())
+    if n == 1:
+        return Summary(mean, 0.0, mean, mean, 1)
+    std = float(x.std(ddof=1))
+    half = float(sps.t.ppf(0.5 + confidence / 2, n - 1)) * std / math.sqrt(n)
+    return Summary(mean, std, mean - half, mean + half, n)
+
+
+def band(curves, confidence: float = 0.95):
+    """Per-episode mean and CI of ``[episodes, seeds]`` curves: three arrays ``(mean, low, high)``."""
+    c = np.asarray(curves, dtype=np.float64)
+    n = c.shape[1]
+    mean = c.mean(1)
+    if n < 2:
+        return mean, mean, mean
+    half = sps.t.ppf(0.5 + confidence / 2, n - 1) * c.std(1, ddof=1) / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Paired comparison of method A against method B on the same seeds (difference ``A - B``)."""
+
+    mean_diff: float
+    ci_low: float
+    ci_high: float
+    p_value: float  # two-sided paired t-test
+    p_wilcoxon: float  # two-sided Wilcoxon signed-rank test (no normality assumption)
+    n: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def paired(a, b, confidence: float = 0.95) -> Paired:
+    a = np.asarray(a, dtype=np.float64).ravel()
+    b = np.asarray(b, dtype=np.float64).ravel()
+    if a.shape != b.shape:
+        raise ValueError("paired comparisons need the same seeds on both sides")
+    d = a - b
+    s = summarize(d, confidence)
+    if d.size < 2 or np.allclose(d, d[0]):
+        p = 0.0 if d.size >= 2 and d[0] != 0 else 1.0
+        return Paired(s.mean, s.ci_low, s.ci_high, p, p, int(d.size))
+    p_t = float(sps.ttest_rel(a, b).pvalue)
+    try:
+        p_w = float(sps.wilcoxon(a, b).pvalue)
+    except ValueError:
+        p_w = float("nan")
+    return Paired(s.mean, s.ci_low, s.ci_high, p_t, p_w, int(d.size))

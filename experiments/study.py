@@ -1,0 +1,239 @@
+"""Studies: a grid of configurations times common seeds, run as a few large batches.
+
+A study file (TOML or YAML) has three tables::
+
+    [study]
+    name = "weights"
+    seeds = 25        # how many seeds (seed0, seed0 + 1, ...), or an explicit list
+    seed0 = 0
+
+    [base]            # any TrainConfig field
+    learners = ["sbd", "exd"]
+    lam = "weighted"
+
+    [grid]            # every combination of these values
+    mu = [0.1, 0.5, 0.9]
+
+Runs that can share a batch (same cycle, episodes, number of learners, ...) are trained as one tensor
+batch; every configuration sees the same seeds, so methods are compared pairwise on common seeds.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from ems.errors import InputError
+from experiments.config import BATCH_KEYS, TrainConfig
+from experiments.io import atomic_write_json, atomic_write_text
+from experiments.stats import summarize
+from experiments.trainer import RunLock, TrainResult, environment_info, train
+
+STUDY_DIR = Path(__file__).with_name("studies")
+
+
+@dataclass
+class Study:
+    name: str
+    configs: list[TrainConfig]
+    seeds: list[int]
+    source: str = ""
+
+    def with_budget(self, episodes: int | None = None, n_seeds: int | None = None) -> "Study":
+        configs = [replace(c, episodes=episodes) for c in self.configs] if episodes else self.configs
+        seeds = self.seeds[:n_seeds] if n_seeds else self.seeds
+        return Study(self.name, configs, seeds, self.source)
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study file; every mistake names the file and field."""
+    path = Path(path)
+    src = str(path)
+    if not path.is_file():
+        raise InputError("no such study file", source=src)
+    text = path.read_text(encoding="utf-8", errors="replace")
+    try:
+        if path.suffix.lower() == ".toml":
+            data = tomllib.loads(text)
+        elif path.suffix.lower() in (".yaml", ".yml"):
+            data = yaml.safe_load(text)
+        else:
+            raise InputError("expected a .toml, .yaml or .yml study file", source=src)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not valid TOML ({exc})", source=src) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise InputError(f"not valid YAML ({getattr(exc, 'problem', None) or exc.__class__.__name__})", source=src,
+                         line=mark.line + 1 if mark is not None else None) from None
+    return study_from_dict(data, src)
+
+
+def study_from_dict(data, src: str = "study") -> Study:
+    if not isinstance(data, dict):
+        raise InputError("expected tables [study], [base] and [grid]", source=src)
+    unknown = sorted(set(data) - {"study", "base", "grid"})
+    if unknown:
+        raise InputError("unknown table; expected study, base and grid", source=src, field=unknown[0])
+    head = data.get("study", {}) or {}
+    base = data.get("base", {}) or {}
+    grid = data.get("grid", {}) or {}
+    for name, table in (("study", head), ("base", base), ("grid", grid)):
+        if not isinstance(table, dict):
+            raise InputError("expected a table", source=src, field=name)
+    bad = sorted(set(head) - {"name", "seeds", "seed0"})
+    if bad:
+        raise InputError("unknown key; expected name, seeds, seed0", source=src, field=f"study.{bad[0]}")
+    seeds_spec = head.get("seeds", 25)
+    seed0 = head.get("seed0", 0)
+    if not isinstance(seed0, int) or isinstance(seed0, bool) or seed0 < 0:
+        raise InputError(f"expected a whole number >= 0, got {seed0!r}", source=src, field="study.seed0")
+    if isinstance(seeds_spec, bool):
+        seeds_spec = None
+    if isinstance(seeds_spec, int) and seeds_spec >= 1:
+        seeds = [seed0 + i for i in range(seeds_spec)]
+    elif isinstance(seeds_spec, list) and seeds_spec and all(isinstance(s, int) and not isinstance(s, bool)
+                                                             and s >= 0 for s in seeds_spec):
+        seeds = list(seeds_spec)
+        if len(set(seeds)) != len(seeds):
+            raise InputError("seeds repeat", source=src, field="study.seeds")
+    else:
+        raise InputError(f"expected a count >= 1 or a non-empty list of whole numbers, got {seeds_spec!r}",
+                         source=src, field="study.seeds")
+    keys = list(grid)
+    for k in keys:
+        if not isinstance(grid[k], list) or not grid[k]:
+            raise InputError("a grid entry needs a non-empty list of values", source=src, field=f"grid.{k}")
+    configs = []
+    for combo in itertools.product(*(grid[k] for k in keys)):
+        fields_ = dict(base)
+        fields_.update(dict(zip(keys, combo)))
+        try:
+            configs.append(TrainConfig.from_dict(fields_, source=src))
+        except InputError as exc:
+            where = f"grid.{exc.field}" if exc.field in keys else f"base.{exc.field}" if exc.field else None
+            raise InputError(exc.message, source=src, field=where) from None
+        except TypeError as exc:
+            raise InputError(f"bad value ({exc})", source=src) from None
+    if not configs:
+        raise InputError("the grid is empty", source=src, field="grid")
+    return Study(name=str(head.get("name", Path(src).stem)), configs=configs, seeds=seeds, source=src)
+
+
+def builtin_study(name: str) -> Study:
+    return load_study(STUDY_DIR / f"{name}.toml")
+
+
+@dataclass
+class ConfigResult:
+    """Everything one configuration produced over the study's seeds."""
+
+    config: TrainConfig
+    seeds: list[int]
+    history: dict[str, np.ndarray]  # each [episodes, seeds]
+    theta: np.ndarray  # [episodes, seeds, learners]
+    greedy: list[dict] = field(default_factory=list)
+    q: torch.Tensor | None = None  # [seeds, learners, states, actions]
+
+    def final(self, key: str = "energy_efficiency", last: int = 10) -> np.ndarray:
+        """Per-seed mean of the last ``last`` episodes."""
+        h = self.history[key]
+        return h[-min(last, h.shape[0]):].mean(0)
+
+    def first(self, key: str = "energy_efficiency", first: int = 10) -> np.ndarray:
+        h = self.history[key]
+        return h[: min(first, h.shape[0])].mean(0)
+
+    def greedy_values(self, key: str) -> np.ndarray:
+        return np.array([g[key] for g in self.greedy])
+
+
+def batch_groups(configs: list[TrainConfig]) -> list[list[int]]:
+    """Indices of configurations that can train in one batch."""
+    groups: dict[tuple, list[int]] = {}
+    for i, c in enumerate(configs):
+        groups.setdefault(tuple(getattr(c, k) for k in BATCH_KEYS), []).append(i)
+    return list(groups.values())
+
+
+def run_study(study: Study, out_dir: Path, *, backend: str = "auto", progress: bool = True, device=None,
+              resume: bool = False) -> list[ConfigResult]:
+    """Train every configuration of the study on every seed, batch by batch, into ``out_dir``."""
+    out_dir = Path(out_dir)
+    results: list[ConfigResult | None] = [None] * len(study.configs)
+    n_seeds = len(study.seeds)
+    for k, idx in enumerate(batch_groups(study.configs)):
+        configs = [study.configs[i] for i in idx for _ in study.seeds]
+        seeds = [s for _ in idx for s in study.seeds]
+        res = train(configs, seeds, out_dir / "batches" / f"batch{k}", resume=resume, device=device,
+                    progress=progress, backend=backend, tb_dir=out_dir / "tb", compare_thermostat=False)
+        q = torch.load(out_dir / "batches" / f"batch{k}" / "policy.pt", weights_only=True)["q"]
+        for j, i in enumerate(idx):
+            sel = slice(j * n_seeds, (j + 1) * n_seeds)
+            results[i] = ConfigResult(
+                config=study.configs[i], seeds=list(study.seeds),
+                history={key: v[:, sel].numpy() for key, v in res.history.items()},
+                theta=res.theta[:, sel].numpy(), greedy=res.greedy[sel], q=q[sel].clone())
+    return results
+
+
+def summary_rows(results: list[ConfigResult]) -> list[dict]:
+    rows = []
+    for r in results:
+        eff = summarize(r.final("energy_efficiency"))
+        row = {"config": r.config.label(), "seeds": len(r.seeds),
+               "final_efficiency_mean": eff.mean, "final_efficiency_std": eff.std,
+               "final_efficiency_ci_low": eff.ci_low, "final_efficiency_ci_high": eff.ci_high}
+        if r.greedy:
+            g = summarize(r.greedy_values("oec_MJ"))
+            row.update(greedy_oec_MJ_mean=g.mean, greedy_oec_MJ_ci_low=g.ci_low, greedy_oec_MJ_ci_high=g.ci_high,
+                       greedy_end_soc_mean=float(r.greedy_values("end_soc").mean()))
+        rows.append(row)
+    return rows
+
+
+def write_sweep_outputs(study: Study, results: list[ConfigResult], out_dir: Path) -> None:
+    rows = summary_rows(results)
+    lines = [f"# Study {study.name}", "", f"{len(study.configs)} configurations x {len(study.seeds)} seeds "
+             f"(seeds {study.seeds[0]}..{study.seeds[-1]}); final efficiency is the mean of the last 10 episodes; "
+             "95 % CIs over seeds.", "",
+             "| configuration | seeds | final efficiency (%) | 95 % CI (%) | greedy OEC (MJ) | 95 % CI (MJ) |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['config']} | {r['seeds']} | {100 * r['final_efficiency_mean']:.3f} | "
+                     f"{100 * r['final_efficiency_ci_low']:.3f} .. {100 * r['final_efficiency_ci_high']:.3f} | "
+                     f"{r.get('greedy_oec_MJ_mean', math.nan):.2f} | {r.get('greedy_oec_MJ_ci_low', math.nan):.2f} .. "
+                     f"{r.get('greedy_oec_MJ_ci_high', math.nan):.2f} |")
+    atomic_write_text(out_dir / "summary.md", "\n".join(lines) + "\n")
+    atomic_write_json(out_dir / "results.json", {
+        "study": study.name, "source": study.source, "seeds": study.seeds,
+        "configs": [c.to_dict() for c in study.configs], "summary": rows,
+        "curves": {r.config.label(): {k: v.tolist() for k, v in r.history.items() if k == "energy_efficiency"}
+                   for r in results},
+        "environment": environment_info(),
+    })
+
+
+def cmd_sweep(args) -> int:
+    study = load_study(args.config)
+    if args.episodes or args.seeds:
+        study = study.with_budget(args.episodes, args.seeds)
+    out = Path(args.out) if args.out else Path("runs") / f"sweep__{study.name}"
+    if args.backend == "ray":
+        raise InputError("the ray backend is not built yet; use --backend local", field="--backend")
+    with RunLock(out):
+        results = run_study(study, out, backend=args.engine, progress=not args.quiet and not args.json,
+                            resume=args.resume)
+        write_sweep_outputs(study, results, out)
+    if args.json:
+        print(json.dumps({"study": study.name, "summary": summary_rows(results)}))
+    else:
+        print((out / "summary.md").read_text())
+    return 0

@@ -1,0 +1,73 @@
+import json
+import re
+
+import pytest
+
+from experiments.cli import main
+
+
+def parse_tables(markdown: str) -> dict[str, list[dict]]:
+    """Every pipe table under a ``### Title`` heading, as a list of row dicts."""
+    tables, title, rows, head = {}, None, None, None
+    for line in markdown.splitlines() + [""]:
+        if line.startswith("#"):
+            title = line[4:].strip() if line.startswith("### ") else None
+            continue
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if head is None:
+                head = cells
+            elif not set("".join(cells)) <= set("-"):
+                rows.append(dict(zip(head, cells)))
+            if rows is None:
+                rows = []
+            continue
+        if head is not None and title is not None:
+            tables[title] = rows or []
+        head, rows = None, None
+    return tables
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_quick_reproduction_writes_a_complete_report(quick_report):
+    report = (quick_report / "report.md").read_text()
+    for fig in ("fig6_single_learners", "fig7_e2e", "fig8_lam_methods", "fig9_best_vs_single", "fig10_realtime",
+                "fig_e3_weights"):
+        assert f"figures/{fig}.png" in report
+        assert (quick_report / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
+    assert "## Claims" in report and "| claim | paper | ours | supported |" in report
+    assert (quick_report / "study" / "tb").is_dir()
+
+
+def test_report_tables_parse_and_every_number_comes_from_the_run(quick_report):
+    tables = parse_tables((quick_report / "report.md").read_text())
+    results = json.loads((quick_report / "results.json").read_text())
+    t3 = tables["Table 3"]
+    assert len(t3) == 9
+    for row, ref in zip(t3, results["e3"]["table"]):
+        assert row["A (SBD)"] == f"{100 * ref['mu']:.0f} %"
+        assert float(row["final efficiency (%)"]) == pytest.approx(100 * ref["final"]["mean"], abs=6e-4)
+        lo, hi = (float(x) for x in row["95 % CI (%)"].split(".."))
+        assert lo == pytest.approx(100 * ref["final"]["ci_low"], abs=6e-4)
+        assert hi == pytest.approx(100 * ref["final"]["ci_high"], abs=6e-4)
+    t4 = tables["Table 4"]
+    assert len(t4) == 3 * 3 * 2  # cycles x SoC0 x modes
+    for row, ref in zip(t4, results["table4"]):
+        assert row["cycle"] == ref["cycle"] and row["mode"] == ref["mode"]
+        assert float(row["EXD OEC (MJ)"]) == pytest.approx(ref["exd_oec_MJ"], abs=6e-3)
+        assert float(row["saving (%)"]) == pytest.approx(100 * ref["saving"], abs=6e-3)
+        assert float(row["WBD % of DP"]) == pytest.approx(ref["wbd_pct_of_dp"], abs=6e-3)
+    claims = tables["Claims"] if "Claims" in tables else None
+    assert claims is None or len(claims) >= 8
+    dp_rows = tables["Table DP"]
+    assert len(dp_rows) == 12
+    for row in dp_rows:
+        cycle, soc = row["cycle"], f"{int(row['SoC0'].rstrip(' %')) / 100:g}"
+        assert float(row["DP OEC (MJ)"]) == pytest.approx(results["dp"][cycle][soc]["oec_MJ"], abs=6e-3)
+    assert re.search(r"E1: SBD ends above EXD", (quick_report / "report.md").read_text())
