@@ -19,8 +19,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 reproduce: $(STAMP)
-	$(BIN)/ems compare --cycle tow1 --cycle tow2 --cycle tow3 --cycle tow4 \
-		--soc0 0.3 --soc0 0.5 --soc0 0.7 --controller thermostat --controller constant:0
+	$(BIN)/ems reproduce --out runs/reproduce
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

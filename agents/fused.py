@@ -130,7 +130,7 @@ def _step(soc, p_dem, cmd, k, ocv_tab, res_tab, out):
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0, levels, k,
               ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal,
-              out_sums, out_soc_end, out_reward):
+              out_sums, out_soc_end, out_reward, out_bad):
     n_runs, n_learners, _, n_actions = q.shape
     n_episodes = theta.shape[0]
     n_steps = demand.shape[0]
@@ -189,6 +189,9 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                                 action = a
                 p_dem = demand[t]
                 soc_next, reward, guard = _step(soc, p_dem, levels[action], k, ocv_tab, res_tab, sums)
+                if not (np.isfinite(soc_next) and np.isfinite(reward)):
+                    out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
+                    break
                 executed = guard_action if guard else action
                 next_state = _state_index(demand[(t + 1) % n_steps], soc_next, k, power_bins, soc_bins)
                 if learn:
@@ -209,6 +212,8 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                 state = next_state
             out_soc_end[e, r] = np.float64(soc)
             out_reward[e, r] = reward_sum
+            if out_bad[r] >= 0:
+                break
 
 
 def supported(trainer) -> tuple[bool, str]:
@@ -225,7 +230,9 @@ def supported(trainer) -> tuple[bool, str]:
 def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, learn: bool = True):
     """Run ``n_episodes`` episodes starting at 1-based ``episode0`` in place on the trainer's Q-tables.
 
-    Returns ``(sums [E, R, 9] float64, soc_end [E, R], reward_sum [E, R])``.
+    Returns ``(sums [E, R, 9] float64, soc_end [E, R], reward_sum [E, R])``. A run whose SoC or reward stops
+    being finite stops at that step, before the value reaches its tables, and raises
+    :class:`~ems.errors.NumericalError`.
     """
     ok, why = supported(trainer)
     if not ok:
@@ -241,11 +248,20 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     sums = np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64)
     soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
     reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
+    bad = np.full(n_runs, -1, dtype=np.int64)
     _episodes(q, trainer.stepper.demand_kw.numpy(), b.seeds.numpy(), b.soc0.numpy(), b.gamma.numpy(),
               b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(), theta, lr, episode0,
               trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
               pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,
-              trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", sums, soc_end, reward)
+              trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", sums, soc_end, reward,
+              bad)
+    hit = np.flatnonzero(bad >= 0)
+    if hit.size:
+        from ems.errors import NumericalError
+
+        i = int(hit[0])
+        e, t = divmod(int(bad[i]), trainer.stepper.cycle_steps)
+        raise NumericalError(i, t, "soc or reward", episode0 + e, seed=int(b.seeds[i]))
     return torch.from_numpy(sums), torch.from_numpy(soc_end), torch.from_numpy(reward)
 
 

@@ -126,3 +126,60 @@ def safe_load(path: Path) -> dict:
     if not isinstance(state, dict):
         raise InputError("refused to load: the file does not hold a dictionary", source=str(path))
     return state
+
+
+class SingleVehiclePolicy:
+    """One vehicle's greedy decision in plain Python, for real-time use (microseconds, no tensors).
+
+    The frozen policy's choice depends only on the state for the maximum and weighted LAMs, so it is a
+    table ``action[state]``; the random LAM keeps each learner's greedy action and draws its ``Y`` with the
+    same counter-based hash. Decisions equal :class:`TabularEnsemblePolicy`'s (tested).
+    """
+
+    def __init__(self, policy: TabularEnsemblePolicy, run: int = 0):
+        import numpy as np
+
+        from agents.lam import LamMethod
+
+        g = policy.grid
+        n_states = g.n_states
+        states = torch.arange(n_states, device=policy.q.device)
+        q = policy.q[run]  # [L, S, A]
+        greedy = q.argmax(-1)  # [L, S]
+        self._greedy = greedy.T.tolist()  # [S][L]
+        props = greedy.T  # [S, L]
+        pq = q.gather(-1, greedy.unsqueeze(-1)).squeeze(-1).T
+        rep = lambda t: t.expand(n_states, *t.shape)  # noqa: E731
+        self.method = int(policy.lam_method[run])
+        action = combine(rep(policy.lam_method[run]), props, pq, policy.levels_kw, rep(policy.weights[run]),
+                         rep(policy.threshold[run]), torch.zeros(n_states, dtype=torch.float64))
+        self._table = action.tolist()
+        del states
+        self._levels = policy.levels_kw.tolist()
+        self._random = self.method == int(LamMethod.RANDOM) and q.shape[0] > 1
+        self._threshold = float(policy.threshold[run])
+        self._seed = int(policy.seeds[run])
+        self._f32 = np.float32
+        self._p = (np.float32(g.power_min_kw), np.float32(g.power_bins / (g.power_max_kw - g.power_min_kw)),
+                   g.power_bins - 1)
+        self._s = (np.float32(g.soc_min), np.float32(g.soc_bins / (g.soc_max - g.soc_min)), g.soc_bins - 1)
+        self._soc_bins = g.soc_bins
+
+    def action(self, power_demand_kw: float, soc: float, step: int = 0) -> int:
+        f32 = self._f32
+        p0, ps, pn = self._p
+        s0, ss, sn = self._s
+        pb = int((f32(power_demand_kw) - p0) * ps // 1)
+        sb = int((f32(soc) - s0) * ss // 1)
+        state = min(max(pb, 0), pn) * self._soc_bins + min(max(sb, 0), sn)
+        if not self._random:
+            return self._table[state]
+        y = (rng.hash_int(self._seed, GREEDY_EPISODE, step, rng.Purpose.LAM, 0) >> 8) * (1.0 / 16777216.0)
+        props = self._greedy[state]
+        if len(props) == 2:
+            return props[0] if y >= self._threshold else props[1]
+        return props[min(int(y * len(props)), len(props) - 1)]
+
+    def egu_power_kw(self, power_demand_kw: float, soc: float, step: int = 0) -> float:
+        """EGU command (kW) for one vehicle at one step."""
+        return self._levels[self.action(power_demand_kw, soc, step)]

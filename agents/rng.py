@@ -83,3 +83,20 @@ def step_block(seed: Tensor, episode: int, step_start: int, step_stop: int, purp
     h = _absorb(h.unsqueeze(0), steps.unsqueeze(-1)).unsqueeze(-1)  # [T, R, 1]
     h = _absorb(h, purposes_lanes[:, 0].to(dev))
     return _absorb(h, purposes_lanes[:, 1].to(dev))
+
+
+def _mix32_int(x: int) -> int:
+    x &= MASK32
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & MASK32
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & MASK32
+    return x ^ (x >> 16)
+
+
+def hash_int(seed: int, episode: int, step: int, purpose: int, lane: int = 0) -> int:
+    """:func:`hash_keys` for one key in plain Python ints (for single-vehicle decisions)."""
+    h = _mix32_int(seed + _GOLDEN)
+    for v in (episode, step, int(purpose), lane):
+        h = _mix32_int(((h ^ (v & MASK32)) + _GOLDEN))
+    return h

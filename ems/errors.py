@@ -30,3 +30,14 @@ class InputError(ValueError):
             where.append(f"field '{self.field}'")
         prefix = ", ".join(where)
         return f"{prefix}: {self.message}" if prefix else self.message
+
+
+class NumericalError(RuntimeError):
+    """A NaN or infinity appeared in a step. Names the run, the step and the quantity."""
+
+    def __init__(self, run: int, step: int, quantity: str, episode: int | None = None, seed: int | None = None):
+        self.run, self.step, self.quantity, self.episode, self.seed = run, step, quantity, episode, seed
+        where = (f"run {run}" + (f" (seed {seed})" if seed is not None else "")
+                 + (f", episode {episode}" if episode is not None else "") + f", step {step}")
+        super().__init__(f"numerical failure at {where}: {quantity} is not finite (NaN or infinity); "
+                         "the run was stopped before it could spread into tables and reports")

@@ -32,6 +32,34 @@ def _exact_sqrt(x: Tensor) -> Tensor:
     return torch.sqrt(x.double()).to(x.dtype)
 
 
+class FiniteWatch:
+    """Remembers, per vehicle, the first step where a watched quantity stopped being finite.
+
+    ``observe`` costs a few tensor ops and never syncs with the device; ``check`` (once per episode) raises
+    :class:`~ems.errors.NumericalError` naming the first bad vehicle, step and quantity.
+    """
+
+    def __init__(self, names: tuple[str, ...], batch: int, device=None):
+        self.names = names
+        self.first_step = torch.full((batch,), -1, dtype=torch.long, device=device)
+        self.quantity = torch.full((batch,), -1, dtype=torch.long, device=device)
+
+    def observe(self, step: int, *values: Tensor) -> None:
+        for k, v in enumerate(values):
+            new = ~torch.isfinite(v) & (self.first_step < 0)
+            self.first_step = torch.where(new, torch.full_like(self.first_step, step), self.first_step)
+            self.quantity = torch.where(new, torch.full_like(self.quantity, k), self.quantity)
+
+    def check(self, seeds=None, episode: int | None = None) -> None:
+        bad = torch.nonzero(self.first_step >= 0)
+        if bad.numel():
+            i = int(bad[0])
+            from ems.errors import NumericalError
+
+            raise NumericalError(i, int(self.first_step[i]), self.names[int(self.quantity[i])], episode,
+                                 seed=int(seeds[i]) if seeds is not None else None)
+
+
 class TractionDemand(NamedTuple):
     """Per-sample traction chain of a speed trace (all kW except where named)."""
 
@@ -135,8 +163,8 @@ class Powertrain:
         n = self._grid_intervals
         x = soc.clamp(0.0, 1.0) * n
         i = x.floor().clamp(max=n - 1)
-        f = x - i
-        i = i.long()
+        f = x - i  # a NaN SoC stays NaN here (and is caught by FiniteWatch) but never indexes out of range
+        i = torch.nan_to_num(i, nan=0.0).long()
         # explicit a + f * (b - a) rather than torch.lerp, whose vector and scalar paths may round differently
         ocv_lo, res_lo = self._ocv_V[i], self._resistance_ohm[i]
         ocv = ocv_lo + f * (self._ocv_V[i + 1] - ocv_lo)

@@ -11,7 +11,7 @@ from ems.controllers import ControlInput, Controller
 from ems.cycles import Cycle
 from ems.metrics import CycleMetrics, MetricAccumulator
 from ems.params import TractorParams
-from ems.physics import PowerFlow, Powertrain
+from ems.physics import FiniteWatch, PowerFlow, Powertrain
 
 TRACE_FIELDS = ("soc", "power_demand_kw", "egu_command_kw", "egu_power_kw", "batt_power_kw", "engine_loss_kw",
                 "batt_loss_kw", "fuel_power_kw", "unmet_demand_kw", "guard_active")
@@ -35,15 +35,18 @@ def simulate(cycle: Cycle, controller: Controller, soc0: float | Tensor, *,
     controller.reset(batch, device=powertrain.device, dtype=dtype)
     acc = MetricAccumulator(powertrain, (batch,), device=powertrain.device, soc_reference=soc_reference)
     traces: dict[str, list[Tensor]] = {k: [] for k in TRACE_FIELDS} if record_traces else {}
+    watch = FiniteWatch(("the controller's EGU command", "soc", "fuel power"), batch, powertrain.device)
     for t in range(len(cycle)):
         p_dem = demand[t].expand(batch)
         step = torch.full((batch,), t, dtype=torch.long, device=powertrain.device)
         command = controller(ControlInput(power_demand_kw=p_dem, soc=soc, step=step))
         flow = powertrain.step(soc, p_dem, command)
+        watch.observe(t, command, flow.soc_next, flow.fuel_power_kw)
         acc.add(soc, flow)
         if record_traces:
             _record(traces, soc, p_dem, command, flow)
         soc = flow.soc_next
+    watch.check()
     stacked = {k: torch.stack(v) for k, v in traces.items()}
     return SimulationResult(metrics=acc.result(), traces=stacked,
                             time_s=torch.as_tensor(cycle.time_s) if record_traces else None)

@@ -50,8 +50,8 @@ class StateGrid:
         """Tabular state index (int64), same shape as the inputs."""
         pb = ((power_demand_kw - self.power_min_kw) * (self.power_bins / (self.power_max_kw - self.power_min_kw)))
         sb = ((soc - self.soc_min) * (self.soc_bins / (self.soc_max - self.soc_min)))
-        pb = pb.floor().clamp(0, self.power_bins - 1).long()
-        sb = sb.floor().clamp(0, self.soc_bins - 1).long()
+        pb = torch.nan_to_num(pb.floor(), nan=0.0).clamp(0, self.power_bins - 1).long()
+        sb = torch.nan_to_num(sb.floor(), nan=0.0).clamp(0, self.soc_bins - 1).long()
         return pb * self.soc_bins + sb
 
     def one_hot(self, index: Tensor, dtype=torch.float32) -> Tensor:

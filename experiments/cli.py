@@ -16,7 +16,7 @@ import torch
 
 import ems.cycles
 from ems.controllers import Controller, parse_rule_controller
-from ems.errors import InputError
+from ems.errors import InputError, NumericalError
 from ems.params import TractorParams
 from ems.simulate import simulate
 
@@ -236,7 +236,7 @@ def cmd_reproduce(args) -> int:
     from experiments.reproduce import reproduce
 
     out = args.out or Path("runs") / ("reproduce_quick" if args.quick else "reproduce")
-    reproduce(out, quick=args.quick, progress=not args.quiet, engine=args.engine, resume=args.resume)
+    reproduce(out, quick=args.quick, progress=not args.quiet, engine=args.engine, resume=True)
     print(f"report: {out / 'report.md'}")
     text = (out / "report.md").read_text()
     start = text.index("## Claims")
@@ -330,13 +330,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=lambda a: __import__("experiments.study", fromlist=["cmd_sweep"]).cmd_sweep(a))
 
-    p = sub.add_parser("reproduce", help="the paper's experiments E1-E6, DP, and report.md")
+    p = sub.add_parser("reproduce", help="the paper's experiments E1-E6, DP, and report.md "
+                                         "(re-running into the same --out continues from its checkpoints)")
     p.add_argument("--quick", action="store_true", help="5 seeds x 30 episodes, coarse DP (about a minute)")
     p.add_argument("--out", type=Path, help="report folder (default runs/reproduce or runs/reproduce_quick)")
     p.add_argument("--engine", choices=["auto", "fused", "general"], default="auto")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted reproduction in --out")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("bench", help="throughput of every path, weight-study time, decision latency")
+    p.add_argument("--runs", type=positive_int, nargs="+", help="batch sizes (default 1 64 1024 16384)")
+    p.add_argument("--repeats", type=positive_int, default=3, help="timed repeats per figure (median)")
+    p.add_argument("--compiled", action="store_true", help="also time the general pipeline under torch.compile")
+    p.add_argument("--no-weight-study", action="store_true", help="skip the 225-run weight study timing")
+    p.add_argument("--device", help="torch device for the general pipeline (default cpu)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=lambda a: __import__("experiments.bench", fromlist=["cmd_bench"]).cmd_bench(a))
 
     p = sub.add_parser("schedules", help="E2E schedule values (and the paper's Fig. 7 as a PNG)")
     p.add_argument("--learner", action="append", help="repeatable; default exd, sbd, rbd")
@@ -358,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
         return int(args.func(args) or 0)
-    except InputError as exc:
+    except (InputError, NumericalError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

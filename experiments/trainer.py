@@ -25,6 +25,7 @@ from ems.controllers import ThermostatController
 from ems.errors import InputError
 from ems.metrics import MetricAccumulator
 from ems.params import RewardParams, TractorParams
+from ems.physics import FiniteWatch
 from ems.simulate import simulate
 from envs.core import CycleStepper
 from envs.spaces import StateGrid
@@ -137,6 +138,7 @@ class Trainer:
         reward_sum = torch.zeros(n_runs, dtype=torch.float64, device=self.device)
         state = grid.index(demand[0].expand(n_runs), soc)
         theta = agent.theta(episode).to(self.device) if explore else None
+        watch = FiniteWatch(("soc", "reward"), n_runs, self.device)
         block = max(1, min(n_steps, (1 << 22) // max(1, n_runs * (2 * agent.n_learners + 1))))
         for t in range(n_steps):
             if t % block == 0:
@@ -150,8 +152,10 @@ class Trainer:
             if learn:
                 agent.learn(state, executed, reward, next_state, lr, gamma, proposals)
             acc.add(soc, flow)
+            watch.observe(t, soc_next, reward)
             reward_sum += reward
             soc, state = soc_next, next_state
+        watch.check(b.seeds.tolist(), episode)
         m = acc.result()
         out = {k: getattr(m, k) for k in EPISODE_KEYS if k != "reward_sum"}
         out["reward_sum"] = reward_sum

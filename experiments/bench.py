@@ -1,0 +1,163 @@
+"""``ems bench``: env-steps per second of every path, the weight study's wall time, decision latency.
+
+Paths: the naive one-vehicle Python loop (``benchmarks/naive_loop.py``, the reference), the general
+tensor pipeline eager and (optionally) under ``torch.compile``, and the fused Numba kernel, each at
+1, 64, 1024 and 16384 runs, as the median of repeated runs in one process.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from experiments.config import RunBatch, TrainConfig
+
+log = logging.getLogger("ems.bench")
+RUNS = (1, 64, 1024, 16384)
+
+
+def _median_rate(fn, steps: int, repeats: int) -> float:
+    fn()  # warm-up (compilation, caches)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return steps / statistics.median(times)
+
+
+def _short_cycle(steps: int):
+    import ems.cycles
+    from ems.cycles import Cycle
+
+    c = ems.cycles.load("tow1")
+    sl = slice(1800, 1800 + steps)
+    return Cycle(name=f"tow1[{steps}]", time_s=c.time_s[:steps], power_demand_kw=c.power_demand_kw[sl].copy())
+
+
+def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool = False) -> float:
+    from experiments.trainer import Trainer
+
+    cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
+    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device, backend="general")
+    tr.stepper.cycle = _short_cycle(steps)
+    tr.stepper.demand_kw = tr.stepper.cycle.demand_tensor(device=tr.device, dtype=tr.dtype)
+    tr.stepper.cycle_steps = steps
+    if compiled:
+        pt = tr.stepper.powertrain
+        pt.step = torch.compile(pt.step, dynamic=False)
+
+    def once():
+        tr.run_episode(1)
+        if tr.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    return _median_rate(once, n_runs * steps, repeats)
+
+
+def fused_rate(n_runs: int, repeats: int) -> float:
+    from agents import fused
+    from experiments.trainer import Trainer
+
+    cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
+    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs))), backend="fused")
+    return _median_rate(lambda: fused.run_episodes(tr, 1, 1), n_runs * tr.stepper.cycle_steps, repeats)
+
+
+def naive_rate(steps: int, repeats: int) -> float | None:
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "naive_loop.py"
+    if not path.exists():
+        return None
+    spec = importlib.util.spec_from_file_location("naive_loop", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return statistics.median(mod.run(steps=steps) for _ in range(repeats))
+
+
+def weight_study_seconds() -> float:
+    from experiments.study import builtin_study
+    from experiments.trainer import train
+
+    study = builtin_study("e3_weights")
+    configs = [c for c in study.configs for _ in study.seeds]
+    seeds = [s for _ in study.configs for s in study.seeds]
+    t0 = time.perf_counter()
+    train(configs, seeds, None, progress=False, evaluate=False, compare_thermostat=False, backend="fused")
+    return time.perf_counter() - t0
+
+
+def decision_latency_us(samples: int = 20000) -> float:
+    from agents.policy import SingleVehiclePolicy
+    from experiments.trainer import Trainer
+
+    cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
+    tr = Trainer(RunBatch.build([cfg], [0]))
+    tr.learners.q.normal_(generator=torch.Generator().manual_seed(0))
+    pol = SingleVehiclePolicy(tr.policy(run=0))
+    demands = [(k * 37.0) % 253.0 for k in range(samples)]
+    socs = [0.2 + (k * 0.013) % 0.6 for k in range(samples)]
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter_ns()
+        for k in range(samples):
+            pol.egu_power_kw(demands[k], socs[k], k)
+        times.append((time.perf_counter_ns() - t0) / samples / 1000.0)
+    return statistics.median(times)
+
+
+def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: bool = False, device=None,
+              weight_study: bool = True) -> dict:
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    out: dict = {"device": str(dev), "threads": torch.get_num_threads(), "env_steps_per_s": {}}
+    rates = out["env_steps_per_s"]
+    naive = naive_rate(2000, repeats)
+    rates["naive_loop"] = {"1": naive}
+    rates["general_eager"] = {str(r): general_rate(r, general_steps, repeats, dev) for r in runs}
+    if compiled:
+        try:
+            rates["general_compiled"] = {str(r): general_rate(r, general_steps, repeats, dev, compiled=True)
+                                         for r in runs}
+        except Exception as exc:  # noqa: BLE001 - an unavailable compiler is reported, not fatal
+            out["general_compiled_error"] = f"{exc.__class__.__name__}: {str(exc)[:200]}"
+            rates["general_compiled"] = {str(r): None for r in runs}
+    else:
+        rates["general_compiled"] = {str(r): None for r in runs}
+    if dev.type == "cpu":
+        rates["fused"] = {str(r): fused_rate(r, repeats) for r in runs}
+    if naive:
+        out["ratio_vs_naive"] = {path: {k: (v / naive if v else None) for k, v in d.items()}
+                                 for path, d in rates.items() if path != "naive_loop"}
+    out["weight_study_s"] = weight_study_seconds() if weight_study and dev.type == "cpu" else None
+    out["decision_latency_us"] = decision_latency_us()
+    return out
+
+
+def format_table(res: dict) -> str:
+    rates = res["env_steps_per_s"]
+    runs = sorted({int(k) for d in rates.values() for k in d})
+    lines = ["| path | " + " | ".join(f"{r} runs" for r in runs) + " |", "|---|" + "---|" * len(runs)]
+    for path, d in rates.items():
+        cells = []
+        for r in runs:
+            v = d.get(str(r))
+            cells.append("-" if v is None else f"{v / 1e6:.3f} M")
+        lines.append(f"| {path} | " + " | ".join(cells) + " |")
+    lines.append("")
+    if res.get("weight_study_s") is not None:
+        lines.append(f"weight study (225 runs x 125 episodes, fused): {res['weight_study_s']:.1f} s")
+    lines.append(f"single-vehicle greedy decision: {res['decision_latency_us']:.2f} us (median)")
+    return "\n".join(lines)
+
+
+def cmd_bench(args) -> int:
+    runs = tuple(args.runs) if args.runs else RUNS
+    res = run_bench(runs=runs, repeats=args.repeats, compiled=args.compiled, device=args.device,
+                    weight_study=not args.no_weight_study)
+    print(json.dumps(res) if args.json else format_table(res))
+    return 0
