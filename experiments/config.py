@@ -17,6 +17,11 @@ BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype"
               "r_ini_kw", "mu_soc_kw")
 
 
+_FIELD_KINDS = {"learners": "names", "weights": "numbers", "lam": "str", "cycle": "str", "lr_schedule": "str",
+                "update": "str", "dtype": "str", "episodes": "int", "n_levels": "int", "power_bins": "int",
+                "soc_bins": "int"}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One configuration of the ensemble Q-learning method (SPEC 2). Defaults reproduce the paper's set-up."""
@@ -102,6 +107,21 @@ class TrainConfig:
         def bad(name, message):
             raise InputError(message, field=name)
 
+        for f in fields(self):
+            v = getattr(self, f.name)
+            kind = _FIELD_KINDS.get(f.name, "float")
+            if kind == "str" and not isinstance(v, str):
+                bad(f.name, f"expected text, got {v!r}")
+            if kind == "int" and (not isinstance(v, int) or isinstance(v, bool)):
+                bad(f.name, f"expected a whole number, got {v!r}")
+            if kind == "float" and (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)):
+                bad(f.name, f"expected a finite number, got {v!r}")
+            if kind == "names" and (not isinstance(v, tuple) or not all(isinstance(x, str) for x in v)):
+                bad(f.name, f"expected a list of names, got {v!r}")
+            if kind == "numbers" and v is not None and (
+                    not isinstance(v, tuple) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                        and math.isfinite(x) for x in v)):
+                bad(f.name, f"expected a list of numbers, got {v!r}")
         if not self.learners:
             bad("learners", "at least one learner is needed")
         for name in self.learners:
@@ -151,13 +171,16 @@ class TrainConfig:
             raise InputError(f"unknown key; expected one of {', '.join(sorted(known))}", source=source,
                              field=unknown[0])
         data = dict(data)
-        if "learners" in data:
-            if isinstance(data["learners"], str):
-                data["learners"] = [data["learners"]]
-            data["learners"] = tuple(data["learners"])
-        if data.get("weights") is not None:
-            data["weights"] = tuple(float(w) for w in data["weights"])
-        return cls(**data)
+        for key in ("learners", "weights"):
+            value = data.get(key)
+            if isinstance(value, str) and key == "learners":
+                value = [value]
+            if isinstance(value, list):
+                data[key] = tuple(value)
+        try:
+            return cls(**data)
+        except InputError as exc:
+            raise InputError(exc.message, source=source, field=exc.field) from None
 
     def label(self) -> str:
         """Short human name, e.g. ``sbd+exd weighted mu=0.9``."""
