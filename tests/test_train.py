@@ -181,3 +181,14 @@ def test_bad_train_arguments_exit_2(capsys, short_cycle):
         assert main(["train", "--quiet", "--no-tensorboard", *bad]) == 2, bad
         err = capsys.readouterr().err
         assert err.startswith("error: ") and err.count("\n") == 1, err
+
+
+def test_truncated_checkpoint_is_refused_in_one_line(tmp_path, short_cycle, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--episodes", "1", "--cycle", short_cycle, "--out", str(out), "--quiet"]) == 0
+    data = (out / "checkpoint.pt").read_bytes()
+    (out / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    capsys.readouterr()
+    rc = main(["train", "--episodes", "2", "--cycle", short_cycle, "--out", str(out), "--resume", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "refused to load" in err and err.count("\n") == 1

@@ -1,0 +1,60 @@
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import ems.cycles
+
+
+def _study(tmp_path):
+    c = ems.cycles.load("tow1")
+    cycle = tmp_path / "short.csv"
+    cycle.write_text("time_s,power_demand_kw\n" + "".join(f"{t},{c.power_demand_kw[1700 + t]:.3f}\n"
+                                                         for t in range(500)))
+    study = tmp_path / "study.toml"
+    study.write_text(f"""
+[study]
+name = "kill_me"
+seeds = 3
+
+[base]
+episodes = 6
+cycle = "{cycle}"
+
+[grid]
+learners = [["exd"], ["sbd", "exd"]]
+""")
+    return study
+
+
+def _sweep(study, out, engine, resume):
+    cmd = [sys.executable, "-m", "experiments.cli", "sweep", "--config", str(study), "--out", str(out), "--quiet",
+           "--engine", engine]
+    return cmd + (["--resume"] if resume else [])
+
+
+def test_a_study_killed_several_times_resumes_to_identical_results(tmp_path):
+    study = _study(tmp_path)
+    ref = tmp_path / "ref"
+    subprocess.run(_sweep(study, ref, "fused", False), check=True, capture_output=True)
+    out = tmp_path / "killed"
+    rng = random.Random(7)
+    kills = 0
+    for _ in range(3):
+        proc = subprocess.Popen(_sweep(study, out, "general", True), stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(2.0, 6.0))
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            kills += 1
+        proc.wait()
+    assert kills >= 2, "the study finished before it could be killed"
+    done = subprocess.run(_sweep(study, out, "general", True), capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    a = json.loads((ref / "results.json").read_text())
+    b = json.loads((out / "results.json").read_text())
+    assert a["summary"] == b["summary"]
+    assert a["curves"] == b["curves"]
