@@ -46,10 +46,14 @@ class TabularLearners:
         self._runs = torch.arange(self.n_runs, device=self.device).unsqueeze(-1)  # [R, 1]
         self._learners = torch.arange(self.n_learners, device=self.device).unsqueeze(0)  # [1, L]
         self._lanes = self._learners + lane_offset
+        # row of (run, learner, state 0) in the table seen as [R * L * S, A]: flat indexing is much cheaper
+        # than four-way advanced indexing on large batches
+        self._row0 = (self._runs * self.n_learners + self._learners) * n_states  # [R, L]
 
     def values(self, state: Tensor) -> Tensor:
         """``Q[r, l, s_r, :]`` for every run and learner: ``[R, L, A]``."""
-        return self.q[self._runs, self._learners, state.unsqueeze(-1)]
+        rows = (self._row0 + state.unsqueeze(-1)).reshape(-1)
+        return self.q.view(-1, self.n_actions).index_select(0, rows).view(self.n_runs, self.n_learners, -1)
 
     def theta(self, episode: int) -> Tensor:
         return self.schedule(episode)
@@ -70,17 +74,19 @@ class TabularLearners:
               proposals: Tensor) -> None:
         """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``)."""
         q = self.q
-        r, l = self._runs, self._learners
-        s = state.unsqueeze(-1)
-        next_max = q[r, l, next_state.unsqueeze(-1)].amax(-1)
+        flat = q.view(-1)
+        n_act = self.n_actions
+        next_max = self.values(next_state).amax(-1)
         target = reward.to(q.dtype).unsqueeze(-1) + gamma.to(q.dtype).unsqueeze(-1) * next_max
-        a_exec = executed.unsqueeze(-1).expand(-1, self.n_learners)
-        current = q[r, l, s, a_exec]
+        cell = (self._row0 + state.unsqueeze(-1)) * n_act  # [R, L] offset of Q(s, 0)
+        at_exec = cell + executed.unsqueeze(-1)
+        current = flat[at_exec]
         lr = lr.to(q.dtype).unsqueeze(-1)
         if self.update_rule == "executed":
-            q[r, l, s, a_exec] = current + lr * (target - current)
+            flat[at_exec] = current + lr * (target - current)
         else:
-            q[r, l, s, proposals] = q[r, l, s, proposals] + lr * (target - current)
+            at_own = cell + proposals
+            flat[at_own] = flat[at_own] + lr * (target - current)
 
     def state_dict(self) -> dict:
         return {"q": self.q.clone()}
