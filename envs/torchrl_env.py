@@ -133,19 +133,23 @@ class SeriesHEVEnv(EnvBase):
         flow["executed_action"] = torch.zeros(b, dtype=torch.long, device=self.device)
         flow["guard_active"] = torch.zeros((*b, 1), dtype=torch.bool, device=self.device)
         done = torch.zeros((*b, 1), dtype=torch.bool, device=self.device)
-        return TensorDict(
-            {
-                "observation": self._observation(soc, step_count, offset),
-                "soc": soc,
-                "step_count": step_count,
-                "cycle_offset": offset,
-                "flow": TensorDict(flow, batch_size=b, device=self.device),
-                "done": done,
-                "terminated": done.clone(),
-                "truncated": done.clone(),
-            },
-            batch_size=b, device=self.device,
-        )
+        return self._state_td(soc, step_count, offset, flow, done)
+
+    def _state_td(self, soc, step_count, offset, flow: dict, truncated, reward=None) -> TensorDict:
+        b = self.batch_size
+        out = {
+            "observation": self._observation(soc, step_count, offset),
+            "soc": soc,
+            "step_count": step_count,
+            "cycle_offset": offset,
+            "flow": TensorDict(flow, batch_size=b, device=self.device),
+            "done": truncated,
+            "terminated": torch.zeros_like(truncated),
+            "truncated": truncated.clone(),
+        }
+        if reward is not None:
+            out["reward"] = reward
+        return TensorDict(out, batch_size=b, device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         b = self.batch_size
@@ -161,20 +165,7 @@ class SeriesHEVEnv(EnvBase):
         record = {k: getattr(flow, k).unsqueeze(-1) for k in FLOW_KEYS}
         record["executed_action"] = executed
         record["guard_active"] = flow.guard_active.unsqueeze(-1)
-        return TensorDict(
-            {
-                "observation": self._observation(soc_next, next_count, offset),
-                "soc": soc_next,
-                "step_count": next_count,
-                "cycle_offset": offset,
-                "flow": TensorDict(record, batch_size=b, device=self.device),
-                "reward": reward.float().unsqueeze(-1),
-                "done": truncated,
-                "terminated": torch.zeros_like(truncated),
-                "truncated": truncated,
-            },
-            batch_size=b, device=self.device,
-        )
+        return self._state_td(soc_next, next_count, offset, record, truncated, reward.float().unsqueeze(-1))
 
     def _set_seed(self, seed: int | None) -> None:
         # The environment is deterministic: all randomness belongs to the learners (agents/).

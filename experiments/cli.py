@@ -171,24 +171,21 @@ def cmd_cycles(args) -> int:
     return 0
 
 
-def positive_int(text: str) -> int:
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if x < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return x
+def _whole_number_at_least(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            x = int(text)
+        except ValueError:
+            x = minimum - 1
+        if x < minimum:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {minimum}, got {text!r}")
+        return x
+
+    return parse
 
 
-def nonnegative_int(text: str) -> int:
-    try:
-        x = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
-    if x < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-    return x
+positive_int = _whole_number_at_least(1)
+nonnegative_int = _whole_number_at_least(0)
 
 
 def cmd_train(args) -> int:
