@@ -5,6 +5,7 @@ Saved as ``policy.pt``: tensors and plain data only, so it loads with ``torch.lo
 
 from __future__ import annotations
 
+import logging
 import re
 from pathlib import Path
 
@@ -110,7 +111,11 @@ def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
     if not path.is_file():
         raise InputError("no such policy file", source=str(path))
     state = safe_load(path)
-    return TabularEnsemblePolicy.from_state(state, run=run, device=device, source=str(path))
+    pol = TabularEnsemblePolicy.from_state(state, run=run, device=device, source=str(path))
+    if not run_text and pol.n_runs > 1:
+        logging.getLogger("ems.policy").warning("%s holds %d runs; using run 0 (pick another with policy:PATH@RUN)",
+                                                path, pol.n_runs)
+    return pol
 
 
 def safe_load(path: Path) -> dict:

@@ -125,7 +125,9 @@ class DPController:
     def __call__(self, obs: ControlInput) -> Tensor:
         r = self.result
         n = r.soc_grid.numel()
-        idx = ((obs.soc.to(r.soc_grid.dtype) - r.soc_min) / r.soc_step).round().clamp(0, n - 1).long()
-        t = obs.step.clamp(max=r.policy.shape[0] - 1)
+        dev = r.policy.device
+        soc = obs.soc.to(device=dev, dtype=r.soc_grid.dtype)
+        idx = ((soc - r.soc_min) / r.soc_step).round().clamp(0, n - 1).long()
+        t = obs.step.to(dev).clamp(max=r.policy.shape[0] - 1)
         action = r.policy[t, idx].long()
-        return r.levels_kw[action].to(obs.soc.dtype)
+        return r.levels_kw[action].to(device=obs.soc.device, dtype=obs.soc.dtype)

@@ -9,6 +9,8 @@ bisection that simulates several candidates per round in one batch.
 
 from __future__ import annotations
 
+import logging
+
 import torch
 from torch import Tensor
 
@@ -19,6 +21,7 @@ from ems.physics import Powertrain
 from ems.simulate import simulate
 
 UNMET_PENALTY = 1e6
+log = logging.getLogger("ems.ecms")
 
 
 class ECMSController:
@@ -76,4 +79,9 @@ def tune(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
         lo, hi = new_lo, new_hi
     final = simulate(cycle, ECMSController(hi, params=params, n_levels=n_levels), soc0, params=params, dtype=dtype,
                      record_traces=False)
+    short = final.metrics.end_soc < target - 1e-9
+    if bool(short.any()):
+        log.warning("ECMS: no equivalence factor up to %g reaches the target SoC %g for %d of %d vehicles "
+                    "(they end at %s)", s_high, target, int(short.sum()), b,
+                    ", ".join(f"{float(x):.4f}" for x in final.metrics.end_soc[short]))
     return hi, final.metrics.end_soc

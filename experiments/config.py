@@ -11,6 +11,7 @@ from agents.lam import LamMethod
 from agents.schedules import BatchedSchedule, ScheduleSpec
 from ems.errors import InputError
 
+MAX_SEED = 2**32
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # keys that every run of one batch must share (they fix tensor shapes or the loop itself)
 BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype", "update", "learners_count",
@@ -192,6 +193,21 @@ class TrainConfig:
         return f"{names} {self.lam}"
 
 
+def config_labels(configs: list[TrainConfig]) -> list[str]:
+    """Short labels, made unique by naming the fields in which configurations with the same label differ."""
+    base = [c.label() for c in configs]
+    out = list(base)
+    for label in set(base):
+        same = [i for i, b in enumerate(base) if b == label]
+        if len(same) < 2:
+            continue
+        dicts = [configs[i].to_dict() for i in same]
+        differing = [k for k in dicts[0] if any(d[k] != dicts[0][k] for d in dicts[1:])]
+        for i, d in zip(same, dicts):
+            out[i] = label + " " + " ".join(f"{k}={d[k]}" for k in differing)
+    return out
+
+
 @dataclass
 class RunBatch:
     """Per-run tensors of one batch: ``R`` runs, each a configuration with its own seed."""
@@ -220,6 +236,10 @@ class RunBatch:
             raise InputError("the batch holds no runs", field="runs")
         if len(configs) != len(seeds):
             raise ValueError("one seed per configuration")
+        bad = [s for s in seeds if not (isinstance(s, int) and 0 <= s < MAX_SEED)]
+        if bad:
+            raise InputError(f"seeds must be whole numbers in [0, 2**32), got {bad[0]!r} (the random streams are keyed "
+                             "by 32 bits)", field="seed")
         first = configs[0]
         for c in configs[1:]:
             for key in BATCH_KEYS:

@@ -129,12 +129,16 @@ def robustness_rows(data: dict) -> list[dict]:
                 wbd = np.asarray(d["wbd"][f"{mode}_oec_MJ"][i])
                 sav = summarize((exd - wbd) / exd)
                 test = paired(exd, wbd)
+                exd_c = np.asarray(d["exd"][f"{mode}_oec_soc_corrected_MJ"][i])
+                wbd_c = np.asarray(d["wbd"][f"{mode}_oec_soc_corrected_MJ"][i])
+                sav_c = summarize((exd_c - wbd_c) / exd_c)
                 rows.append({
                     "cycle": cycle, "soc0": soc, "mode": mode,
                     "exd_end_soc": float(np.mean(d["exd"][f"{mode}_end_soc"][i])),
                     "wbd_end_soc": float(np.mean(d["wbd"][f"{mode}_end_soc"][i])),
                     "exd_oec_MJ": float(exd.mean()), "wbd_oec_MJ": float(wbd.mean()),
                     "saving": sav.mean, "saving_ci_low": sav.ci_low, "saving_ci_high": sav.ci_high,
+                    "saving_soc_corrected": sav_c.mean,
                     "p_value": test.p_value, "exd_pct_of_dp": 100 * float(exd.mean()) / dp_oec,
                     "wbd_pct_of_dp": 100 * float(wbd.mean()) / dp_oec, "dp_oec_MJ": dp_oec,
                 })
@@ -144,7 +148,8 @@ def robustness_rows(data: dict) -> list[dict]:
 def claims(data: dict, rob: list[dict]) -> list[dict]:
     e1, e2, e3, e4 = data["e1"], data["e2"], data["e3"], data["e4"]
     pp = lambda a, b: 100 * (a["final"]["mean"] - b["final"]["mean"])  # noqa: E731 - percentage points
-    sig = lambda key, table: table[key]["p_value"] < ALPHA and table[key]["mean_diff"] > 0  # noqa: E731
+    sig = lambda key, table, m=1: table[key]["p_value"] * m < ALPHA and table[key]["mean_diff"] > 0  # noqa: E731
+    n_mu = len(e3["table"])
     frozen = [r for r in rob if r["mode"] == "frozen"]
     savings = [100 * r["saving"] for r in frozen]
     best_mu = e3["best_mu"]
@@ -173,11 +178,11 @@ def claims(data: dict, rob: list[dict]) -> list[dict]:
          "supported": best_mu == PAPER["e3_best_mu"]},
         {"claim": "E4: best weighted ends above EXD (pp)", "paper": f"+{PAPER['e4_w_minus_exd']}",
          "ours": f"{100 * e4['pairs']['exd']['mean_diff']:+.3f} (p={e4['pairs']['exd']['p_value']:.3g})",
-         "supported": sig("exd", e4["pairs"])},
+         "supported": sig("exd", e4["pairs"], n_mu)},
         {"claim": "E4: best weighted beats every single learner by >= 0.5 pp", "paper": ">= 0.5",
          "ours": ", ".join(f"{n.upper()} {100 * e4['pairs'][n]['mean_diff']:+.3f}" for n in ("exd", "sbd", "rbd")),
          "supported": all(100 * e4["pairs"][n]["mean_diff"] >= PAPER["e4_min_margin"] and e4["pairs"][n]["p_value"]
-                          < ALPHA for n in ("exd", "sbd", "rbd"))},
+                          * n_mu < ALPHA for n in ("exd", "sbd", "rbd"))},
         {"claim": "E5: weighted loses less energy than EXD on the learning cycle (MJ)", "paper": "less loss",
          "ours": f"EXD {np.mean(data['e5']['exd']['total_loss_MJ']):.2f}, weighted "
                  f"{np.mean(data['e5']['wbd']['total_loss_MJ']):.2f}",
@@ -251,9 +256,14 @@ def write_report(out: Path, data: dict, results) -> None:
         "",
         "### Table E4",
         "",
-        md_table(["against", "difference (pp)", "95 % CI (pp)", "p (t-test)", "p (Wilcoxon)"],
+        md_table(["against", "difference (pp)", "95 % CI (pp)", "p (t-test)", "p (Wilcoxon)",
+                  f"p x {len(data['e3']['table'])} (selection)"],
                  [[n.upper(), f"{100 * p['mean_diff']:+.3f}", f"{100 * p['ci_low']:+.3f} .. {100 * p['ci_high']:+.3f}",
-                   f"{p['p_value']:.3g}", f"{p['p_wilcoxon']:.3g}"] for n, p in data["e4"]["pairs"].items()]),
+                   f"{p['p_value']:.3g}", f"{p['p_wilcoxon']:.3g}", f"{min(1.0, p['p_value'] * len(data['e3']['table'])):.3g}"]
+                  for n, p in data["e4"]["pairs"].items()]),
+        "",
+        "The best proportion is chosen on the same seeds it is then tested on, so the plain p-values are optimistic; "
+        "the last column applies a Bonferroni factor for the choice among the proportions.",
         "",
         f"![E4]({figs['fig9_best_vs_single.png']})",
         "",
@@ -264,16 +274,19 @@ def write_report(out: Path, data: dict, results) -> None:
         "## E6: robustness on the test cycles (Table 4)",
         "",
         "`frozen`: the trained greedy policy; `online`: one more episode on the test cycle, still exploring by its "
-        "schedule and updating its tables. Savings are paired over seeds, `(E_EXD - E_WBD) / E_EXD`.",
+        "schedule and updating its tables. Savings are paired over seeds, `(E_EXD - E_WBD) / E_EXD`; the "
+        "SoC-corrected saving uses the OEC corrected to SoC_ref (SPEC 4), fair where end SoCs differ. `% of DP` is "
+        "raw OEC against DP's (which ends at or above 28 %), so it can fall under 100 where a method ends lower.",
         "",
         "### Table 4",
         "",
         md_table(["cycle", "SoC0", "mode", "EXD end SoC (%)", "WBD end SoC (%)", "EXD OEC (MJ)", "WBD OEC (MJ)",
-                  "saving (%)", "saving 95 % CI (%)", "p", "EXD % of DP", "WBD % of DP"],
+                  "saving (%)", "saving 95 % CI (%)", "p", "saving SoC-corr. (%)", "EXD % of DP", "WBD % of DP"],
                  [[r["cycle"], f"{100 * r['soc0']:.0f} %", r["mode"], pct(r["exd_end_soc"]), pct(r["wbd_end_soc"]),
                    f"{r['exd_oec_MJ']:.2f}", f"{r['wbd_oec_MJ']:.2f}", pct(r["saving"]),
                    f"{100 * r['saving_ci_low']:.2f} .. {100 * r['saving_ci_high']:.2f}", f"{r['p_value']:.3g}",
-                   f"{r['exd_pct_of_dp']:.2f}", f"{r['wbd_pct_of_dp']:.2f}"] for r in rob]),
+                   pct(r["saving_soc_corrected"]), f"{r['exd_pct_of_dp']:.2f}", f"{r['wbd_pct_of_dp']:.2f}"]
+                  for r in rob]),
         "",
         "## DP optimum",
         "",

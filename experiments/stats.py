@@ -35,7 +35,8 @@ def summarize(values, confidence: float = 0.95) -> Summary:
         return Summary(nan, nan, nan, nan, 0)
     mean = float(x.mean())
     if n == 1:
-        return Summary(mean, 0.0, mean, mean, 1)
+        nan = float("nan")
+        return Summary(mean, nan, nan, nan, 1)  # one value has no spread: no interval
     std = float(x.std(ddof=1))
     half = float(sps.t.ppf(0.5 + confidence / 2, n - 1)) * std / math.sqrt(n)
     return Summary(mean, std, mean - half, mean + half, n)
@@ -74,9 +75,13 @@ def paired(a, b, confidence: float = 0.95) -> Paired:
         raise ValueError("paired comparisons need the same seeds on both sides")
     d = a - b
     s = summarize(d, confidence)
-    if d.size < 2 or np.allclose(d, d[0]):
-        p = 0.0 if d.size >= 2 and d[0] != 0 else 1.0
-        return Paired(s.mean, s.ci_low, s.ci_high, p, p, int(d.size))
+    if d.size < 2:
+        nan = float("nan")
+        return Paired(s.mean, s.ci_low, s.ci_high, nan, nan, int(d.size))
+    if np.all(d == d[0]):
+        # identical differences: the t statistic is undefined; the exact sign test still bounds the evidence
+        p_exact = 1.0 if d[0] == 0 else min(1.0, 2.0 * 0.5 ** d.size)
+        return Paired(s.mean, s.ci_low, s.ci_high, float("nan"), p_exact, int(d.size))
     p_t = float(sps.ttest_rel(a, b).pvalue)
     try:
         p_w = float(sps.wilcoxon(a, b).pvalue)

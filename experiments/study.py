@@ -32,7 +32,7 @@ import torch
 import yaml
 
 from ems.errors import InputError
-from experiments.config import BATCH_KEYS, TrainConfig
+from experiments.config import BATCH_KEYS, MAX_SEED, TrainConfig, config_labels
 from experiments.io import atomic_write_json, atomic_write_text
 from experiments.stats import summarize
 from experiments.trainer import RunLock, TrainResult, environment_info, train
@@ -93,14 +93,14 @@ def study_from_dict(data, src: str = "study") -> Study:
         raise InputError("unknown key; expected name, seeds, seed0", source=src, field=f"study.{bad[0]}")
     seeds_spec = head.get("seeds", 25)
     seed0 = head.get("seed0", 0)
-    if not isinstance(seed0, int) or isinstance(seed0, bool) or seed0 < 0:
+    if not isinstance(seed0, int) or isinstance(seed0, bool) or not 0 <= seed0 < MAX_SEED:
         raise InputError(f"expected a whole number >= 0, got {seed0!r}", source=src, field="study.seed0")
     if isinstance(seeds_spec, bool):
         seeds_spec = None
-    if isinstance(seeds_spec, int) and seeds_spec >= 1:
+    if isinstance(seeds_spec, int) and 1 <= seeds_spec and seed0 + seeds_spec <= MAX_SEED:
         seeds = [seed0 + i for i in range(seeds_spec)]
     elif isinstance(seeds_spec, list) and seeds_spec and all(isinstance(s, int) and not isinstance(s, bool)
-                                                             and s >= 0 for s in seeds_spec):
+                                                             and 0 <= s < MAX_SEED for s in seeds_spec):
         seeds = list(seeds_spec)
         if len(set(seeds)) != len(seeds):
             raise InputError("seeds repeat", source=src, field="study.seeds")
@@ -186,9 +186,10 @@ def run_study(study: Study, out_dir: Path, *, backend: str = "auto", progress: b
 
 def summary_rows(results: list[ConfigResult]) -> list[dict]:
     rows = []
-    for r in results:
+    labels = config_labels([r.config for r in results])
+    for r, label in zip(results, labels):
         eff = summarize(r.final("energy_efficiency"))
-        row = {"config": r.config.label(), "seeds": len(r.seeds),
+        row = {"config": label, "seeds": len(r.seeds),
                "final_efficiency_mean": eff.mean, "final_efficiency_std": eff.std,
                "final_efficiency_ci_low": eff.ci_low, "final_efficiency_ci_high": eff.ci_high}
         if r.greedy:
@@ -215,8 +216,8 @@ def write_sweep_outputs(study: Study, results: list[ConfigResult], out_dir: Path
     atomic_write_json(out_dir / "results.json", {
         "study": study.name, "source": study.source, "seeds": study.seeds,
         "configs": [c.to_dict() for c in study.configs], "summary": rows,
-        "curves": {r.config.label(): {k: v.tolist() for k, v in r.history.items() if k == "energy_efficiency"}
-                   for r in results},
+        "curves": {label: {k: v.tolist() for k, v in r.history.items() if k == "energy_efficiency"}
+                   for r, label in zip(results, config_labels([r.config for r in results]))},
         "environment": environment_info(),
     })
 

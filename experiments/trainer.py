@@ -7,6 +7,7 @@ so a run gives the same numbers alone or inside any batch.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -255,11 +256,18 @@ class RunLock:
         self.path = Path(folder) / ".lock"
 
     def __enter__(self):
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot use this folder ({exc.strerror or exc.__class__.__name__})",
+                             source=str(self.path.parent)) from None
         for _ in range(2):
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-            except FileExistsError:
+            except OSError as exc:
+                if not isinstance(exc, FileExistsError):
+                    raise InputError(f"cannot write into this folder ({exc.strerror or exc.__class__.__name__})",
+                                     source=str(self.path.parent)) from None
                 if self._stale():
                     self.path.unlink(missing_ok=True)
                     continue
@@ -305,8 +313,13 @@ class TensorBoardLog:
             else:
                 self.groups.append((c, [i]))
         self.writers = []
+        from experiments.config import config_labels
+
+        labels = config_labels([cfg for cfg, _ in self.groups])
         for k, (cfg, idx) in enumerate(self.groups):
-            name = _slug(cfg.label()) if (len(self.groups) > 1 or name_runs) else "."
+            # named after the configuration, plus a digest of all its fields so that no two ever share a log
+            digest = hashlib.sha1(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:6]
+            name = f"{_slug(labels[k])}__{digest}" if (len(self.groups) > 1 or name_runs) else "."
             w = SummaryWriter(log_dir=str(folder / name), purge_step=purge_step)
             if not purge_step:
                 table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k_}|{v}|" for k_, v in cfg.to_dict().items())
@@ -382,9 +395,11 @@ def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = N
                             purge_step=trainer.episodes_done + 1 if trainer.episodes_done else None,
                             name_runs=tb_dir is not None) if tensorboard else None
         try:
-            result = _loop(trainer, episodes, ckpt, tb, progress, checkpoint_every, evaluate, compare_thermostat)
+            with _DeferredInterrupt() as interrupt:
+                result = _loop(trainer, episodes, ckpt, tb, progress, checkpoint_every, evaluate, compare_thermostat,
+                               interrupt)
         except KeyboardInterrupt:
-            save_checkpoint(trainer, ckpt)
+            # the checkpoint on disk is the last episode boundary (saved by _loop): never the half-run episode
             if tb is not None:
                 tb.close()
             raise
@@ -397,8 +412,47 @@ def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = N
         return result
 
 
+class _DeferredInterrupt:
+    """Ctrl-C during training: finish the current episode, checkpoint it, then stop (a second Ctrl-C stops at once).
+
+    A checkpoint taken in the middle of an episode would hold half-updated tables with the previous episode's
+    counters, and a resume from it would not reproduce the uninterrupted run.
+    """
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.getsignal(signal.SIGINT)
+            signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        import signal
+
+        if self.requested:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("interrupted: finishing the current episode, saving a checkpoint, then stopping "
+                    "(press Ctrl-C again to stop at once)")
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
 def _loop(trainer: Trainer, episodes: int, ckpt: Path | None, tb: TensorBoardLog | None, progress: bool,
-          checkpoint_every: int, evaluate: bool, compare_thermostat: bool) -> TrainResult:
+          checkpoint_every: int, evaluate: bool, compare_thermostat: bool,
+          interrupt: _DeferredInterrupt | None = None) -> TrainResult:
     names = [list(c.learners) for c in trainer.batch.configs]
     start = trainer.episodes_done
     steps_per_episode = trainer.n_runs * trainer.stepper.cycle_steps
@@ -411,8 +465,15 @@ def _loop(trainer: Trainer, episodes: int, ckpt: Path | None, tb: TensorBoardLog
         ep = trainer.episodes_done
         if tb is not None:
             tb.log_episode(ep, metrics, trainer.theta_history[-1], sps, names)
-        if ckpt is not None and (ep % checkpoint_every == 0 or ep == episodes):
+        stopping = interrupt is not None and interrupt.requested
+        if ckpt is not None and (ep % checkpoint_every == 0 or ep == episodes or stopping):
             save_checkpoint(trainer, ckpt)
+        if stopping:
+            if tb is not None:
+                for w in tb.writers:
+                    w.flush()
+            bar.close()
+            raise KeyboardInterrupt
         eff = metrics["energy_efficiency"]
         bar.set_postfix(eff=f"{100 * float(eff.mean()):.2f}%", sps=f"{sps / 1e3:.0f}k")
         bar.update(1)

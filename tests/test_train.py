@@ -192,3 +192,26 @@ def test_truncated_checkpoint_is_refused_in_one_line(tmp_path, short_cycle, caps
     rc = main(["train", "--episodes", "2", "--cycle", short_cycle, "--out", str(out), "--resume", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "refused to load" in err and err.count("\n") == 1
+
+
+def test_ctrl_c_finishes_the_episode_saves_and_resumes_to_the_same_tables(tmp_path, short_cycle):
+    episodes = 6
+    ref = tmp_path / "ref"
+    subprocess.run(_train_cmd(ref, short_cycle, episodes, "fused"), check=True, capture_output=True)
+    out = tmp_path / "int"
+    proc = subprocess.Popen(_train_cmd(out, short_cycle, episodes, "general"), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    ckpt = out / "checkpoint.pt"
+    deadline = time.time() + 120
+    while time.time() < deadline and not ckpt.exists():
+        time.sleep(0.05)
+    time.sleep(0.3)  # somewhere inside the next episode
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130, err
+    done = torch.load(ckpt, weights_only=True)["episodes_done"]
+    assert 1 <= done < episodes
+    subprocess.run(_train_cmd(out, short_cycle, episodes, "fused") + ["--resume"], check=True, capture_output=True)
+    a = torch.load(ref / "policy.pt", weights_only=True)["q"]
+    b = torch.load(out / "policy.pt", weights_only=True)["q"]
+    assert torch.equal(a, b)
