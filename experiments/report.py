@@ -157,22 +157,24 @@ def claims(data: dict, rob: list[dict]) -> list[dict]:
     tied = [r["mu"] for r in e3["table"]
             if r["final"]["ci_high"] >= best_row["final"]["ci_low"]]
     impr = {n: e1[n]["improvement_pct"]["mean"] for n in e1}
+
+    def diff_claim(claim: str, paper: float, a: dict, b: dict, pairs: dict, key: str) -> dict:
+        """A claim that method ``a`` ends above method ``b``: paper's margin, ours with its paired p-value."""
+        return {"claim": claim, "paper": f"+{paper}", "ours": f"{pp(a, b):+.3f} (p={pairs[key]['p_value']:.3g})",
+                "supported": sig(key, pairs)}
+
     out = [
-        {"claim": "E1: SBD ends above EXD (pp of efficiency)", "paper": f"+{PAPER['e1_sbd_minus_exd']}",
-         "ours": f"{pp(e1['sbd'], e1['exd']):+.3f} (p={data['e1_pairs']['sbd-exd']['p_value']:.3g})",
-         "supported": sig("sbd-exd", data["e1_pairs"])},
-        {"claim": "E1: SBD ends above RBD (pp)", "paper": f"+{PAPER['e1_sbd_minus_rbd']}",
-         "ours": f"{pp(e1['sbd'], e1['rbd']):+.3f} (p={data['e1_pairs']['sbd-rbd']['p_value']:.3g})",
-         "supported": sig("sbd-rbd", data["e1_pairs"])},
+        diff_claim("E1: SBD ends above EXD (pp of efficiency)", PAPER["e1_sbd_minus_exd"], e1["sbd"], e1["exd"],
+                   data["e1_pairs"], "sbd-exd"),
+        diff_claim("E1: SBD ends above RBD (pp)", PAPER["e1_sbd_minus_rbd"], e1["sbd"], e1["rbd"], data["e1_pairs"],
+                   "sbd-rbd"),
         {"claim": "E1: SBD improves most from first to last episodes (%)", "paper": f"{PAPER['e1_sbd_improvement']}",
          "ours": ", ".join(f"{n.upper()} {impr[n]:.2f}" for n in ("sbd", "exd", "rbd")),
          "supported": impr["sbd"] >= max(impr.values())},
-        {"claim": "E2: weighted ends above maximum (pp)", "paper": f"+{PAPER['e2_w_minus_max']}",
-         "ours": f"{pp(e2['weighted'], e2['maximum']):+.3f} (p={data['e2_pairs']['weighted-maximum']['p_value']:.3g})",
-         "supported": sig("weighted-maximum", data["e2_pairs"])},
-        {"claim": "E2: weighted ends above random (pp)", "paper": f"+{PAPER['e2_w_minus_random']}",
-         "ours": f"{pp(e2['weighted'], e2['random']):+.3f} (p={data['e2_pairs']['weighted-random']['p_value']:.3g})",
-         "supported": sig("weighted-random", data["e2_pairs"])},
+        diff_claim("E2: weighted ends above maximum (pp)", PAPER["e2_w_minus_max"], e2["weighted"], e2["maximum"],
+                   data["e2_pairs"], "weighted-maximum"),
+        diff_claim("E2: weighted ends above random (pp)", PAPER["e2_w_minus_random"], e2["weighted"], e2["random"],
+                   data["e2_pairs"], "weighted-random"),
         {"claim": "E3: the best proportion is 90 % SBD / 10 % EXD", "paper": "mu = 0.9",
          "ours": f"mu = {best_mu:g} (CI overlaps: {', '.join(f'{m:g}' for m in tied)})",
          "supported": best_mu == PAPER["e3_best_mu"]},

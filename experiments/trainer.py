@@ -115,11 +115,15 @@ class Trainer:
             log.info("general pipeline: %s", why)
         return "fused" if ok else "general"
 
-    def _metrics_from_sums(self, sums: torch.Tensor, soc_end: torch.Tensor, reward: torch.Tensor) -> dict:
+    def _metrics_of(self, sums: torch.Tensor, soc_end: torch.Tensor):
+        """Whole-cycle metrics from the fused kernel's ``[R, 9]`` sums and end SoCs (the same formulas as the loop)."""
         acc = MetricAccumulator(self.stepper.powertrain, (self.n_runs,), device=self.device)
         acc.sums.copy_(sums.T)
         acc.soc_end.copy_(soc_end)
-        m = acc.result()
+        return acc.result()
+
+    def _metrics_from_sums(self, sums: torch.Tensor, soc_end: torch.Tensor, reward: torch.Tensor) -> dict:
+        m = self._metrics_of(sums, soc_end)
         out = {k: getattr(m, k) for k in EPISODE_KEYS if k != "reward_sum"}
         out["reward_sum"] = reward.clone()
         return out
@@ -195,11 +199,8 @@ class Trainer:
             from agents import fused
             from agents.policy import GREEDY_EPISODE
 
-            sums, soc_end, reward = fused.run_episodes(self, GREEDY_EPISODE, 1, explore=False, learn=False)
-            acc = MetricAccumulator(self.stepper.powertrain, (self.n_runs,), device=self.device)
-            acc.sums.copy_(sums[0].T)
-            acc.soc_end.copy_(soc_end[0])
-            return acc.result().rows()
+            sums, soc_end, _ = fused.run_episodes(self, GREEDY_EPISODE, 1, explore=False, learn=False)
+            return self._metrics_of(sums[0], soc_end[0]).rows()
         res = simulate(self.stepper.cycle, self.policy(), self.batch.soc0, params=self.params, device=self.device,
                        dtype=self.dtype, record_traces=False)
         return res.metrics.rows()

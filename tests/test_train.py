@@ -119,6 +119,15 @@ def test_tensorboard_tags_read_back(tmp_path, short_cycle):
     assert theta == pytest.approx([0.8, 0.64, 0.512], rel=1e-6)
 
 
+def _wait_for_checkpoint(path, min_episodes=0, timeout_s=120):
+    """Poll until ``path`` exists (and holds at least ``min_episodes`` episodes)."""
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        if path.exists() and (min_episodes == 0 or torch.load(path, weights_only=True)["episodes_done"] >= min_episodes):
+            return
+        time.sleep(0.05)
+
+
 def _train_cmd(out, cycle, episodes, backend):
     return [sys.executable, "-m", "experiments.cli", "train", "--learner", "sbd", "--learner", "exd", "--lam",
             "weighted", "--mu", "0.9", "--episodes", str(episodes), "--runs", "2", "--seed", "4", "--cycle", cycle,
@@ -133,11 +142,7 @@ def test_sigkill_then_resume_ends_with_the_same_q_tables(tmp_path, short_cycle):
     proc = subprocess.Popen(_train_cmd(killed, short_cycle, episodes, "general"), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     ckpt = killed / "checkpoint.pt"
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        if ckpt.exists() and torch.load(ckpt, weights_only=True)["episodes_done"] >= 2:
-            break
-        time.sleep(0.05)
+    _wait_for_checkpoint(ckpt, min_episodes=2)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     done = torch.load(ckpt, weights_only=True)["episodes_done"]
@@ -202,9 +207,7 @@ def test_ctrl_c_finishes_the_episode_saves_and_resumes_to_the_same_tables(tmp_pa
     proc = subprocess.Popen(_train_cmd(out, short_cycle, episodes, "general"), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     ckpt = out / "checkpoint.pt"
-    deadline = time.time() + 120
-    while time.time() < deadline and not ckpt.exists():
-        time.sleep(0.05)
+    _wait_for_checkpoint(ckpt)
     time.sleep(0.3)  # somewhere inside the next episode
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=120)[1]
