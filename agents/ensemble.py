@@ -46,6 +46,8 @@ class EnsembleAgent:
             raise ValueError(f"{weights.shape[-1]} LAM weights for {self.n_learners} learners")
         self.methods_present = frozenset(int(m) for m in lam_method.unique().tolist())
         self._plan: Tensor | None = None
+        self._episode_key: tuple | None = None
+        self._episode_hash: Tensor | None = None
 
     def draws(self, seeds: Tensor, episode: int, step_start: int, step_stop: int) -> StepDraws:
         """Every random number of a block of steps: ``[T, R, L]`` exploration draws and actions, ``[T, R]`` LAM draws."""
@@ -55,9 +57,12 @@ class EnsembleAgent:
             self._plan = torch.tensor([(int(rng.Purpose.EXPLORE), i) for i in lanes]
                                       + [(int(rng.Purpose.RANDOM_ACTION), i) for i in lanes]
                                       + [(int(rng.Purpose.LAM), 0)], device=seeds.device)
-        h = rng.step_block(seeds, episode, step_start, step_stop, self._plan)
+        if self._episode_key != (episode, seeds.data_ptr(), seeds.numel()):
+            self._episode_hash = rng.episode_hash(seeds, episode)
+            self._episode_key = (episode, seeds.data_ptr(), seeds.numel())
+        h = rng.step_block(seeds, episode, step_start, step_stop, self._plan, episode_hash=self._episode_hash)
         return StepDraws(explore_u=rng.to_uniform(h[..., :n], torch.float64),
-                         random_action=h[..., n:2 * n] % self.n_actions,
+                         random_action=rng.to_index(h[..., n:2 * n], self.n_actions),
                          lam_y=rng.to_uniform(h[..., 2 * n], torch.float64))
 
     def act(self, state: Tensor, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):

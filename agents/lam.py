@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from ems.errors import InputError
+from ems.physics import lookup
 
 
 class LamMethod(enum.IntEnum):
@@ -37,8 +38,17 @@ class LamMethod(enum.IntEnum):
 
 
 def snap_to_level(power_kw: Tensor, levels_kw: Tensor) -> Tensor:
-    """Index of the nearest level (the lower one on an exact tie)."""
-    return (power_kw.unsqueeze(-1) - levels_kw).abs().argmin(-1)
+    """Index of the nearest level (the lower one on an exact tie); ``levels_kw`` strictly increasing.
+
+    Only the two levels around ``power_kw`` can be nearest, so two gaps are compared instead of all of
+    them: the same index as ``argmin |power - level|`` (whose rounded gaps are unimodal in the level),
+    at a fraction of the cost of a reduction over the levels.
+    """
+    hi = torch.searchsorted(levels_kw, power_kw.contiguous()).clamp(1, levels_kw.numel() - 1)
+    lo = hi - 1
+    gap_lo = (power_kw - lookup(levels_kw, lo)).abs()
+    gap_hi = (power_kw - lookup(levels_kw, hi)).abs()
+    return lo + (gap_hi < gap_lo).long()
 
 
 @torch.no_grad()
@@ -71,9 +81,9 @@ def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Te
             pick = (y * n_learners).long().clamp(max=n_learners - 1).unsqueeze(-1)
             picks[LamMethod.RANDOM] = proposals.gather(-1, pick).squeeze(-1)
     if LamMethod.WEIGHTED in methods:
-        power = levels_kw[proposals[..., 0]] * weights[..., 0]
+        power = lookup(levels_kw, proposals[..., 0]) * weights[..., 0]
         for i in range(1, n_learners):
-            power = power + levels_kw[proposals[..., i]] * weights[..., i]
+            power = power + lookup(levels_kw, proposals[..., i]) * weights[..., i]
         picks[LamMethod.WEIGHTED] = snap_to_level(power, levels_kw)
     order = sorted(picks)
     out = picks[order[0]]

@@ -2,8 +2,11 @@
 
 No generator state exists, so a run draws the same numbers alone or at any position of any batch, on
 CPU or GPU, and a resumed run continues exactly where it stopped. The hash is Chris Wellons'
-``lowbias32`` applied in a chain, computed in int64 with every product kept below 2**63 (32-bit values
-times 16-bit halves), so it is exact on every backend and easy to mirror in a compiled kernel.
+``lowbias32`` applied in a chain. Tensors carry the 32-bit values as ``int32`` bit patterns: int32
+products and sums wrap modulo 2**32 on every backend (two's complement), and logical right shifts are an
+arithmetic shift plus a mask. That is about six times cheaper than emulating the arithmetic in int64.
+:func:`as_uint32` turns patterns into the plain values (int64) and :func:`hash_int` is the same hash in
+Python ints, the reference the tests check the tensors against.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from torch import Tensor
 
 MASK32 = 0xFFFFFFFF
 _GOLDEN = 0x9E3779B9
+_C1 = 0x7FEB352D
+_C2 = 0x846CA68B
 
 
 class Purpose(enum.IntEnum):
@@ -27,37 +32,65 @@ class Purpose(enum.IntEnum):
     INIT = 5  # parameter initialization (neural learners)
 
 
-def _mul32(x: Tensor, c: int) -> Tensor:
-    """``(x * c) mod 2**32`` for 0 <= x < 2**32 without int64 overflow."""
-    lo, hi = c & 0xFFFF, c >> 16
-    return (x * lo + (((x * hi) & 0xFFFF) << 16)) & MASK32
+def _signed(c: int) -> int:
+    """The int32 bit pattern of the 32-bit value ``c``, as a Python int."""
+    c &= MASK32
+    return c - (1 << 32) if c >= (1 << 31) else c
+
+
+_GOLDEN_S, _C1_S, _C2_S = _signed(_GOLDEN), _signed(_C1), _signed(_C2)
+
+
+def as_pattern(x: Tensor | int, device=None) -> Tensor:
+    """int32 bit patterns of 32-bit values (any integer tensor or int; only the low 32 bits count)."""
+    x = torch.as_tensor(x, device=device)
+    if x.dtype == torch.int32:
+        return x
+    x = x.long() & MASK32
+    return torch.where(x >= (1 << 31), x - (1 << 32), x).to(torch.int32)
+
+
+def as_uint32(h: Tensor) -> Tensor:
+    """Plain 32-bit values (int64) of int32 bit patterns."""
+    return h.long() & MASK32
 
 
 def mix32(x: Tensor) -> Tensor:
-    """lowbias32 finalizer on int64 tensors holding 32-bit values."""
-    x = x & MASK32
-    x = x ^ (x >> 16)
-    x = _mul32(x, 0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = _mul32(x, 0x846CA68B)
-    return x ^ (x >> 16)
+    """lowbias32 finalizer on int32 bit patterns (returns a new tensor)."""
+    x = x ^ ((x >> 16) & 0xFFFF)
+    x.mul_(_C1_S)
+    x.bitwise_xor_((x >> 15) & 0x1FFFF)
+    x.mul_(_C2_S)
+    return x.bitwise_xor_((x >> 16) & 0xFFFF)
 
 
 def _absorb(h: Tensor, value) -> Tensor:
-    return mix32((h ^ (torch.as_tensor(value, device=h.device) & MASK32)) + _GOLDEN)
+    if isinstance(value, int):
+        return mix32((h ^ _signed(value)).add_(_GOLDEN_S))
+    return mix32((h ^ as_pattern(value, h.device)).add_(_GOLDEN_S))
+
+
+def seed_hash(seed: Tensor) -> Tensor:
+    """First link of the chain, from the run seeds (any integer tensor)."""
+    return mix32(as_pattern(seed).add(_GOLDEN_S))
 
 
 def hash_keys(seed: Tensor, episode, step, purpose: int, lane=0) -> Tensor:
-    """32-bit hash of the key; all arguments broadcast (``seed`` is an int64 tensor)."""
-    h = mix32(seed.long() + _GOLDEN)
+    """32-bit hash (int32 pattern) of the key; all arguments broadcast (``seed`` is an integer tensor)."""
+    h = seed_hash(seed)
     for v in (episode, step, int(purpose), lane):
         h = _absorb(h, v)
     return h
 
 
 def to_uniform(h: Tensor, dtype=torch.float32) -> Tensor:
-    """Hash values to uniform draws in [0, 1) with 24 bits of resolution (exact in float32 and float64)."""
-    return (h >> 8).to(dtype) * (1.0 / 16777216.0)
+    """Hashes to uniform draws in [0, 1) with 24 bits of resolution (exact in float32 and float64)."""
+    return ((h >> 8) & 0xFFFFFF).to(dtype) * (1.0 / 16777216.0)
+
+
+def to_index(h: Tensor, n: int) -> Tensor:
+    """Hashes to integers in [0, n) (int64; n << 2**32, so the modulo bias is negligible)."""
+    return as_uint32(h) % n
 
 
 def uniform(seed: Tensor, episode, step, purpose: int, lane=0, dtype=torch.float32) -> Tensor:
@@ -66,36 +99,45 @@ def uniform(seed: Tensor, episode, step, purpose: int, lane=0, dtype=torch.float
 
 
 def integers(seed: Tensor, episode, step, purpose: int, n: int, lane=0) -> Tensor:
-    """Uniform integers in [0, n) (n << 2**32, so the modulo bias is negligible)."""
-    return hash_keys(seed, episode, step, purpose, lane) % n
+    """Uniform integers in [0, n)."""
+    return to_index(hash_keys(seed, episode, step, purpose, lane), n)
 
 
-def step_block(seed: Tensor, episode: int, step_start: int, step_stop: int, purposes_lanes: Tensor) -> Tensor:
-    """Hashes of a block of steps at once: ``[steps, R, K]`` for ``K`` (purpose, lane) pairs.
+def step_block(seed: Tensor, episode: int, step_start: int, step_stop: int, purposes_lanes: Tensor,
+               episode_hash: Tensor | None = None) -> Tensor:
+    """Hashes of a block of steps at once: ``[steps, R, K]`` int32 patterns for ``K`` (purpose, lane) pairs.
 
     Equal, element by element, to :func:`hash_keys` called step by step; computing a block in a few large
-    tensor ops takes the draws off the per-step path.
+    tensor ops takes the draws off the per-step path. ``episode_hash`` (``[R]``, from
+    :func:`episode_hash`) saves recomputing the first two links.
     """
     dev = seed.device
-    h = mix32(seed.long() + _GOLDEN)
-    h = _absorb(h, episode)  # [R]
-    steps = torch.arange(step_start, step_stop, device=dev)
-    h = _absorb(h.unsqueeze(0), steps.unsqueeze(-1)).unsqueeze(-1)  # [T, R, 1]
-    h = _absorb(h, purposes_lanes[:, 0].to(dev))
-    return _absorb(h, purposes_lanes[:, 1].to(dev))
+    h = episode_hash if episode_hash is not None else _absorb(seed_hash(seed), episode)  # [R]
+    steps = torch.arange(step_start, step_stop, device=dev, dtype=torch.int32)
+    h = _absorb(h.unsqueeze(0), steps.unsqueeze(-1))  # [T, R]
+    purposes = purposes_lanes[:, 0].tolist()
+    distinct = sorted(set(purposes))
+    by_purpose = _absorb(h.unsqueeze(-1), torch.tensor(distinct, device=dev, dtype=torch.int32))  # [T, R, P]
+    pick = torch.tensor([distinct.index(p) for p in purposes], device=dev)
+    return _absorb(by_purpose.index_select(-1, pick), as_pattern(purposes_lanes[:, 1], dev))
+
+
+def episode_hash(seed: Tensor, episode: int) -> Tensor:
+    """The chain after the seed and the episode: ``[R]`` int32 patterns."""
+    return _absorb(seed_hash(seed), episode)
 
 
 def _mix32_int(x: int) -> int:
     x &= MASK32
     x ^= x >> 16
-    x = (x * 0x7FEB352D) & MASK32
+    x = (x * _C1) & MASK32
     x ^= x >> 15
-    x = (x * 0x846CA68B) & MASK32
+    x = (x * _C2) & MASK32
     return x ^ (x >> 16)
 
 
 def hash_int(seed: int, episode: int, step: int, purpose: int, lane: int = 0) -> int:
-    """:func:`hash_keys` for one key in plain Python ints (for single-vehicle decisions)."""
+    """:func:`hash_keys` for one key in plain Python ints (the plain value, not the pattern)."""
     h = _mix32_int(seed + _GOLDEN)
     for v in (episode, step, int(purpose), lane):
         h = _mix32_int(((h ^ (v & MASK32)) + _GOLDEN))

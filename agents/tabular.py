@@ -49,11 +49,23 @@ class TabularLearners:
         # row of (run, learner, state 0) in the table seen as [R * L * S, A]: flat indexing is much cheaper
         # than four-way advanced indexing on large batches
         self._row0 = (self._runs * self.n_learners + self._learners) * n_states  # [R, L]
+        self._next_rows: tuple[Tensor, Tensor] | None = None  # (next_state, its rows) from the last learn
 
     def values(self, state: Tensor) -> Tensor:
         """``Q[r, l, s_r, :]`` for every run and learner: ``[R, L, A]``."""
         rows = (self._row0 + state.unsqueeze(-1)).reshape(-1)
         return self.q.view(-1, self.n_actions).index_select(0, rows).view(self.n_runs, self.n_learners, -1)
+
+    def _values_at(self, state: Tensor) -> Tensor:
+        """:meth:`values`, reusing the rows :meth:`learn` already read when ``state`` is its ``next_state``."""
+        cached = self._next_rows
+        if cached is not None and cached[0] is state:
+            return cached[1]
+        return self.values(state)
+
+    def _cells(self, state: Tensor, action: Tensor) -> Tensor:
+        """Flat offsets of ``Q[r, l, s_r, action[r, l]]``: ``[R, L]``."""
+        return (self._row0 + state.unsqueeze(-1)) * self.n_actions + action
 
     def theta(self, episode: int) -> Tensor:
         return self.schedule(episode)
@@ -63,30 +75,42 @@ class TabularLearners:
         """Epsilon-greedy proposals and each learner's value of its own proposal, both ``[R, L]``.
 
         A learner explores (takes ``random_action``) when ``explore_u < theta``; with ``theta=None`` it is greedy.
+        Ties between greedy actions go to the lowest index.
         """
-        q_s = self.values(state)
-        greedy = q_s.argmax(-1)
-        proposals = greedy if theta is None else torch.where(explore_u < theta, random_action, greedy)
-        return proposals, q_s.gather(-1, proposals.unsqueeze(-1)).squeeze(-1)
+        greedy_q, greedy = self._values_at(state).max(-1)
+        if theta is None:
+            return greedy, greedy_q
+        proposals = torch.where(explore_u < theta, random_action, greedy)
+        own = self.q.view(-1).index_select(0, self._cells(state, proposals).view(-1)).view_as(greedy_q)
+        return proposals, own
 
     @torch.no_grad()
     def learn(self, state: Tensor, executed: Tensor, reward: Tensor, next_state: Tensor, lr: Tensor, gamma: Tensor,
               proposals: Tensor) -> None:
-        """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``)."""
-        q = self.q
-        flat = q.view(-1)
-        n_act = self.n_actions
-        next_max = self.values(next_state).amax(-1)
-        target = reward.to(q.dtype).unsqueeze(-1) + gamma.to(q.dtype).unsqueeze(-1) * next_max
-        cell = (self._row0 + state.unsqueeze(-1)) * n_act  # [R, L] offset of Q(s, 0)
-        at_exec = cell + executed.unsqueeze(-1)
-        current = flat[at_exec]
-        lr = lr.to(q.dtype).unsqueeze(-1)
-        if self.update_rule == "executed":
-            flat[at_exec] = current + lr * (target - current)
-        else:
-            at_own = cell + proposals
-            flat[at_own] = flat[at_own] + lr * (target - current)
+        """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``).
+
+        The rows at ``next_state`` are read once: for the target here, and (with the cell just written
+        patched in where the row is the same) for the next step's proposals.
+        """
+        flat = self.q.view(-1)
+        dtype = self.q.dtype
+        next_rows = self.values(next_state)
+        target = reward.to(dtype).unsqueeze(-1) + gamma.to(dtype).unsqueeze(-1) * next_rows.amax(-1)
+        executed = executed.unsqueeze(-1).expand(-1, self.n_learners)
+        at_exec = self._cells(state, executed)
+        current = flat.index_select(0, at_exec.view(-1)).view_as(target)
+        step = lr.to(dtype).unsqueeze(-1) * (target - current)
+        column = executed if self.update_rule == "executed" else proposals  # [R, L] action of the written cell
+        at = at_exec if self.update_rule == "executed" else self._cells(state, proposals)
+        written = (current if self.update_rule == "executed"
+                   else flat.index_select(0, at.view(-1)).view_as(target)) + step
+        flat.index_copy_(0, at.view(-1), written.view(-1))
+        # literal updates of two learners never collide (each learner has its own table)
+        same_row = (next_state == state).unsqueeze(-1)  # [R, 1]
+        column = column.unsqueeze(-1)
+        old = next_rows.gather(-1, column).squeeze(-1)
+        next_rows.scatter_(-1, column, torch.where(same_row, written, old).unsqueeze(-1))
+        self._next_rows = (next_state, next_rows)
 
     def state_dict(self) -> dict:
         return {"q": self.q.clone()}
@@ -96,3 +120,4 @@ class TabularLearners:
         if q.shape != self.q.shape:
             raise ValueError(f"Q-table shape {tuple(q.shape)} does not match {tuple(self.q.shape)}")
         self.q.copy_(q)
+        self._next_rows = None

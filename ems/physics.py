@@ -32,6 +32,14 @@ def _exact_sqrt(x: Tensor) -> Tensor:
     return torch.sqrt(x.double()).to(x.dtype)
 
 
+def lookup(table: Tensor, index: Tensor) -> Tensor:
+    """``table[index]`` for a 1-D table and an integer index of any shape.
+
+    ``index_select`` on the flattened index is several times faster than advanced indexing on the CPU.
+    """
+    return table.index_select(0, index.reshape(-1)).view(index.shape)
+
+
 class FiniteWatch:
     """Remembers, per vehicle, the first step where a watched quantity stopped being finite.
 
@@ -166,9 +174,10 @@ class Powertrain:
         f = x - i  # a NaN SoC stays NaN here (and is caught by FiniteWatch) but never indexes out of range
         i = torch.nan_to_num(i, nan=0.0).long()
         # explicit a + f * (b - a) rather than torch.lerp, whose vector and scalar paths may round differently
-        ocv_lo, res_lo = self._ocv_V[i], self._resistance_ohm[i]
-        ocv = ocv_lo + f * (self._ocv_V[i + 1] - ocv_lo)
-        res = res_lo + f * (self._resistance_ohm[i + 1] - res_lo)
+        j = i + 1
+        ocv_lo, res_lo = lookup(self._ocv_V, i), lookup(self._resistance_ohm, i)
+        ocv = ocv_lo + f * (lookup(self._ocv_V, j) - ocv_lo)
+        res = res_lo + f * (lookup(self._resistance_ohm, j) - res_lo)
         return ocv, res
 
     def fuel_power_kw(self, egu_power_kw: Tensor) -> Tensor:

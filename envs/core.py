@@ -16,7 +16,7 @@ import ems.cycles
 from ems.cycles import Cycle
 from ems.errors import InputError
 from ems.params import TractorParams
-from ems.physics import PowerFlow, Powertrain
+from ems.physics import PowerFlow, Powertrain, lookup
 from envs.spaces import egu_levels_kw
 
 
@@ -45,6 +45,8 @@ class CycleStepper:
         if levels.numel() < 2 or bool((levels < 0).any()) or bool((levels > params.egu.max_power_kw).any()):
             raise InputError(f"EGU levels must be >= 2 values in [0, {params.egu.max_power_kw:g}] kW",
                              field="egu_levels")
+        if bool((levels[1:] <= levels[:-1]).any()):
+            raise InputError("EGU levels must be strictly increasing", field="egu_levels")
         self.egu_levels_kw = levels
         self.guard_action = int((levels - params.supervisor.guard_power_kw).abs().argmin())
 
@@ -58,7 +60,7 @@ class CycleStepper:
         return self.demand_kw[torch.as_tensor(idx, device=self.device).remainder(self.cycle_steps)]
 
     def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor) -> Transition:
-        flow = self.powertrain.step(soc, power_demand_kw, self.egu_levels_kw[action])
+        flow = self.powertrain.step(soc, power_demand_kw, lookup(self.egu_levels_kw, action))
         reward = self.powertrain.reward(soc, flow)
         executed = torch.where(flow.guard_active, torch.full_like(action, self.guard_action), action)
         return Transition(flow=flow, reward=reward, executed_action=executed)

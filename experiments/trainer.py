@@ -144,7 +144,7 @@ class Trainer:
         state = grid.index(demand[0].expand(n_runs), soc)
         theta = agent.theta(episode).to(self.device) if explore else None
         watch = FiniteWatch(("soc", "reward"), n_runs, self.device)
-        block = max(1, min(n_steps, (1 << 22) // max(1, n_runs * (2 * agent.n_learners + 1))))
+        block = max(1, min(n_steps, (1 << 18) // max(1, n_runs * (2 * agent.n_learners + 1))))
         for t in range(n_steps):
             if t % block == 0:
                 draws = agent.draws(seeds, episode, t, min(t + block, n_steps))

@@ -127,6 +127,12 @@ def test_counter_based_draws_are_pure_functions_of_their_key():
             assert torch.equal(block[t, :, k], rng.hash_keys(seeds, 7, t, purpose, lane))
     # a seed's numbers do not depend on its neighbours
     assert torch.equal(rng.step_block(seeds[2:3], 7, 0, 50, torch.tensor([[1, 0]]))[..., 0], block[:, 2:3, 0])
+    # the tensors equal the plain-integer reference, including seeds past 2**31
+    big = torch.tensor([2**31 - 1, 2**31, 2**32 - 1])
+    for t in (0, 49):
+        got = rng.as_uint32(rng.hash_keys(big, 7, t, 2, 1)).tolist()
+        assert got == [rng.hash_int(s, 7, t, 2, 1) for s in big.tolist()]
+    assert rng.as_uint32(block[13, 4, 1]).item() == rng.hash_int(99, 7, 13, 2, 1)
     u = rng.to_uniform(block)
     assert float(u.min()) >= 0.0 and float(u.max()) < 1.0
     assert 0.45 < float(rng.uniform(torch.arange(20000), 1, 2, 1).mean()) < 0.55
