@@ -106,7 +106,8 @@ def _step(soc, p_dem, cmd, k, ocv_tab, res_tab, out):
     egu = egu_req - surplus
     p_cell = batt * k[K_INV_SCALE]
     disc = max(ocv * ocv - (np.float32(4.0) * res) * p_cell, zero)
-    current = (np.float32(2.0) * p_cell) / (ocv + np.float32(np.sqrt(np.float64(disc))))
+    # a float32 square root is correctly rounded, so it equals the general pipeline's float64 root rounded back
+    current = (np.float32(2.0) * p_cell) / (ocv + np.sqrt(disc))
     soc_next = min(max(soc - (current * k[K_DT]) / k[K_CAP_AS], zero), one)
     chem = (ocv * current) * k[K_SCALE]
     loss_b = ((res * current) * current) * k[K_SCALE]
@@ -137,6 +138,8 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
     for r in nb.prange(n_runs):
         props = np.empty(n_learners, dtype=np.int64)
         pq = np.empty(n_learners, dtype=np.float32)
+        greedy = np.empty(n_learners, dtype=np.int64)  # first argmax of each learner's row at ``state``
+        qr = q[r]
         h_seed = _mix32(np.uint64(seeds[r]) + _G)
         for e in range(n_episodes):
             h_ep = _absorb(h_seed, episode0 + e)
@@ -144,22 +147,20 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
             sums = out_sums[e, r]
             reward_sum = 0.0
             lr_e = lr[e, r]
+            theta_e = theta[e, r]
             state = _state_index(demand[0], soc, k, power_bins, soc_bins)
+            for l in range(n_learners):
+                greedy[l] = _first_argmax(qr[l, state], n_actions)
             for t in range(n_steps):
                 h_t = _absorb(h_ep, t)
                 for l in range(n_learners):
-                    row = q[r, l, state]
-                    best = 0
-                    for a in range(1, n_actions):
-                        if row[a] > row[best]:
-                            best = a
-                    a_l = best
+                    a_l = greedy[l]
                     if explore:
                         u = _uniform(_absorb(_absorb(h_t, 1), l))  # Purpose.EXPLORE
-                        if u < theta[e, r, l]:
+                        if u < theta_e[l]:
                             a_l = np.int64(_absorb(_absorb(h_t, 2), l) % np.uint64(n_actions))  # RANDOM_ACTION
                     props[l] = a_l
-                    pq[l] = row[a_l]
+                    pq[l] = qr[l, state, a_l]
                 if n_learners == 1:
                     action = props[0]
                 else:
@@ -194,19 +195,23 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                     break
                 executed = guard_action if guard else action
                 next_state = _state_index(demand[(t + 1) % n_steps], soc_next, k, power_bins, soc_bins)
-                if learn:
-                    for l in range(n_learners):
-                        nrow = q[r, l, next_state]
-                        next_max = nrow[0]
-                        for a in range(1, n_actions):
-                            if nrow[a] > next_max:
-                                next_max = nrow[a]
+                for l in range(n_learners):
+                    nrow = qr[l, next_state]
+                    nbest = _first_argmax(nrow, n_actions)
+                    if learn:
+                        next_max = nrow[nbest]
                         target = reward + gamma[r] * next_max
-                        current = q[r, l, state, executed]
-                        if literal:
-                            q[r, l, state, props[l]] = q[r, l, state, props[l]] + lr_e * (target - current)
-                        else:
-                            q[r, l, state, executed] = current + lr_e * (target - current)
+                        current = qr[l, state, executed]
+                        cell = props[l] if literal else executed
+                        value = (qr[l, state, cell] if literal else current) + lr_e * (target - current)
+                        qr[l, state, cell] = value
+                        if next_state == state:  # the written cell is in the next row: keep its first argmax exact
+                            if cell == nbest:
+                                if value < next_max:
+                                    nbest = _first_argmax(nrow, n_actions)
+                            elif value > next_max or (value == next_max and cell < nbest):
+                                nbest = cell
+                    greedy[l] = nbest
                 reward_sum += np.float64(reward)
                 soc = soc_next
                 state = next_state
@@ -214,6 +219,15 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
             out_reward[e, r] = reward_sum
             if out_bad[r] >= 0:
                 break
+
+
+@nb.njit(inline="always")
+def _first_argmax(row, n_actions):
+    best = 0
+    for a in range(1, n_actions):
+        if row[a] > row[best]:
+            best = a
+    return best
 
 
 def supported(trainer) -> tuple[bool, str]:
