@@ -1,9 +1,10 @@
 """The ensemble agent: base-learner groups whose proposals the LAM combines into one executed action.
 
 A *group* is any object with ``n_learners``, ``propose(state, theta, explore_u, random_action)`` returning
-``([R, l] proposals, [R, l] own values)``, ``learn(...)``, ``theta(episode)`` and ``state_dict``. Tabular
-learners of one batch form one group with one stacked table; neural learners plug in as further groups
-without any change here.
+``([R, l] proposals, [R, l] own values)``, ``learn(state, executed, reward, next_state, lr, gamma, proposals,
+episode=, step=)``, ``theta(episode)`` and ``state_dict``; ``state`` is an :class:`AgentState`. Tabular
+learners of one batch form one group with one stacked table; DQN learners (:mod:`agents.dqn`) form another,
+and the LAM combines them all alike.
 """
 
 from __future__ import annotations
@@ -15,6 +16,14 @@ from typing import NamedTuple
 
 from agents import rng
 from agents.lam import combine
+
+
+class AgentState(NamedTuple):
+    """What the learners see of each run: the tabular state code and the raw quantities behind it (all ``[R]``)."""
+
+    index: Tensor  # int64 tabular state
+    power_demand_kw: Tensor
+    soc: Tensor
 
 
 class StepDraws(NamedTuple):
@@ -65,14 +74,17 @@ class EnsembleAgent:
                          random_action=rng.to_index(h[..., n:2 * n], self.n_actions),
                          lam_y=rng.to_uniform(h[..., 2 * n], torch.float64))
 
-    def act(self, state: Tensor, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):
+    def act(self, state: AgentState, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):
         """Executed action ``[R]`` and the learners' proposals ``[R, L]`` (``theta=None``: greedy learners)."""
         props, values = [], []
         start = 0
         for g in self.groups:
             stop = start + g.n_learners
             sl = slice(start, stop)
-            p, v = g.propose(state, None if theta is None else theta[:, sl], explore_u[:, sl], random_action[:, sl])
+            if theta is None:
+                p, v = g.propose(state)
+            else:
+                p, v = g.propose(state, theta[:, sl], explore_u[:, sl], random_action[:, sl])
             props.append(p)
             values.append(v)
             start = stop
@@ -82,12 +94,13 @@ class EnsembleAgent:
                          methods=self.methods_present)
         return action, proposals
 
-    def learn(self, state: Tensor, executed: Tensor, reward: Tensor, next_state: Tensor, lr: Tensor, gamma: Tensor,
-              proposals: Tensor) -> None:
+    def learn(self, state: AgentState, executed: Tensor, reward: Tensor, next_state: AgentState, lr: Tensor,
+              gamma: Tensor, proposals: Tensor, *, episode: int = 0, step: int = 0) -> None:
         start = 0
         for g in self.groups:
             stop = start + g.n_learners
-            g.learn(state, executed, reward, next_state, lr, gamma, proposals[:, start:stop])
+            g.learn(state, executed, reward, next_state, lr, gamma, proposals[:, start:stop], episode=episode,
+                    step=step)
             start = stop
 
     def theta(self, episode: int) -> Tensor:

@@ -19,7 +19,35 @@ from ems.errors import InputError
 from envs.spaces import StateGrid
 
 POLICY_FORMAT = "ems-policy-v1"
+ENSEMBLE_POLICY_FORMAT = "ems-ensemble-policy-v1"  # ensembles with neural learners: configs + learner states
 GREEDY_EPISODE = 0  # the episode key of the random LAM's draws when a policy is evaluated
+
+
+class EnsembleController:
+    """Any trained ensemble (tabular, DQN or mixed) as a greedy controller: vehicle ``b`` is run ``b``.
+
+    The LAM's random method draws from the same ``GREEDY_EPISODE`` stream as :class:`TabularEnsemblePolicy`.
+    """
+
+    def __init__(self, agent, grid: StateGrid, seeds: Tensor, name: str = "ensemble"):
+        self.agent, self.grid, self.seeds, self.name = agent, grid, seeds, name
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        if batch_size != self.seeds.numel():
+            raise InputError(f"a batch of {batch_size} vehicles for an ensemble of {self.seeds.numel()} runs",
+                             field="--controller")
+
+    @torch.no_grad()
+    def __call__(self, obs: ControlInput) -> Tensor:
+        from agents.ensemble import AgentState
+
+        levels = self.agent.levels_kw
+        dev, dtype = levels.device, levels.dtype
+        p_dem, soc = obs.power_demand_kw.to(dev, dtype), obs.soc.to(dev, dtype)
+        state = AgentState(self.grid.index(p_dem, soc), p_dem, soc)
+        y = rng.uniform(self.seeds, GREEDY_EPISODE, obs.step.to(dev), rng.Purpose.LAM, 0, dtype=torch.float64)
+        action, _ = self.agent.act(state, None, None, None, y)
+        return levels[action].to(obs.soc.dtype).to(obs.soc.device)
 
 
 class TabularEnsemblePolicy:
@@ -81,6 +109,9 @@ class TabularEnsemblePolicy:
 
     @classmethod
     def from_state(cls, state: dict, run: int | None = None, device=None, source: str = "policy") -> "TabularEnsemblePolicy":
+        if state.get("format") == ENSEMBLE_POLICY_FORMAT:
+            raise InputError("this policy holds neural (DQN) learners; its greedy evaluation is in the run's "
+                             "result.json, and ems simulate reads tabular policies only", source=source)
         try:
             if state.get("format") != POLICY_FORMAT:
                 raise KeyError("format")

@@ -111,6 +111,14 @@ class BatchedSchedule:
         theta = torch.where(self.kind == ScheduleKind.SBD, sbd, theta)
         return torch.where(self.kind == ScheduleKind.RBD, rbd, theta)
 
+    def select(self, start: int, stop: int) -> "BatchedSchedule":
+        """The schedules ``[..., start:stop]`` of the last axis (one learner group of an ensemble)."""
+        out = object.__new__(BatchedSchedule)
+        for f in ("kind", "alpha1", "step_factor", "step_episodes", "reciprocal_decay", "value"):
+            setattr(out, f, getattr(self, f)[..., start:stop])
+        out.shape = torch.Size((*self.shape[:-1], stop - start))
+        return out
+
     def to(self, device) -> "BatchedSchedule":
         out = object.__new__(BatchedSchedule)
         for f in ("kind", "alpha1", "step_factor", "step_episodes", "reciprocal_decay", "value"):

@@ -56,6 +56,11 @@ class TabularLearners:
         rows = (self._row0 + state.unsqueeze(-1)).reshape(-1)
         return self.q.view(-1, self.n_actions).index_select(0, rows).view(self.n_runs, self.n_learners, -1)
 
+    @staticmethod
+    def _index(state) -> Tensor:
+        """The tabular state code of an :class:`~agents.ensemble.AgentState` (or a plain index tensor)."""
+        return state if isinstance(state, Tensor) else state.index
+
     def _values_at(self, state: Tensor) -> Tensor:
         """:meth:`values`, reusing the rows :meth:`learn` already read when ``state`` is its ``next_state``."""
         cached = self._next_rows
@@ -77,6 +82,7 @@ class TabularLearners:
         A learner explores (takes ``random_action``) when ``explore_u < theta``; with ``theta=None`` it is greedy.
         Ties between greedy actions go to the lowest index.
         """
+        state = self._index(state)
         greedy_q, greedy = self._values_at(state).max(-1)
         if theta is None:
             return greedy, greedy_q
@@ -86,12 +92,13 @@ class TabularLearners:
 
     @torch.no_grad()
     def learn(self, state: Tensor, executed: Tensor, reward: Tensor, next_state: Tensor, lr: Tensor, gamma: Tensor,
-              proposals: Tensor) -> None:
+              proposals: Tensor, **_) -> None:
         """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``).
 
         The rows at ``next_state`` are read once: for the target here, and (with the cell just written
         patched in where the row is the same) for the next step's proposals.
         """
+        state, next_state = self._index(state), self._index(next_state)
         flat = self.q.view(-1)
         dtype = self.q.dtype
         next_rows = self.values(next_state)

@@ -188,6 +188,27 @@ positive_int = _whole_number_at_least(1)
 nonnegative_int = _whole_number_at_least(0)
 
 
+DQN_OPTIONS = ("dqn_hidden", "dqn_input", "dqn_lr", "dqn_optimizer", "dqn_batch", "dqn_buffer", "dqn_learning_starts",
+               "dqn_train_every", "dqn_target", "dqn_tau", "dqn_target_every", "dqn_double", "dqn_reward_scale")
+
+
+def _add_dqn_arguments(p) -> None:
+    g = p.add_argument_group("DQN learners (defaults in experiments/config.py)")
+    g.add_argument("--dqn-hidden", type=positive_int, nargs="*", help="hidden layer widths (none: linear)")
+    g.add_argument("--dqn-input", help="features (normalized demand, SoC) | one_hot (tabular state code)")
+    g.add_argument("--dqn-lr", type=float, help="optimizer learning rate")
+    g.add_argument("--dqn-optimizer", help="adam | sgd")
+    g.add_argument("--dqn-batch", type=positive_int, help="minibatch size per run")
+    g.add_argument("--dqn-buffer", type=positive_int, help="replay capacity per run (steps)")
+    g.add_argument("--dqn-learning-starts", type=nonnegative_int, help="env steps before the first update")
+    g.add_argument("--dqn-train-every", type=positive_int, help="env steps between gradient steps")
+    g.add_argument("--dqn-target", help="soft | hard | none")
+    g.add_argument("--dqn-tau", type=float, help="soft target update rate")
+    g.add_argument("--dqn-target-every", type=positive_int, help="hard target period (gradient steps)")
+    g.add_argument("--double-dqn", dest="dqn_double", action="store_const", const=True, help="double DQN targets")
+    g.add_argument("--dqn-reward-scale", type=float, help="the network learns Q times this")
+
+
 def cmd_train(args) -> int:
     from experiments.config import TrainConfig
     from experiments.trainer import dump_json, summary_lines, train
@@ -207,6 +228,10 @@ def cmd_train(args) -> int:
         fields["lam_threshold"] = args.lam_threshold
     if args.dtype is not None:
         fields["dtype"] = args.dtype
+    for name in DQN_OPTIONS:
+        value = getattr(args, name)
+        if value is not None:
+            fields[name] = tuple(value) if isinstance(value, list) else value
     config = TrainConfig(**fields)
     import ems.cycles
 
@@ -288,7 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("train", help="train tabular Q-learners (optionally a LAM ensemble), many runs at once")
-    p.add_argument("--learner", action="append", help="repeatable, learner A first: exd | sbd | rbd | constant:EPS")
+    p.add_argument("--learner", action="append",
+                   help="repeatable, learner A first: exd | sbd | rbd | constant:EPS (tabular) or dqn | dqn:SCHEDULE")
     p.add_argument("--lam", choices=["maximum", "random", "weighted"], help="ensemble method (default weighted)")
     p.add_argument("--mu", type=probability, help="weighted LAM: proportion of learner A (default 0.5)")
     p.add_argument("--weights", type=float, nargs="+", help="weighted LAM: one proportion per learner")
@@ -310,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--engine", choices=["auto", "fused", "general"], default="auto",
                    help="fused Numba kernel, general tensor pipeline, or auto (fused when possible)")
+    _add_dqn_arguments(p)
     p.add_argument("--json", action="store_true", help="print the per-episode metrics of every run as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--device", help="torch device (default cpu)")
@@ -318,11 +345,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sweep", help="a study file's grid x seeds, trained as batches, with a summary table")
     p.add_argument("--config", required=True, type=Path, help="study file (.toml, .yaml)")
     p.add_argument("--out", type=Path, help="study folder (default runs/sweep__NAME)")
-    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="local: batches in this process; ray: shards on a Ray cluster (optional extra '.[ray]')")
     p.add_argument("--engine", choices=["auto", "fused", "general"], default="auto")
     p.add_argument("--episodes", type=positive_int, help="override every configuration's episodes")
     p.add_argument("--seeds", type=positive_int, help="use only the first N seeds")
-    p.add_argument("--resume", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue the study in --out (finished shards are kept)")
+    p.add_argument("--address", help="ray: the cluster's HOST:PORT (default: a private local instance on 127.0.0.1)")
+    p.add_argument("--shard-runs", type=positive_int, help="ray: runs per shard (default: about 2 shards per slot)")
+    p.add_argument("--cpus-per-shard", type=positive_int, help="ray: CPUs each shard asks for and uses (default 1)")
+    p.add_argument("--gpus-per-shard", type=float, help="ray: GPUs each shard asks for; it then trains on its GPU "
+                                                        "(default 0)")
+    p.add_argument("--max-retries", type=nonnegative_int, help="ray: retries of a shard whose worker dies (default 3)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=lambda a: __import__("experiments.study", fromlist=["cmd_sweep"]).cmd_sweep(a))

@@ -14,13 +14,29 @@ from ems.errors import InputError
 MAX_SEED = 2**32
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # keys that every run of one batch must share (they fix tensor shapes or the loop itself)
-BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype", "update", "learners_count",
-              "r_ini_kw", "mu_soc_kw")
+BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype", "update", "learner_kinds",
+              "r_ini_kw", "mu_soc_kw", "dqn_hidden", "dqn_input", "dqn_lr", "dqn_optimizer", "dqn_batch", "dqn_buffer",
+              "dqn_learning_starts", "dqn_train_every", "dqn_target", "dqn_tau", "dqn_target_every", "dqn_double",
+              "dqn_reward_scale", "dqn_bias", "dqn_init")
 
 
 _FIELD_KINDS = {"learners": "names", "weights": "numbers", "lam": "str", "cycle": "str", "lr_schedule": "str",
                 "update": "str", "dtype": "str", "episodes": "int", "n_levels": "int", "power_bins": "int",
-                "soc_bins": "int"}
+                "soc_bins": "int", "dqn_hidden": "ints", "dqn_input": "str", "dqn_optimizer": "str", "dqn_batch": "int",
+                "dqn_buffer": "int", "dqn_learning_starts": "int", "dqn_train_every": "int", "dqn_target": "str",
+                "dqn_target_every": "int", "dqn_double": "bool", "dqn_bias": "bool", "dqn_init": "str"}
+
+
+def learner_kind(name: str) -> str:
+    """``dqn`` for a DQN learner name (``dqn`` or ``dqn:SCHEDULE``), ``tabular`` otherwise."""
+    return "dqn" if name == "dqn" or name.startswith("dqn:") else "tabular"
+
+
+def learner_schedule(name: str) -> str:
+    """The exploration schedule of a learner name: ``dqn`` explores with exd, ``dqn:sbd`` with sbd, ..."""
+    if learner_kind(name) != "dqn":
+        return name
+    return name[len("dqn:"):] if name.startswith("dqn:") else "exd"
 
 
 @dataclass(frozen=True)
@@ -71,6 +87,37 @@ class TrainConfig:
     """Merit function SoC penalty (kW per unit of SoC below SoC_ref)."""
     dtype: str = "float32"
     """Float dtype of the physics and the Q-tables: ``float32`` or ``float64``."""
+    dqn_hidden: tuple[int, ...] = (64, 64)
+    """DQN: hidden layer widths of the Q-network (empty: a linear Q-function)."""
+    dqn_input: str = "features"
+    """DQN: ``features`` (normalized demand and SoC) or ``one_hot`` (the tabular state code)."""
+    dqn_lr: float = 1e-3
+    """DQN: optimizer learning rate."""
+    dqn_optimizer: str = "adam"
+    """DQN: ``adam`` or ``sgd``."""
+    dqn_batch: int = 32
+    """DQN: minibatch size per run."""
+    dqn_buffer: int = 20000
+    """DQN: replay capacity per run (steps)."""
+    dqn_learning_starts: int = 500
+    """DQN: env steps before the first update."""
+    dqn_train_every: int = 4
+    """DQN: env steps between gradient steps."""
+    dqn_target: str = "soft"
+    """DQN: target network ``soft`` (Polyak, rate ``dqn_tau``), ``hard`` (copy every ``dqn_target_every`` updates)
+    or ``none``."""
+    dqn_tau: float = 0.01
+    """DQN: soft target update rate."""
+    dqn_target_every: int = 250
+    """DQN: hard target update period in gradient steps."""
+    dqn_double: bool = False
+    """DQN: double DQN targets."""
+    dqn_reward_scale: float = 0.01
+    """DQN: the network learns Q times this (rewards are hundreds of kW); values are reported unscaled."""
+    dqn_bias: bool = True
+    """DQN: biases in the Q-network."""
+    dqn_init: str = "default"
+    """DQN: ``default`` (nn.Linear's uniform init, per-run seeded) or ``zeros``."""
 
     def __post_init__(self):
         self.validate()
@@ -79,12 +126,30 @@ class TrainConfig:
     def learners_count(self) -> int:
         return len(self.learners)
 
+    @property
+    def learner_kinds(self) -> tuple[str, ...]:
+        return tuple(learner_kind(n) for n in self.learners)
+
+    @property
+    def has_dqn(self) -> bool:
+        return "dqn" in self.learner_kinds
+
+    def dqn_settings(self):
+        from agents.dqn import DQNSettings
+
+        return DQNSettings(hidden=tuple(self.dqn_hidden), input=self.dqn_input, lr=self.dqn_lr,
+                           optimizer=self.dqn_optimizer, batch_size=self.dqn_batch, buffer_size=self.dqn_buffer,
+                           learning_starts=self.dqn_learning_starts, train_every=self.dqn_train_every,
+                           target=self.dqn_target, tau=self.dqn_tau, target_every=self.dqn_target_every,
+                           double_dqn=self.dqn_double, reward_scale=self.dqn_reward_scale, bias=self.dqn_bias,
+                           init=self.dqn_init)
+
     def schedule_specs(self) -> list[ScheduleSpec]:
         extra = dict(alpha1=self.alpha1, step_factor=self.sbd_factor, step_episodes=self.sbd_episodes,
                      reciprocal_decay=self.rbd_decay)
         out = []
         for name in self.learners:
-            spec = ScheduleSpec.parse(name)
+            spec = ScheduleSpec.parse(learner_schedule(name))
             out.append(spec if spec.kind == "constant" else replace(spec, **extra))
         return out
 
@@ -119,6 +184,11 @@ class TrainConfig:
                 bad(f.name, f"expected a finite number, got {v!r}")
             if kind == "names" and (not isinstance(v, tuple) or not all(isinstance(x, str) for x in v)):
                 bad(f.name, f"expected a list of names, got {v!r}")
+            if kind == "ints" and (not isinstance(v, tuple) or not all(isinstance(x, int) and not isinstance(x, bool)
+                                                                     and x >= 1 for x in v)):
+                bad(f.name, f"expected a list of whole numbers >= 1, got {v!r}")
+            if kind == "bool" and not isinstance(v, bool):
+                bad(f.name, f"expected true or false, got {v!r}")
             if kind == "numbers" and v is not None and (
                     not isinstance(v, tuple) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                         and math.isfinite(x) for x in v)):
@@ -126,9 +196,11 @@ class TrainConfig:
         if not self.learners:
             bad("learners", "at least one learner is needed")
         for name in self.learners:
-            if name == "dqn":
-                bad("learners", "the dqn learner is not available yet; use exd, sbd, rbd or constant:EPS")
-            ScheduleSpec.parse(name)
+            try:
+                ScheduleSpec.parse(learner_schedule(name))
+            except InputError as exc:
+                bad("learners", f"{name!r}: {exc.message}; expected exd, sbd, rbd, constant:EPS, dqn or dqn:SCHEDULE")
+        self._validate_dqn(bad)
         LamMethod.parse(self.lam)
         for name in ("mu", "lam_threshold", "soc0", "alpha1", "sbd_factor", "gamma"):
             v = getattr(self, name)
@@ -158,10 +230,33 @@ class TrainConfig:
         if self.rbd_decay < 0:
             bad("rbd_decay", f"expected a number >= 0, got {self.rbd_decay!r}")
 
+    def _validate_dqn(self, bad) -> None:
+        choices = {"dqn_input": ("features", "one_hot"), "dqn_optimizer": ("adam", "sgd"),
+                   "dqn_target": ("soft", "hard", "none"), "dqn_init": ("default", "zeros")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                bad(name, f"expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        for name in ("dqn_batch", "dqn_buffer", "dqn_train_every", "dqn_target_every"):
+            if getattr(self, name) < 1:
+                bad(name, f"expected a whole number >= 1, got {getattr(self, name)!r}")
+        if self.dqn_learning_starts < 0:
+            bad("dqn_learning_starts", f"expected a whole number >= 0, got {self.dqn_learning_starts!r}")
+        if not self.dqn_lr > 0:
+            bad("dqn_lr", f"expected a learning rate > 0, got {self.dqn_lr!r}")
+        if not 0.0 < self.dqn_tau <= 1.0:
+            bad("dqn_tau", f"expected a rate in (0, 1], got {self.dqn_tau!r}")
+        if not self.dqn_reward_scale > 0:
+            bad("dqn_reward_scale", f"expected a number > 0, got {self.dqn_reward_scale!r}")
+        if self.has_dqn and self.dtype != "float32":
+            bad("dtype", "DQN learners run in float32")
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["learners"] = list(self.learners)
         d["weights"] = list(self.weights) if self.weights is not None else None
+        d["dqn_hidden"] = list(self.dqn_hidden)
+        if not self.has_dqn:  # keep tabular configurations (and their files and tables) free of unused fields
+            d = {k: v for k, v in d.items() if not k.startswith("dqn_")}
         return d
 
     @classmethod
@@ -172,7 +267,7 @@ class TrainConfig:
             raise InputError(f"unknown key; expected one of {', '.join(sorted(known))}", source=source,
                              field=unknown[0])
         data = dict(data)
-        for key in ("learners", "weights"):
+        for key in ("learners", "weights", "dqn_hidden"):
             value = data.get(key)
             if isinstance(value, str) and key == "learners":
                 value = [value]
@@ -202,9 +297,9 @@ def config_labels(configs: list[TrainConfig]) -> list[str]:
         if len(same) < 2:
             continue
         dicts = [configs[i].to_dict() for i in same]
-        differing = [k for k in dicts[0] if any(d[k] != dicts[0][k] for d in dicts[1:])]
+        differing = [k for k in dicts[0] if any(d.get(k) != dicts[0][k] for d in dicts[1:])]
         for i, d in zip(same, dicts):
-            out[i] = label + " " + " ".join(f"{k}={d[k]}" for k in differing)
+            out[i] = label + " " + " ".join(f"{k}={d.get(k)}" for k in differing)
     return out
 
 

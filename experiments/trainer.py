@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from agents.ensemble import EnsembleAgent
-from agents.policy import TabularEnsemblePolicy, safe_load
+from agents.ensemble import AgentState, EnsembleAgent
+from agents.policy import EnsembleController, TabularEnsemblePolicy, safe_load
 from agents.tabular import TabularLearners
 from ems.controllers import ThermostatController
 from ems.errors import InputError
@@ -88,10 +88,11 @@ class Trainer:
         self.stepper = CycleStepper(cfg.cycle, self.params, n_levels=cfg.n_levels, device=self.device,
                                     dtype=self.dtype)
         self.grid = StateGrid(power_bins=cfg.power_bins, soc_bins=cfg.soc_bins)
-        self.learners = TabularLearners(batch.schedule, self.grid.n_states, self.stepper.n_actions,
-                                        update=cfg.update, device=self.device, dtype=self.dtype)
-        self.agent = EnsembleAgent([self.learners], batch.lam_method, batch.weights.to(self.dtype),
-                                   batch.threshold, self.stepper.egu_levels_kw)
+        groups = self._learner_groups(batch)
+        # the one stacked table of an all-tabular ensemble (the fused kernel and policy files use it)
+        self.learners = groups[0] if len(groups) == 1 and groups[0].kind == "tabular" else None
+        self.agent = EnsembleAgent(groups, batch.lam_method, batch.weights.to(self.dtype), batch.threshold,
+                                   self.stepper.egu_levels_kw)
         self.episodes_done = 0
         self.backend = self._choose_backend(backend)
         self.history: dict[str, list[torch.Tensor]] = {k: [] for k in EPISODE_KEYS}
@@ -100,6 +101,28 @@ class Trainer:
     @property
     def n_runs(self) -> int:
         return self.batch.n_runs
+
+    def _learner_groups(self, batch: RunBatch) -> list:
+        """One group per stretch of learners of one kind: tabular learners share a table, DQN learners a loss."""
+        cfg = batch.base
+        kinds = cfg.learner_kinds
+        groups, start = [], 0
+        while start < len(kinds):
+            stop = start
+            while stop < len(kinds) and kinds[stop] == kinds[start]:
+                stop += 1
+            schedule = batch.schedule.select(start, stop)
+            if kinds[start] == "tabular":
+                groups.append(TabularLearners(schedule, self.grid.n_states, self.stepper.n_actions, lane_offset=start,
+                                              update=cfg.update, device=self.device, dtype=self.dtype))
+            else:
+                from agents.dqn import DQNLearners
+
+                groups.append(DQNLearners(schedule, batch.seeds, self.grid.n_states, self.stepper.n_actions,
+                                          batch.gamma, cfg.dqn_settings(), lane_offset=start,
+                                          demand_scale_kw=self.grid.power_max_kw, device=self.device))
+            start = stop
+        return groups
 
     def _choose_backend(self, backend: str) -> str:
         if backend not in BACKENDS:
@@ -141,7 +164,8 @@ class Trainer:
         gamma = b.gamma
         acc = MetricAccumulator(stepper.powertrain, (n_runs,), device=self.device)
         reward_sum = torch.zeros(n_runs, dtype=torch.float64, device=self.device)
-        state = grid.index(demand[0].expand(n_runs), soc)
+        p_dem = demand[0].expand(n_runs)
+        state = AgentState(grid.index(p_dem, soc), p_dem, soc)
         theta = agent.theta(episode).to(self.device) if explore else None
         watch = FiniteWatch(("soc", "reward"), n_runs, self.device)
         block = max(1, min(n_steps, (1 << 18) // max(1, n_runs * (2 * agent.n_learners + 1))))
@@ -150,12 +174,13 @@ class Trainer:
                 draws = agent.draws(seeds, episode, t, min(t + block, n_steps))
             k = t % block
             action, proposals = agent.act(state, theta, draws.explore_u[k], draws.random_action[k], draws.lam_y[k])
-            p_dem = demand[t].expand(n_runs)
+            p_dem = state.power_demand_kw
             flow, reward, executed = stepper.transition(soc, p_dem, action)
             soc_next = flow.soc_next
-            next_state = grid.index(demand[(t + 1) % n_steps].expand(n_runs), soc_next)
+            p_next = demand[(t + 1) % n_steps].expand(n_runs)
+            next_state = AgentState(grid.index(p_next, soc_next), p_next, soc_next)
             if learn:
-                agent.learn(state, executed, reward, next_state, lr, gamma, proposals)
+                agent.learn(state, executed, reward, next_state, lr, gamma, proposals, episode=episode, step=t)
             acc.add(soc, flow)
             watch.observe(t, soc_next, reward)
             reward_sum += reward
@@ -184,8 +209,12 @@ class Trainer:
     def history_tensors(self) -> dict[str, torch.Tensor]:
         return {k: torch.stack(v) if v else torch.empty(0, self.n_runs) for k, v in self.history.items()}
 
-    def policy(self, run: int | None = None) -> TabularEnsemblePolicy:
+    def policy(self, run: int | None = None):
+        """The greedy controller: a :class:`TabularEnsemblePolicy` for tabular ensembles, else an
+        :class:`EnsembleController` over the live learners (one vehicle per run)."""
         b = self.batch
+        if self.learners is None:
+            return EnsembleController(self.agent, self.grid, b.seeds)
         return TabularEnsemblePolicy(self.learners.q, self.stepper.egu_levels_kw, self.grid, b.lam_method,
                                      b.weights.to(self.dtype), b.threshold, b.seeds, run=run)
 
@@ -246,7 +275,15 @@ def save_policy(trainer: Trainer, path: Path) -> None:
     import io
 
     buf = io.BytesIO()
-    torch.save(trainer.policy().to_state([c.to_dict() for c in trainer.batch.configs]), buf)
+    configs = [c.to_dict() for c in trainer.batch.configs]
+    if trainer.learners is not None:
+        state = trainer.policy().to_state(configs)
+    else:
+        from agents.policy import ENSEMBLE_POLICY_FORMAT
+
+        state = {"format": ENSEMBLE_POLICY_FORMAT, "configs": configs, "seeds": trainer.batch.seeds.cpu(),
+                 "agent": {k: {kk: vv.cpu() for kk, vv in v.items()} for k, v in trainer.agent.state_dict().items()}}
+    torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 

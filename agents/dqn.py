@@ -1,0 +1,373 @@
+"""DQN base learners built from TorchRL's parts, many independent runs trained as one batch.
+
+Each of the ``R`` runs of a batch has its own Q-network, target network, replay buffer, optimizer state
+and exploration schedule; they are held as stacked tensors so that one call serves all runs:
+
+* the Q-network is TorchRL's :class:`~torchrl.modules.MLP` whose layers are :class:`StackedLinear`
+  (weights ``[R, out, in]``, evaluated with batched matrix products), wrapped in a
+  :class:`~torchrl.modules.QValueActor`;
+* the loss is :class:`~torchrl.objectives.DQNLoss` (double DQN optional) with ``reduction="none"``: the
+  objective is ``sum over runs of mean over the run's minibatch of (Q - y)^2 / 2``, so each run's gradient
+  is exactly the gradient of its own loss, whatever else is in the batch;
+* the replay memory is a :class:`~torchrl.data.ReplayBuffer` on a
+  :class:`~torchrl.data.LazyTensorStorage` of time slots, each holding every run's transition ``[R]``; :class:`RunSampler` draws each run's minibatch
+  from its own column with the counter-based random numbers of :mod:`agents.rng` (purpose ``REPLAY``);
+* the target network follows :class:`~torchrl.objectives.SoftUpdate` or
+  :class:`~torchrl.objectives.HardUpdate` (or is absent);
+* exploration is epsilon-greedy with epsilon from the same :class:`~agents.schedules.BatchedSchedule` as
+  the tabular learners and the same draws (the ensemble passes them in), so the LAM and the trainer treat
+  a DQN learner exactly like a tabular one.
+
+Initial weights come from a generator seeded by ``hash(seed, INIT, lane)``, so a run's numbers do not
+depend on the batch around it.
+
+The tabular learner is the special case of a one-hot input, no hidden layer, no bias, zero initial
+weights, no target network, a replay of one and SGD at the tabular learning rate (a test checks that the
+two make the same updates).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.modules import MLP, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+
+from agents import rng
+from agents.schedules import BatchedSchedule
+
+INPUTS = ("features", "one_hot")
+TARGETS = ("soft", "hard", "none")
+OPTIMIZERS = ("adam", "sgd")
+INITS = ("default", "zeros")
+
+
+@dataclass(frozen=True)
+class DQNSettings:
+    """Hyperparameters shared by every run of a batch (they fix shapes and the optimizer)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    input: str = "features"  # normalized [P_dem, SoC], or the one-hot tabular state code
+    lr: float = 1e-3
+    optimizer: str = "adam"
+    batch_size: int = 32
+    buffer_size: int = 20000
+    learning_starts: int = 500  # env steps before the first update
+    train_every: int = 1  # env steps between updates
+    target: str = "soft"
+    tau: float = 0.01  # soft target update rate
+    target_every: int = 1000  # hard target update period (updates)
+    double_dqn: bool = False
+    reward_scale: float = 0.01  # the network learns Q * reward_scale; values are reported unscaled
+    bias: bool = True
+    init: str = "default"
+
+
+class StackedLinear(nn.Module):
+    """``R`` independent linear layers: ``x [R, B, in] -> [R, B, out]`` in one batched matrix product.
+
+    A drop-in ``layer_class`` for :class:`torchrl.modules.MLP`.
+    """
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True, device=None, dtype=None, *,
+                 n_runs: int):
+        super().__init__()
+        self.in_features, self.out_features, self.n_runs = in_features, out_features, n_runs
+        kw = dict(device=device, dtype=dtype)
+        self.weight = nn.Parameter(torch.zeros(n_runs, out_features, in_features, **kw))
+        self.bias = nn.Parameter(torch.zeros(n_runs, out_features, **kw)) if bias else None
+
+    def reset_run(self, run: int, generator: torch.Generator) -> None:
+        """``nn.Linear``'s initialization for one run, from that run's generator."""
+        bound = 1.0 / math.sqrt(self.in_features) if self.in_features > 0 else 0.0
+        with torch.no_grad():
+            w = torch.empty(self.out_features, self.in_features, dtype=torch.float64)
+            w.uniform_(-bound, bound, generator=generator)
+            self.weight[run].copy_(w)
+            if self.bias is not None:
+                b = torch.empty(self.out_features, dtype=torch.float64).uniform_(-bound, bound, generator=generator)
+                self.bias[run].copy_(b)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = torch.bmm(x, self.weight.transpose(1, 2))
+        return y if self.bias is None else y + self.bias.unsqueeze(1)
+
+    def extra_repr(self) -> str:
+        return f"runs={self.n_runs}, in={self.in_features}, out={self.out_features}, bias={self.bias is not None}"
+
+
+class RunSampler(Sampler):
+    """Minibatch indices for a ``[time, run]`` storage: each run samples its own column with its own seed.
+
+    Before each ``sample`` the learner sets :attr:`key` to ``(episode, step)``; the draw for run ``r`` and
+    slot ``k`` is ``hash(seed_r, episode, step, REPLAY, lane_base + k) mod filled``.
+    """
+
+    def __init__(self, seeds: Tensor, per_run: int, lane_base: int = 0):
+        super().__init__()
+        self.seeds = seeds
+        self.per_run = per_run
+        self.lane_base = lane_base
+        self.key = (0, 0)
+
+    def sample(self, storage, batch_size: int):
+        n_runs = self.seeds.numel()
+        if batch_size != n_runs * self.per_run:
+            raise ValueError(f"batch of {batch_size} for {n_runs} runs x {self.per_run}")
+        filled = len(storage)  # time slots written (each holds every run)
+        if filled <= 0:
+            raise RuntimeError("the replay buffer is empty")
+        episode, step = self.key
+        lanes = torch.arange(self.lane_base, self.lane_base + self.per_run, device=self.seeds.device)
+        h = rng.hash_keys(self.seeds.unsqueeze(-1), episode, step, rng.Purpose.REPLAY, lanes)  # [R, K]
+        time_idx = rng.to_index(h, filled).reshape(-1)
+        run_idx = torch.arange(n_runs, device=self.seeds.device).repeat_interleave(self.per_run)
+        return (time_idx, run_idx), {}
+
+    def _empty(self):
+        pass
+
+    def dumps(self, path):
+        pass
+
+    def loads(self, path):
+        pass
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state_dict) -> None:
+        pass
+
+
+def make_q_network(n_runs: int, in_features: int, n_actions: int, settings: DQNSettings, device=None) -> MLP:
+    """TorchRL's MLP with stacked layers: ``[R, B, in] -> [R, B, A]``."""
+    return MLP(in_features=in_features, out_features=n_actions, num_cells=list(settings.hidden),
+               activation_class=nn.ReLU, layer_class=StackedLinear,
+               layer_kwargs={"n_runs": n_runs, "bias": settings.bias}, bias_last_layer=settings.bias,
+               device=device)
+
+
+class DQNLearners:
+    """``L`` DQN learners for each of ``R`` runs: the ensemble's group interface (see :mod:`agents.ensemble`).
+
+    Args:
+        schedule: E2E exploration schedule ``[R, L]``.
+        seeds: ``[R]`` run seeds (initialization and replay sampling).
+        n_states: size of the tabular state code (for the one-hot input).
+        n_actions: EGU levels.
+        gamma: ``[R]`` discount factors.
+        lane_offset: index of the first of these learners in the ensemble.
+        demand_scale_kw: demand that maps to 1 in the normalized input.
+    """
+
+    kind = "dqn"
+
+    def __init__(self, schedule: BatchedSchedule, seeds: Tensor, n_states: int, n_actions: int, gamma: Tensor,
+                 settings: DQNSettings = DQNSettings(), *, lane_offset: int = 0, demand_scale_kw: float = 253.0,
+                 soc_range: tuple[float, float] = (0.0, 1.0), device=None):
+        self.schedule = schedule
+        self.settings = s = settings
+        self.n_runs, self.n_learners = schedule.shape
+        self.n_states, self.n_actions = n_states, n_actions
+        self.lane_offset = lane_offset
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.seeds = seeds.to(self.device)
+        self.demand_scale_kw = demand_scale_kw
+        self.soc_range = soc_range
+        self.in_features = n_states if s.input == "one_hot" else 2
+        self.env_steps = 0
+        self.updates = 0
+        self.members = [self._make_member(l, gamma) for l in range(self.n_learners)]
+
+    # --- construction ------------------------------------------------------------------------------------
+    def _make_member(self, l: int, gamma: Tensor) -> dict:
+        s, R = self.settings, self.n_runs
+        net = make_q_network(R, self.in_features, self.n_actions, s, device=self.device)
+        lane = self.lane_offset + l
+        layers = [m for m in net.modules() if isinstance(m, StackedLinear)]
+        for r, seed in enumerate(self.seeds.tolist()):
+            g = torch.Generator().manual_seed(rng.hash_int(seed, 0, 0, rng.Purpose.INIT, lane))
+            for layer in layers:
+                if s.init == "zeros":
+                    with torch.no_grad():
+                        layer.weight[r].zero_()
+                        if layer.bias is not None:
+                            layer.bias[r].zero_()
+                else:
+                    layer.reset_run(r, g)
+        actor = QValueActor(TensorDictModule(net, in_keys=["observation"], out_keys=["action_value"]),
+                            in_keys=["observation"], action_space="categorical")
+        loss = DQNLoss(actor, loss_function="l2", delay_value=s.target != "none", double_dqn=s.double_dqn,
+                       action_space="categorical", reduction="none")
+        with warnings.catch_warnings():  # TorchRL copies the per-run gamma tensor with torch.tensor()
+            warnings.simplefilter("ignore", UserWarning)
+            loss.make_value_estimator(gamma=gamma.to(self.device, torch.float32).view(R, 1, 1))
+        params = list(loss.value_network_params.values(True, True))
+        opt = (torch.optim.Adam(params, lr=s.lr) if s.optimizer == "adam" else torch.optim.SGD(params, lr=s.lr))
+        updater = None
+        if s.target == "soft":
+            updater = SoftUpdate(loss, tau=s.tau)
+        elif s.target == "hard":
+            updater = HardUpdate(loss, value_network_update_interval=s.target_every)
+        storage = LazyTensorStorage(s.buffer_size, device=self.device)  # [time] slots of [R] runs
+        sampler = RunSampler(self.seeds, s.batch_size, lane_base=lane * s.batch_size)
+        buffer = ReplayBuffer(storage=storage, sampler=sampler, batch_size=R * s.batch_size)
+        return {"net": net, "actor": actor, "loss": loss, "opt": opt, "updater": updater, "buffer": buffer,
+                "sampler": sampler}
+
+    # --- inputs ------------------------------------------------------------------------------------------
+    def features(self, state) -> Tensor:
+        """Network input ``[R, in]`` of an :class:`~agents.ensemble.AgentState`."""
+        if self.settings.input == "one_hot":
+            return nn.functional.one_hot(state.index, self.n_states).to(torch.float32)
+        lo, hi = self.soc_range
+        return torch.stack((state.power_demand_kw.to(torch.float32) / self.demand_scale_kw,
+                            (state.soc.to(torch.float32) - lo) / (hi - lo)), dim=-1)
+
+    def q_values(self, x: Tensor, member: int) -> Tensor:
+        """``[R, A]`` unscaled Q-values of member ``member`` at inputs ``x [R, in]``."""
+        with torch.no_grad():
+            return self.members[member]["net"](x.unsqueeze(1)).squeeze(1) / self.settings.reward_scale
+
+    # --- the group interface -----------------------------------------------------------------------------
+    def theta(self, episode: int) -> Tensor:
+        return self.schedule(episode)
+
+    def propose(self, state, theta: Tensor | None = None, explore_u: Tensor | None = None,
+                random_action: Tensor | None = None):
+        x = self.features(state)
+        props, values = [], []
+        for l in range(self.n_learners):
+            q = self.q_values(x, l)
+            greedy_q, greedy = q.max(-1)
+            if theta is None:
+                a = greedy
+            else:
+                a = torch.where(explore_u[:, l] < theta[:, l], random_action[:, l], greedy)
+            props.append(a)
+            values.append(q.gather(-1, a.unsqueeze(-1)).squeeze(-1))
+        return torch.stack(props, -1), torch.stack(values, -1)
+
+    def learn(self, state, executed: Tensor, reward: Tensor, next_state, lr: Tensor, gamma: Tensor,
+              proposals: Tensor, *, episode: int = 0, step: int = 0) -> None:
+        """Store the transition of every run and, on schedule, take one gradient step per member.
+
+        ``lr`` (the tabular learning-rate schedule) and ``gamma`` (fixed in the loss) are not used here.
+        """
+        s, R = self.settings, self.n_runs
+        x, x_next = self.features(state), self.features(next_state)
+        r = (reward.to(torch.float32) * s.reward_scale).view(R, 1)
+        no = torch.zeros(R, 1, dtype=torch.bool, device=self.device)
+        td = TensorDict({"observation": x, "action": executed.long(),
+                         "next": {"observation": x_next, "reward": r, "done": no, "terminated": no}},
+                        batch_size=[R], device=self.device)
+        self.env_steps += 1
+        ready = self.env_steps >= max(1, s.learning_starts) and self.env_steps % s.train_every == 0
+        for m in self.members:
+            m["buffer"].extend(td.unsqueeze(0))
+            if not ready:
+                continue
+            m["sampler"].key = (episode, step)
+            batch = m["buffer"].sample().reshape(R, s.batch_size)
+            loss = m["loss"](batch)["loss"].reshape(R, s.batch_size)
+            objective = 0.5 * loss.mean(-1).sum()
+            m["opt"].zero_grad(set_to_none=True)
+            objective.backward()
+            m["opt"].step()
+            if m["updater"] is not None:
+                m["updater"].step()
+        if ready:
+            self.updates += 1
+
+    # --- checkpoints: plain tensors only -----------------------------------------------------------------
+    def state_dict(self) -> dict:
+        out = {"env_steps": torch.tensor(self.env_steps), "updates": torch.tensor(self.updates)}
+        for l, m in enumerate(self.members):
+            for k, v in m["loss"].state_dict().items():
+                out[f"m{l}/loss/{k}"] = v.detach().clone()
+            _flatten_into(out, f"m{l}/opt", m["opt"].state_dict())
+            buf = m["buffer"]
+            out[f"m{l}/rb/cursor"] = torch.tensor(int(buf._writer._cursor))
+            out[f"m{l}/rb/len"] = torch.tensor(len(buf))
+            if len(buf):
+                data = buf.storage._storage[: len(buf)]
+                for k, v in data.flatten_keys("/").items():
+                    out[f"m{l}/rb/data/{k}"] = v.clone()
+            if isinstance(m["updater"], HardUpdate):
+                out[f"m{l}/hard_counter"] = torch.tensor(int(m["updater"].counter))
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        self.env_steps = int(state["env_steps"])
+        self.updates = int(state["updates"])
+        for l, m in enumerate(self.members):
+            prefix = f"m{l}/loss/"
+            m["loss"].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+            m["opt"].load_state_dict(_unflatten(state, f"m{l}/opt"))
+            buf = m["buffer"]
+            n = int(state[f"m{l}/rb/len"])
+            if n:
+                prefix = f"m{l}/rb/data/"
+                data = TensorDict({k[len(prefix):]: v.to(self.device) for k, v in state.items()
+                                   if k.startswith(prefix)}).unflatten_keys("/")
+                data.batch_size = [n, self.n_runs]
+                buf.empty()
+                buf.extend(data)
+            buf._writer._cursor = int(state[f"m{l}/rb/cursor"])
+            if isinstance(m["updater"], HardUpdate) and f"m{l}/hard_counter" in state:
+                m["updater"].counter = int(state[f"m{l}/hard_counter"])
+
+
+def _flatten_into(out: dict, prefix: str, value) -> None:
+    """Nested dicts/lists of tensors and numbers into ``out`` as ``prefix/key`` tensors."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten_into(out, f"{prefix}/d:{k}", v)
+    elif isinstance(value, (list, tuple)):
+        out[f"{prefix}/n"] = torch.tensor(len(value))
+        for i, v in enumerate(value):
+            _flatten_into(out, f"{prefix}/l:{i}", v)
+    elif isinstance(value, Tensor):
+        out[prefix] = value.detach().clone()
+    elif isinstance(value, bool) or value is None:
+        out[prefix + "/b"] = torch.tensor(-1 if value is None else int(value))
+    elif isinstance(value, int):
+        out[prefix + "/i"] = torch.tensor(value)
+    elif isinstance(value, float):
+        out[prefix + "/f"] = torch.tensor(value, dtype=torch.float64)
+    else:
+        raise TypeError(f"cannot store {type(value).__name__} at {prefix}")
+
+
+def _unflatten(state: dict, prefix: str):
+    keys = [k for k in state if k == prefix or k.startswith(prefix + "/")]
+    if prefix in state:
+        return state[prefix]
+    for suffix, cast in (("/i", int), ("/f", float)):
+        if prefix + suffix in state:
+            return cast(state[prefix + suffix])
+    if prefix + "/b" in state:
+        v = int(state[prefix + "/b"])
+        return None if v < 0 else bool(v)
+    if prefix + "/n" in state:
+        return [_unflatten(state, f"{prefix}/l:{i}") for i in range(int(state[prefix + "/n"]))]
+    out = {}
+    for k in keys:
+        rest = k[len(prefix) + 1:]
+        head = rest.split("/", 1)[0]
+        if not head.startswith("d:"):
+            continue
+        name = head[2:]
+        key = int(name) if name.lstrip("-").isdigit() else name
+        if key not in out:
+            out[key] = _unflatten(state, f"{prefix}/{head}")
+    return out

@@ -1,0 +1,134 @@
+"""DQN base learners: the tabular special case, batching, mixed ensembles, checkpoints and the CLI."""
+
+import json
+import warnings
+
+import pytest
+import torch
+
+import ems.cycles
+from agents.dqn import DQNLearners, DQNSettings, StackedLinear
+from agents.ensemble import AgentState
+from agents.schedules import BatchedSchedule, ScheduleSpec
+from agents.tabular import TabularLearners
+from experiments.cli import main
+from experiments.config import RunBatch, TrainConfig
+from experiments.trainer import Trainer, train
+
+warnings.filterwarnings("ignore", message="To copy construct from a tensor")
+
+S, A = 240, 11
+
+
+@pytest.fixture(scope="module")
+def short_cycle(tmp_path_factory):
+    """Five minutes of tow1's busiest part."""
+    c = ems.cycles.load("tow1")
+    path = tmp_path_factory.mktemp("cycles") / "short.csv"
+    rows = "".join(f"{t},{c.power_demand_kw[1800 + t]:.3f}\n" for t in range(300))
+    path.write_text("time_s,power_demand_kw\n" + rows)
+    return str(path)
+
+
+def _state(index):
+    zeros = torch.zeros(index.shape)
+    return AgentState(index, zeros, zeros)
+
+
+def test_one_hot_linear_dqn_makes_the_tabular_updates():
+    """One-hot input, no hidden layer, no bias, zero init, no target network, a replay of one, SGD at lr."""
+    R, lr = 3, 0.5
+    gamma = torch.tensor([0.9, 0.5, 0.0])
+    sched = BatchedSchedule([ScheduleSpec("exd")] * R, shape=(R, 1))
+    tab = TabularLearners(sched, S, A)
+    dqn = DQNLearners(sched, torch.arange(R), S, A, gamma,
+                      DQNSettings(hidden=(), input="one_hot", lr=lr, optimizer="sgd", batch_size=1, buffer_size=1,
+                                  learning_starts=1, train_every=1, target="none", reward_scale=1.0, bias=False,
+                                  init="zeros"))
+    layer = next(m for m in dqn.members[0]["net"].modules() if isinstance(m, StackedLinear))
+    g = torch.Generator().manual_seed(0)
+    # a short fixed trajectory that revisits a few states, so the targets use values already learned
+    states = torch.randint(0, 6, (41, R), generator=g)
+    for t in range(40):
+        s, s_next = _state(states[t]), _state(states[t + 1])
+        executed = torch.randint(0, A, (R,), generator=g)
+        reward = -torch.rand(R, generator=g) * 100
+        tab.learn(s, executed, reward, s_next, torch.full((R,), lr), gamma, executed.unsqueeze(-1))
+        dqn.learn(s, executed, reward, s_next, None, None, executed.unsqueeze(-1), episode=1, step=t)
+        q_dqn = layer.weight.detach().transpose(1, 2)  # [R, S, A]
+        torch.testing.assert_close(q_dqn, tab.q[:, 0], rtol=1e-6, atol=1e-5)
+    assert float(tab.q.abs().sum()) > 0
+    # and they propose the same greedy actions with the same values
+    probe = _state(torch.arange(R))
+    pt, vt = tab.propose(probe)
+    pd, vd = dqn.propose(probe)
+    assert torch.equal(pt, pd)
+    torch.testing.assert_close(vt, vd)
+
+
+def _dqn_config(cycle, **kw):
+    base = dict(learners=("dqn",), episodes=2, cycle=cycle, dqn_hidden=(16,), dqn_learning_starts=20,
+                dqn_batch=8, dqn_buffer=500)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_a_dqn_run_is_the_same_alone_or_inside_a_batch(short_cycle):
+    cfg = _dqn_config(short_cycle)
+    alone = Trainer(RunBatch.build([cfg], [5]), backend="general")
+    batch = Trainer(RunBatch.build([cfg] * 3, [4, 5, 6]), backend="general")
+    ha = [alone.train_episode() for _ in range(2)]
+    hb = [batch.train_episode() for _ in range(2)]
+    for ea, eb in zip(ha, hb):
+        torch.testing.assert_close(ea["oec_MJ"][0], eb["oec_MJ"][1], rtol=1e-5, atol=1e-4)
+    wa = alone.agent.groups[0].members[0]["loss"].value_network_params
+    wb = batch.agent.groups[0].members[0]["loss"].value_network_params
+    for (k, va), (_, vb) in zip(wa.items(True, True), wb.items(True, True)):
+        torch.testing.assert_close(va[0], vb[1], rtol=1e-4, atol=1e-5, msg=k)
+    # different seeds start from different networks
+    first = next(iter(wb.values(True, True)))
+    assert not torch.equal(first[0], first[1])
+
+
+def test_mixed_ensemble_trains_from_the_cli(capsys, tmp_path, short_cycle):
+    args = ["train", "--json", "--no-tensorboard", "--learner", "sbd", "--learner", "dqn", "--lam", "weighted",
+            "--mu", "0.9", "--episodes", "2", "--runs", "2", "--cycle", short_cycle, "--dqn-hidden", "16",
+            "--dqn-learning-starts", "20", "--out", str(tmp_path / "mixed")]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["backend"] == "general"
+    assert len(out["runs"]) == 2 and len(out["runs"][0]["episodes"]) == 2
+    assert 0 < out["runs"][0]["greedy"]["energy_efficiency"] < 1
+    policy = torch.load(tmp_path / "mixed" / "policy.pt", weights_only=True)
+    assert policy["format"] == "ems-ensemble-policy-v1"
+    assert main(["simulate", "--cycle", short_cycle, "--controller", f"policy:{tmp_path / 'mixed' / 'policy.pt'}"]) == 2
+    assert "neural" in capsys.readouterr().err
+
+
+def test_dqn_alone_from_the_cli_and_bad_settings_exit_2(capsys, tmp_path, short_cycle):
+    assert main(["train", "--json", "--no-tensorboard", "--learner", "dqn:sbd", "--episodes", "1", "--cycle",
+                 short_cycle, "--dqn-hidden", "8", "8", "--double-dqn", "--dqn-target", "hard",
+                 "--out", str(tmp_path / "d")]) == 0
+    capsys.readouterr()
+    assert main(["train", "--learner", "dqn", "--dqn-target", "sometimes", "--out", str(tmp_path / "x")]) == 2
+    assert main(["train", "--learner", "dqn:warm", "--out", str(tmp_path / "y")]) == 2
+    err = capsys.readouterr().err
+    assert "dqn:warm" in err and err.count("error:") == 2
+
+
+def test_dqn_checkpoint_resume_continues_identically(tmp_path, short_cycle):
+    cfg = _dqn_config(short_cycle, episodes=3, dqn_target="hard", dqn_target_every=5, learners=("exd", "dqn"),
+                      lam="maximum")
+    straight = train([cfg] * 2, [0, 1], tmp_path / "a", progress=False, tensorboard=False, evaluate=False,
+                     compare_thermostat=False)
+    short = _dqn_config(short_cycle, episodes=2, dqn_target="hard", dqn_target_every=5, learners=("exd", "dqn"),
+                        lam="maximum")
+    train([short] * 2, [0, 1], tmp_path / "b", progress=False, tensorboard=False, evaluate=False,
+          compare_thermostat=False)
+    # continue the 2-episode run to 3 episodes from its checkpoint
+    ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
+    tr = Trainer(RunBatch.build([cfg] * 2, [0, 1]), backend="general")
+    tr.agent.load_state_dict(ckpt["agent"])
+    tr.episodes_done = 2
+    last = tr.train_episode()
+    assert torch.equal(last["oec_MJ"], straight.history["oec_MJ"][-1])
