@@ -28,6 +28,7 @@ two make the same updates).
 
 from __future__ import annotations
 
+import logging
 import math
 import warnings
 from dataclasses import dataclass
@@ -43,6 +44,9 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from agents import rng
 from agents.schedules import BatchedSchedule
+
+# TorchRL logs storage initializations at INFO on stdout, which would corrupt ``--json`` outputs
+logging.getLogger("torchrl").setLevel(max(logging.WARNING, logging.getLogger("torchrl").level))
 
 INPUTS = ("features", "one_hot")
 TARGETS = ("soft", "hard", "none")

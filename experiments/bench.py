@@ -2,7 +2,8 @@
 
 Paths: the naive one-vehicle Python loop (``benchmarks/naive_loop.py``, the reference), the general
 tensor pipeline eager and (optionally) under ``torch.compile``, and the fused Numba kernel, each at
-1, 64, 1024 and 16384 runs, as the median of repeated runs in one process.
+1, 64, 1024 and 16384 runs, as the median of repeated runs in one process; DQN training at 1 and 32
+runs (the batch speed-up).
 """
 
 from __future__ import annotations
@@ -41,10 +42,11 @@ def _short_cycle(steps: int):
     return Cycle(name=f"tow1[{steps}]", time_s=c.time_s[:steps], power_demand_kw=c.power_demand_kw[sl].copy())
 
 
-def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool = False) -> float:
+def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool = False,
+                 cfg: TrainConfig | None = None) -> float:
     from experiments.trainer import Trainer
 
-    cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
+    cfg = cfg or TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
     tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device, backend="general")
     tr.stepper.cycle = _short_cycle(steps)
     tr.stepper.demand_kw = tr.stepper.cycle.demand_tensor(device=tr.device, dtype=tr.dtype)
@@ -59,6 +61,15 @@ def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool =
             torch.cuda.synchronize()
 
     return _median_rate(once, n_runs * steps, repeats)
+
+
+DQN_RUNS = (1, 32)
+
+
+def dqn_rate(n_runs: int, steps: int, repeats: int, device) -> float:
+    """Env-steps/s of DQN training (a gradient step every 4 env steps, replay warm from the first step)."""
+    cfg = TrainConfig(learners=("dqn",), dqn_learning_starts=1)
+    return general_rate(n_runs, steps, repeats, device, cfg=cfg)
 
 
 def fused_rate(n_runs: int, repeats: int) -> float:
@@ -112,7 +123,7 @@ def decision_latency_us(samples: int = 20000) -> float:
 
 
 def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: bool = False, device=None,
-              weight_study: bool = True) -> dict:
+              weight_study: bool = True, dqn: bool = True) -> dict:
     dev = torch.device(device) if device is not None else torch.device("cpu")
     out: dict = {"device": str(dev), "threads": torch.get_num_threads(), "env_steps_per_s": {}}
     rates = out["env_steps_per_s"]
@@ -130,6 +141,9 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
         rates["general_compiled"] = {str(r): None for r in runs}
     if dev.type == "cpu":
         rates["fused"] = {str(r): fused_rate(r, repeats) for r in runs}
+    if dqn:
+        rates["dqn"] = {str(r): dqn_rate(r, general_steps, repeats, dev) for r in DQN_RUNS}
+        out["dqn_batch_speedup"] = {str(r): rates["dqn"][str(r)] / rates["dqn"]["1"] for r in DQN_RUNS}
     if naive:
         out["ratio_vs_naive"] = {path: {k: (v / naive if v else None) for k, v in d.items()}
                                  for path, d in rates.items() if path != "naive_loop"}
@@ -152,12 +166,15 @@ def format_table(res: dict) -> str:
     if res.get("weight_study_s") is not None:
         lines.append(f"weight study (225 runs x 125 episodes, fused): {res['weight_study_s']:.1f} s")
     lines.append(f"single-vehicle greedy decision: {res['decision_latency_us']:.2f} us (median)")
+    for r, ratio in res.get("dqn_batch_speedup", {}).items():
+        if r != "1":
+            lines.append(f"DQN: {r} runs in one batch make {ratio:.1f}x the env-steps/s of one run alone")
     return "\n".join(lines)
 
 
 def cmd_bench(args) -> int:
     runs = tuple(args.runs) if args.runs else RUNS
     res = run_bench(runs=runs, repeats=args.repeats, compiled=args.compiled, device=args.device,
-                    weight_study=not args.no_weight_study)
+                    weight_study=not args.no_weight_study, dqn=not getattr(args, "no_dqn", False))
     print(json.dumps(res) if args.json else format_table(res))
     return 0
