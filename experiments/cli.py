@@ -374,6 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=positive_int, default=3, help="timed repeats per figure (median)")
     p.add_argument("--compiled", action="store_true", help="also time the general pipeline under torch.compile")
     p.add_argument("--no-weight-study", action="store_true", help="skip the 225-run weight study timing")
+    p.add_argument("--no-dqn", action="store_true", help="skip the DQN batch timing")
     p.add_argument("--device", help="torch device for the general pipeline (default cpu)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=lambda a: __import__("experiments.bench", fromlist=["cmd_bench"]).cmd_bench(a))
