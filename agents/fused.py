@@ -80,8 +80,11 @@ def _state_index(p_dem, soc, k, power_bins, soc_bins):
 
 
 @nb.njit(inline="always")
-def _step(soc, p_dem, cmd, k, ocv_tab, res_tab, out):
-    """One powertrain step in float32, operation for operation as ``ems.physics.Powertrain.step``."""
+def _step(soc, p_dem, cmd, k, ocv_tab, res_tab):
+    """One powertrain step in float32, operation for operation as ``ems.physics.Powertrain.step``.
+
+    Returns the next SoC, the reward, the guard flag and the step's nine metric terms (float64, in the
+    order of ``ems.metrics._SUMS``)."""
     zero = np.float32(0.0)
     one = np.float32(1.0)
     guard = soc < k[K_SOC_REF]
@@ -116,16 +119,9 @@ def _step(soc, p_dem, cmd, k, ocv_tab, res_tab, out):
     below = max(k[K_SOC_REF] - soc, zero)
     reward = ((k[K_R_INI] - (loss_e + loss_b)) - k[K_MU_SOC] * below) - k[K_UNMET_PEN] * unmet
     dt = k[K_DT]
-    out[0] += np.float64(fuel * dt)
-    out[1] += np.float64(chem * dt)
-    out[2] += np.float64((p_dem - unmet) * dt)
-    out[3] += np.float64(unmet * dt)
-    out[4] += np.float64(surplus * dt)
-    out[5] += np.float64(loss_e * dt)
-    out[6] += np.float64(loss_b * dt)
-    out[7] += 1.0 if soc < k[K_SOC_REF] else 0.0
-    out[8] += 1.0 if (unmet > zero or surplus > zero) else 0.0
-    return soc_next, reward, guard
+    return (soc_next, reward, guard, np.float64(fuel * dt), np.float64(chem * dt), np.float64((p_dem - unmet) * dt),
+            np.float64(unmet * dt), np.float64(surplus * dt), np.float64(loss_e * dt), np.float64(loss_b * dt),
+            1.0 if soc < k[K_SOC_REF] else 0.0, 1.0 if (unmet > zero or surplus > zero) else 0.0)
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
@@ -144,7 +140,7 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
         for e in range(n_episodes):
             h_ep = _absorb(h_seed, episode0 + e)
             soc = soc0[r]
-            sums = out_sums[e, r]
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
             reward_sum = 0.0
             lr_e = lr[e, r]
             theta_e = theta[e, r]
@@ -181,15 +177,24 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                         power = levels[props[0]] * weights[r, 0]
                         for l in range(1, n_learners):
                             power = power + levels[props[l]] * weights[r, l]
-                        action = 0
-                        gap = abs(power - levels[0])
-                        for a in range(1, n_actions):
-                            g = abs(power - levels[a])
-                            if g < gap:
-                                gap = g
-                                action = a
+                        # the nearest level lies next to the first level >= power (levels increase), as in
+                        # agents.lam.snap_to_level: the same index as a full argmin over the levels
+                        hi = 1
+                        while hi < n_actions - 1 and levels[hi] < power:
+                            hi += 1
+                        action = hi if abs(power - levels[hi]) < abs(power - levels[hi - 1]) else hi - 1
                 p_dem = demand[t]
-                soc_next, reward, guard = _step(soc, p_dem, levels[action], k, ocv_tab, res_tab, sums)
+                (soc_next, reward, guard, m0, m1, m2, m3, m4, m5, m6, m7, m8) = _step(
+                    soc, p_dem, levels[action], k, ocv_tab, res_tab)
+                s0 += m0
+                s1 += m1
+                s2 += m2
+                s3 += m3
+                s4 += m4
+                s5 += m5
+                s6 += m6
+                s7 += m7
+                s8 += m8
                 if not (np.isfinite(soc_next) and np.isfinite(reward)):
                     out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
                     break
@@ -215,6 +220,9 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                 reward_sum += np.float64(reward)
                 soc = soc_next
                 state = next_state
+            sums = out_sums[e, r]
+            sums[0], sums[1], sums[2], sums[3], sums[4] = s0, s1, s2, s3, s4
+            sums[5], sums[6], sums[7], sums[8] = s5, s6, s7, s8
             out_soc_end[e, r] = np.float64(soc)
             out_reward[e, r] = reward_sum
             if out_bad[r] >= 0:
@@ -224,9 +232,12 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
 @nb.njit(inline="always")
 def _first_argmax(row, n_actions):
     best = 0
+    value = row[0]
     for a in range(1, n_actions):
-        if row[a] > row[best]:
-            best = a
+        x = row[a]
+        better = x > value
+        best = a if better else best  # written as selects so that the compiler can avoid branches
+        value = x if better else value
     return best
 
 
