@@ -227,11 +227,19 @@ def cmd_sweep(args) -> int:
     if args.episodes or args.seeds:
         study = study.with_budget(args.episodes, args.seeds)
     out = Path(args.out) if args.out else Path("runs") / f"sweep__{study.name}"
-    if args.backend == "ray":
-        raise InputError("the ray backend is not built yet; use --backend local", field="--backend")
+    ray_options = {"address": None, "shard_runs": None, "cpus_per_shard": 1, "gpus_per_shard": 0.0, "max_retries": 3}
+    given = {k: getattr(args, k) for k in ray_options if getattr(args, k, None) is not None}
+    if args.backend != "ray" and given:
+        raise InputError("applies to --backend ray only", field="--" + next(iter(given)).replace("_", "-"))
+    progress = not args.quiet and not args.json
     with RunLock(out):
-        results = run_study(study, out, backend=args.engine, progress=not args.quiet and not args.json,
-                            resume=args.resume)
+        if args.backend == "ray":
+            from experiments.ray_backend import run_study_ray
+
+            results = run_study_ray(study, out, engine=args.engine, progress=progress, resume=args.resume,
+                                    **{**ray_options, **given})
+        else:
+            results = run_study(study, out, backend=args.engine, progress=progress, resume=args.resume)
         write_sweep_outputs(study, results, out)
     if args.json:
         print(json.dumps({"study": study.name, "summary": summary_rows(results)}))
