@@ -3,6 +3,8 @@
 This is how tabular energy-management code is usually written: a Gymnasium env stepped once per vehicle
 and step, epsilon-greedy on a NumPy Q-table, random numbers from a NumPy generator. It learns the same
 problem as the batched pipeline (not the same random numbers), and is kept only to be timed.
+``run_plain`` is the same loop without an environment object (plain Python physics), the faster of the
+two usual ways.
 """
 
 from __future__ import annotations
@@ -46,5 +48,38 @@ def run(steps: int = 2000, cycle: str = "tow1", seed: int = 0, lr: float = 0.5, 
     return steps / (time.perf_counter() - t0)
 
 
+def run_plain(steps: int = 20000, cycle: str = "tow1", seed: int = 0, lr: float = 0.5, gamma: float = 0.9,
+              theta: float = 0.3) -> float:
+    """The same learner without any environment object: the physics is the fused kernel's float32 step run
+    as plain Python (``_step.py_func``) on NumPy scalars, the way a hand-written loop usually looks."""
+    import ems.cycles
+    from agents.fused import _state_index, _step, physics_constants
+    from ems.physics import Powertrain
+    from envs.spaces import egu_levels_kw
+
+    step, state_index = _step.py_func, _state_index.py_func
+    grid = StateGrid()
+    pt = Powertrain()
+    k = physics_constants(pt, grid)
+    ocv, res = pt._ocv_V.numpy(), pt._resistance_ohm.numpy()
+    demand = ems.cycles.load(cycle).power_demand_kw.astype(np.float32)
+    levels = egu_levels_kw().numpy()
+    guard_action = int(np.abs(levels - pt.params.supervisor.guard_power_kw).argmin())
+    q = np.zeros((grid.n_states, levels.size), dtype=np.float32)
+    rng = np.random.default_rng(seed)
+    soc = np.float32(0.5)
+    s = state_index(demand[0], soc, k, grid.power_bins, grid.soc_bins)
+    t0 = time.perf_counter()
+    for t in range(steps):
+        a = int(rng.integers(levels.size)) if rng.random() < theta else int(q[s].argmax())
+        soc_next, r, guard, *_ = step(soc, demand[t % demand.size], levels[a], k, ocv, res)
+        a_exec = guard_action if guard else a
+        s2 = state_index(demand[(t + 1) % demand.size], soc_next, k, grid.power_bins, grid.soc_bins)
+        q[s, a_exec] += lr * (r + gamma * q[s2].max() - q[s, a_exec])
+        soc, s = soc_next, s2
+    return steps / (time.perf_counter() - t0)
+
+
 if __name__ == "__main__":
-    print(f"naive loop: {run():.0f} env-steps/s")
+    print(f"naive loop (Gymnasium env): {run():.0f} env-steps/s")
+    print(f"naive loop (plain Python physics): {run_plain():.0f} env-steps/s")

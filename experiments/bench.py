@@ -1,6 +1,7 @@
 """``ems bench``: env-steps per second of every path, the weight study's wall time, decision latency.
 
-Paths: the naive one-vehicle Python loop (``benchmarks/naive_loop.py``, the reference), the general
+Paths: the naive one-vehicle Python loops (``benchmarks/naive_loop.py``: through the Gymnasium env, the
+reference, and with plain Python physics), the general
 tensor pipeline eager and (optionally) under ``torch.compile``, and the fused Numba kernel, each at
 1, 64, 1024 and 16384 runs, as the median of repeated runs in one process; DQN training at 1 and 32
 runs (the batch speed-up).
@@ -81,14 +82,14 @@ def fused_rate(n_runs: int, repeats: int) -> float:
     return _median_rate(lambda: fused.run_episodes(tr, 1, 1), n_runs * tr.stepper.cycle_steps, repeats)
 
 
-def naive_rate(steps: int, repeats: int) -> float | None:
+def naive_rate(steps: int, repeats: int, kind: str = "run") -> float | None:
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "naive_loop.py"
     if not path.exists():
         return None
     spec = importlib.util.spec_from_file_location("naive_loop", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return statistics.median(mod.run(steps=steps) for _ in range(repeats))
+    return statistics.median(getattr(mod, kind)(steps=steps) for _ in range(repeats))
 
 
 def weight_study_seconds() -> float:
@@ -129,6 +130,8 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
     rates = out["env_steps_per_s"]
     naive = naive_rate(2000, repeats)
     rates["naive_loop"] = {"1": naive}
+    plain = naive_rate(20000, repeats, kind="run_plain")
+    rates["naive_python"] = {"1": plain}
     rates["general_eager"] = {str(r): general_rate(r, general_steps, repeats, dev) for r in runs}
     if compiled:
         try:
@@ -147,6 +150,9 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
     if naive:
         out["ratio_vs_naive"] = {path: {k: (v / naive if v else None) for k, v in d.items()}
                                  for path, d in rates.items() if path != "naive_loop"}
+    if plain:
+        out["ratio_vs_naive_python"] = {path: {k: (v / plain if v else None) for k, v in d.items()}
+                                        for path, d in rates.items() if not path.startswith("naive")}
     out["weight_study_s"] = weight_study_seconds() if weight_study and dev.type == "cpu" else None
     out["decision_latency_us"] = decision_latency_us()
     return out

@@ -174,13 +174,13 @@ def run_study(study: Study, out_dir: Path, *, backend: str = "auto", progress: b
         seeds = [s for _ in idx for s in study.seeds]
         res = train(configs, seeds, out_dir / "batches" / f"batch{k}", resume=resume, device=device,
                     progress=progress, backend=backend, tb_dir=out_dir / "tb", compare_thermostat=False)
-        q = torch.load(out_dir / "batches" / f"batch{k}" / "policy.pt", weights_only=True)["q"]
+        q = torch.load(out_dir / "batches" / f"batch{k}" / "policy.pt", weights_only=True).get("q")
         for j, i in enumerate(idx):
             sel = slice(j * n_seeds, (j + 1) * n_seeds)
             results[i] = ConfigResult(
                 config=study.configs[i], seeds=list(study.seeds),
                 history={key: v[:, sel].numpy() for key, v in res.history.items()},
-                theta=res.theta[:, sel].numpy(), greedy=res.greedy[sel], q=q[sel].clone())
+                theta=res.theta[:, sel].numpy(), greedy=res.greedy[sel], q=None if q is None else q[sel].clone())
     return results
 
 
