@@ -18,6 +18,17 @@ def demand_cycle():
     return make
 
 
+def write_cycle_slice(folder, seconds: int, start: int = 1800, name: str = "short.csv") -> str:
+    """``seconds`` of tow1 from ``start`` (its busiest part) as a demand-based cycle CSV; returns the path."""
+    import ems.cycles
+
+    c = ems.cycles.load("tow1")
+    path = folder / name
+    rows = "".join(f"{t},{c.power_demand_kw[start + t]:.3f}\n" for t in range(seconds))
+    path.write_text("time_s,power_demand_kw\n" + rows)
+    return str(path)
+
+
 def pytest_collection_modifyitems(config, items):
     if not torch.cuda.is_available():
         skip = pytest.mark.skip(reason="needs CUDA")

@@ -5,8 +5,8 @@ import warnings
 
 import pytest
 import torch
+from conftest import write_cycle_slice
 
-import ems.cycles
 from agents.dqn import DQNLearners, DQNSettings, StackedLinear
 from agents.ensemble import AgentState
 from agents.schedules import BatchedSchedule, ScheduleSpec
@@ -22,12 +22,8 @@ S, A = 240, 11
 
 @pytest.fixture(scope="module")
 def short_cycle(tmp_path_factory):
-    """Five minutes of tow1's busiest part."""
-    c = ems.cycles.load("tow1")
-    path = tmp_path_factory.mktemp("cycles") / "short.csv"
-    rows = "".join(f"{t},{c.power_demand_kw[1800 + t]:.3f}\n" for t in range(300))
-    path.write_text("time_s,power_demand_kw\n" + rows)
-    return str(path)
+    """Five minutes of tow1's busiest part as a demand-based cycle."""
+    return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 300)
 
 
 def _state(index):

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import write_cycle_slice
 
-import ems.cycles
 from experiments.cli import main
 from experiments.config import TrainConfig
 from experiments.trainer import train
@@ -18,11 +18,7 @@ from experiments.trainer import train
 @pytest.fixture(scope="module")
 def short_cycle(tmp_path_factory):
     """Ten minutes of tow1's busiest part as a demand-based cycle."""
-    c = ems.cycles.load("tow1")
-    path = tmp_path_factory.mktemp("cycles") / "short.csv"
-    rows = "".join(f"{t},{c.power_demand_kw[1800 + t]:.3f}\n" for t in range(600))
-    path.write_text("time_s,power_demand_kw\n" + rows)
-    return str(path)
+    return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 600)
 
 
 def _train_json(capsys, *args):
