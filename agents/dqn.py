@@ -219,7 +219,9 @@ class DQNLearners:
         opt = (torch.optim.Adam(params, lr=s.lr) if s.optimizer == "adam" else torch.optim.SGD(params, lr=s.lr))
         updater = None
         if s.target == "soft":
-            updater = SoftUpdate(loss, tau=s.tau)
+            with warnings.catch_warnings():  # TorchRL warns about any tau > 0.5, which is valid here
+                warnings.simplefilter("ignore", UserWarning)
+                updater = SoftUpdate(loss, tau=s.tau)
         elif s.target == "hard":
             updater = HardUpdate(loss, value_network_update_interval=s.target_every)
         storage = LazyTensorStorage(s.buffer_size, device=self.device)  # [time] slots of [R] runs
@@ -319,12 +321,12 @@ class DQNLearners:
             m["opt"].load_state_dict(_unflatten(state, f"m{l}/opt"))
             buf = m["buffer"]
             n = int(state[f"m{l}/rb/len"])
+            buf.empty()
             if n:
                 prefix = f"m{l}/rb/data/"
                 data = TensorDict({k[len(prefix):]: v.to(self.device) for k, v in state.items()
                                    if k.startswith(prefix)}).unflatten_keys("/")
                 data.batch_size = [n, self.n_runs]
-                buf.empty()
                 buf.extend(data)
             buf._writer._cursor = int(state[f"m{l}/rb/cursor"])
             if isinstance(m["updater"], HardUpdate) and f"m{l}/hard_counter" in state:
@@ -334,6 +336,7 @@ class DQNLearners:
 def _flatten_into(out: dict, prefix: str, value) -> None:
     """Nested dicts/lists of tensors and numbers into ``out`` as ``prefix/key`` tensors."""
     if isinstance(value, dict):
+        out[f"{prefix}/dict"] = torch.tensor(len(value))  # marks the dict, so an empty one comes back too
         for k, v in value.items():
             _flatten_into(out, f"{prefix}/d:{k}", v)
     elif isinstance(value, (list, tuple)):
@@ -364,6 +367,8 @@ def _unflatten(state: dict, prefix: str):
         return None if v < 0 else bool(v)
     if prefix + "/n" in state:
         return [_unflatten(state, f"{prefix}/l:{i}") for i in range(int(state[prefix + "/n"]))]
+    if prefix + "/dict" not in state:
+        raise KeyError(f"{prefix} is missing from the checkpoint")
     out = {}
     for k in keys:
         rest = k[len(prefix) + 1:]

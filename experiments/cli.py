@@ -228,9 +228,14 @@ def cmd_train(args) -> int:
         fields["lam_threshold"] = args.lam_threshold
     if args.dtype is not None:
         fields["dtype"] = args.dtype
+    from experiments.config import learner_kind
+
     for name in DQN_OPTIONS:
         value = getattr(args, name)
         if value is not None:
+            if "dqn" not in map(learner_kind, learners):
+                raise InputError("applies to DQN learners only; add --learner dqn", field="--" + name.replace("_", "-")
+                                 .replace("dqn-double", "double-dqn"))
             fields[name] = tuple(value) if isinstance(value, list) else value
     config = TrainConfig(**fields)
     import ems.cycles

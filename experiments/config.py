@@ -120,6 +120,13 @@ class TrainConfig:
     """DQN: ``default`` (nn.Linear's uniform init, per-run seeded) or ``zeros``."""
 
     def __post_init__(self):
+        names = self.learners if isinstance(self.learners, tuple) else ()
+        if not any(isinstance(n, str) and learner_kind(n) == "dqn" for n in names):
+            # unused DQN settings of a tabular configuration are reset, so that equality, batching and
+            # to_dict() agree (a study grid over dqn_lr must not split or relabel its tabular baseline)
+            for f in fields(self):
+                if f.name.startswith("dqn_"):
+                    object.__setattr__(self, f.name, f.default)
         self.validate()
 
     @property
@@ -249,6 +256,10 @@ class TrainConfig:
             bad("dqn_reward_scale", f"expected a number > 0, got {self.dqn_reward_scale!r}")
         if self.has_dqn and self.dtype != "float32":
             bad("dtype", "DQN learners run in float32")
+        if self.dqn_double and self.dqn_target == "none":
+            bad("dqn_double", "double DQN needs a target network (dqn_target soft or hard)")
+        if self.has_dqn and self.update != "executed":
+            bad("update", "DQN learners learn at the executed action; the literal update is for tabular ensembles")
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -124,6 +124,8 @@ def study_from_dict(data, src: str = "study") -> Study:
             raise InputError(f"bad value ({exc})", source=src) from None
     if not configs:
         raise InputError("the grid is empty", source=src, field="grid")
+    # a grid over DQN settings repeats its tabular configurations (their DQN settings are unused): train each once
+    configs = list(dict.fromkeys(configs))
     return Study(name=str(head.get("name", Path(src).stem)), configs=configs, seeds=seeds, source=src)
 
 

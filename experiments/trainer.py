@@ -281,8 +281,10 @@ def save_policy(trainer: Trainer, path: Path) -> None:
     else:
         from agents.policy import ENSEMBLE_POLICY_FORMAT
 
+        # the learners' weights only: replay memories and optimizer moments stay in the checkpoint
         state = {"format": ENSEMBLE_POLICY_FORMAT, "configs": configs, "seeds": trainer.batch.seeds.cpu(),
-                 "agent": {k: {kk: vv.cpu() for kk, vv in v.items()} for k, v in trainer.agent.state_dict().items()}}
+                 "agent": {k: {kk: vv.cpu() for kk, vv in v.items() if "/rb/" not in kk and "/opt/" not in kk}
+                           for k, v in trainer.agent.state_dict().items()}}
     torch.save(state, buf)
     atomic_write_bytes(path, buf.getvalue())
 

@@ -76,11 +76,11 @@ def test_a_dqn_run_is_the_same_alone_or_inside_a_batch(short_cycle):
     ha = [alone.train_episode() for _ in range(2)]
     hb = [batch.train_episode() for _ in range(2)]
     for ea, eb in zip(ha, hb):
-        torch.testing.assert_close(ea["oec_MJ"][0], eb["oec_MJ"][1], rtol=1e-5, atol=1e-4)
+        assert torch.equal(ea["oec_MJ"][0], eb["oec_MJ"][1])  # bit for bit on the CPU
     wa = alone.agent.groups[0].members[0]["loss"].value_network_params
     wb = batch.agent.groups[0].members[0]["loss"].value_network_params
     for (k, va), (_, vb) in zip(wa.items(True, True), wb.items(True, True)):
-        torch.testing.assert_close(va[0], vb[1], rtol=1e-4, atol=1e-5, msg=k)
+        assert torch.equal(va[0], vb[1]), k
     # different seeds start from different networks
     first = next(iter(wb.values(True, True)))
     assert not torch.equal(first[0], first[1])
@@ -108,8 +108,30 @@ def test_dqn_alone_from_the_cli_and_bad_settings_exit_2(capsys, tmp_path, short_
     capsys.readouterr()
     assert main(["train", "--learner", "dqn", "--dqn-target", "sometimes", "--out", str(tmp_path / "x")]) == 2
     assert main(["train", "--learner", "dqn:warm", "--out", str(tmp_path / "y")]) == 2
+    assert main(["train", "--learner", "dqn", "--double-dqn", "--dqn-target", "none", "--out", str(tmp_path / "z")]) == 2
+    assert main(["train", "--learner", "exd", "--dqn-lr", "0.1", "--out", str(tmp_path / "w")]) == 2
     err = capsys.readouterr().err
-    assert "dqn:warm" in err and err.count("error:") == 2
+    assert "dqn:warm" in err and "double DQN" in err and "--dqn-lr" in err and err.count("error:") == 4
+
+
+@pytest.mark.parametrize("optimizer, starts", [("sgd", 1), ("adam", 10_000)])
+def test_dqn_state_round_trips_with_empty_optimizer_state(optimizer, starts):
+    """SGD keeps no state, and Adam none before its first step: both must still load back."""
+    R = 2
+    sched = BatchedSchedule([ScheduleSpec("exd")] * R, shape=(R, 1))
+    settings = DQNSettings(hidden=(8,), optimizer=optimizer, learning_starts=starts, batch_size=4)
+    a = DQNLearners(sched, torch.arange(R), S, A, torch.full((R,), 0.9), settings)
+    g = torch.Generator().manual_seed(1)
+    for t in range(12):
+        s0 = AgentState(torch.zeros(R, dtype=torch.long), torch.rand(R, generator=g) * 200, torch.rand(R, generator=g))
+        s1 = AgentState(torch.zeros(R, dtype=torch.long), torch.rand(R, generator=g) * 200, torch.rand(R, generator=g))
+        a.learn(s0, torch.randint(0, A, (R,), generator=g), -torch.rand(R, generator=g), s1, None, None, None,
+                episode=1, step=t)
+    b = DQNLearners(sched, torch.arange(R), S, A, torch.full((R,), 0.9), settings)
+    b.load_state_dict(a.state_dict())
+    assert len(b.members[0]["buffer"]) == 12 and b.env_steps == 12
+    for (k, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert torch.equal(va, vb), k
 
 
 def test_dqn_checkpoint_resume_continues_identically(tmp_path, short_cycle):
