@@ -82,8 +82,9 @@ def test_readme_states_the_committed_comparison():
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_notebook_executes_at_the_small_budget(name, monkeypatch):
+def test_notebook_executes_at_the_small_budget(name, monkeypatch, tmp_path):
     monkeypatch.setenv(builder.BUDGET_VAR, "small")
+    monkeypatch.setenv("TMPDIR", str(tmp_path))  # the notebooks' temporary folders land in pytest's
     nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
     for cell in nb.cells:
         if cell.cell_type == "code":
