@@ -9,11 +9,18 @@ cover (neural learners, a GPU device, float64 Q-tables) goes through the general
 
 from __future__ import annotations
 
-import numba as nb
-import numpy as np
-import torch
+import os
 
-from agents import rng
+# Numba's OpenMP layer leaves its threads spinning after each kernel call, which slowed the torch work that
+# followed in the same process by up to 10x on 2 cores (DP after a study, DQN after tabular runs); the
+# workqueue layer runs the kernel as fast and sleeps between calls. A user's own choice is kept.
+os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+
+import numba as nb  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from agents import rng  # noqa: E402
 
 _M = np.uint64(0xFFFFFFFF)
 _G = np.uint64(0x9E3779B9)
