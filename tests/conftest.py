@@ -1,4 +1,5 @@
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -27,6 +28,25 @@ def write_cycle_slice(folder, seconds: int, start: int = 1800, name: str = "shor
     rows = "".join(f"{t},{c.power_demand_kw[start + t]:.3f}\n" for t in range(seconds))
     path.write_text("time_s,power_demand_kw\n" + rows)
     return str(path)
+
+
+def write_small_study(folder, name: str, seconds: int, episodes: int, seeds: int = 3) -> Path:
+    """A study file of ``exd`` and ``sbd+exd`` on ``seconds`` of tow1 from minute 28; returns its path."""
+    cycle = write_cycle_slice(folder, seconds, start=1700)
+    study = folder / "study.toml"
+    study.write_text(f"""
+[study]
+name = "{name}"
+seeds = {seeds}
+
+[base]
+episodes = {episodes}
+cycle = "{cycle}"
+
+[grid]
+learners = [["exd"], ["sbd", "exd"]]
+""")
+    return study
 
 
 def pytest_collection_modifyitems(config, items):

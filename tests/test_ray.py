@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 
-import ems.cycles
+from conftest import write_small_study
 from experiments.cli import main
 from experiments.sharding import plan_shards, run_key
 from experiments.study import load_study, run_study, write_sweep_outputs
@@ -55,24 +55,7 @@ def _free_port() -> int:
 
 
 def _study_file(folder: Path) -> Path:
-    c = ems.cycles.load("tow1")
-    cycle = folder / "short.csv"
-    cycle.write_text("time_s,power_demand_kw\n" + "".join(f"{t},{c.power_demand_kw[1700 + t]:.3f}\n"
-                                                         for t in range(300)))
-    study = folder / "study.toml"
-    study.write_text(f"""
-[study]
-name = "on_ray"
-seeds = 3
-
-[base]
-episodes = 4
-cycle = "{cycle}"
-
-[grid]
-learners = [["exd"], ["sbd", "exd"]]
-""")
-    return study
+    return write_small_study(folder, "on_ray", seconds=300, episodes=4)
 
 
 @pytest.fixture(scope="module")

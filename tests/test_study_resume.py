@@ -6,28 +6,11 @@ import subprocess
 import sys
 import time
 
-import ems.cycles
+from conftest import write_small_study
 
 
 def _study(tmp_path):
-    c = ems.cycles.load("tow1")
-    cycle = tmp_path / "short.csv"
-    cycle.write_text("time_s,power_demand_kw\n" + "".join(f"{t},{c.power_demand_kw[1700 + t]:.3f}\n"
-                                                         for t in range(500)))
-    study = tmp_path / "study.toml"
-    study.write_text(f"""
-[study]
-name = "kill_me"
-seeds = 3
-
-[base]
-episodes = 6
-cycle = "{cycle}"
-
-[grid]
-learners = [["exd"], ["sbd", "exd"]]
-""")
-    return study
+    return write_small_study(tmp_path, "kill_me", seconds=500, episodes=6)
 
 
 def _sweep(study, out, engine, resume):
