@@ -48,11 +48,6 @@ from agents.schedules import BatchedSchedule
 # TorchRL logs storage initializations at INFO on stdout, which would corrupt ``--json`` outputs
 logging.getLogger("torchrl").setLevel(max(logging.WARNING, logging.getLogger("torchrl").level))
 
-INPUTS = ("features", "one_hot")
-TARGETS = ("soft", "hard", "none")
-OPTIMIZERS = ("adam", "sgd")
-INITS = ("default", "zeros")
-
 
 @dataclass(frozen=True)
 class DQNSettings:
