@@ -254,7 +254,7 @@ def supported(trainer) -> tuple[bool, str]:
         return False, f"device {trainer.device} (the fused kernel runs on the CPU)"
     if trainer.dtype != torch.float32:
         return False, "float64 (the fused kernel is float32)"
-    if len(trainer.agent.groups) != 1 or getattr(trainer.agent.groups[0], "kind", "") != "tabular":
+    if any(kind != "tabular" for kind in trainer.batch.base.learner_kinds):
         return False, "non-tabular learners"
     return True, ""
 
@@ -276,6 +276,9 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     n_runs = trainer.n_runs
     theta = torch.stack([agent.theta(episode0 + e) for e in range(n_episodes)]).numpy()
     lr = torch.stack([b.lr_schedule(episode0 + e).to(torch.float32) for e in range(n_episodes)]).numpy()
+    if learners.layout != "run":
+        raise ValueError("the fused path needs the run-major Q-table layout (Trainer(backend='fused') builds it)")
+    learners._cache = None  # the kernel writes the table behind torch's back
     q = learners.q.numpy()  # shares memory with the torch table
     sums = np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64)
     soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)

@@ -51,9 +51,51 @@ def snap_to_level(power_kw: Tensor, levels_kw: Tensor) -> Tensor:
     return lo + (gap_hi < gap_lo).long()
 
 
+def _weighted_power(proposals: Tensor, levels_kw: Tensor, weights: Tensor) -> Tensor:
+    """``sum_i w_i * P(a_i)`` in kW, learner by learner (the one expression both weighted paths evaluate)."""
+    power = lookup(levels_kw, proposals[..., 0]) * weights[..., 0]
+    for i in range(1, proposals.shape[-1]):
+        power = power + lookup(levels_kw, proposals[..., i]) * weights[..., i]
+    return power
+
+
+# the largest weighted table (runs x actions ** learners entries) worth building
+MAX_TABLE_ENTRIES = 1 << 22
+
+
+@torch.no_grad()
+def weighted_table(levels_kw: Tensor, weights: Tensor) -> Tensor | None:
+    """The weighted method's executed action for every combination of proposals: ``[R, A ** L]`` (int64).
+
+    Weights are fixed for a run, so the snap of every combination can be computed once; a step then
+    costs one lookup. The entries come from the same float operations as :func:`combine` computes per
+    step, so they are equal bit for bit. ``None`` when the table would exceed :data:`MAX_TABLE_ENTRIES`.
+    """
+    n_runs, n_learners = weights.shape
+    n_actions = levels_kw.numel()
+    n_combos = n_actions ** n_learners
+    if n_runs * n_combos > MAX_TABLE_ENTRIES:
+        return None
+    codes = torch.arange(n_combos, device=levels_kw.device)
+    # proposal of learner i in combination c is digit i of c in base A, learner 0 the most significant
+    digits = torch.stack([(codes // n_actions ** (n_learners - 1 - i)) % n_actions for i in range(n_learners)], -1)
+    power = _weighted_power(digits.unsqueeze(0), levels_kw, weights.unsqueeze(1))  # [R, A ** L]
+    return snap_to_level(power, levels_kw)
+
+
+def table_lookup(table: Tensor, proposals: Tensor, n_actions: int) -> Tensor:
+    """The entry of :func:`weighted_table` for each run's proposals ``[R, L]``."""
+    code = proposals[..., 0]
+    for i in range(1, proposals.shape[-1]):
+        code = code * n_actions + proposals[..., i]
+    runs = torch.arange(0, table.numel(), table.shape[-1], device=table.device)
+    return lookup(table.view(-1), code + runs)
+
+
 @torch.no_grad()
 def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Tensor, weights: Tensor,
-            threshold: Tensor, y: Tensor, methods: frozenset[int] | None = None) -> Tensor:
+            threshold: Tensor, y: Tensor, methods: frozenset[int] | None = None,
+            table: Tensor | None = None) -> Tensor:
     """Executed action per run.
 
     Args:
@@ -65,6 +107,7 @@ def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Te
         threshold: ``[R]`` deciding variable T of the random method.
         y: ``[R]`` the random comparing variable, uniform in [0, 1).
         methods: the methods that occur in ``method`` (a speed hint: the others are not computed).
+        table: :func:`weighted_table` of these runs' weights, or ``None`` to compute the weighted snap.
     """
     n_learners = proposals.shape[-1]
     if n_learners == 1:
@@ -81,10 +124,10 @@ def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Te
             pick = (y * n_learners).long().clamp(max=n_learners - 1).unsqueeze(-1)
             picks[LamMethod.RANDOM] = proposals.gather(-1, pick).squeeze(-1)
     if LamMethod.WEIGHTED in methods:
-        power = lookup(levels_kw, proposals[..., 0]) * weights[..., 0]
-        for i in range(1, n_learners):
-            power = power + lookup(levels_kw, proposals[..., i]) * weights[..., i]
-        picks[LamMethod.WEIGHTED] = snap_to_level(power, levels_kw)
+        if table is not None:
+            picks[LamMethod.WEIGHTED] = table_lookup(table, proposals, levels_kw.numel())
+        else:
+            picks[LamMethod.WEIGHTED] = snap_to_level(_weighted_power(proposals, levels_kw, weights), levels_kw)
     order = sorted(picks)
     out = picks[order[0]]
     for m in order[1:]:

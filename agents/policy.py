@@ -96,7 +96,7 @@ class TabularEnsemblePolicy:
         g = self.grid
         return {
             "format": POLICY_FORMAT,
-            "q": self.q.cpu(),
+            "q": self.q.cpu().contiguous(),
             "levels_kw": self.levels_kw.cpu(),
             "grid": {"power_bins": g.power_bins, "soc_bins": g.soc_bins, "power_min_kw": g.power_min_kw,
                      "power_max_kw": g.power_max_kw, "soc_min": g.soc_min, "soc_max": g.soc_max},

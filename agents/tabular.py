@@ -21,6 +21,13 @@ from agents.schedules import BatchedSchedule
 UPDATES = ("executed", "literal")
 
 
+def _select(mask: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    """``a`` where the 0/1 float ``mask`` is 1, else ``b``: exact for finite values, and several times cheaper
+    on the CPU than ``torch.where`` with a boolean mask."""
+    return (a * mask).add_(b * (1.0 - mask))
+LAYOUTS = ("run", "state")
+
+
 class TabularLearners:
     """``L`` epsilon-greedy tabular Q-learners for each of ``R`` runs.
 
@@ -28,49 +35,91 @@ class TabularLearners:
         schedule: E2E schedule of shape ``[R, L]``.
         n_states, n_actions: table size.
         lane_offset: index of the first of these learners in the ensemble (keeps random streams apart).
+        layout: memory order of the table. ``"run"`` keeps each run's table together (the fused kernel
+            walks one run for a whole episode); ``"state"`` stores ``[state, run, learner, action]``, so the
+            step-major pipeline, whose runs all share the cycle's demand and mostly a few SoC bins at any step,
+            reads and writes nearly contiguous memory instead of one cold cache line per run. ``q`` is the
+            ``[R, L, S, A]`` view in either layout.
     """
 
     kind = "tabular"
 
     def __init__(self, schedule: BatchedSchedule, n_states: int, n_actions: int, *, lane_offset: int = 0,
-                 update: str = "executed", device=None, dtype=torch.float32):
+                 update: str = "executed", layout: str = "run", device=None, dtype=torch.float32):
         if update not in UPDATES:
             raise ValueError(f"update must be one of {UPDATES}, got {update!r}")
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
         self.schedule = schedule
         self.n_runs, self.n_learners = schedule.shape
         self.n_states, self.n_actions = n_states, n_actions
         self.lane_offset = lane_offset
         self.update_rule = update
+        self.layout = layout
         self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.q = torch.zeros(self.n_runs, self.n_learners, n_states, n_actions, device=self.device, dtype=dtype)
-        self._runs = torch.arange(self.n_runs, device=self.device).unsqueeze(-1)  # [R, 1]
-        self._learners = torch.arange(self.n_learners, device=self.device).unsqueeze(0)  # [1, L]
-        self._lanes = self._learners + lane_offset
-        # row of (run, learner, state 0) in the table seen as [R * L * S, A]: flat indexing is much cheaper
-        # than four-way advanced indexing on large batches
-        self._row0 = (self._runs * self.n_learners + self._learners) * n_states  # [R, L]
-        self._next_rows: tuple[Tensor, Tensor] | None = None  # (next_state, its rows) from the last learn
+        kw = dict(device=self.device, dtype=dtype)
+        runs = torch.arange(self.n_runs, device=self.device).unsqueeze(-1)  # [R, 1]
+        learners = torch.arange(self.n_learners, device=self.device).unsqueeze(0)  # [1, L]
+        pairs = runs * self.n_learners + learners  # [R, L]
+        if layout == "run":
+            self._table = torch.zeros(self.n_runs, self.n_learners, n_states, n_actions, **kw)
+            self.q = self._table
+            # the table seen as rows [R * L * S, A]: row of (r, l, s) = row0[r, l] + s * row_stride
+            self._row0, self._row_stride = pairs * n_states, 1
+        else:
+            self._table = torch.zeros(n_states, self.n_runs, self.n_learners, n_actions, **kw)
+            self.q = self._table.permute(1, 2, 0, 3)
+            self._row0, self._row_stride = pairs, self.n_runs * self.n_learners
+        self._rows_flat = self._table.view(-1, n_actions)
+        self._cells_flat = self._table.view(-1)
+        # everything per step is a flat [R * L] tensor of (run, learner) pairs: broadcasting [R, 1] against
+        # [R, L] runs a loop of L elements per run on the CPU, many times slower than one flat loop
+        self._row0 = self._row0.reshape(-1)
+        self._pair_run = runs.expand(-1, self.n_learners).reshape(-1)  # run of each pair
+        self._block0 = (pairs * n_actions).reshape(-1)  # start of each pair's row inside an [R, L, A] block
+        # (state, its table rows, the rows [R, L, A], the table version they match): the rows learn read at
+        # next_state, with the cell it wrote patched in, which the next step's proposals and update reuse
+        self._cache: tuple[Tensor, Tensor, Tensor, int] | None = None
+        self._pair_cache: dict[int, tuple[Tensor, Tensor]] = {}
+
+    def _per_pair(self, x: Tensor) -> Tensor:
+        """A per-run ``[R]`` tensor repeated for each learner: ``[R * L]``."""
+        return x.index_select(0, self._pair_run)
+
+    def _per_pair_fixed(self, x: Tensor) -> Tensor:
+        """:meth:`_per_pair` of a tensor that stays the same for many steps (the learning rate, gamma)."""
+        hit = self._pair_cache.get(id(x))
+        if hit is None or hit[0] is not x:
+            if len(self._pair_cache) > 8:
+                self._pair_cache.clear()
+            hit = self._pair_cache[id(x)] = (x, self._per_pair(x.to(self._table.dtype)))
+        return hit[1]
+
+    def _row_index(self, state: Tensor) -> Tensor:
+        """Rows of ``Q[r, l, state_r]`` in the table seen as ``[rows, A]``: ``[R * L]``."""
+        return self._row0 + self._per_pair(state) * self._row_stride
 
     def values(self, state: Tensor) -> Tensor:
         """``Q[r, l, s_r, :]`` for every run and learner: ``[R, L, A]``."""
-        rows = (self._row0 + state.unsqueeze(-1)).reshape(-1)
-        return self.q.view(-1, self.n_actions).index_select(0, rows).view(self.n_runs, self.n_learners, -1)
+        state = self._index(state)
+        return self._rows_flat.index_select(0, self._row_index(state)).view(self.n_runs, self.n_learners, -1)
 
     @staticmethod
     def _index(state) -> Tensor:
         """The tabular state code of an :class:`~agents.ensemble.AgentState` (or a plain index tensor)."""
         return state if isinstance(state, Tensor) else state.index
 
-    def _values_at(self, state: Tensor) -> Tensor:
-        """:meth:`values`, reusing the rows :meth:`learn` already read when ``state`` is its ``next_state``."""
-        cached = self._next_rows
-        if cached is not None and cached[0] is state:
-            return cached[1]
-        return self.values(state)
+    def _rows_at(self, state: Tensor) -> tuple[Tensor, Tensor]:
+        """(table rows, values ``[R, L, A]``) at ``state``, reused from the last update when still current."""
+        cached = self._cache
+        if cached is not None and cached[0] is state and cached[3] == self._table._version:
+            return cached[1], cached[2]
+        rows = self._row_index(state)
+        return rows, self._rows_flat.index_select(0, rows).view(self.n_runs, self.n_learners, -1)
 
-    def _cells(self, state: Tensor, action: Tensor) -> Tensor:
-        """Flat offsets of ``Q[r, l, s_r, action[r, l]]``: ``[R, L]``."""
-        return (self._row0 + state.unsqueeze(-1)) * self.n_actions + action
+    def _pick(self, block: Tensor, action: Tensor) -> Tensor:
+        """``block[r, l, action]`` of a contiguous ``[R, L, A]`` block, ``action`` flat ``[R * L]``."""
+        return block.view(-1).index_select(0, self._block0 + action)
 
     def theta(self, episode: int) -> Tensor:
         return self.schedule(episode)
@@ -82,49 +131,56 @@ class TabularLearners:
         A learner explores (takes ``random_action``) when ``explore_u < theta``; with ``theta=None`` it is greedy.
         Ties between greedy actions go to the lowest index.
         """
-        state = self._index(state)
-        greedy_q, greedy = self._values_at(state).max(-1)
+        _, block = self._rows_at(self._index(state))
+        greedy_q, greedy = block.max(-1)
         if theta is None:
             return greedy, greedy_q
-        proposals = torch.where(explore_u < theta, random_action, greedy)
-        own = self.q.view(-1).index_select(0, self._cells(state, proposals).view(-1)).view_as(greedy_q)
-        return proposals, own
+        # greedy + explore * (random - greedy): integer arithmetic, exact, and much cheaper than torch.where
+        explore = torch.lt(explore_u, theta, out=torch.empty(greedy.shape, dtype=greedy.dtype, device=greedy.device))
+        proposals = (random_action - greedy).mul_(explore).add_(greedy)
+        return proposals, self._pick(block, proposals.view(-1)).view_as(greedy_q)
 
     @torch.no_grad()
     def learn(self, state: Tensor, executed: Tensor, reward: Tensor, next_state: Tensor, lr: Tensor, gamma: Tensor,
               proposals: Tensor, **_) -> None:
         """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``).
 
-        The rows at ``next_state`` are read once: for the target here, and (with the cell just written
-        patched in where the row is the same) for the next step's proposals.
+        The rows at ``state`` come from the last update when it read them as its ``next_state``; the rows at
+        ``next_state`` are read once, for the target here and, with the cell just written patched in where
+        the row is the same, for the next step.
         """
         state, next_state = self._index(state), self._index(next_state)
-        flat = self.q.view(-1)
-        dtype = self.q.dtype
-        next_rows = self.values(next_state)
-        target = reward.to(dtype).unsqueeze(-1) + gamma.to(dtype).unsqueeze(-1) * next_rows.amax(-1)
-        executed = executed.unsqueeze(-1).expand(-1, self.n_learners)
-        at_exec = self._cells(state, executed)
-        current = flat.index_select(0, at_exec.view(-1)).view_as(target)
-        step = lr.to(dtype).unsqueeze(-1) * (target - current)
-        column = executed if self.update_rule == "executed" else proposals  # [R, L] action of the written cell
-        at = at_exec if self.update_rule == "executed" else self._cells(state, proposals)
-        written = (current if self.update_rule == "executed"
-                   else flat.index_select(0, at.view(-1)).view_as(target)) + step
-        flat.index_copy_(0, at.view(-1), written.view(-1))
-        # literal updates of two learners never collide (each learner has its own table)
-        same_row = (next_state == state).unsqueeze(-1)  # [R, 1]
-        column = column.unsqueeze(-1)
-        old = next_rows.gather(-1, column).squeeze(-1)
-        next_rows.scatter_(-1, column, torch.where(same_row, written, old).unsqueeze(-1))
-        self._next_rows = (next_state, next_rows)
+        dtype = self._table.dtype
+        rows, block = self._rows_at(state)
+        next_rows = self._row_index(next_state)
+        next_block = self._rows_flat.index_select(0, next_rows).view(self.n_runs, self.n_learners, -1)
+        # a multiply, then an add (addcmul may fuse them, rounding once, unlike the fused kernel)
+        target = self._per_pair(reward.to(dtype)).add_(self._per_pair_fixed(gamma) * next_block.amax(-1).view(-1))
+        executed = self._per_pair(executed)
+        current = self._pick(block, executed)
+        step = (target - current).mul_(self._per_pair_fixed(lr))
+        if self.update_rule == "executed":
+            column, written = executed, current + step
+        else:  # literal updates of two learners never collide (each learner has its own table)
+            column = proposals.reshape(-1)
+            written = self._pick(block, column) + step
+        self._cells_flat.index_copy_(0, rows * self.n_actions + column, written)
+        # the written cell is also in next_block where the next state is the same: old + same * (new - old)
+        # would round, so the patched value is chosen by index instead, writing old cells back where it is not
+        at = self._block0 + column
+        flat_next = next_block.view(-1)
+        same = torch.eq(next_state, state, out=torch.empty(state.shape, dtype=dtype, device=state.device))
+        same = self._per_pair(same)
+        old = flat_next.index_select(0, at)
+        flat_next.index_copy_(0, at, _select(same, written, old))
+        self._cache = (next_state, next_rows, next_block, self._table._version)
 
     def state_dict(self) -> dict:
-        return {"q": self.q.clone()}
+        return {"q": self.q.clone(memory_format=torch.contiguous_format)}
 
     def load_state_dict(self, state: dict) -> None:
         q = state["q"]
         if q.shape != self.q.shape:
             raise ValueError(f"Q-table shape {tuple(q.shape)} does not match {tuple(self.q.shape)}")
         self.q.copy_(q)
-        self._next_rows = None
+        self._cache = None

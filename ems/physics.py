@@ -43,28 +43,34 @@ def lookup(table: Tensor, index: Tensor) -> Tensor:
 class FiniteWatch:
     """Remembers, per vehicle, the first step where a watched quantity stopped being finite.
 
-    ``observe`` costs a few tensor ops and never syncs with the device; ``check`` (once per episode) raises
+    ``observe`` costs a few float tensor ops and never syncs with the device (no boolean tensors: their
+    CPU kernels are many times slower than float ones); ``check`` (once per episode) raises
     :class:`~ems.errors.NumericalError` naming the first bad vehicle, step and quantity.
     """
 
     def __init__(self, names: tuple[str, ...], batch: int, device=None):
         self.names = names
-        self.first_step = torch.full((batch,), -1, dtype=torch.long, device=device)
-        self.quantity = torch.full((batch,), -1, dtype=torch.long, device=device)
+        # first bad step of each quantity, +inf while it has stayed finite (float32 holds steps exactly to 2**24)
+        self.first_step = torch.full((len(names), batch), float("inf"), device=device)
 
     def observe(self, step: int, *values: Tensor) -> None:
         for k, v in enumerate(values):
-            new = ~torch.isfinite(v) & (self.first_step < 0)
-            self.first_step = torch.where(new, torch.full_like(self.first_step, step), self.first_step)
-            self.quantity = torch.where(new, torch.full_like(self.quantity, k), self.quantity)
+            # x - x is 0 for a finite x and NaN otherwise; + inf turns those into inf and NaN
+            probe = (v - v).to(self.first_step.dtype).add_(float("inf"))
+            torch.minimum(self.first_step[k], probe.nan_to_num_(nan=float(step), posinf=float("inf")),
+                          out=self.first_step[k])
 
     def check(self, seeds=None, episode: int | None = None) -> None:
-        bad = torch.nonzero(self.first_step >= 0)
+        first = self.first_step.amin(0)
+        bad = torch.nonzero(torch.isfinite(first))
         if bad.numel():
             i = int(bad[0])
+            step = float(first[i])
+            # on a tie the quantity observed first at that step is named
+            k = next(k for k in range(len(self.names)) if float(self.first_step[k, i]) == step)
             from ems.errors import NumericalError
 
-            raise NumericalError(i, int(self.first_step[i]), self.names[int(self.quantity[i])], episode,
+            raise NumericalError(i, int(step), self.names[k], episode,
                                  seed=int(seeds[i]) if seeds is not None else None)
 
 

@@ -88,13 +88,13 @@ class Trainer:
         self.stepper = CycleStepper(cfg.cycle, self.params, n_levels=cfg.n_levels, device=self.device,
                                     dtype=self.dtype)
         self.grid = StateGrid(power_bins=cfg.power_bins, soc_bins=cfg.soc_bins)
+        self.backend = self._choose_backend(backend)
         groups = self._learner_groups(batch)
         # the one stacked table of an all-tabular ensemble (the fused kernel and policy files use it)
         self.learners = groups[0] if len(groups) == 1 and groups[0].kind == "tabular" else None
         self.agent = EnsembleAgent(groups, batch.lam_method, batch.weights.to(self.dtype), batch.threshold,
                                    self.stepper.egu_levels_kw)
         self.episodes_done = 0
-        self.backend = self._choose_backend(backend)
         self.history: dict[str, list[torch.Tensor]] = {k: [] for k in EPISODE_KEYS}
         self.theta_history: list[torch.Tensor] = []
 
@@ -113,8 +113,10 @@ class Trainer:
                 stop += 1
             schedule = batch.schedule.select(start, stop)
             if kinds[start] == "tabular":
+                # the fused kernel walks one run at a time, the general pipeline one step of all runs
+                layout = "run" if self.backend == "fused" else "state"
                 groups.append(TabularLearners(schedule, self.grid.n_states, self.stepper.n_actions, lane_offset=start,
-                                              update=cfg.update, device=self.device, dtype=self.dtype))
+                                              update=cfg.update, layout=layout, device=self.device, dtype=self.dtype))
             else:
                 from agents.dqn import DQNLearners
 
