@@ -65,7 +65,7 @@ MAX_TABLE_ENTRIES = 1 << 22
 
 @torch.no_grad()
 def weighted_table(levels_kw: Tensor, weights: Tensor) -> Tensor | None:
-    """The weighted method's executed action for every combination of proposals: ``[R, A ** L]`` (int64).
+    """The weighted method's executed action for every combination of proposals: ``[R, A ** L]``.
 
     Weights are fixed for a run, so the snap of every combination can be computed once; a step then
     costs one lookup. The entries come from the same float operations as :func:`combine` computes per
@@ -80,7 +80,9 @@ def weighted_table(levels_kw: Tensor, weights: Tensor) -> Tensor | None:
     # proposal of learner i in combination c is digit i of c in base A, learner 0 the most significant
     digits = torch.stack([(codes // n_actions ** (n_learners - 1 - i)) % n_actions for i in range(n_learners)], -1)
     power = _weighted_power(digits.unsqueeze(0), levels_kw, weights.unsqueeze(1))  # [R, A ** L]
-    return snap_to_level(power, levels_kw)
+    snapped = snap_to_level(power, levels_kw)
+    # one byte per entry where the actions fit, so that more of the table stays in cache
+    return snapped.to(torch.uint8) if n_actions <= 256 else snapped
 
 
 def table_lookup(table: Tensor, proposals: Tensor, n_actions: int) -> Tensor:
@@ -89,7 +91,7 @@ def table_lookup(table: Tensor, proposals: Tensor, n_actions: int) -> Tensor:
     for i in range(1, proposals.shape[-1]):
         code = code * n_actions + proposals[..., i]
     runs = torch.arange(0, table.numel(), table.shape[-1], device=table.device)
-    return lookup(table.view(-1), code + runs)
+    return lookup(table.view(-1), code + runs).long()
 
 
 @torch.no_grad()

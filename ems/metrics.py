@@ -72,12 +72,15 @@ class MetricAccumulator:
     def add(self, soc: Tensor, flow: PowerFlow) -> None:
         """Book one step that started at ``soc``."""
         dt = self.dt_s
+        # the guard runs exactly when soc < soc_ref, so its mask counts the steps below the reference
+        below = (soc < self.soc_ref).to(soc.dtype) if flow.guard_mask is None else flow.guard_mask
+        flagged = flow.flagged.to(soc.dtype) if flow.flagged_mask is None else flow.flagged_mask
         step = torch.stack((
             flow.fuel_power_kw * dt, flow.batt_chem_power_kw * dt, flow.demand_met_kw * dt,
             flow.unmet_demand_kw * dt, flow.egu_surplus_kw * dt, flow.engine_loss_kw * dt, flow.batt_loss_kw * dt,
-            (soc < self.soc_ref).to(soc.dtype), flow.flagged.to(soc.dtype),
+            below, flagged,
         ))
-        self.sums += step.to(self.sums.dtype)
+        self.sums += step  # promoted to the sums' dtype element by element
         self.soc_end.copy_(flow.soc_next)
 
     def result(self) -> CycleMetrics:

@@ -149,6 +149,17 @@ class PowerFlow(NamedTuple):
     egu_surplus_kw: Tensor
     guard_active: Tensor  # bool
     flagged: Tensor  # bool: unmet demand or curtailed surplus this step
+    guard_mask: Tensor | None = None  # guard_active as 1.0 / 0.0 in the physics dtype (for sums and selects)
+    flagged_mask: Tensor | None = None  # flagged as 1.0 / 0.0
+
+
+def _mask(x: Tensor) -> Tensor:
+    """1.0 where ``x > 0`` and 0.0 elsewhere (NaN too), in ``x``'s dtype.
+
+    Comparisons that write booleans, and ``torch.where`` on them, are several times slower on the CPU than
+    float arithmetic, so the step selects with 0/1 float masks, which is exact for finite values.
+    """
+    return torch.gt(x, 0.0, out=torch.empty_like(x))
 
 
 class Powertrain:
@@ -166,6 +177,10 @@ class Powertrain:
         self._ocv_V = torch.tensor(bat.ocv_V, **kw)
         self._resistance_ohm = torch.tensor(bat.resistance_ohm, **kw)
         self._grid_intervals = len(bat.ocv_V) - 1
+        # per grid interval: (ocv at its start, ocv step, resistance at its start, resistance step), so that a
+        # step reads both cell tables with one lookup; the steps are the same float differences as b - a
+        ocv, res = self._ocv_V, self._resistance_ohm
+        self._interval_table = torch.stack((ocv[:-1], ocv[1:] - ocv[:-1], res[:-1], res[1:] - res[:-1]), -1)
         self.cell_capacity_As = bat.cell_capacity_Ah * 3600.0
         self.pack_capacity_MJ_nominal = bat.chemical_energy_MJ(1.0, 0.0)
 
@@ -178,12 +193,11 @@ class Powertrain:
         x = soc.clamp(0.0, 1.0) * n
         i = x.floor().clamp(max=n - 1)
         f = x - i  # a NaN SoC stays NaN here (and is caught by FiniteWatch) but never indexes out of range
-        i = torch.nan_to_num(i, nan=0.0).long()
+        i = torch.nan_to_num(i, nan=0.0).to(torch.int32)  # an int32 index: int64 arithmetic is slow on the CPU
         # explicit a + f * (b - a) rather than torch.lerp, whose vector and scalar paths may round differently
-        j = i + 1
-        ocv_lo, res_lo = lookup(self._ocv_V, i), lookup(self._resistance_ohm, i)
-        ocv = ocv_lo + f * (lookup(self._ocv_V, j) - ocv_lo)
-        res = res_lo + f * (lookup(self._resistance_ohm, j) - res_lo)
+        rows = self._interval_table.index_select(0, i.reshape(-1)).view(*i.shape, 4)
+        ocv = rows[..., 0] + f * rows[..., 1]
+        res = rows[..., 2] + f * rows[..., 3]
         return ocv, res
 
     def fuel_power_kw(self, egu_power_kw: Tensor) -> Tensor:
@@ -191,20 +205,17 @@ class Powertrain:
         egu = self.params.egu
         p = egu_power_kw
         fuel = (egu.fuel_b2_per_kw * p + egu.fuel_b1) * p + egu.fuel_b0_kw
-        return torch.where(p > 0.0, fuel, torch.zeros_like(p))
+        return fuel.mul_(_mask(p))  # fuel is finite and positive, so the mask selects exactly
 
     def pack_power_limits_kw(self, soc: Tensor, ocv: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
         """Largest discharge and charge terminal powers (kW, both >= 0) the pack takes for one step."""
         bat = self.params.battery
         dt = self.params.vehicle.dt_s
         cap = self.cell_capacity_As
-        i_dis = torch.minimum(
-            torch.full_like(soc, bat.max_discharge_c_rate * bat.cell_capacity_Ah), soc.clamp(min=0.0) * cap / dt
-        )
+        # clamp(max=c) is minimum(c, x), NaN included
+        i_dis = (soc.clamp(min=0.0) * cap / dt).clamp(max=bat.max_discharge_c_rate * bat.cell_capacity_Ah)
         i_dis = torch.minimum(i_dis, ocv / (2.0 * res))  # never past the Rint maximum-power point
-        i_chg = torch.minimum(
-            torch.full_like(soc, bat.max_charge_c_rate * bat.cell_capacity_Ah), (1.0 - soc).clamp(min=0.0) * cap / dt
-        )
+        i_chg = ((1.0 - soc).clamp(min=0.0) * cap / dt).clamp(max=bat.max_charge_c_rate * bat.cell_capacity_Ah)
         scale = bat.n_cells / 1000.0
         p_dis = (ocv * i_dis - res * i_dis * i_dis) * scale
         p_chg = (ocv * i_chg + res * i_chg * i_chg) * scale
@@ -218,8 +229,10 @@ class Powertrain:
         dt = p.vehicle.dt_s
 
         # 1. supervisor: SoC guard, then the EGU's own range
-        guard_active = soc < sup.soc_ref
-        egu_request = torch.where(guard_active, torch.full_like(egu_command_kw, sup.guard_power_kw), egu_command_kw)
+        guard = torch.lt(soc, sup.soc_ref, out=torch.empty_like(soc))  # 1.0 where the guard runs
+        # the guard's power where it runs, else the command (exact for a finite command; a non-finite one is
+        # the controller's error, caught by FiniteWatch)
+        egu_request = (egu_command_kw * (1.0 - guard)).add_(guard * sup.guard_power_kw)
         egu_request = egu_request.clamp(0.0, p.egu.max_power_kw)
 
         # 2. battery limits
@@ -243,6 +256,7 @@ class Powertrain:
         batt_chem = ocv * current * scale
         batt_loss = res * current * current * scale
         fuel_power = self.fuel_power_kw(egu_power)
+        flagged = _mask(unmet + surplus)  # both are >= 0, so their sum is > 0 exactly when one is
         return PowerFlow(
             soc_next=soc_next,
             egu_request_kw=egu_request,
@@ -256,8 +270,10 @@ class Powertrain:
             demand_met_kw=power_demand_kw - unmet,
             unmet_demand_kw=unmet,
             egu_surplus_kw=surplus,
-            guard_active=guard_active,
-            flagged=(unmet > 0.0) | (surplus > 0.0),
+            guard_active=guard.bool(),
+            flagged=flagged.bool(),
+            guard_mask=guard,
+            flagged_mask=flagged,
         )
 
     def reward(self, soc: Tensor, flow: PowerFlow) -> Tensor:

@@ -62,5 +62,7 @@ class CycleStepper:
     def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor) -> Transition:
         flow = self.powertrain.step(soc, power_demand_kw, lookup(self.egu_levels_kw, action))
         reward = self.powertrain.reward(soc, flow)
-        executed = torch.where(flow.guard_active, torch.full_like(action, self.guard_action), action)
+        # the guard's level where it ran, else the action: integer arithmetic, exact, cheaper than torch.where
+        guard = flow.guard_mask.to(action.dtype)
+        executed = (self.guard_action - action).mul_(guard).add_(action)
         return Transition(flow=flow, reward=reward, executed_action=executed)

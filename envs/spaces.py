@@ -50,9 +50,10 @@ class StateGrid:
         """Tabular state index (int64), same shape as the inputs."""
         pb = ((power_demand_kw - self.power_min_kw) * (self.power_bins / (self.power_max_kw - self.power_min_kw)))
         sb = ((soc - self.soc_min) * (self.soc_bins / (self.soc_max - self.soc_min)))
-        pb = torch.nan_to_num(pb.floor(), nan=0.0).clamp(0, self.power_bins - 1).long()
-        sb = torch.nan_to_num(sb.floor(), nan=0.0).clamp(0, self.soc_bins - 1).long()
-        return pb * self.soc_bins + sb
+        pb = torch.nan_to_num(pb.floor(), nan=0.0).clamp(0, self.power_bins - 1)
+        sb = torch.nan_to_num(sb.floor(), nan=0.0).clamp(0, self.soc_bins - 1)
+        # combined while still float (exact: small integers), then one conversion; int64 arithmetic is slow
+        return (pb * self.soc_bins + sb).long()
 
     def one_hot(self, index: Tensor, dtype=torch.float32) -> Tensor:
         return torch.nn.functional.one_hot(index, self.n_states).to(dtype)
