@@ -164,15 +164,16 @@ class TabularLearners:
         else:  # literal updates of two learners never collide (each learner has its own table)
             column = proposals.reshape(-1)
             written = self._pick(block, column) + step
-        self._cells_flat.index_copy_(0, rows * self.n_actions + column, written)
+        # put_ (flat) is about twice as fast as index_copy_ on the CPU; no two pairs write the same cell
+        self._table.put_(rows * self.n_actions + column, written)
         # the written cell is also in next_block where the next state is the same: old + same * (new - old)
         # would round, so the patched value is chosen by index instead, writing old cells back where it is not
         at = self._block0 + column
         flat_next = next_block.view(-1)
         same = torch.eq(next_state, state, out=torch.empty(state.shape, dtype=dtype, device=state.device))
         same = self._per_pair(same)
-        old = flat_next.index_select(0, at)
-        flat_next.index_copy_(0, at, _select(same, written, old))
+        old = flat_next.take(at)
+        flat_next.put_(at, _select(same, written, old))
         self._cache = (next_state, next_rows, next_block, self._table._version)
 
     def state_dict(self) -> dict:
