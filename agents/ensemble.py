@@ -54,7 +54,7 @@ class EnsembleAgent:
         if weights.shape[-1] != self.n_learners:
             raise ValueError(f"{weights.shape[-1]} LAM weights for {self.n_learners} learners")
         self.methods_present = frozenset(int(m) for m in lam_method.unique().tolist())
-        self._plan: Tensor | None = None
+        self._plan: list[tuple[int, int]] | None = None
         self._episode_key: tuple | None = None
         self._episode_hash: Tensor | None = None
         # the weighted method's snap of every proposal combination, when it is small enough to precompute
@@ -64,18 +64,18 @@ class EnsembleAgent:
     def draws(self, seeds: Tensor, episode: int, step_start: int, step_stop: int) -> StepDraws:
         """Every random number of a block of steps: ``[T, R, L]`` exploration draws and actions, ``[T, R]`` LAM draws."""
         n = self.n_learners
-        if self._plan is None or self._plan.device != seeds.device:
+        if self._plan is None:
             lanes = list(range(n))
-            self._plan = torch.tensor([(int(rng.Purpose.EXPLORE), i) for i in lanes]
-                                      + [(int(rng.Purpose.RANDOM_ACTION), i) for i in lanes]
-                                      + [(int(rng.Purpose.LAM), 0)], device=seeds.device)
-        if self._episode_key != (episode, seeds.data_ptr(), seeds.numel()):
+            self._plan = ([(int(rng.Purpose.EXPLORE), i) for i in lanes]
+                          + [(int(rng.Purpose.RANDOM_ACTION), i) for i in lanes] + [(int(rng.Purpose.LAM), 0)])
+        if self._episode_key != (episode, seeds.data_ptr(), seeds.numel(), seeds.device):
             self._episode_hash = rng.episode_hash(seeds, episode)
-            self._episode_key = (episode, seeds.data_ptr(), seeds.numel())
-        h = rng.step_block(seeds, episode, step_start, step_stop, self._plan, episode_hash=self._episode_hash)
-        return StepDraws(explore_u=rng.to_uniform(h[..., :n], torch.float64),
-                         random_action=rng.to_index(h[..., n:2 * n], self.n_actions),
-                         lam_y=rng.to_uniform(h[..., 2 * n], torch.float64))
+            self._episode_key = (episode, seeds.data_ptr(), seeds.numel(), seeds.device)
+        h = rng.block_hashes(seeds, episode, step_start, step_stop, self._plan, episode_hash=self._episode_hash)
+        # converted lane by lane on contiguous tensors, then stacked: [T, R, L]
+        return StepDraws(explore_u=torch.stack([rng.to_uniform(x, torch.float64) for x in h[:n]], -1),
+                         random_action=torch.stack([rng.to_index(x, self.n_actions) for x in h[n:2 * n]], -1),
+                         lam_y=rng.to_uniform(h[2 * n], torch.float64))
 
     def act(self, state: AgentState, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):
         """Executed action ``[R]`` and the learners' proposals ``[R, L]`` (``theta=None``: greedy learners)."""

@@ -56,12 +56,13 @@ def as_uint32(h: Tensor) -> Tensor:
 
 
 def mix32(x: Tensor) -> Tensor:
-    """lowbias32 finalizer on int32 bit patterns (returns a new tensor)."""
-    x = x ^ ((x >> 16) & 0xFFFF)
-    x.mul_(_C1_S)
-    x.bitwise_xor_((x >> 15) & 0x1FFFF)
-    x.mul_(_C2_S)
-    return x.bitwise_xor_((x >> 16) & 0xFFFF)
+    """lowbias32 finalizer on int32 bit patterns, in place on ``x`` (which it returns)."""
+    for shift, mult in ((16, _C1_S), (15, _C2_S), (16, None)):
+        t = x >> shift
+        x.bitwise_xor_(t.bitwise_and_((1 << (32 - shift)) - 1))  # a logical shift: arithmetic, then a mask
+        if mult is not None:
+            x.mul_(mult)
+    return x
 
 
 def _absorb(h: Tensor, value) -> Tensor:
@@ -89,8 +90,18 @@ def to_uniform(h: Tensor, dtype=torch.float32) -> Tensor:
 
 
 def to_index(h: Tensor, n: int) -> Tensor:
-    """Hashes to integers in [0, n) (int64; n << 2**32, so the modulo bias is negligible)."""
-    return as_uint32(h) % n
+    """Hashes to integers in [0, n): the plain 32-bit value modulo ``n`` (int64; n << 2**32, so the modulo
+    bias is negligible).
+
+    Computed in float64, which holds every 32-bit value exactly: ``v - floor(v / n) * n``. The quotient's
+    rounding error (< 2**-20 for v < 2**32) is far below the 1/n that separates it from the next integer,
+    so the floor is exact; int64 division has no vector kernel on the CPU and is several times slower.
+    """
+    if n > 1 << 20:
+        return as_uint32(h) % n
+    v = h.to(torch.float64)
+    v.add_(torch.lt(v, 0.0, out=torch.empty_like(v)).mul_(4294967296.0))  # the pattern's unsigned value
+    return v.sub_(torch.div(v, n).floor_().mul_(n)).long()
 
 
 def uniform(seed: Tensor, episode, step, purpose: int, lane=0, dtype=torch.float32) -> Tensor:
@@ -109,17 +120,23 @@ def step_block(seed: Tensor, episode: int, step_start: int, step_stop: int, purp
 
     Equal, element by element, to :func:`hash_keys` called step by step; computing a block in a few large
     tensor ops takes the draws off the per-step path. ``episode_hash`` (``[R]``, from
-    :func:`episode_hash`) saves recomputing the first two links.
+    :func:`episode_hash`) saves recomputing the first two links. Each purpose and lane is absorbed as a
+    scalar into a contiguous ``[steps, R]`` tensor: broadcasting against a short last axis is many times
+    slower on the CPU.
     """
+    pairs = [tuple(p) for p in torch.as_tensor(purposes_lanes).tolist()]
+    return torch.stack(block_hashes(seed, episode, step_start, step_stop, pairs, episode_hash), -1)
+
+
+def block_hashes(seed: Tensor, episode: int, step_start: int, step_stop: int, pairs: list[tuple[int, int]],
+                 episode_hash: Tensor | None = None) -> list[Tensor]:
+    """:func:`step_block` as one contiguous ``[steps, R]`` tensor per (purpose, lane) pair."""
     dev = seed.device
     h = episode_hash if episode_hash is not None else _absorb(seed_hash(seed), episode)  # [R]
     steps = torch.arange(step_start, step_stop, device=dev, dtype=torch.int32)
-    h = _absorb(h.unsqueeze(0), steps.unsqueeze(-1))  # [T, R]
-    purposes = purposes_lanes[:, 0].tolist()
-    distinct = sorted(set(purposes))
-    by_purpose = _absorb(h.unsqueeze(-1), torch.tensor(distinct, device=dev, dtype=torch.int32))  # [T, R, P]
-    pick = torch.tensor([distinct.index(p) for p in purposes], device=dev)
-    return _absorb(by_purpose.index_select(-1, pick), as_pattern(purposes_lanes[:, 1], dev))
+    h = _absorb(h.unsqueeze(0).expand(len(steps), -1), steps.unsqueeze(-1))  # [T, R]
+    by_purpose = {p: _absorb(h, p) for p in dict.fromkeys(p for p, _ in pairs)}
+    return [_absorb(by_purpose[p], lane) for p, lane in pairs]
 
 
 def episode_hash(seed: Tensor, episode: int) -> Tensor:

@@ -137,3 +137,80 @@ def test_counter_based_draws_are_pure_functions_of_their_key():
     assert float(u.min()) >= 0.0 and float(u.max()) < 1.0
     assert 0.45 < float(rng.uniform(torch.arange(20000), 1, 2, 1).mean()) < 0.55
     assert not torch.equal(block[:, 0], block[:, 1])
+
+
+def _reference_step(q, state, executed, reward, next_state, lr, gamma, proposals, literal):
+    """The Q-learning update written out cell by cell (q is [R, L, S, A], float64)."""
+    q = q.clone()
+    n_runs, n_learners = proposals.shape
+    for r in range(n_runs):
+        for l in range(n_learners):
+            s, s2, a = int(state[r]), int(next_state[r]), int(executed[r])
+            cell = int(proposals[r, l]) if literal else a
+            target = float(reward[r]) + float(gamma[r]) * float(q[r, l, s2].max())
+            q[r, l, s, cell] = q[r, l, s, cell] + float(lr[r]) * (target - float(q[r, l, s, a]))
+    return q
+
+
+@pytest.mark.parametrize("update", ["executed", "literal"])
+def test_both_table_layouts_make_the_reference_updates_and_see_outside_writes(update):
+    g = torch.Generator().manual_seed(1)
+    n_runs, n_learners, n_states, n_actions = 5, 2, 4, 3
+    sched = BatchedSchedule([ScheduleSpec()] * (n_runs * n_learners), shape=(n_runs, n_learners))
+    learners = {layout: TabularLearners(sched, n_states, n_actions, update=update, layout=layout, dtype=torch.float64)
+                for layout in ("run", "state")}
+    q0 = torch.randn(n_runs, n_learners, n_states, n_actions, generator=g, dtype=torch.float64)
+    for tl in learners.values():
+        tl.q.copy_(q0)
+    ref = q0.clone()
+    state = torch.randint(0, n_states, (n_runs,), generator=g)
+    theta = torch.full((n_runs, n_learners), 0.5, dtype=torch.float64)
+    lr, gamma = torch.full((n_runs,), 0.3), torch.full((n_runs,), 0.9)
+    for step in range(40):
+        # next states repeat the current one often, so the patched rows are exercised
+        next_state = torch.where(torch.rand(n_runs, generator=g) < 0.5, state,
+                                 torch.randint(0, n_states, (n_runs,), generator=g))
+        u = torch.rand(n_runs, n_learners, generator=g, dtype=torch.float64)
+        random_action = torch.randint(0, n_actions, (n_runs, n_learners), generator=g)
+        executed = torch.randint(0, n_actions, (n_runs,), generator=g)
+        reward = torch.randn(n_runs, generator=g, dtype=torch.float64)
+        rows = ref[torch.arange(n_runs).unsqueeze(-1), torch.arange(n_learners), state.unsqueeze(-1)]  # [R, L, A]
+        greedy = rows.argmax(-1)
+        expected = torch.where(u < theta, random_action, greedy)
+        for tl in learners.values():
+            proposals, own = tl.propose(state, theta, u, random_action)
+            assert torch.equal(proposals, expected)
+            assert torch.equal(own, rows.gather(-1, expected.unsqueeze(-1)).squeeze(-1))
+            tl.learn(state, executed, reward, next_state, lr, gamma, proposals)
+        ref = _reference_step(ref, state, executed, reward, next_state, lr, gamma, expected, update == "literal")
+        if step == 20:  # a write from outside between steps must not be hidden by the rows the learners reuse
+            ref[:, :, :, 1] += 7.0
+            for tl in learners.values():
+                tl.q[:, :, :, 1] += 7.0
+        for tl in learners.values():
+            torch.testing.assert_close(tl.q, ref, rtol=0, atol=1e-12)
+        state = next_state
+
+
+def test_to_index_equals_the_plain_modulo_of_the_32_bit_value():
+    g = torch.Generator().manual_seed(0)
+    h = torch.randint(-2**31, 2**31, (200_000,), generator=g, dtype=torch.int64).to(torch.int32)
+    h[:6] = torch.tensor([-2**31, 2**31 - 1, -1, 0, 1, -2], dtype=torch.int32)
+    for n in (2, 3, 11, 101, 65537):
+        assert torch.equal(rng.to_index(h, n), rng.as_uint32(h) % n), n
+
+
+def test_weighted_table_equals_the_snap_computed_per_step():
+    from agents.lam import weighted_table
+
+    g = torch.Generator().manual_seed(2)
+    levels = torch.linspace(0.0, 120.0, 11)
+    n_runs = 300
+    mu = torch.rand(n_runs, generator=g)
+    mu[:4] = torch.tensor([0.0, 0.5, 0.9, 1.0])
+    weights = torch.stack([mu, 1 - mu], -1)
+    table = weighted_table(levels, weights)
+    props = torch.randint(0, 11, (n_runs, 2), generator=g)
+    args = (torch.full((n_runs,), int(LamMethod.WEIGHTED)), props, torch.zeros(n_runs, 2), levels, weights,
+            torch.full((n_runs,), 0.5), torch.rand(n_runs, generator=g, dtype=torch.float64))
+    assert torch.equal(combine(*args, table=table), combine(*args))
