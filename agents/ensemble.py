@@ -28,7 +28,7 @@ class AgentState(NamedTuple):
 
 class StepDraws(NamedTuple):
     explore_u: Tensor  # [..., R, L] float64 in [0, 1)
-    random_action: Tensor  # [..., R, L] int64
+    random_action: Tensor  # [..., R, L] int32 (int64 arithmetic is several times slower on the CPU)
     lam_y: Tensor  # [..., R] float64 in [0, 1)
 
 
@@ -74,7 +74,8 @@ class EnsembleAgent:
         h = rng.block_hashes(seeds, episode, step_start, step_stop, self._plan, episode_hash=self._episode_hash)
         # converted lane by lane on contiguous tensors, then stacked: [T, R, L]
         return StepDraws(explore_u=torch.stack([rng.to_uniform(x, torch.float64) for x in h[:n]], -1),
-                         random_action=torch.stack([rng.to_index(x, self.n_actions) for x in h[n:2 * n]], -1),
+                         random_action=torch.stack([rng.to_index(x, self.n_actions, torch.int32)
+                                                    for x in h[n:2 * n]], -1),
                          lam_y=rng.to_uniform(h[2 * n], torch.float64))
 
     def act(self, state: AgentState, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):

@@ -86,12 +86,12 @@ def weighted_table(levels_kw: Tensor, weights: Tensor) -> Tensor | None:
 
 
 def table_lookup(table: Tensor, proposals: Tensor, n_actions: int) -> Tensor:
-    """The entry of :func:`weighted_table` for each run's proposals ``[R, L]``."""
+    """The entry of :func:`weighted_table` for each run's proposals ``[R, L]``, in the proposals' dtype."""
     code = proposals[..., 0]
     for i in range(1, proposals.shape[-1]):
         code = code * n_actions + proposals[..., i]
-    runs = torch.arange(0, table.numel(), table.shape[-1], device=table.device)
-    return lookup(table.view(-1), code + runs).long()
+    runs = torch.arange(0, table.numel(), table.shape[-1], device=table.device, dtype=torch.int32)
+    return lookup(table.view(-1), code + runs).to(proposals.dtype)
 
 
 @torch.no_grad()

@@ -71,12 +71,14 @@ class TabularLearners:
             self.q = self._table.permute(1, 2, 0, 3)
             self._row0, self._row_stride = pairs, self.n_runs * self.n_learners
         self._rows_flat = self._table.view(-1, n_actions)
-        self._cells_flat = self._table.view(-1)
+        # index arithmetic in int32 where the table allows it: int64 arithmetic is several times slower on
+        # the CPU (take and put_ still get int64 offsets)
+        self._idx = torch.int32 if self._table.numel() < 2**31 else torch.int64
         # everything per step is a flat [R * L] tensor of (run, learner) pairs: broadcasting [R, 1] against
         # [R, L] runs a loop of L elements per run on the CPU, many times slower than one flat loop
-        self._row0 = self._row0.reshape(-1)
-        self._pair_run = runs.expand(-1, self.n_learners).reshape(-1)  # run of each pair
-        self._block0 = (pairs * n_actions).reshape(-1)  # start of each pair's row inside an [R, L, A] block
+        self._row0 = self._row0.reshape(-1).to(self._idx)
+        self._pair_run = runs.expand(-1, self.n_learners).reshape(-1).to(self._idx)  # run of each pair
+        self._block0 = (pairs * n_actions).reshape(-1).to(self._idx)  # start of each pair's row in an [R, L, A] block
         # (state, its table rows, the rows [R, L, A], the table version they match): the rows learn read at
         # next_state, with the cell it wrote patched in, which the next step's proposals and update reuse
         self._cache: tuple[Tensor, Tensor, Tensor, int] | None = None
@@ -97,7 +99,7 @@ class TabularLearners:
 
     def _row_index(self, state: Tensor) -> Tensor:
         """Rows of ``Q[r, l, state_r]`` in the table seen as ``[rows, A]``: ``[R * L]``."""
-        return self._row0 + self._per_pair(state) * self._row_stride
+        return self._row0 + self._per_pair(state.to(self._idx)) * self._row_stride
 
     def values(self, state: Tensor) -> Tensor:
         """``Q[r, l, s_r, :]`` for every run and learner: ``[R, L, A]``."""
@@ -136,8 +138,9 @@ class TabularLearners:
         if theta is None:
             return greedy, greedy_q
         # greedy + explore * (random - greedy): integer arithmetic, exact, and much cheaper than torch.where
-        explore = torch.lt(explore_u, theta, out=torch.empty(greedy.shape, dtype=greedy.dtype, device=greedy.device))
-        proposals = (random_action - greedy).mul_(explore).add_(greedy)
+        greedy = greedy.to(self._idx)
+        explore = torch.lt(explore_u, theta, out=torch.empty(greedy.shape, dtype=self._idx, device=greedy.device))
+        proposals = (random_action.to(self._idx) - greedy).mul_(explore).add_(greedy)
         return proposals, self._pick(block, proposals.view(-1)).view_as(greedy_q)
 
     @torch.no_grad()
@@ -156,19 +159,19 @@ class TabularLearners:
         next_block = self._rows_flat.index_select(0, next_rows).view(self.n_runs, self.n_learners, -1)
         # a multiply, then an add (addcmul may fuse them, rounding once, unlike the fused kernel)
         target = self._per_pair(reward.to(dtype)).add_(self._per_pair_fixed(gamma) * next_block.amax(-1).view(-1))
-        executed = self._per_pair(executed)
+        executed = self._per_pair(executed.to(self._idx))
         current = self._pick(block, executed)
         step = (target - current).mul_(self._per_pair_fixed(lr))
         if self.update_rule == "executed":
             column, written = executed, current + step
         else:  # literal updates of two learners never collide (each learner has its own table)
-            column = proposals.reshape(-1)
+            column = proposals.reshape(-1).to(self._idx)
             written = self._pick(block, column) + step
         # put_ (flat) is about twice as fast as index_copy_ on the CPU; no two pairs write the same cell
-        self._table.put_(rows * self.n_actions + column, written)
+        self._table.put_((rows * self.n_actions + column).long(), written)
         # the written cell is also in next_block where the next state is the same: old + same * (new - old)
         # would round, so the patched value is chosen by index instead, writing old cells back where it is not
-        at = self._block0 + column
+        at = (self._block0 + column).long()
         flat_next = next_block.view(-1)
         same = torch.eq(next_state, state, out=torch.empty(state.shape, dtype=dtype, device=state.device))
         same = self._per_pair(same)
