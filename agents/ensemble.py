@@ -32,6 +32,17 @@ class StepDraws(NamedTuple):
     lam_y: Tensor  # [..., R] float64 in [0, 1)
 
 
+def draw_block(episode_hash: Tensor, steps: Tensor, plan: tuple[tuple[int, int], ...], n_learners: int,
+               n_actions: int) -> StepDraws:
+    """The draws of ``steps`` from the episode hashes; ``plan`` lists the exploration lanes, the random-action
+    lanes and the LAM lane. Each lane is converted on its contiguous tensor, then they are stacked."""
+    h = rng.hashes_of_steps(episode_hash, steps, plan)
+    n = n_learners
+    return StepDraws(explore_u=torch.stack([rng.to_uniform(x, torch.float64) for x in h[:n]], -1),
+                     random_action=torch.stack([rng.to_index(x, n_actions, torch.int32) for x in h[n:2 * n]], -1),
+                     lam_y=rng.to_uniform(h[2 * n], torch.float64))
+
+
 class EnsembleAgent:
     """Groups of base learners plus the LAM's per-run parameters.
 
@@ -60,6 +71,7 @@ class EnsembleAgent:
         # the weighted method's snap of every proposal combination, when it is small enough to precompute
         self._table = (weighted_table(levels_kw, weights)
                        if LamMethod.WEIGHTED in self.methods_present and self.n_learners > 1 else None)
+        self._draw_block = draw_block
 
     def draws(self, seeds: Tensor, episode: int, step_start: int, step_stop: int) -> StepDraws:
         """Every random number of a block of steps: ``[T, R, L]`` exploration draws and actions, ``[T, R]`` LAM draws."""
@@ -71,12 +83,12 @@ class EnsembleAgent:
         if self._episode_key != (episode, seeds.data_ptr(), seeds.numel(), seeds.device):
             self._episode_hash = rng.episode_hash(seeds, episode)
             self._episode_key = (episode, seeds.data_ptr(), seeds.numel(), seeds.device)
-        h = rng.block_hashes(seeds, episode, step_start, step_stop, self._plan, episode_hash=self._episode_hash)
-        # converted lane by lane on contiguous tensors, then stacked: [T, R, L]
-        return StepDraws(explore_u=torch.stack([rng.to_uniform(x, torch.float64) for x in h[:n]], -1),
-                         random_action=torch.stack([rng.to_index(x, self.n_actions, torch.int32)
-                                                    for x in h[n:2 * n]], -1),
-                         lam_y=rng.to_uniform(h[2 * n], torch.float64))
+        steps = torch.arange(step_start, step_stop, device=seeds.device, dtype=torch.int32)
+        return self._draw_block(self._episode_hash, steps, tuple(self._plan), n, self.n_actions)
+
+    def compile(self) -> None:
+        """Run the draws through ``torch.compile`` (one fused loop instead of ~100 integer ops per block)."""
+        self._draw_block = torch.compile(draw_block)
 
     def act(self, state: AgentState, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):
         """Executed action ``[R]`` and the learners' proposals ``[R, L]`` (``theta=None``: greedy learners)."""

@@ -131,10 +131,17 @@ def step_block(seed: Tensor, episode: int, step_start: int, step_stop: int, purp
 def block_hashes(seed: Tensor, episode: int, step_start: int, step_stop: int, pairs: list[tuple[int, int]],
                  episode_hash: Tensor | None = None) -> list[Tensor]:
     """:func:`step_block` as one contiguous ``[steps, R]`` tensor per (purpose, lane) pair."""
-    dev = seed.device
     h = episode_hash if episode_hash is not None else _absorb(seed_hash(seed), episode)  # [R]
-    steps = torch.arange(step_start, step_stop, device=dev, dtype=torch.int32)
-    h = _absorb(h.unsqueeze(0).expand(len(steps), -1), steps.unsqueeze(-1))  # [T, R]
+    steps = torch.arange(step_start, step_stop, device=seed.device, dtype=torch.int32)
+    return hashes_of_steps(h, steps, tuple(pairs))
+
+
+def hashes_of_steps(episode_hash: Tensor, steps: Tensor, pairs: tuple[tuple[int, int], ...]) -> list[Tensor]:
+    """The chain from ``[R]`` episode hashes through ``[T]`` int32 steps to each (purpose, lane): ``[T, R]`` each.
+
+    Pure tensor code with constant ``pairs``, so ``torch.compile`` can fuse it into one loop.
+    """
+    h = _absorb(episode_hash.unsqueeze(0).expand(steps.shape[0], -1), steps.unsqueeze(-1))  # [T, R]
     by_purpose = {p: _absorb(h, p) for p in dict.fromkeys(p for p, _ in pairs)}
     return [_absorb(by_purpose[p], lane) for p, lane in pairs]
 

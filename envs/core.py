@@ -59,6 +59,12 @@ class CycleStepper:
         idx = torch.as_tensor(cycle_offset, device=self.device) + step_count
         return self.demand_kw[torch.as_tensor(idx, device=self.device).remainder(self.cycle_steps)]
 
+    def compile(self) -> None:
+        """Run :meth:`transition` through ``torch.compile``: its ~90 element-wise ops become a few fused loops.
+        The float operations are the same, in the same order (inductor does not contract them into FMAs by
+        default), so the results are the same bit for bit (tested)."""
+        self.transition = torch.compile(self.transition)
+
     def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor) -> Transition:
         flow = self.powertrain.step(soc, power_demand_kw, lookup(self.egu_levels_kw, action))
         reward = self.powertrain.reward(soc, flow)

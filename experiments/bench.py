@@ -48,13 +48,11 @@ def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool =
     from experiments.trainer import Trainer
 
     cfg = cfg or TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
-    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device, backend="general")
+    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device,
+                 backend="compiled" if compiled else "general")
     tr.stepper.cycle = _short_cycle(steps)
     tr.stepper.demand_kw = tr.stepper.cycle.demand_tensor(device=tr.device, dtype=tr.dtype)
     tr.stepper.cycle_steps = steps
-    if compiled:
-        pt = tr.stepper.powertrain
-        pt.step = torch.compile(pt.step, dynamic=False)
 
     def once():
         tr.run_episode(1)

@@ -37,7 +37,7 @@ log = logging.getLogger("ems.train")
 
 CHECKPOINT_FORMAT = "ems-train-checkpoint-v1"
 RNG_SCHEME = "lowbias32-chain-v1"
-BACKENDS = ("auto", "fused", "general")
+BACKENDS = ("auto", "fused", "general", "compiled")
 EPISODE_KEYS = ("energy_efficiency", "oec_MJ", "oec_soc_corrected_MJ", "end_soc", "fuel_L", "unmet_demand_kWh",
                 "reward_sum")
 
@@ -94,6 +94,9 @@ class Trainer:
         self.learners = groups[0] if len(groups) == 1 and groups[0].kind == "tabular" else None
         self.agent = EnsembleAgent(groups, batch.lam_method, batch.weights.to(self.dtype), batch.threshold,
                                    self.stepper.egu_levels_kw)
+        if self.backend == "compiled":
+            self.stepper.compile()
+            self.agent.compile()
         self.episodes_done = 0
         self.history: dict[str, list[torch.Tensor]] = {k: [] for k in EPISODE_KEYS}
         self.theta_history: list[torch.Tensor] = []
@@ -129,7 +132,7 @@ class Trainer:
     def _choose_backend(self, backend: str) -> str:
         if backend not in BACKENDS:
             raise InputError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}", field="--backend")
-        if backend == "general":
+        if backend in ("general", "compiled"):
             return backend
         from agents import fused
 

@@ -1,5 +1,6 @@
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -214,3 +215,19 @@ def test_ctrl_c_finishes_the_episode_saves_and_resumes_to_the_same_tables(tmp_pa
     a = torch.load(ref / "policy.pt", weights_only=True)["q"]
     b = torch.load(out / "policy.pt", weights_only=True)["q"]
     assert torch.equal(a, b)
+
+
+@pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None,
+                    reason="torch.compile on the CPU needs a C++ compiler")
+def test_compiled_general_pipeline_equals_the_fused_kernel(short_cycle):
+    from experiments.config import RunBatch
+    from experiments.trainer import Trainer
+
+    cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9, episodes=2, cycle=short_cycle)
+    trainers = {backend: Trainer(RunBatch.build([cfg] * 3, [0, 1, 2]), backend=backend)
+                for backend in ("fused", "compiled")}
+    hist = {backend: [tr.train_episode() for _ in range(2)] for backend, tr in trainers.items()}
+    assert torch.equal(trainers["fused"].learners.q, trainers["compiled"].learners.q)
+    for ef, ec in zip(hist["fused"], hist["compiled"]):
+        for k in ef:
+            assert torch.equal(ef[k], ec[k]), k
