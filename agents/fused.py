@@ -78,6 +78,14 @@ def _uniform(h):
 
 
 @nb.njit(inline="always")
+def _index(h, n_f):
+    """``h % n`` for a 32-bit ``h``, as ``agents.rng.to_index`` computes it (exact in float64; no integer
+    division on the step's path)."""
+    v = np.float64(h)
+    return np.int64(v - np.floor(v / n_f) * n_f)
+
+
+@nb.njit(inline="always")
 def _state_index(p_dem, soc, k, power_bins, soc_bins):
     pb = np.floor((p_dem - k[K_P_MIN]) * k[K_P_SCALE])
     sb = np.floor((soc - k[K_S_MIN]) * k[K_S_SCALE])
@@ -133,9 +141,10 @@ def _step(soc, p_dem, cmd, k, ocv_tab, res_tab):
 
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0, levels, k,
-              ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal,
+              ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal, lam_table, use_table,
               out_sums, out_soc_end, out_reward, out_bad):
     n_runs, n_learners, _, n_actions = q.shape
+    n_actions_f = np.float64(n_actions)
     n_episodes = theta.shape[0]
     n_steps = demand.shape[0]
     for r in nb.prange(n_runs):
@@ -160,8 +169,10 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                     a_l = greedy[l]
                     if explore:
                         u = _uniform(_absorb(_absorb(h_t, 1), l))  # Purpose.EXPLORE
-                        if u < theta_e[l]:
-                            a_l = np.int64(_absorb(_absorb(h_t, 2), l) % np.uint64(n_actions))  # RANDOM_ACTION
+                        # the random action is drawn every step and selected without a branch: exploring is a
+                        # coin flip, which a branch predictor cannot learn
+                        a_rand = _index(_absorb(_absorb(h_t, 2), l), n_actions_f)  # Purpose.RANDOM_ACTION
+                        a_l = a_rand if u < theta_e[l] else a_l
                     props[l] = a_l
                     pq[l] = qr[l, state, a_l]
                 if n_learners == 1:
@@ -180,6 +191,11 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                             action = props[0] if y >= threshold[r] else props[1]
                         else:
                             action = props[min(np.int64(y * n_learners), n_learners - 1)]
+                    elif use_table:  # weighted, from agents.lam.weighted_table: one load instead of a snap
+                        code = props[0]
+                        for l in range(1, n_learners):
+                            code = code * n_actions + props[l]
+                        action = np.int64(lam_table[r, code])
                     else:  # weighted
                         power = levels[props[0]] * weights[r, 0]
                         for l in range(1, n_learners):
@@ -238,14 +254,46 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
 
 @nb.njit(inline="always")
 def _first_argmax(row, n_actions):
-    best = 0
-    value = row[0]
-    for a in range(1, n_actions):
-        x = row[a]
-        better = x > value
-        best = a if better else best  # written as selects so that the compiler can avoid branches
-        value = x if better else value
-    return best
+    """Index of the first maximum of ``row``: four interleaved scans (four short dependency chains instead of
+    one long one), each keeping its own first maximum, then combined with ties going to the lower index."""
+    if n_actions < 8:
+        best = 0
+        value = row[0]
+        for a in range(1, n_actions):
+            x = row[a]
+            better = x > value
+            best = a if better else best  # written as selects so that the compiler can avoid branches
+            value = x if better else value
+        return best
+    v0, v1, v2, v3 = row[0], row[1], row[2], row[3]
+    b0, b1, b2, b3 = 0, 1, 2, 3
+    a = 4
+    while a + 3 < n_actions:
+        x0, x1, x2, x3 = row[a], row[a + 1], row[a + 2], row[a + 3]
+        c0, c1, c2, c3 = x0 > v0, x1 > v1, x2 > v2, x3 > v3
+        b0 = a if c0 else b0
+        v0 = x0 if c0 else v0
+        b1 = a + 1 if c1 else b1
+        v1 = x1 if c1 else v1
+        b2 = a + 2 if c2 else b2
+        v2 = x2 if c2 else v2
+        b3 = a + 3 if c3 else b3
+        v3 = x3 if c3 else v3
+        a += 4
+    while a < n_actions:  # the rest into the first scan, whose indices stay increasing
+        x0 = row[a]
+        c0 = x0 > v0
+        b0 = a if c0 else b0
+        v0 = x0 if c0 else v0
+        a += 1
+    c = v1 > v0 or (v1 == v0 and b1 < b0)
+    b0 = b1 if c else b0
+    v0 = v1 if c else v0
+    c = v3 > v2 or (v3 == v2 and b3 < b2)
+    b2 = b3 if c else b2
+    v2 = v3 if c else v2
+    c = v2 > v0 or (v2 == v0 and b2 < b0)
+    return b2 if c else b0
 
 
 def supported(trainer) -> tuple[bool, str]:
@@ -284,12 +332,15 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
     reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
     bad = np.full(n_runs, -1, dtype=np.int64)
+    table = agent._table  # the weighted method's precomputed snaps (None when not built)
+    use_table = table is not None and table.dtype == torch.uint8
+    lam_table = table.numpy() if use_table else np.zeros((n_runs, 1), dtype=np.uint8)
     _episodes(q, trainer.stepper.demand_kw.numpy(), b.seeds.numpy(), b.soc0.numpy(), b.gamma.numpy(),
               b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(), theta, lr, episode0,
               trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
               pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,
-              trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", sums, soc_end, reward,
-              bad)
+              trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", lam_table,
+              use_table, sums, soc_end, reward, bad)
     hit = np.flatnonzero(bad >= 0)
     if hit.size:
         from ems.errors import NumericalError
