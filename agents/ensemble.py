@@ -88,7 +88,7 @@ class EnsembleAgent:
 
     def compile(self) -> None:
         """Run the draws through ``torch.compile`` (one fused loop instead of ~100 integer ops per block)."""
-        self._draw_block = torch.compile(draw_block)
+        self._draw_block = torch.compile(draw_block, dynamic=False)
 
     def act(self, state: AgentState, theta: Tensor | None, explore_u: Tensor, random_action: Tensor, lam_y: Tensor):
         """Executed action ``[R]`` and the learners' proposals ``[R, L]`` (``theta=None``: greedy learners)."""

@@ -63,7 +63,7 @@ class CycleStepper:
         """Run :meth:`transition` through ``torch.compile``: its ~90 element-wise ops become a few fused loops.
         The float operations are the same, in the same order (inductor does not contract them into FMAs by
         default), so the results are the same bit for bit (tested)."""
-        self.transition = torch.compile(self.transition)
+        self.transition = torch.compile(self.transition, dynamic=False)
 
     def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor) -> Transition:
         flow = self.powertrain.step(soc, power_demand_kw, lookup(self.egu_levels_kw, action))
