@@ -19,13 +19,13 @@ from torch import Tensor
 from agents.schedules import BatchedSchedule
 
 UPDATES = ("executed", "literal")
+LAYOUTS = ("run", "state")
 
 
 def _select(mask: Tensor, a: Tensor, b: Tensor) -> Tensor:
     """``a`` where the 0/1 float ``mask`` is 1, else ``b``: exact for finite values, and several times cheaper
     on the CPU than ``torch.where`` with a boolean mask."""
     return (a * mask).add_(b * (1.0 - mask))
-LAYOUTS = ("run", "state")
 
 
 class TabularLearners:
@@ -169,8 +169,8 @@ class TabularLearners:
             written = self._pick(block, column) + step
         # put_ (flat) is about twice as fast as index_copy_ on the CPU; no two pairs write the same cell
         self._table.put_((rows * self.n_actions + column).long(), written)
-        # the written cell is also in next_block where the next state is the same: old + same * (new - old)
-        # would round, so the patched value is chosen by index instead, writing old cells back where it is not
+        # the written cell is also in next_block where the next state is the same: put the written value
+        # there, and the cell's old value back elsewhere (a select, not old + same * (new - old), which rounds)
         at = (self._block0 + column).long()
         flat_next = next_block.view(-1)
         same = torch.eq(next_state, state, out=torch.empty(state.shape, dtype=dtype, device=state.device))
