@@ -131,13 +131,23 @@ def _train_cmd(out, cycle, episodes, backend):
             "--out", str(out), "--quiet", "--engine", backend]
 
 
+def _reference_and_victim(tmp_path, cycle, episodes, stderr=subprocess.DEVNULL):
+    """An uninterrupted fused run in ``ref``, and a general-pipeline run of the same batch started in ``victim``."""
+    ref, victim = tmp_path / "ref", tmp_path / "victim"
+    subprocess.run(_train_cmd(ref, cycle, episodes, "fused"), check=True, capture_output=True)
+    proc = subprocess.Popen(_train_cmd(victim, cycle, episodes, "general"), stdout=subprocess.DEVNULL,
+                            stderr=stderr, text=True)
+    return ref, victim, proc
+
+
+def _same_tables(ref, out) -> bool:
+    return torch.equal(torch.load(ref / "policy.pt", weights_only=True)["q"],
+                       torch.load(out / "policy.pt", weights_only=True)["q"])
+
+
 def test_sigkill_then_resume_ends_with_the_same_q_tables(tmp_path, short_cycle):
     episodes = 8
-    ref = tmp_path / "ref"
-    subprocess.run(_train_cmd(ref, short_cycle, episodes, "fused"), check=True, capture_output=True)
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen(_train_cmd(killed, short_cycle, episodes, "general"), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    ref, killed, proc = _reference_and_victim(tmp_path, short_cycle, episodes)
     ckpt = killed / "checkpoint.pt"
     _wait_for_checkpoint(ckpt, min_episodes=2)
     os.kill(proc.pid, signal.SIGKILL)
@@ -149,9 +159,7 @@ def test_sigkill_then_resume_ends_with_the_same_q_tables(tmp_path, short_cycle):
     again = subprocess.run(_train_cmd(killed, short_cycle, episodes, "fused"), capture_output=True, text=True)
     assert again.returncode == 2 and "--resume" in again.stderr
     subprocess.run(_train_cmd(killed, short_cycle, episodes, "fused") + ["--resume"], check=True, capture_output=True)
-    a = torch.load(ref / "policy.pt", weights_only=True)["q"]
-    b = torch.load(killed / "policy.pt", weights_only=True)["q"]
-    assert torch.equal(a, b)
+    assert _same_tables(ref, killed)
     ra = json.loads((ref / "result.json").read_text())
     rb = json.loads((killed / "result.json").read_text())
     assert ra["runs"] == rb["runs"]
@@ -198,11 +206,7 @@ def test_truncated_checkpoint_is_refused_in_one_line(tmp_path, short_cycle, caps
 
 def test_ctrl_c_finishes_the_episode_saves_and_resumes_to_the_same_tables(tmp_path, short_cycle):
     episodes = 6
-    ref = tmp_path / "ref"
-    subprocess.run(_train_cmd(ref, short_cycle, episodes, "fused"), check=True, capture_output=True)
-    out = tmp_path / "int"
-    proc = subprocess.Popen(_train_cmd(out, short_cycle, episodes, "general"), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    ref, out, proc = _reference_and_victim(tmp_path, short_cycle, episodes, stderr=subprocess.PIPE)
     ckpt = out / "checkpoint.pt"
     _wait_for_checkpoint(ckpt)
     time.sleep(0.3)  # somewhere inside the next episode
@@ -212,9 +216,7 @@ def test_ctrl_c_finishes_the_episode_saves_and_resumes_to_the_same_tables(tmp_pa
     done = torch.load(ckpt, weights_only=True)["episodes_done"]
     assert 1 <= done < episodes
     subprocess.run(_train_cmd(out, short_cycle, episodes, "fused") + ["--resume"], check=True, capture_output=True)
-    a = torch.load(ref / "policy.pt", weights_only=True)["q"]
-    b = torch.load(out / "policy.pt", weights_only=True)["q"]
-    assert torch.equal(a, b)
+    assert _same_tables(ref, out)
 
 
 @pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None,
