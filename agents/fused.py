@@ -255,7 +255,9 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
 @nb.njit(inline="always")
 def _first_argmax(row, n_actions):
     """Index of the first maximum of ``row``: four interleaved scans (four short dependency chains instead of
-    one long one), each keeping its own first maximum, then combined with ties going to the lower index."""
+    one long one), each keeping its own first maximum, then combined with ties going to the lower index.
+    Q-values are always finite here (a run stops before a non-finite value reaches its tables), so NaN
+    ordering does not arise."""
     if n_actions < 8:
         best = 0
         value = row[0]
@@ -326,7 +328,7 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     lr = torch.stack([b.lr_schedule(episode0 + e).to(torch.float32) for e in range(n_episodes)]).numpy()
     if learners.layout != "run":
         raise ValueError("the fused path needs the run-major Q-table layout (Trainer(backend='fused') builds it)")
-    learners._cache = None  # the kernel writes the table behind torch's back
+    learners.forget_rows()  # the kernel writes the table behind torch's back
     q = learners.q.numpy()  # shares memory with the torch table
     sums = np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64)
     soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)

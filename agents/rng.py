@@ -93,15 +93,20 @@ def to_index(h: Tensor, n: int, dtype=torch.int64) -> Tensor:
     """Hashes to integers in [0, n): the plain 32-bit value modulo ``n`` (n << 2**32, so the modulo bias is
     negligible).
 
-    Computed in float64, which holds every 32-bit value exactly: ``v - floor(v / n) * n``. The quotient's
-    rounding error (< 2**-20 for v < 2**32) is far below the 1/n that separates it from the next integer,
-    so the floor is exact; int64 division has no vector kernel on the CPU and is several times slower.
+    Computed in float64, which holds every 32-bit value exactly: ``v - floor(v / n) * n``. A correctly
+    rounded quotient is far closer to the true one (error < 2**-20 for v < 2**32) than the 1/n that
+    separates it from the next integer, so the floor is exact; int64 division has no vector kernel on the
+    CPU and is several times slower. CUDA (and inductor off the CPU) divides by a scalar as a multiply by
+    its reciprocal, which can put an exact multiple of ``n`` just below the integer; the remainder is then
+    ``n`` and one subtraction corrects it, so every device gives the same integers.
     """
     if n > 1 << 20:
         return (as_uint32(h) % n).to(dtype)
     v = h.to(torch.float64)
     v.add_(torch.lt(v, 0.0, out=torch.empty_like(v)).mul_(4294967296.0))  # the pattern's unsigned value
-    return v.sub_(torch.div(v, n).floor_().mul_(n)).to(dtype)
+    r = v.sub_(torch.div(v, n).floor_().mul_(n))
+    r.sub_(torch.ge(r, n, out=torch.empty_like(r)).mul_(n))
+    return r.to(dtype)
 
 
 def uniform(seed: Tensor, episode, step, purpose: int, lane=0, dtype=torch.float32) -> Tensor:

@@ -84,6 +84,16 @@ class TabularLearners:
         self._cache: tuple[Tensor, Tensor, Tensor, int] | None = None
         self._pair_cache: dict[int, tuple[Tensor, Tensor]] = {}
 
+    def _version(self) -> int:
+        """The table's version counter (bumped by every torch in-place write; a table made under
+        ``torch.inference_mode`` has none, and then no rows are reused). Writes that bypass torch, through
+        ``q.numpy()``, must call :meth:`forget_rows`."""
+        return -1 if self._table.is_inference() else self._table._version
+
+    def forget_rows(self) -> None:
+        """Drop the rows kept for the next step (after writing the table behind torch's back)."""
+        self._cache = None
+
     def _per_pair(self, x: Tensor) -> Tensor:
         """A per-run ``[R]`` tensor repeated for each learner: ``[R * L]``."""
         return x.index_select(0, self._pair_run)
@@ -113,8 +123,8 @@ class TabularLearners:
 
     def _rows_at(self, state: Tensor) -> tuple[Tensor, Tensor]:
         """(table rows, values ``[R, L, A]``) at ``state``, reused from the last update when still current."""
-        cached = self._cache
-        if cached is not None and cached[0] is state and cached[3] == self._table._version:
+        cached, version = self._cache, self._version()
+        if cached is not None and cached[0] is state and version >= 0 and cached[3] == version:
             return cached[1], cached[2]
         rows = self._row_index(state)
         return rows, self._rows_flat.index_select(0, rows).view(self.n_runs, self.n_learners, -1)
@@ -177,7 +187,7 @@ class TabularLearners:
         same = self._per_pair(same)
         old = flat_next.take(at)
         flat_next.put_(at, _select(same, written, old))
-        self._cache = (next_state, next_rows, next_block, self._table._version)
+        self._cache = (next_state, next_rows, next_block, self._version())
 
     def state_dict(self) -> dict:
         return {"q": self.q.clone(memory_format=torch.contiguous_format)}
@@ -187,4 +197,4 @@ class TabularLearners:
         if q.shape != self.q.shape:
             raise ValueError(f"Q-table shape {tuple(q.shape)} does not match {tuple(self.q.shape)}")
         self.q.copy_(q)
-        self._cache = None
+        self.forget_rows()

@@ -61,8 +61,10 @@ class CycleStepper:
 
     def compile(self) -> None:
         """Run :meth:`transition` through ``torch.compile``: its ~90 element-wise ops become a few fused loops.
-        The float operations are the same, in the same order (inductor does not contract them into FMAs by
-        default), so the results are the same bit for bit (tested)."""
+
+        On the CPU inductor keeps the float operations as written (no fused multiply-adds, no reciprocal
+        for a division), so the results are the same bit for bit (tested with the pinned torch). On CUDA,
+        Triton fuses multiply-adds, so compiled results there agree to float tolerance only."""
         self.transition = torch.compile(self.transition, dynamic=False)
 
     def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor) -> Transition:

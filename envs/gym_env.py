@@ -62,7 +62,8 @@ class SeriesHEVGymEnv(gym.Env):
         self._soc = flow.soc_next
         self._k += 1
         truncated = self._k >= len(self.cycle)
-        info = {k: float(v[0]) for k, v in flow._asdict().items() if v.dtype != torch.bool}
+        info = {k: float(v[0]) for k, v in flow._asdict().items()
+                if v is not None and v.dtype != torch.bool and not k.endswith("_mask")}
         info["guard_active"] = bool(flow.guard_active[0])
         info["executed_action"] = int(executed[0])
         return self._obs(), reward, False, truncated, info

@@ -52,6 +52,8 @@ class StateGrid:
         sb = ((soc - self.soc_min) * (self.soc_bins / (self.soc_max - self.soc_min)))
         pb = torch.nan_to_num(pb.floor(), nan=0.0).clamp(0, self.power_bins - 1)
         sb = torch.nan_to_num(sb.floor(), nan=0.0).clamp(0, self.soc_bins - 1)
+        if self.n_states > 1 << 24:  # past float32's exact integers
+            return pb.long() * self.soc_bins + sb.long()
         # combined while still float (exact: small integers), then one conversion; int64 arithmetic is slow
         return (pb * self.soc_bins + sb).long()
 

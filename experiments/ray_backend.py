@@ -234,7 +234,7 @@ def run_study_ray(study, out_dir: Path, *, address: str | None = None, engine: s
     from experiments import sharding
 
     out_dir = Path(out_dir)
-    if engine not in ("auto", "fused", "general"):
+    if engine not in ("auto", "fused", "general", "compiled"):
         raise InputError(f"unknown engine {engine!r}", field="--engine")
     if cpus_per_shard < 1:
         raise InputError(f"expected a whole number >= 1, got {cpus_per_shard!r}", field="--cpus-per-shard")

@@ -214,3 +214,30 @@ def test_weighted_table_equals_the_snap_computed_per_step():
     args = (torch.full((n_runs,), int(LamMethod.WEIGHTED)), props, torch.zeros(n_runs, 2), levels, weights,
             torch.full((n_runs,), 0.5), torch.rand(n_runs, generator=g, dtype=torch.float64))
     assert torch.equal(combine(*args, table=table), combine(*args))
+
+
+def test_to_index_stays_exact_where_division_is_a_reciprocal_multiply(monkeypatch):
+    # CUDA and inductor off the CPU divide by a scalar as v * (1 / n); emulate that here
+    real_div = torch.div
+    monkeypatch.setattr(torch, "div", lambda a, b, **kw: a * (1.0 / b) if isinstance(b, int) else real_div(a, b, **kw))
+    g = torch.Generator().manual_seed(5)
+    h = torch.randint(-2**31, 2**31, (300_000,), generator=g, dtype=torch.int64).to(torch.int32)
+    for n in (11, 49, 98, 103, 107):
+        assert torch.equal(rng.to_index(h, n), rng.as_uint32(h) % n), n
+
+
+def test_a_table_made_under_inference_mode_learns_like_any_other():
+    def run():
+        tl = _learners(n_runs=2, n_learners=2)
+        state = torch.tensor([0, 1])
+        for _ in range(3):
+            proposals, _ = tl.propose(state, torch.zeros(2, 2, dtype=torch.float64), torch.ones(2, 2, dtype=torch.float64),
+                                      torch.zeros(2, 2, dtype=torch.int32))
+            tl.learn(state, torch.tensor([1, 2]), torch.tensor([1.0, -1.0]), state, torch.full((2,), 0.5),
+                     torch.full((2,), 0.9), proposals)
+        return tl.q.clone()
+
+    plain = run()
+    with torch.inference_mode():
+        inferred = run()
+    assert torch.equal(plain, inferred) and float(plain.abs().sum()) > 0
