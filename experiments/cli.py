@@ -19,6 +19,7 @@ from ems.controllers import Controller, parse_rule_controller
 from ems.errors import InputError, NumericalError
 from ems.params import TractorParams
 from ems.simulate import simulate
+from experiments.config import ENGINES
 
 log = logging.getLogger("ems")
 
@@ -339,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     p.add_argument("--checkpoint-every", type=positive_int, default=1, help="episodes between checkpoints")
     p.add_argument("--no-tensorboard", action="store_true")
-    p.add_argument("--engine", choices=["auto", "fused", "general", "compiled"], default="auto",
+    p.add_argument("--engine", choices=ENGINES, default="auto",
                    help="fused Numba kernel, general tensor pipeline (compiled: under torch.compile), "
                         "or auto (fused when possible)")
     _add_dqn_arguments(p)
@@ -353,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="study folder (default runs/sweep__NAME)")
     p.add_argument("--backend", choices=["local", "ray"], default="local",
                    help="local: batches in this process; ray: shards on a Ray cluster (optional extra '.[ray]')")
-    p.add_argument("--engine", choices=["auto", "fused", "general", "compiled"], default="auto")
+    p.add_argument("--engine", choices=ENGINES, default="auto")
     p.add_argument("--episodes", type=positive_int, help="override every configuration's episodes")
     p.add_argument("--seeds", type=positive_int, help="use only the first N seeds")
     p.add_argument("--resume", action="store_true", help="continue the study in --out (finished shards are kept)")
@@ -371,7 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
                                          "(re-running into the same --out continues from its checkpoints)")
     p.add_argument("--quick", action="store_true", help="5 seeds x 30 episodes, coarse DP (about a minute)")
     p.add_argument("--out", type=Path, help="report folder (default runs/reproduce or runs/reproduce_quick)")
-    p.add_argument("--engine", choices=["auto", "fused", "general", "compiled"], default="auto")
+    p.add_argument("--engine", choices=ENGINES, default="auto")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_reproduce)
 

@@ -11,6 +11,10 @@ from agents.lam import LamMethod
 from agents.schedules import BatchedSchedule, ScheduleSpec
 from ems.errors import InputError
 
+# how a batch is trained: the fused Numba kernel, the general tensor pipeline (eager or under torch.compile),
+# or auto (the kernel when it can run the configuration)
+ENGINES = ("auto", "fused", "general", "compiled")
+
 MAX_SEED = 2**32
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # keys that every run of one batch must share (they fix tensor shapes or the loop itself)

@@ -232,9 +232,10 @@ def run_study_ray(study, out_dir: Path, *, address: str | None = None, engine: s
     from tqdm.auto import tqdm
 
     from experiments import sharding
+    from experiments.config import ENGINES
 
     out_dir = Path(out_dir)
-    if engine not in ("auto", "fused", "general", "compiled"):
+    if engine not in ENGINES:
         raise InputError(f"unknown engine {engine!r}", field="--engine")
     if cpus_per_shard < 1:
         raise InputError(f"expected a whole number >= 1, got {cpus_per_shard!r}", field="--cpus-per-shard")

@@ -30,14 +30,13 @@ from ems.physics import FiniteWatch
 from ems.simulate import simulate
 from envs.core import CycleStepper
 from envs.spaces import StateGrid
-from experiments.config import DTYPES, RunBatch, TrainConfig
+from experiments.config import DTYPES, ENGINES, RunBatch, TrainConfig
 from experiments.io import atomic_write_bytes, atomic_write_json
 
 log = logging.getLogger("ems.train")
 
 CHECKPOINT_FORMAT = "ems-train-checkpoint-v1"
 RNG_SCHEME = "lowbias32-chain-v1"
-BACKENDS = ("auto", "fused", "general", "compiled")
 EPISODE_KEYS = ("energy_efficiency", "oec_MJ", "oec_soc_corrected_MJ", "end_soc", "fuel_L", "unmet_demand_kWh",
                 "reward_sum")
 
@@ -130,8 +129,8 @@ class Trainer:
         return groups
 
     def _choose_backend(self, backend: str) -> str:
-        if backend not in BACKENDS:
-            raise InputError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}", field="--backend")
+        if backend not in ENGINES:
+            raise InputError(f"unknown backend {backend!r}; expected one of {', '.join(ENGINES)}", field="--backend")
         if backend in ("general", "compiled"):
             return backend
         from agents import fused
