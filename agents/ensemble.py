@@ -69,8 +69,8 @@ class EnsembleAgent:
         self._episode_key: tuple | None = None
         self._episode_hash: Tensor | None = None
         # the weighted method's snap of every proposal combination, when it is small enough to precompute
-        self._table = (weighted_table(levels_kw, weights)
-                       if LamMethod.WEIGHTED in self.methods_present and self.n_learners > 1 else None)
+        self.lam_table = (weighted_table(levels_kw, weights)
+                          if LamMethod.WEIGHTED in self.methods_present and self.n_learners > 1 else None)
         self._draw_block = draw_block
 
     def draws(self, seeds: Tensor, episode: int, step_start: int, step_stop: int) -> StepDraws:
@@ -107,7 +107,7 @@ class EnsembleAgent:
         proposals = props[0] if len(props) == 1 else torch.cat(props, dim=-1)
         proposal_q = values[0] if len(values) == 1 else torch.cat(values, dim=-1)
         action = combine(self.lam_method, proposals, proposal_q, self.levels_kw, self.weights, self.threshold, lam_y,
-                         methods=self.methods_present, table=self._table)
+                         methods=self.methods_present, table=self.lam_table)
         return action, proposals
 
     def learn(self, state: AgentState, executed: Tensor, reward: Tensor, next_state: AgentState, lr: Tensor,

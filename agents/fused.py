@@ -334,7 +334,7 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
     reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
     bad = np.full(n_runs, -1, dtype=np.int64)
-    table = agent._table  # the weighted method's precomputed snaps (None when not built)
+    table = agent.lam_table  # the weighted method's precomputed snaps (None when not built)
     use_table = table is not None and table.dtype == torch.uint8
     lam_table = table.numpy() if use_table else np.zeros((n_runs, 1), dtype=np.uint8)
     _episodes(q, trainer.stepper.demand_kw.numpy(), b.seeds.numpy(), b.soc0.numpy(), b.gamma.numpy(),
