@@ -9,18 +9,11 @@ cover (neural learners, a GPU device, float64 Q-tables) goes through the general
 
 from __future__ import annotations
 
-import os
+import numpy as np
+import torch
 
-# Numba's OpenMP layer leaves its threads spinning after each kernel call, which slowed the torch work that
-# followed in the same process by up to 10x on 2 cores (DP after a study, DQN after tabular runs); the
-# workqueue layer runs the kernel as fast and sleeps between calls. A user's own choice is kept.
-os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
-
-import numba as nb  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from agents import rng  # noqa: E402
+from agents import rng
+from ems.jit import numba as nb  # the project's threading layer (see ems.jit)
 
 _M = np.uint64(0xFFFFFFFF)
 _G = np.uint64(0x9E3779B9)

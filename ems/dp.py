@@ -10,11 +10,19 @@ another action would not. The terminal constraint is ``SoC_T >= target`` (defaul
 
 The result carries the optimal cost, a policy table ``[T, N]`` (action per step and grid point) that
 :class:`DPController` replays through the same step function, and the replayed trajectory.
+
+Two engines solve the same recursion: ``torch`` (the original, batched tensor ops over grid x actions on
+any device) and ``fused`` (its twin, :func:`_backward_kernel`, a Numba loop over the grid in parallel that
+evaluates the step operation for operation as :meth:`ems.physics.Powertrain.step` in float64, about 5-10x
+faster on the CPU, and bit for bit equal to the torch engine on the CPU, tested). ``auto`` takes the
+fused engine on the CPU.
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 from dataclasses import dataclass
 
 import torch
@@ -24,9 +32,11 @@ from tqdm.auto import tqdm
 from ems.controllers import ControlInput
 from ems.cycles import Cycle
 from ems.errors import InputError
+from ems.jit import numba as nb
 from ems.params import TractorParams
 from ems.physics import Powertrain
 
+DP_ENGINES = ("auto", "fused", "torch")
 INFEASIBLE = 1e15  # cost-to-go of an infeasible state (finite, so interpolation never makes NaN)
 UNMET_PENALTY_KJ_PER_KW = 1e6  # unmet demand is allowed only where every action leaves some unmet
 
@@ -70,8 +80,10 @@ def _interp(values: Tensor, soc: Tensor, soc_min: float, step: float) -> Tensor:
 def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: float = 1e-4, soc_min: float = 0.20,
           soc_max: float = 0.80, terminal_soc: float | None = None, terminal_mode: str = "at_least",
           terminal_tolerance: float = 1e-3, levels_kw: Tensor | None = None, n_levels: int = 11, device=None,
-          progress: bool = False) -> DPResult:
+          progress: bool = False, engine: str = "auto") -> DPResult:
     """Backward DP over the SoC grid; see the module docstring."""
+    if engine not in DP_ENGINES:
+        raise InputError(f"DP engine must be one of {', '.join(DP_ENGINES)}, got {engine!r}", field="dp")
     if not 0 < soc_step <= 0.05:
         raise InputError(f"SoC grid step must lie in (0, 0.05], got {soc_step:g}", field="dp")
     if not 0.0 <= soc_min < soc_max <= 1.0:
@@ -101,6 +113,12 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
     soc_mat = grid.unsqueeze(-1).expand(n, n_act)
     cmd_mat = levels_kw.unsqueeze(0).expand(n, n_act)
     dt = params.vehicle.dt_s
+    if engine == "fused" and dev.type != "cpu":
+        raise InputError(f"the fused DP engine runs on the CPU, not on {dev}", field="dp")
+    if engine != "torch" and dev.type == "cpu":
+        j0, pol = _solve_fused(pt, grid, levels_kw, demand, j_next, soc_min, soc_step, progress)
+        return DPResult(cost_to_go_start_kJ=j0, policy=pol, soc_grid=grid, levels_kw=levels_kw, soc_step=soc_step,
+                        soc_min=soc_min, terminal_soc=target, terminal_mode=terminal_mode)
     for t in tqdm(range(n_steps - 1, -1, -1), desc="dp", disable=not progress, leave=False):
         flow = pt.step(soc_mat, demand[t].expand(n, n_act), cmd_mat)
         stage = (flow.fuel_power_kw + flow.batt_chem_power_kw) * dt + UNMET_PENALTY_KJ_PER_KW * flow.unmet_demand_kw
@@ -110,6 +128,119 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
         j_next = best.clamp(max=INFEASIBLE)
     return DPResult(cost_to_go_start_kJ=j_next, policy=policy, soc_grid=grid, levels_kw=levels_kw, soc_step=soc_step,
                     soc_min=soc_min, terminal_soc=target, terminal_mode=terminal_mode)
+
+
+def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor, j_end: Tensor, soc_min: float,
+                 soc_step: float, progress: bool) -> tuple[Tensor, Tensor]:
+    """The fused engine: per-grid-point cell tables and pack limits once (they do not depend on the step, and
+    are the torch step's own tensors), then the backward recursion in :func:`_backward_kernel`."""
+    p = pt.params
+    ocv, res = pt.cell_tables(grid)
+    p_dis, p_chg = pt.pack_power_limits_kw(grid, ocv, res)
+    guard = (grid < p.supervisor.soc_ref).to(grid.dtype)
+    n_steps, n = demand.numel(), grid.numel()
+    policy = np.empty((n_steps, n), dtype=np.int16)
+    j = j_end.numpy().copy()
+    consts = np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
+                       p.battery.n_cells / 1000.0, p.vehicle.dt_s, pt.cell_capacity_As, p.egu.fuel_b2_per_kw,
+                       p.egu.fuel_b1, p.egu.fuel_b0_kw, soc_min, soc_step, UNMET_PENALTY_KJ_PER_KW, INFEASIBLE, n],
+                      dtype=np.float64)
+    args = (grid.numpy(), ocv.numpy(), res.numpy(), p_dis.numpy(), p_chg.numpy(), guard.numpy(), levels_kw.numpy())
+    d_np = demand.numpy()
+    values, counts = np.unique(d_np, return_counts=True)
+    d_tab = float(values[counts.argmax()])  # the most frequent demand (zero on a towing cycle)
+    n_act = levels_kw.numel()
+    tabs = (np.empty((n, n_act)), np.empty((n, n_act), dtype=np.bool_), np.empty((n, n_act), dtype=np.int64),
+            np.empty((n, n_act)))
+    _tabulate(d_tab, *args, consts, *tabs)
+    chunk = 256  # stages per kernel call, so that the progress bar moves
+    with tqdm(total=n_steps, desc="dp", disable=not progress, leave=False) as bar:
+        stop = n_steps
+        while stop > 0:
+            start = max(0, stop - chunk)
+            _backward_kernel(j, policy, d_np, start, stop, *args, consts, d_tab, *tabs)
+            bar.update(stop - start)
+            stop = start
+    return torch.from_numpy(j), torch.from_numpy(policy)
+
+
+@nb.njit(inline="always")
+def _transition(i, level, d, grid, ocv, res, p_dis, p_chg, guard, c):
+    """Stage cost (kJ) and next-SoC interpolation point ``(inside, k, f)`` of one grid point and action: the
+    operations of :meth:`ems.physics.Powertrain.step` and :func:`_interp` in the same order, in float64."""
+    guard_kw, egu_max, inv_scale, scale, dt, cap = c[0], c[1], c[2], c[3], c[4], c[5]
+    b2, b1, b0, s_min, s_step, unmet_pen, n = c[6], c[7], c[8], c[9], c[10], c[11], c[13]
+    g = guard[i]
+    egu_req = level * (1.0 - g) + g * guard_kw
+    egu_req = min(max(egu_req, 0.0), egu_max)
+    batt_req = d - egu_req
+    batt = min(max(batt_req, -p_chg[i]), p_dis[i])
+    unmet = max(batt_req - p_dis[i], 0.0)
+    surplus = max(-p_chg[i] - batt_req, 0.0)
+    egu = egu_req - surplus
+    p_cell = batt * inv_scale
+    disc = max(ocv[i] * ocv[i] - (4.0 * res[i]) * p_cell, 0.0)
+    current = (2.0 * p_cell) / (ocv[i] + np.sqrt(disc))
+    soc_next = min(max(grid[i] - (current * dt) / cap, 0.0), 1.0)
+    chem = (ocv[i] * current) * scale
+    fuel = ((b2 * egu + b1) * egu + b0) if egu > 0.0 else 0.0
+    stage = (fuel + chem) * dt + unmet_pen * unmet
+    x = (soc_next - s_min) / s_step
+    inside = x >= -1e-9 and x <= n - 1.0 + 1e-9
+    x = min(max(x, 0.0), n - 1.0)
+    k = min(np.floor(x), n - 2.0)
+    return stage, inside, np.int64(k), x - k
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _tabulate(d, grid, ocv, res, p_dis, p_chg, guard, levels, c, stage, inside, k, f):
+    """:func:`_transition` of every grid point and action at demand ``d``, for the steps that share it."""
+    for i in nb.prange(grid.shape[0]):
+        for a in range(levels.shape[0]):
+            stage[i, a], inside[i, a], k[i, a], f[i, a] = _transition(i, levels[a], d, grid, ocv, res, p_dis, p_chg,
+                                                                      guard, c)
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _backward_kernel(j, policy, demand, start, stop, grid, ocv, res, p_dis, p_chg, guard, levels, c, d_tab, stage_tab,
+                     inside_tab, k_tab, f_tab):
+    """Stages ``stop - 1`` down to ``start`` of the recursion, in place on the cost-to-go ``j`` [N].
+
+    Twin of the torch engine's loop in :func:`solve` (which steps with :meth:`ems.physics.Powertrain.step`
+    and interpolates with :func:`_interp`): the same float64 operations in the same order. Steps whose
+    demand is ``d_tab`` (zero, about half of a towing cycle's steps) read their transitions from the
+    ``*_tab`` tables made by :func:`_tabulate` instead of recomputing them."""
+    infeasible = c[12]
+    n = grid.shape[0]
+    n_act = levels.shape[0]
+    j_new = np.empty_like(j)
+    for t in range(stop - 1, start - 1, -1):
+        d = demand[t]
+        tabulated = d == d_tab
+        for i in nb.prange(n):
+            best = np.inf
+            arg = 0
+            # under the SoC guard every action runs the guard's power: all totals are equal and the first wins
+            n_a = 1 if guard[i] == 1.0 else n_act
+            if tabulated:
+                for a in range(n_a):
+                    k = k_tab[i, a]
+                    v = j[k] + f_tab[i, a] * (j[k + 1] - j[k]) if inside_tab[i, a] else infeasible
+                    total = stage_tab[i, a] + v
+                    if total < best:  # the first minimum, as torch's min(dim)
+                        best = total
+                        arg = a
+            else:
+                for a in range(n_a):
+                    stage, inside, k, f = _transition(i, levels[a], d, grid, ocv, res, p_dis, p_chg, guard, c)
+                    v = j[k] + f * (j[k + 1] - j[k]) if inside else infeasible
+                    total = stage + v
+                    if total < best:
+                        best = total
+                        arg = a
+            j_new[i] = min(best, infeasible)
+            policy[t, i] = arg
+        j[:] = j_new
 
 
 class DPController:

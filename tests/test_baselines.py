@@ -116,3 +116,21 @@ def test_simulate_runs_dp_and_ecms_from_the_command_line(demand_cycle, tmp_path,
         assert main(["simulate", "--cycle", str(path), "--soc0", "0.3", "--controller", spec, "--json"]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["oec_MJ"] > 0 and out["end_soc"] >= 0.27
+
+
+@pytest.mark.parametrize("terminal_mode", ["at_least", "equal"])
+def test_fused_dp_engine_equals_the_torch_engine_bit_for_bit(terminal_mode):
+    c = cycles.load("tow1")
+    demand = c.power_demand_kw[1500:1800]
+    from ems.cycles import parse_csv
+
+    text = "time_s,power_demand_kw\n" + "".join(f"{t},{p}\n" for t, p in enumerate(demand))
+    short = parse_csv(text, source="slice", name="slice")
+    kw = dict(soc_step=1e-3, soc_min=0.25, soc_max=0.40, terminal_soc=0.30, terminal_mode=terminal_mode,
+              terminal_tolerance=5e-3)
+    fused = dp.solve(short, engine="fused", **kw)
+    ref = dp.solve(short, engine="torch", **kw)
+    assert torch.equal(fused.cost_to_go_start_kJ, ref.cost_to_go_start_kJ)
+    assert torch.equal(fused.policy, ref.policy)
+    # both the feasible path and the unmet-demand penalty path are exercised
+    assert (fused.cost_to_go_start_kJ < 1e5).any() and (fused.cost_to_go_start_kJ > 1e9).any()
