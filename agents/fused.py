@@ -23,14 +23,16 @@ N_SUMS = 9  # the order of ems.metrics._SUMS
 
 # indices into the float32 constants vector
 (K_SOC_REF, K_GUARD_KW, K_EGU_MAX, K_IDIS_MAX, K_ICHG_MAX, K_CAP_AS, K_DT, K_SCALE, K_INV_SCALE, K_B2, K_B1, K_B0,
- K_R_INI, K_MU_SOC, K_UNMET_PEN, K_GRID_N, K_P_MIN, K_P_SCALE, K_S_MIN, K_S_SCALE) = range(20)
+ K_R_INI, K_MU_SOC, K_UNMET_PEN, K_GRID_N, K_P_MIN, K_P_SCALE, K_S_MIN, K_S_SCALE, K_PRICED, K_EQ_S0, K_EQ_K,
+ K_REF_CONSTANT, K_DEVIATION, K_TIME_BINS) = range(26)
+N_CONSTANTS = 26
 
 
 def physics_constants(powertrain, grid) -> np.ndarray:
     """The float32 constants of the kernel, each cast exactly as torch casts a Python scalar."""
     p = powertrain.params
     bat, egu, sup, rew = p.battery, p.egu, p.supervisor, p.reward
-    values = [0.0] * 20
+    values = [0.0] * N_CONSTANTS
     values[K_SOC_REF] = sup.soc_ref
     values[K_GUARD_KW] = sup.guard_power_kw
     values[K_EGU_MAX] = egu.max_power_kw
@@ -45,8 +47,14 @@ def physics_constants(powertrain, grid) -> np.ndarray:
     values[K_GRID_N] = len(bat.ocv_V) - 1
     values[K_P_MIN] = grid.power_min_kw
     values[K_P_SCALE] = grid.power_bins / (grid.power_max_kw - grid.power_min_kw)
-    values[K_S_MIN] = grid.soc_min
-    values[K_S_SCALE] = grid.soc_bins / (grid.soc_max - grid.soc_min)
+    lo, hi = grid.soc_axis
+    values[K_S_MIN] = lo
+    values[K_S_SCALE] = grid.soc_bins / (hi - lo)
+    values[K_PRICED] = 1.0 if rew.priced else 0.0
+    values[K_EQ_S0], values[K_EQ_K] = rew.equivalence_s0, rew.equivalence_k
+    values[K_REF_CONSTANT] = 1.0 if rew.soc_reference == "constant" else 0.0
+    values[K_DEVIATION] = 1.0 if grid.soc_feature == "deviation" else 0.0
+    values[K_TIME_BINS] = grid.time_bins
     return np.array(values, dtype=np.float32)
 
 
@@ -79,17 +87,25 @@ def _index(h, n_f):
 
 
 @nb.njit(inline="always")
-def _state_index(p_dem, soc, k, power_bins, soc_bins):
+def _state_index(p_dem, soc, ref, prog, k, power_bins, soc_bins):
+    """Twin of :meth:`envs.spaces.StateGrid.index` (the same float32 operations)."""
+    x = soc - ref if k[K_DEVIATION] == 1.0 else soc
     pb = np.floor((p_dem - k[K_P_MIN]) * k[K_P_SCALE])
-    sb = np.floor((soc - k[K_S_MIN]) * k[K_S_SCALE])
+    sb = np.floor((x - k[K_S_MIN]) * k[K_S_SCALE])
     pb = min(max(pb, np.float32(0.0)), np.float32(power_bins - 1))
     sb = min(max(sb, np.float32(0.0)), np.float32(soc_bins - 1))
-    return np.int64(pb) * soc_bins + np.int64(sb)
+    code = np.int64(pb) * soc_bins + np.int64(sb)
+    n_time = k[K_TIME_BINS]
+    if n_time > 1.0:
+        tb = min(max(np.floor(prog * n_time), np.float32(0.0)), n_time - np.float32(1.0))
+        code = code * np.int64(n_time) + np.int64(tb)
+    return code
 
 
 @nb.njit(inline="always")
-def _step(soc, p_dem, cmd, k, ocv_tab, res_tab):
-    """One powertrain step in float32, operation for operation as ``ems.physics.Powertrain.step``.
+def _step(soc, p_dem, cmd, ref, k, ocv_tab, res_tab):
+    """One powertrain step in float32, operation for operation as ``ems.physics.Powertrain.step``, and its reward
+    as ``Powertrain.reward`` (``ref``: the step's SoC reference, read by the equivalent-fuel reward).
 
     Returns the next SoC, the reward, the guard flag and the step's nine metric terms (float64, in the
     order of ``ems.metrics._SUMS``)."""
@@ -125,7 +141,11 @@ def _step(soc, p_dem, cmd, k, ocv_tab, res_tab):
     fuel = ((k[K_B2] * egu + k[K_B1]) * egu + k[K_B0]) if egu > zero else zero
     loss_e = fuel - egu
     below = max(k[K_SOC_REF] - soc, zero)
-    reward = ((k[K_R_INI] - (loss_e + loss_b)) - k[K_MU_SOC] * below) - k[K_UNMET_PEN] * unmet
+    if k[K_PRICED] == 1.0:
+        cost = fuel + (k[K_EQ_S0] + k[K_EQ_K] * (ref - soc)) * chem
+    else:
+        cost = loss_e + loss_b
+    reward = ((k[K_R_INI] - cost) - k[K_MU_SOC] * below) - k[K_UNMET_PEN] * unmet
     dt = k[K_DT]
     return (soc_next, reward, guard, np.float64(fuel * dt), np.float64(chem * dt), np.float64((p_dem - unmet) * dt),
             np.float64(unmet * dt), np.float64(surplus * dt), np.float64(loss_e * dt), np.float64(loss_b * dt),
@@ -133,7 +153,7 @@ def _step(soc, p_dem, cmd, k, ocv_tab, res_tab):
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0, levels, k,
+def _episodes(q, demand, progress, soc_drop, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0, levels, k,
               ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal, lam_table, use_table,
               out_sums, out_soc_end, out_reward, out_bad):
     n_runs, n_learners, _, n_actions = q.shape
@@ -153,7 +173,10 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
             reward_sum = 0.0
             lr_e = lr[e, r]
             theta_e = theta[e, r]
-            state = _state_index(demand[0], soc, k, power_bins, soc_bins)
+            # the SoC reference of Powertrain.soc_reference: SoC0 + (SoC_ref - SoC0) * progress, or SoC_ref
+            ref_const = k[K_REF_CONSTANT] == 1.0
+            ref = k[K_SOC_REF] if ref_const else soc0[r] + soc_drop[r] * progress[0]
+            state = _state_index(demand[0], soc, ref, progress[0], k, power_bins, soc_bins)
             for l in range(n_learners):
                 greedy[l] = _first_argmax(qr[l, state], n_actions)
             for t in range(n_steps):
@@ -201,7 +224,7 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                         action = hi if abs(power - levels[hi]) < abs(power - levels[hi - 1]) else hi - 1
                 p_dem = demand[t]
                 (soc_next, reward, guard, m0, m1, m2, m3, m4, m5, m6, m7, m8) = _step(
-                    soc, p_dem, levels[action], k, ocv_tab, res_tab)
+                    soc, p_dem, levels[action], ref, k, ocv_tab, res_tab)
                 s0 += m0
                 s1 += m1
                 s2 += m2
@@ -215,7 +238,10 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                     out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
                     break
                 executed = guard_action if guard else action
-                next_state = _state_index(demand[(t + 1) % n_steps], soc_next, k, power_bins, soc_bins)
+                t_next = (t + 1) % n_steps
+                ref_next = k[K_SOC_REF] if ref_const else soc0[r] + soc_drop[r] * progress[t_next]
+                next_state = _state_index(demand[t_next], soc_next, ref_next, progress[t_next], k, power_bins,
+                                          soc_bins)
                 for l in range(n_learners):
                     nrow = qr[l, next_state]
                     nbest = _first_argmax(nrow, n_actions)
@@ -236,6 +262,7 @@ def _episodes(q, demand, seeds, soc0, gamma, lam_method, weights, threshold, the
                 reward_sum += np.float64(reward)
                 soc = soc_next
                 state = next_state
+                ref = ref_next
             sums = out_sums[e, r]
             sums[0], sums[1], sums[2], sums[3], sums[4] = s0, s1, s2, s3, s4
             sums[5], sums[6], sums[7], sums[8] = s5, s6, s7, s8
@@ -330,7 +357,9 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     table = agent.lam_table  # the weighted method's precomputed snaps (None when not built)
     use_table = table is not None and table.dtype == torch.uint8
     lam_table = table.numpy() if use_table else np.zeros((n_runs, 1), dtype=np.uint8)
-    _episodes(q, trainer.stepper.demand_kw.numpy(), b.seeds.numpy(), b.soc0.numpy(), b.gamma.numpy(),
+    target = pt.params.supervisor.soc_ref
+    soc_drop = (target - b.soc0).numpy()  # as Powertrain.soc_reference computes it
+    _episodes(q, trainer.stepper.demand_kw.numpy(), trainer.stepper.progress.numpy(), soc_drop, b.seeds.numpy(), b.soc0.numpy(), b.gamma.numpy(),
               b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(), theta, lr, episode0,
               trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
               pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,

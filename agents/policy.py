@@ -44,7 +44,9 @@ class EnsembleController:
         levels = self.agent.levels_kw
         dev, dtype = levels.device, levels.dtype
         p_dem, soc = obs.power_demand_kw.to(dev, dtype), obs.soc.to(dev, dtype)
-        state = AgentState(self.grid.index(p_dem, soc), p_dem, soc)
+        ref = obs.soc_reference.to(dev, dtype) if obs.soc_reference is not None else None
+        prog = obs.progress.to(dev, dtype) if obs.progress is not None else None
+        state = AgentState(self.grid.index(p_dem, soc, ref, prog), p_dem, soc)
         y = rng.uniform(self.seeds, GREEDY_EPISODE, obs.step.to(dev), rng.Purpose.LAM, 0, dtype=torch.float64)
         action, _ = self.agent.act(state, None, None, None, y)
         return levels[action].to(obs.soc.dtype).to(obs.soc.device)
@@ -81,7 +83,12 @@ class TabularEnsemblePolicy:
 
     def __call__(self, obs: ControlInput) -> Tensor:
         sel = self._select
-        state = self.grid.index(obs.power_demand_kw.to(self.q.dtype), obs.soc.to(self.q.dtype)).to(self.q.device)
+        dtype = self.q.dtype
+        ref = obs.soc_reference.to(dtype) if obs.soc_reference is not None else None
+        prog = obs.progress.to(dtype) if obs.progress is not None else None
+        if self.grid.needs_reference and (ref is None or prog is None):
+            raise ValueError("this policy's state needs the SoC reference and the cycle's progress")
+        state = self.grid.index(obs.power_demand_kw.to(dtype), obs.soc.to(dtype), ref, prog).to(self.q.device)
         q_s = self.q[sel.unsqueeze(-1), torch.arange(self.q.shape[1], device=sel.device).unsqueeze(0),
                      state.unsqueeze(-1)]  # [B, L, A]
         proposals = q_s.argmax(-1)
@@ -99,7 +106,9 @@ class TabularEnsemblePolicy:
             "q": self.q.cpu().contiguous(),
             "levels_kw": self.levels_kw.cpu(),
             "grid": {"power_bins": g.power_bins, "soc_bins": g.soc_bins, "power_min_kw": g.power_min_kw,
-                     "power_max_kw": g.power_max_kw, "soc_min": g.soc_min, "soc_max": g.soc_max},
+                     "power_max_kw": g.power_max_kw, "soc_min": g.soc_min, "soc_max": g.soc_max,
+                     **({"soc_feature": g.soc_feature, "deviation_range": g.deviation_range,
+                         "time_bins": g.time_bins} if g.needs_reference else {})},
             "lam_method": self.lam_method.cpu(),
             "weights": self.weights.cpu(),
             "threshold": self.threshold.cpu(),
@@ -178,6 +187,8 @@ class SingleVehiclePolicy:
         from agents.lam import LamMethod
 
         g = policy.grid
+        if g.needs_reference:
+            raise ValueError("the single-vehicle policy reads the paper's (demand, SoC) state only")
         n_states = g.n_states
         states = torch.arange(n_states, device=policy.q.device)
         q = policy.q[run]  # [L, S, A]

@@ -24,6 +24,8 @@ class ControlInput:
     power_demand_kw: Tensor  # [B]
     soc: Tensor  # [B]
     step: Tensor  # [B] int64, index of the step within the cycle
+    progress: Tensor | None = None  # [] or [B]: fraction of the cycle done (time, or distance: see Cycle.progress)
+    soc_reference: Tensor | None = None  # [B]: the SoC reference trajectory at this step (Powertrain.soc_reference)
 
 
 @runtime_checkable

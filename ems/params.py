@@ -156,17 +156,49 @@ class SupervisorParams:
     max_demand_kw: float = 253.0  # [paper] DC-link demand range
 
 
+REWARD_MODES = ("paper", "equivalent-fuel")
+SOC_REFERENCES = ("linear", "distance", "constant")
+
+
 @dataclass(frozen=True)
 class RewardParams:
-    """Merit function ``r = r_ini - P_loss - mu_soc*|SoC_ref - SoC|`` (penalty only below SoC_ref) [paper].
+    """The merit function of a step (kW units), in one of two modes.
 
-    ``unmet_penalty`` (kW of reward per kW of unmet demand) is an addition of ours [decision]: without it the
-    reward would prefer leaving demand unmet (no loss is booked for power never delivered).
+    ``paper`` [paper]: ``r = r_ini - P_loss - mu_soc*|SoC_ref - SoC|`` (penalty only below SoC_ref), with
+    ``P_loss = L_eng + L_batt``. Since ``L_eng + L_batt = P_fuel + P_chem - P_dem`` and ``P_dem`` does not
+    depend on the action, this prices a kJ of battery energy at par with a kJ of fuel (an ECMS with
+    equivalence factor 1), when recharging it costs about ``1 / eta_EGU ~ 2.9`` kJ of fuel: its per-step
+    optimum is battery first, then the guard.
+
+    ``equivalent-fuel`` [decision, beyond the paper]: ``r = r_ini - (P_fuel + s(t) * P_chem)
+    - mu_soc*|SoC_ref - SoC| (below SoC_ref)``, with an adaptive equivalence factor
+    ``s(t) = equivalence_s0 + equivalence_k * (SoC_target(t) - SoC)`` around a reference trajectory
+    ``SoC_target(t)`` (``soc_reference``): ``linear`` falls from SoC0 to SoC_ref with the time fraction of the
+    cycle, ``distance`` with the distance fraction (time where the cycle has no speed trace), ``constant``
+    stays at SoC_ref.
+
+    ``unmet_penalty`` (kW of reward per kW of unmet demand) is an addition of ours in both modes [decision]:
+    without it the reward would prefer leaving demand unmet.
     """
 
     r_ini_kw: float = 0.0  # [decision]
     mu_soc_kw: float = 1000.0  # [decision] kW of penalty per unit of SoC below SoC_ref
     unmet_penalty: float = 5.0  # [decision]
+    mode: str = "paper"
+    equivalence_s0: float = 2.85  # [decision] about 1 / eta_EGU at full power, less the pack's own losses
+    equivalence_k: float = 5.0  # [decision] SoC feedback gain (per unit of SoC)
+    soc_reference: str = "linear"
+
+    def __post_init__(self):
+        if self.mode not in REWARD_MODES:
+            raise ValueError(f"reward mode must be one of {REWARD_MODES}, got {self.mode!r}")
+        if self.soc_reference not in SOC_REFERENCES:
+            raise ValueError(f"SoC reference must be one of {SOC_REFERENCES}, got {self.soc_reference!r}")
+
+    @property
+    def priced(self) -> bool:
+        """Whether the reward needs the step's SoC reference (the equivalent-fuel mode)."""
+        return self.mode == "equivalent-fuel"
 
 
 @dataclass(frozen=True)

@@ -276,13 +276,30 @@ class Powertrain:
             flagged_mask=flagged,
         )
 
-    def reward(self, soc: Tensor, flow: PowerFlow) -> Tensor:
-        """Merit function of the step that started at ``soc`` (kW units) [paper, SPEC 2]."""
+    def reward(self, soc: Tensor, flow: PowerFlow, soc_reference: Tensor | None = None) -> Tensor:
+        """Merit function of the step that started at ``soc`` (kW units), in the mode of ``params.reward``
+        (:class:`~ems.params.RewardParams`). The equivalent-fuel mode needs the step's ``soc_reference``
+        (:meth:`soc_reference`). Twin: ``agents.fused._step`` (the fused kernel's reward)."""
         rp = self.params.reward
         soc_ref = self.params.supervisor.soc_ref
-        loss = flow.engine_loss_kw + flow.batt_loss_kw
         below = (soc_ref - soc).clamp(min=0.0)
-        return rp.r_ini_kw - loss - rp.mu_soc_kw * below - rp.unmet_penalty * flow.unmet_demand_kw
+        if rp.priced:
+            if soc_reference is None:
+                raise ValueError("the equivalent-fuel reward needs the step's SoC reference")
+            s = rp.equivalence_s0 + rp.equivalence_k * (soc_reference - soc)
+            cost = flow.fuel_power_kw + s * flow.batt_chem_power_kw
+        else:
+            cost = flow.engine_loss_kw + flow.batt_loss_kw
+        return rp.r_ini_kw - cost - rp.mu_soc_kw * below - rp.unmet_penalty * flow.unmet_demand_kw
+
+    def soc_reference(self, soc0: Tensor, progress: Tensor | float) -> Tensor:
+        """The SoC reference trajectory of the equivalent-fuel reward at a fraction ``progress`` of the cycle
+        (time or distance, see :meth:`ems.cycles.Cycle.progress`): from ``soc0`` down to SoC_ref, linearly,
+        or SoC_ref throughout (``constant``). Twin: ``agents.fused._episodes`` (``ref``)."""
+        target = self.params.supervisor.soc_ref
+        if self.params.reward.soc_reference == "constant":
+            return torch.full_like(soc0, target)
+        return soc0 + (target - soc0) * progress
 
     def fuel_L(self, fuel_power_kw: Tensor) -> Tensor:
         """Fuel volume (L) burnt over one step at ``fuel_power_kw``."""

@@ -36,10 +36,15 @@ def simulate(cycle: Cycle, controller: Controller, soc0: float | Tensor, *,
     acc = MetricAccumulator(powertrain, (batch,), device=powertrain.device, soc_reference=soc_reference)
     traces: dict[str, list[Tensor]] = {k: [] for k in TRACE_FIELDS} if record_traces else {}
     watch = FiniteWatch(("the controller's EGU command", "soc", "fuel power"), batch, powertrain.device)
+    soc0_t = soc.clone()
+    axis = "distance" if params.reward.soc_reference == "distance" else "time"
+    progress = torch.as_tensor(cycle.progress(axis), dtype=dtype, device=powertrain.device)
     for t in range(len(cycle)):
         p_dem = demand[t].expand(batch)
         step = torch.full((batch,), t, dtype=torch.long, device=powertrain.device)
-        command = controller(ControlInput(power_demand_kw=p_dem, soc=soc, step=step))
+        ref = powertrain.soc_reference(soc0_t, progress[t])
+        command = controller(ControlInput(power_demand_kw=p_dem, soc=soc, step=step, progress=progress[t],
+                                          soc_reference=ref))
         flow = powertrain.step(soc, p_dem, command)
         watch.observe(t, command, flow.soc_next, flow.fuel_power_kw)
         acc.add(soc, flow)

@@ -38,6 +38,9 @@ class CycleStepper:
         self.powertrain = Powertrain(params, device=self.device, dtype=dtype)
         self.demand_kw = self.cycle.demand_tensor(device=self.device, dtype=dtype)
         self.cycle_steps = len(self.cycle)
+        # fraction of the cycle done at the start of each step (the SoC reference's clock), [T]
+        axis = "distance" if params.reward.soc_reference == "distance" else "time"
+        self.progress = torch.as_tensor(self.cycle.progress(axis), device=self.device, dtype=dtype)
         if egu_levels is None:
             levels = egu_levels_kw(n_levels, params.egu.max_power_kw, device=self.device, dtype=dtype)
         else:
@@ -59,6 +62,27 @@ class CycleStepper:
         idx = torch.as_tensor(cycle_offset, device=self.device) + step_count
         return self.demand_kw[torch.as_tensor(idx, device=self.device).remainder(self.cycle_steps)]
 
+    @property
+    def priced(self) -> bool:
+        """Whether the reward needs a SoC reference (the equivalent-fuel mode)."""
+        return self.params.reward.priced
+
+    def progress_at(self, step_count: Tensor | int, cycle_offset: Tensor | int = 0) -> Tensor:
+        """Fraction of the cycle done since the episode's start (at ``cycle_offset``), at its step
+        ``step_count``; the cycle's own :attr:`progress` for an episode that starts at step 0."""
+        off = torch.as_tensor(cycle_offset, device=self.device)
+        idx = (off + step_count).remainder(self.cycle_steps) if isinstance(step_count, Tensor) else \
+            (off + step_count) % self.cycle_steps
+        now = self.progress[idx]
+        if isinstance(cycle_offset, int) and cycle_offset == 0:
+            return now
+        return (now - self.progress[off]).remainder(1.0)
+
+    def soc_reference(self, soc0: Tensor, progress: Tensor) -> Tensor | None:
+        """The reward's SoC reference (:meth:`ems.physics.Powertrain.soc_reference`); ``None`` under the paper's
+        reward, which needs none."""
+        return self.powertrain.soc_reference(soc0, progress) if self.priced else None
+
     def compile(self) -> None:
         """Run :meth:`transition` through ``torch.compile``: its ~90 element-wise ops become a few fused loops.
 
@@ -67,9 +91,12 @@ class CycleStepper:
         Triton fuses multiply-adds, so compiled results there agree to float tolerance only."""
         self.transition = torch.compile(self.transition, dynamic=False)
 
-    def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor) -> Transition:
+    def transition(self, soc: Tensor, power_demand_kw: Tensor, action: Tensor,
+                   soc_reference: Tensor | None = None) -> Transition:
+        """One step of every vehicle; ``soc_reference`` (:meth:`soc_reference`) is needed by the priced reward
+        only, and carries the cycle's progress into it."""
         flow = self.powertrain.step(soc, power_demand_kw, lookup(self.egu_levels_kw, action))
-        reward = self.powertrain.reward(soc, flow)
+        reward = self.powertrain.reward(soc, flow, soc_reference)
         # the guard's level where it ran, else the action: integer arithmetic, exact, cheaper than torch.where
         guard = flow.guard_mask.to(action.dtype)
         executed = (self.guard_action - action).mul_(guard).add_(action)

@@ -19,12 +19,20 @@ def egu_levels_kw(n_levels: int = 11, max_power_kw: float = EGUParams().max_powe
     return torch.linspace(0.0, max_power_kw, n_levels, device=device, dtype=dtype)
 
 
+SOC_FEATURES = ("soc", "deviation")
+
+
 @dataclass(frozen=True)
 class StateGrid:
-    """Uniform bins over ``[P_dem, SoC]``; the tabular index is ``power_bin * soc_bins + soc_bin``.
+    """Uniform bins over ``[P_dem, SoC]`` (optionally ``SoC - SoC_target(t)`` and the cycle's time fraction).
 
-    Values outside a range fall into its first or last bin. Defaults: 20 demand bins over [0, 253] kW and
-    12 SoC bins over [20 %, 80 %] (SPEC 2 [decision]).
+    The tabular index is ``(power_bin * soc_bins + soc_bin) * time_bins + time_bin``; with one time bin (the
+    default) it is the paper's ``power_bin * soc_bins + soc_bin``. Values outside a range fall into its first
+    or last bin. Defaults: 20 demand bins over [0, 253] kW and 12 SoC bins over [20 %, 80 %] (SPEC 2
+    [decision]). With ``soc_feature="deviation"`` the SoC axis bins the deviation from the reward's SoC
+    reference over ``[-deviation_range, +deviation_range]`` instead (the priced reward's own signal).
+
+    Twins: :meth:`index` here, ``agents.fused._state_index`` in the fused kernel.
     """
 
     power_bins: int = 20
@@ -33,29 +41,64 @@ class StateGrid:
     power_max_kw: float = SupervisorParams().max_demand_kw
     soc_min: float = 0.20
     soc_max: float = 0.80
+    soc_feature: str = "soc"
+    deviation_range: float = 0.10
+    time_bins: int = 1
 
     def __post_init__(self):
-        if self.power_bins < 1 or self.soc_bins < 1:
-            raise InputError(f"bins must be >= 1, got {self.power_bins} x {self.soc_bins}", field="bins")
+        if self.power_bins < 1 or self.soc_bins < 1 or self.time_bins < 1:
+            raise InputError(f"bins must be >= 1, got {self.power_bins} x {self.soc_bins} x {self.time_bins}",
+                             field="bins")
         if not self.power_max_kw > self.power_min_kw:
             raise InputError("the demand range of the state grid is empty", field="bins")
         if not self.soc_max > self.soc_min:
             raise InputError("the SoC range of the state grid is empty", field="bins")
+        if self.soc_feature not in SOC_FEATURES:
+            raise InputError(f"expected one of {', '.join(SOC_FEATURES)}, got {self.soc_feature!r}",
+                             field="soc_feature")
+        if not self.deviation_range > 0:
+            raise InputError(f"expected a number > 0, got {self.deviation_range!r}", field="deviation_range")
 
     @property
     def n_states(self) -> int:
-        return self.power_bins * self.soc_bins
+        return self.power_bins * self.soc_bins * self.time_bins
 
-    def index(self, power_demand_kw: Tensor, soc: Tensor) -> Tensor:
-        """Tabular state index (int64), same shape as the inputs."""
+    @property
+    def needs_reference(self) -> bool:
+        """Whether :meth:`index` needs the SoC reference (deviation feature) or the progress (time bins)."""
+        return self.soc_feature == "deviation" or self.time_bins > 1
+
+    @property
+    def soc_axis(self) -> tuple[float, float]:
+        """Range of the SoC axis: the SoC, or its deviation from the reference."""
+        if self.soc_feature == "deviation":
+            return -self.deviation_range, self.deviation_range
+        return self.soc_min, self.soc_max
+
+    def index(self, power_demand_kw: Tensor, soc: Tensor, soc_reference: Tensor | None = None,
+              progress: Tensor | None = None) -> Tensor:
+        """Tabular state index (int64), same shape as the inputs; ``soc_reference`` is needed for the deviation
+        feature and ``progress`` (the cycle's time fraction) for time bins."""
+        lo, hi = self.soc_axis
+        x = soc if self.soc_feature == "soc" else soc - soc_reference
         pb = ((power_demand_kw - self.power_min_kw) * (self.power_bins / (self.power_max_kw - self.power_min_kw)))
-        sb = ((soc - self.soc_min) * (self.soc_bins / (self.soc_max - self.soc_min)))
+        sb = ((x - lo) * (self.soc_bins / (hi - lo)))
         pb = torch.nan_to_num(pb.floor(), nan=0.0).clamp(0, self.power_bins - 1)
         sb = torch.nan_to_num(sb.floor(), nan=0.0).clamp(0, self.soc_bins - 1)
         if self.n_states > 1 << 24:  # past float32's exact integers
-            return pb.long() * self.soc_bins + sb.long()
+            code = pb.long() * self.soc_bins + sb.long()
+            if self.time_bins > 1:
+                code = code * self.time_bins + self._time_bin(progress, pb).long()
+            return code
         # combined while still float (exact: small integers), then one conversion; int64 arithmetic is slow
-        return (pb * self.soc_bins + sb).long()
+        code = pb * self.soc_bins + sb
+        if self.time_bins > 1:
+            code = code * self.time_bins + self._time_bin(progress, pb)
+        return code.long()
+
+    def _time_bin(self, progress: Tensor, like: Tensor) -> Tensor:
+        tb = (torch.as_tensor(progress, dtype=like.dtype, device=like.device) * self.time_bins).floor()
+        return tb.clamp(0, self.time_bins - 1).expand_as(like)
 
     def one_hot(self, index: Tensor, dtype=torch.float32) -> Tensor:
         return torch.nn.functional.one_hot(index, self.n_states).to(dtype)

@@ -19,12 +19,17 @@ MAX_SEED = 2**32
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # keys that every run of one batch must share (they fix tensor shapes or the loop itself)
 BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype", "update", "learner_kinds",
-              "r_ini_kw", "mu_soc_kw", "dqn_hidden", "dqn_input", "dqn_lr", "dqn_optimizer", "dqn_batch", "dqn_buffer",
+              "r_ini_kw", "mu_soc_kw", "reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature",
+              "deviation_range", "time_bins", "dqn_hidden", "dqn_input", "dqn_lr", "dqn_optimizer", "dqn_batch", "dqn_buffer",
               "dqn_learning_starts", "dqn_train_every", "dqn_target", "dqn_tau", "dqn_target_every", "dqn_double",
               "dqn_reward_scale", "dqn_bias", "dqn_init")
 
 
-_FIELD_KINDS = {"learners": "names", "weights": "numbers", "lam": "str", "cycle": "str", "lr_schedule": "str",
+# fields beyond the paper's set-up: left out of to_dict() at their defaults, so that the paper's configurations,
+# their files, checkpoints and study folders stay as they were
+REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
+
+_FIELD_KINDS = {"reward": "str", "soc_ref": "str", "soc_feature": "str", "time_bins": "int", "learners": "names", "weights": "numbers", "lam": "str", "cycle": "str", "lr_schedule": "str",
                 "update": "str", "dtype": "str", "episodes": "int", "n_levels": "int", "power_bins": "int",
                 "soc_bins": "int", "dqn_hidden": "ints", "dqn_input": "str", "dqn_optimizer": "str", "dqn_batch": "int",
                 "dqn_buffer": "int", "dqn_learning_starts": "int", "dqn_train_every": "int", "dqn_target": "str",
@@ -89,6 +94,22 @@ class TrainConfig:
     """Merit function offset r_ini (kW)."""
     mu_soc_kw: float = 1000.0
     """Merit function SoC penalty (kW per unit of SoC below SoC_ref)."""
+    reward: str = "paper"
+    """Reward: ``paper`` (losses, battery energy priced at par with fuel) or ``equivalent-fuel`` (fuel plus
+    ``s(t)`` times the chemical battery power, ``s(t) = equivalence_s0 + equivalence_k * (SoC_target(t) - SoC)``)."""
+    equivalence_s0: float = 2.85
+    """Equivalent-fuel reward: base equivalence factor (kJ of fuel per kJ of battery energy)."""
+    equivalence_k: float = 5.0
+    """Equivalent-fuel reward: SoC feedback gain of the equivalence factor (per unit of SoC)."""
+    soc_ref: str = "linear"
+    """SoC reference SoC_target(t): ``linear`` (SoC0 to SoC_ref with time), ``distance`` (with distance where the
+    cycle has speed) or ``constant`` (SoC_ref)."""
+    soc_feature: str = "soc"
+    """Tabular SoC axis: ``soc`` (the paper's) or ``deviation`` (SoC - SoC_target(t), over +-deviation_range)."""
+    deviation_range: float = 0.1
+    """Half-width of the deviation axis (SoC units)."""
+    time_bins: int = 1
+    """Tabular bins over the cycle's time fraction (1: none, the paper's state)."""
     dtype: str = "float32"
     """Float dtype of the physics and the Q-tables: ``float32`` or ``float64``."""
     dqn_hidden: tuple[int, ...] = (64, 64)
@@ -236,6 +257,17 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= (2 if name == "n_levels" else 1)):
                 bad(name, f"expected a whole number >= {2 if name == 'n_levels' else 1}, got {v!r}")
+        choices = {"reward": ("paper", "equivalent-fuel"), "soc_ref": ("linear", "distance", "constant"),
+                   "soc_feature": ("soc", "deviation")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                bad(name, f"expected one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if not (isinstance(self.time_bins, int) and self.time_bins >= 1):
+            bad("time_bins", f"expected a whole number >= 1, got {self.time_bins!r}")
+        if not 0.0 < self.deviation_range <= 1.0:
+            bad("deviation_range", f"expected a number in (0, 1], got {self.deviation_range!r}")
+        if self.equivalence_s0 < 0:
+            bad("equivalence_s0", f"expected a number >= 0, got {self.equivalence_s0!r}")
         if self.sbd_episodes <= 0:
             bad("sbd_episodes", f"expected a number > 0, got {self.sbd_episodes!r}")
         if self.rbd_decay < 0:
@@ -272,7 +304,8 @@ class TrainConfig:
         d["dqn_hidden"] = list(self.dqn_hidden)
         if not self.has_dqn:  # keep tabular configurations (and their files and tables) free of unused fields
             d = {k: v for k, v in d.items() if not k.startswith("dqn_")}
-        return d
+        defaults = {f.name: f.default for f in fields(self)}
+        return {k: v for k, v in d.items() if k not in REWARD_FIELDS or v != defaults[k]}
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> "TrainConfig":
@@ -296,6 +329,8 @@ class TrainConfig:
     def label(self) -> str:
         """Short human name, e.g. ``sbd+exd weighted mu=0.9``."""
         names = "+".join(self.learners)
+        if self.reward != "paper":
+            names = f"{names} [{self.reward}]"
         if len(self.learners) == 1:
             return names
         if self.lam == "weighted":

@@ -42,8 +42,14 @@ EPISODE_KEYS = ("energy_efficiency", "oec_MJ", "oec_soc_corrected_MJ", "end_soc"
 
 
 def tractor_params(config: TrainConfig) -> TractorParams:
-    return replace(TractorParams(), reward=replace(RewardParams(), r_ini_kw=config.r_ini_kw,
-                                                   mu_soc_kw=config.mu_soc_kw))
+    return replace(TractorParams(), reward=replace(RewardParams(), r_ini_kw=config.r_ini_kw, mu_soc_kw=config.mu_soc_kw,
+                                                   mode=config.reward, equivalence_s0=config.equivalence_s0,
+                                                   equivalence_k=config.equivalence_k, soc_reference=config.soc_ref))
+
+
+def state_grid(config: TrainConfig) -> StateGrid:
+    return StateGrid(power_bins=config.power_bins, soc_bins=config.soc_bins, soc_feature=config.soc_feature,
+                     deviation_range=config.deviation_range, time_bins=config.time_bins)
 
 
 @dataclass
@@ -86,7 +92,7 @@ class Trainer:
         self.params = tractor_params(cfg)
         self.stepper = CycleStepper(cfg.cycle, self.params, n_levels=cfg.n_levels, device=self.device,
                                     dtype=self.dtype)
-        self.grid = StateGrid(power_bins=cfg.power_bins, soc_bins=cfg.soc_bins)
+        self.grid = state_grid(cfg)
         self.backend = self._choose_backend(backend)
         groups = self._learner_groups(batch)
         # the one stacked table of an all-tabular ensemble (the fused kernel and policy files use it)
@@ -168,8 +174,16 @@ class Trainer:
         gamma = b.gamma
         acc = MetricAccumulator(stepper.powertrain, (n_runs,), device=self.device)
         reward_sum = torch.zeros(n_runs, dtype=torch.float64, device=self.device)
+        # the SoC reference (priced reward, deviation feature) and the time fraction (time bins) of each step
+        with_ref = stepper.priced or grid.needs_reference
+        progress = stepper.progress
+
+        def observe(t: int, p_dem, soc_now) -> tuple[AgentState, torch.Tensor | None]:
+            ref = stepper.powertrain.soc_reference(b.soc0, progress[t]) if with_ref else None
+            return AgentState(grid.index(p_dem, soc_now, ref, progress[t]), p_dem, soc_now), ref
+
         p_dem = demand[0].expand(n_runs)
-        state = AgentState(grid.index(p_dem, soc), p_dem, soc)
+        state, ref = observe(0, p_dem, soc)
         theta = agent.theta(episode).to(self.device) if explore else None
         watch = FiniteWatch(("soc", "reward"), n_runs, self.device)
         block = max(1, min(n_steps, (1 << 18) // max(1, n_runs * (2 * agent.n_learners + 1))))
@@ -179,16 +193,16 @@ class Trainer:
             k = t % block
             action, proposals = agent.act(state, theta, draws.explore_u[k], draws.random_action[k], draws.lam_y[k])
             p_dem = state.power_demand_kw
-            flow, reward, executed = stepper.transition(soc, p_dem, action)
+            flow, reward, executed = stepper.transition(soc, p_dem, action, ref if stepper.priced else None)
             soc_next = flow.soc_next
             p_next = demand[(t + 1) % n_steps].expand(n_runs)
-            next_state = AgentState(grid.index(p_next, soc_next), p_next, soc_next)
+            next_state, next_ref = observe((t + 1) % n_steps, p_next, soc_next)
             if learn:
                 agent.learn(state, executed, reward, next_state, lr, gamma, proposals, episode=episode, step=t)
             acc.add(soc, flow)
             watch.observe(t, soc_next, reward)
             reward_sum += reward
-            soc, state = soc_next, next_state
+            soc, state, ref = soc_next, next_state, next_ref
         watch.check(b.seeds.tolist(), episode)
         m = acc.result()
         out = {k: getattr(m, k) for k in EPISODE_KEYS if k != "reward_sum"}

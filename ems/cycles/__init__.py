@@ -60,6 +60,18 @@ class Cycle:
     def distance_km(self) -> float:
         return float(self.speed_mps.sum() * self.dt_s / 1000.0) if self.speed_mps is not None else float("nan")
 
+    def progress(self, axis: str = "time") -> np.ndarray:
+        """Fraction of the cycle done at the start of each step, ``[T]`` in ``[0, 1)``: by time (``t / T``), or
+        by distance (``axis="distance"``: the distance covered before the step over the whole, where the cycle
+        has a speed trace that moves; by time otherwise)."""
+        n = len(self)
+        if axis == "distance" and self.speed_mps is not None and float(self.speed_mps.sum()) > 0.0:
+            prev = np.concatenate([self.speed_mps[:1], self.speed_mps[:-1]])
+            step_m = 0.5 * (self.speed_mps + prev)  # the interval mean, as the traction demand uses it
+            done = np.concatenate([[0.0], np.cumsum(step_m)[:-1]])
+            return done / float(step_m.sum())
+        return np.arange(n, dtype=np.float64) / n
+
     def demand_tensor(self, device=None, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(self.power_demand_kw, dtype=dtype, device=device)
 
