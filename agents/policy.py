@@ -132,6 +132,9 @@ class TabularEnsemblePolicy:
             raise InputError(f"not an ems policy file (missing or bad entry {exc})", source=source) from None
         if run is not None and not 0 <= run < pol.n_runs:
             raise InputError(f"run {run} is not in this policy ({pol.n_runs} runs)", source=source)
+        configs = state.get("configs")
+        pol.config = configs[run or 0] if isinstance(configs, list) and configs and isinstance(configs[0], dict) \
+            else None  # the training configuration (its reward's SoC reference drives the deviation feature)
         return pol
 
 

@@ -1,10 +1,16 @@
-"""ECMS: the equivalent consumption minimization strategy, with its equivalence factor found by bisection.
+"""ECMS: the equivalent consumption minimization strategy, tuned in hindsight or adaptive.
 
 At every step the controller evaluates each EGU level through the real step function and takes the one
-that minimizes ``P_fuel + s * P_batt,chem`` (both kW; unmet demand is penalized as infeasible). The
-equivalence factor ``s`` is tuned per vehicle so that the run ends at or just above the target SoC
-(default SoC_ref): the smallest ``s`` whose run ends at or above the target, found by a parallel
-bisection that simulates several candidates per round in one batch.
+that minimizes ``P_fuel + s * P_batt,chem`` (both kW; unmet demand is penalized as infeasible).
+
+* :func:`tune` finds the constant factor ``s`` per vehicle that minimizes the cycle's OEC, charged for any
+  SoC it ends short of the target (SoC_ref by default) at the SoC correction's price and given no credit for
+  ending above it (as DP's terminal constraint ``SoC_T >= target``): a grid of candidates simulated in one
+  batch, then a finer grid around the best. (An earlier version took the smallest ``s`` whose run ends at or
+  above the target; the SoC guard makes every ``s`` pass that test, so it returned ``s = 0``, battery first.)
+* :class:`AdaptiveECMSController` needs no hindsight: ``s(t) = s0 + k * (SoC_target(t) - SoC)``, with the
+  reference ``SoC_target(t)`` of :meth:`ems.physics.Powertrain.soc_reference` (SoC0 down to SoC_ref over the
+  cycle), the same factor as the equivalent-fuel reward.
 """
 
 from __future__ import annotations
@@ -53,35 +59,60 @@ class ECMSController:
         return levels[cost.argmin(-1)]
 
 
-def tune(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
-         params: TractorParams = TractorParams(), s_low: float = 0.0, s_high: float = 8.0, rounds: int = 6,
-         candidates: int = 8, n_levels: int = 11, dtype=torch.float64) -> tuple[Tensor, Tensor]:
-    """Equivalence factor per initial SoC: the smallest ``s`` ending at or above ``target_soc``.
+class AdaptiveECMSController(ECMSController):
+    """ECMS with the equivalence factor fed back from the SoC reference: ``s = s0 + k * (SoC_target(t) - SoC)``.
 
-    Returns ``(s, end_soc)``, each ``[B]``. Each round simulates ``candidates`` factors per vehicle in one batch
-    and narrows the bracket ``candidates + 1`` times.
+    The reference comes with the step (:class:`~ems.controllers.ControlInput` ``soc_reference``, filled by
+    :func:`ems.simulate.simulate`), so the controller needs no knowledge of the cycle ahead."""
+
+    def __init__(self, s0: float = 2.85, k: float = 5.0, *, params: TractorParams = TractorParams(),
+                 levels_kw: Tensor | None = None, n_levels: int = 11):
+        super().__init__(s0, params=params, levels_kw=levels_kw, n_levels=n_levels,
+                         name=f"ecms-adaptive:s0={s0:g},k={k:g}")
+        self.s0, self.k = float(s0), float(k)
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        self._pt = Powertrain(self.params, device=device, dtype=dtype)
+
+    def __call__(self, obs: ControlInput) -> Tensor:
+        if obs.soc_reference is None:
+            raise ValueError("the adaptive ECMS needs the step's SoC reference (run it through ems.simulate)")
+        self.equivalence = (self.s0 + self.k * (obs.soc_reference - obs.soc)).reshape(-1)
+        return super().__call__(obs)
+
+
+def tune(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
+         params: TractorParams = TractorParams(), s_low: float = 0.0, s_high: float = 6.0, rounds: int = 2,
+         candidates: int = 21, n_levels: int = 11, dtype=torch.float64) -> tuple[Tensor, Tensor]:
+    """Equivalence factor per initial SoC minimizing the OEC plus the SoC correction of any shortfall below
+    ``target_soc`` (no credit for ending above it).
+
+    Returns ``(s, end_soc)``, each ``[B]``. Round one simulates ``candidates`` factors evenly over
+    ``[s_low, s_high]`` per vehicle in one batch; each later round a grid as fine again around the best.
     """
     target = params.supervisor.soc_ref if target_soc is None else target_soc
     soc0 = torch.as_tensor(soc0, dtype=dtype).reshape(-1)
     b = soc0.numel()
     lo = torch.full((b,), s_low, dtype=dtype)
     hi = torch.full((b,), s_high, dtype=dtype)
-    frac = torch.arange(1, candidates + 1, dtype=dtype) / (candidates + 1)
+    frac = torch.linspace(0.0, 1.0, candidates, dtype=dtype)
+    best_s = lo.clone()
     for _ in range(rounds):
         s = lo.unsqueeze(-1) + (hi - lo).unsqueeze(-1) * frac  # [B, K]
         res = simulate(cycle, ECMSController(s.reshape(-1), params=params, n_levels=n_levels),
-                       soc0.repeat_interleave(candidates), params=params, dtype=dtype, record_traces=False)
-        ok = (res.metrics.end_soc.reshape(b, candidates) >= target)
-        # first candidate that reaches the target; the one before it does not
-        first = torch.where(ok.any(-1), ok.float().argmax(-1), torch.full((b,), candidates))
-        new_hi = torch.where(first < candidates, s.gather(-1, first.clamp(max=candidates - 1).unsqueeze(-1))[:, 0], hi)
-        new_lo = torch.where(first > 0, s.gather(-1, (first - 1).clamp(min=0).unsqueeze(-1))[:, 0], lo)
-        lo, hi = new_lo, new_hi
-    final = simulate(cycle, ECMSController(hi, params=params, n_levels=n_levels), soc0, params=params, dtype=dtype,
+                       soc0.repeat_interleave(candidates), params=params, dtype=dtype, record_traces=False,
+                       soc_reference=target)
+        m = res.metrics
+        cost = m.oec_MJ + (m.oec_soc_corrected_MJ - m.oec_MJ).clamp(min=0.0)  # short of the target: charged
+        cost = cost.reshape(b, candidates) + 1e3 * res.metrics.unmet_demand_kWh.reshape(b, candidates)  # never trade unmet demand
+        k = cost.argmin(-1)
+        best_s = s.gather(-1, k.unsqueeze(-1))[:, 0]
+        step = (hi - lo) / (candidates - 1)
+        lo, hi = (best_s - step).clamp(min=s_low), (best_s + step).clamp(max=s_high)
+    final = simulate(cycle, ECMSController(best_s, params=params, n_levels=n_levels), soc0, params=params, dtype=dtype,
                      record_traces=False)
-    short = final.metrics.end_soc < target - 1e-9
-    if bool(short.any()):
-        log.warning("ECMS: no equivalence factor up to %g reaches the target SoC %g for %d of %d vehicles "
-                    "(they end at %s)", s_high, target, int(short.sum()), b,
-                    ", ".join(f"{float(x):.4f}" for x in final.metrics.end_soc[short]))
-    return hi, final.metrics.end_soc
+    at_edge = (best_s >= s_high - 1e-9) | (best_s <= s_low + 1e-9)
+    if bool(at_edge.any()):
+        log.warning("ECMS: the best equivalence factor lies at the edge of [%g, %g] for %d of %d vehicles",
+                    s_low, s_high, int(at_edge.sum()), b)
+    return best_s, final.metrics.end_soc

@@ -49,7 +49,8 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     """A controller from its command-line spec.
 
     ``thermostat[:LOW,HIGH[,KW]]``, ``follower[:LOW,HIGH]``, ``constant:KW``, ``policy:PATH[@RUN]``,
-    ``dp[:GRID_STEP]`` (solved for ``cycle``) and ``ecms[:TARGET_SOC]`` (tuned for ``cycle`` and each ``soc0``).
+    ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
+    ``soc0``), ``ecms-fixed:S`` (a given factor) and ``ecms-adaptive[:S0,K]`` (SoC feedback, no hindsight).
     """
     name, _, arg = spec.partition(":")
     if name == "policy":
@@ -65,9 +66,40 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         from ems import ecms
 
         target = _float_arg(arg, params.supervisor.soc_ref, "ecms:TARGET_SOC")
+        if not 0.0 < target < 1.0:
+            raise InputError(f"the target SoC must lie in (0, 1), got {target:g}", field="--controller")
         s, _ = ecms.tune(cycle, soc0, target_soc=target, params=params)
         return ecms.ECMSController(s, params=params, name="ecms" if not arg else f"ecms:{target:g}")
+    if name == "ecms-fixed":
+        from ems import ecms
+
+        s = _float_arg(arg, float("nan"), "ecms-fixed:S")
+        if not 0.0 <= s <= 100.0:
+            raise InputError(f"expected ecms-fixed:S with a factor S in [0, 100], got {arg!r}", field="--controller")
+        return ecms.ECMSController(s, params=params)
+    if name == "ecms-adaptive":
+        from ems import ecms
+
+        parts = arg.split(",") if arg else ["2.85", "5"]
+        try:
+            s0, k = (float(x) for x in parts)
+        except ValueError:
+            raise InputError(f"cannot read {arg!r}; expected ecms-adaptive[:S0,K]", field="--controller") from None
+        if not (0.0 <= s0 <= 100.0 and abs(k) <= 1000.0):
+            raise InputError(f"expected S0 in [0, 100] and |K| <= 1000, got {arg!r}", field="--controller")
+        return ecms.AdaptiveECMSController(s0, k, params=params)
     return parse_rule_controller(spec, params.egu)
+
+
+def equivalence_info(controller) -> dict:
+    """The ECMS factor a controller used, for the JSON output (empty for other controllers)."""
+    from ems import ecms
+
+    if isinstance(controller, ecms.AdaptiveECMSController):
+        return {"ecms_s0": controller.s0, "ecms_k": controller.k}
+    if isinstance(controller, ecms.ECMSController):
+        return {"ecms_equivalence": [float(x) for x in controller.equivalence]}
+    return {}
 
 
 def _float_arg(arg: str, default: float, form: str) -> float:
@@ -94,10 +126,17 @@ def _device(text: str | None) -> torch.device:
 def cmd_simulate(args) -> int:
     cycle = ems.cycles.load(args.cycle)
     controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64))
-    result = simulate(cycle, controller, args.soc0, device=_device(args.device), record_traces=bool(args.plot))
+    params = TractorParams()
+    if getattr(controller, "config", None):  # a trained policy: its reward's SoC reference, as in training
+        from experiments.config import TrainConfig
+        from experiments.trainer import tractor_params
+
+        params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller))
+    result = simulate(cycle, controller, args.soc0, params=params, device=_device(args.device),
+                      record_traces=bool(args.plot))
     row = result.metrics.row(0)
     out = {"cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
-           **{k: row[k] for k in SIMULATE_KEYS}}
+           **{k: row[k] for k in SIMULATE_KEYS}, **equivalence_info(controller)}
     if args.plot:
         from experiments.plots import plot_simulation
 
@@ -124,10 +163,12 @@ def cmd_compare(args) -> int:
         for spec in specs:
             controller = resolve_controller(spec, cycle, soc_t)
             res = simulate(cycle, controller, soc_t, device=device, record_traces=False)
-            for soc0, m in zip(socs, res.metrics.rows()):
+            info = equivalence_info(controller)
+            for i, (soc0, m) in enumerate(zip(socs, res.metrics.rows())):
                 if spec.startswith("dp"):
                     dp_oec[soc0] = m["oec_MJ"]
-                rows.append({"cycle": cycle.name, "soc0": soc0, "controller": controller.name, **m})
+                extra = {k: (v[i] if isinstance(v, list) and len(v) == len(socs) else v) for k, v in info.items()}
+                rows.append({"cycle": cycle.name, "soc0": soc0, "controller": controller.name, **m, **extra})
         for r in rows:
             if r["cycle"] == cycle.name and r["soc0"] in dp_oec:
                 r["oec_pct_of_dp"] = 100.0 * r["oec_MJ"] / dp_oec[r["soc0"]]
@@ -193,6 +234,27 @@ DQN_OPTIONS = ("dqn_hidden", "dqn_input", "dqn_lr", "dqn_optimizer", "dqn_batch"
                "dqn_train_every", "dqn_target", "dqn_tau", "dqn_target_every", "dqn_double", "dqn_reward_scale")
 
 
+REWARD_OPTIONS = ("reward", "soc_ref", "equivalence_s0", "equivalence_k", "soc_feature", "deviation_range",
+                  "time_bins", "power_bins", "soc_bins", "n_levels")
+
+
+def _add_reward_arguments(p) -> None:
+    g = p.add_argument_group("reward and state (defaults in experiments/config.py: the paper's)")
+    g.add_argument("--reward", choices=["paper", "equivalent-fuel"],
+                   help="paper (losses) | equivalent-fuel (fuel + s(t) x chemical battery power)")
+    g.add_argument("--soc-ref", choices=["linear", "distance", "constant"],
+                   help="equivalent-fuel: SoC reference from SoC0 to SoC_ref with time, with distance, or SoC_ref")
+    g.add_argument("--s0", dest="equivalence_s0", type=float, help="equivalent-fuel: base factor (default 2.85)")
+    g.add_argument("--k", dest="equivalence_k", type=float, help="equivalent-fuel: SoC feedback gain (default 5)")
+    g.add_argument("--soc-feature", choices=["soc", "deviation"],
+                   help="tabular SoC axis: the SoC (paper) or its deviation from the reference")
+    g.add_argument("--deviation-range", type=float, help="half-width of the deviation axis (default 0.1)")
+    g.add_argument("--time-bins", type=positive_int, help="tabular bins over the cycle's time fraction (default 1)")
+    g.add_argument("--power-bins", type=positive_int, help="tabular demand bins (default 20)")
+    g.add_argument("--soc-bins", type=positive_int, help="tabular SoC (or deviation) bins (default 12)")
+    g.add_argument("--n-levels", type=_whole_number_at_least(2), help="EGU power levels (default 11)")
+
+
 def _add_dqn_arguments(p) -> None:
     g = p.add_argument_group("DQN learners (defaults in experiments/config.py)")
     g.add_argument("--dqn-hidden", type=positive_int, nargs="*", help="hidden layer widths (none: linear)")
@@ -219,6 +281,10 @@ def cmd_train(args) -> int:
         raise InputError("--lam and --mu combine two or more learners; give a second --learner", field="--lam")
     fields = dict(learners=learners, episodes=args.episodes, cycle=args.cycle, soc0=args.soc0, lr=args.lr,
                   lr_schedule=args.lr_schedule, gamma=args.gamma, update=args.update)
+    for name in REWARD_OPTIONS:
+        value = getattr(args, name)
+        if value is not None:
+            fields[name] = value
     if args.lam is not None:
         fields["lam"] = args.lam
     if args.mu is not None:
@@ -304,7 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--soc0", type=probability, default=0.5, help="initial SoC in [0, 1]")
     p.add_argument("--controller", default="thermostat",
                    help="thermostat[:LOW,HIGH[,KW]] | follower[:LOW,HIGH] | constant:KW | dp[:GRID_STEP] | "
-                        "ecms[:TARGET_SOC] | policy:PATH[@RUN]")
+                        "ecms[:TARGET_SOC] | ecms-fixed:S | ecms-adaptive[:S0,K] | policy:PATH[@RUN]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", type=Path, help="save power-flow and SoC traces to this PNG")
     p.add_argument("--device", help="torch device (default cpu)")
@@ -332,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--soc0", type=probability, default=0.5)
     p.add_argument("--lr", type=probability, default=0.5, help="initial learning rate")
     p.add_argument("--lr-schedule", default="constant", help="constant | exd | sbd | rbd")
-    p.add_argument("--gamma", type=probability, default=0.9, help="discount factor")
+    p.add_argument("--gamma", type=probability, default=0.9, help="discount factor (0 suits --reward equivalent-fuel)")
     p.add_argument("--update", choices=["executed", "literal"], default="executed",
                    help="Q update at the executed action, or the paper's literal Step 3")
     p.add_argument("--dtype", choices=["float32", "float64"])
@@ -343,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=ENGINES, default="auto",
                    help="fused Numba kernel, general tensor pipeline (compiled: under torch.compile), "
                         "or auto (fused when possible)")
+    _add_reward_arguments(p)
     _add_dqn_arguments(p)
     p.add_argument("--json", action="store_true", help="print the per-episode metrics of every run as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

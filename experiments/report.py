@@ -11,6 +11,12 @@ from agents.schedules import ScheduleSpec
 from experiments.io import atomic_savefig, atomic_write_json, atomic_write_text
 from experiments.stats import band, paired, summarize
 
+
+def beyond_lines(e7: dict) -> list[str]:
+    from experiments.beyond import report_lines
+
+    return report_lines(e7)
+
 PAPER = {
     "e1_sbd_minus_exd": 1.69, "e1_sbd_minus_rbd": 0.72, "e1_sbd_improvement": 6.21,
     "e2_w_minus_max": 1.06, "e2_w_minus_random": 5.06, "e3_best_mu": 0.9, "e3_best_eff": 36.98,
@@ -290,6 +296,7 @@ def write_report(out: Path, data: dict, results) -> None:
                    pct(r["saving_soc_corrected"]), f"{r['exd_pct_of_dp']:.2f}", f"{r['wbd_pct_of_dp']:.2f}"]
                   for r in rob]),
         "",
+        *(beyond_lines(data["e7"]) if "e7" in data else []),
         "## DP optimum",
         "",
         "### Table DP",

@@ -1,4 +1,4 @@
-"""``ems reproduce``: the paper's experiments E1-E6 (SPEC 5), the DP optimum, and the report.
+"""``ems reproduce``: the paper's experiments E1-E6 (SPEC 5), E7 beyond the paper, the DP optimum, and the report.
 
 Full size: 25 seeds x 125 episodes per configuration, DP at 0.01 % SoC. ``--quick``: 5 seeds x 30
 episodes, DP at 0.1 % SoC, the same report. Every number in the report is computed here and saved in
@@ -34,10 +34,14 @@ class Budget:
     episodes: int
     seeds: int
     dp_step: float
+    dqn_episodes: int  # E7's DQN learners (their training is far slower than the tables')
+    dqn_seeds: int
 
     @classmethod
     def of(cls, quick: bool) -> "Budget":
-        return cls(episodes=30, seeds=5, dp_step=1e-3) if quick else cls(episodes=125, seeds=25, dp_step=1e-4)
+        if quick:
+            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, dqn_seeds=2)
+        return cls(episodes=125, seeds=25, dp_step=1e-4, dqn_episodes=5, dqn_seeds=4)
 
 
 def paper_study(budget: Budget) -> Study:
@@ -131,9 +135,15 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
             e6[cycle] = {"exd": evaluate_elsewhere(exd, cycle, TEST_SOCS), "wbd": evaluate_elsewhere(best, cycle,
                                                                                                      TEST_SOCS)}
         data["e6_raw"] = e6
+        from experiments.beyond import run_e7
+
+        t_e7 = time.perf_counter()
+        data["e7"] = run_e7(data["dp"], episodes=budget.episodes, seeds=budget.seeds, dqn_episodes=budget.dqn_episodes,
+                            dqn_seeds=budget.dqn_seeds, progress=progress)
+        data["e7"]["wall_s"] = time.perf_counter() - t_e7
         data["timing_s"] = {"training": t_train, "total": time.perf_counter() - t0}
         data["budget"] = {"episodes": budget.episodes, "seeds": budget.seeds, "dp_soc_step": budget.dp_step,
-                          "quick": quick}
+                          "dqn_episodes": budget.dqn_episodes, "dqn_seeds": budget.dqn_seeds, "quick": quick}
         data["environment"] = environment_info()
         write_report(out_dir, data, results)
     return data

@@ -1,0 +1,205 @@
+"""E7, beyond the paper: the paper's reward against the equivalent-fuel (priced) reward, with ECMS beside.
+
+Every learner is trained on ``tow1`` from SoC0 50 % (one batch of seeds per configuration) and judged by its
+greedy (frozen) policy's OEC as a percentage of DP's: on ``tow1`` itself, and on the unseen cycles
+``tow2``..``tow4`` from SoC0 30 / 50 / 70 %. Since DP ends at SoC_ref (its terminal constraint) and a policy
+may end lower, the comparison also reports the OEC *charged* for any shortfall below SoC_ref (the SoC
+correction of SPEC 4 applied to the shortfall only, with no credit for ending higher). Paired tests compare
+configurations on common seeds. The tuned ECMS (hindsight: its factor fitted per cycle and SoC0) and the
+adaptive ECMS (no hindsight) stand beside them.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+import ems.cycles
+from ems import ecms
+from ems.simulate import simulate
+from experiments.config import RunBatch, TrainConfig
+from experiments.stats import paired, summarize
+from experiments.trainer import Trainer
+
+log = logging.getLogger("ems.reproduce")
+
+LEARN_CYCLE = "tow1"
+UNSEEN_CYCLES = ("tow2", "tow3", "tow4")
+SOCS = (0.3, 0.5, 0.7)
+# the priced reward's best tabular set-up found on tow1 (README "Beyond the paper"): no discount (the action does
+# not move the next step's demand, whose noise a bootstrap target would carry), the SoC axis as the deviation from
+# the reference, and fine demand bins (the priced reward's differences between actions are a few kW)
+PRICED_TABULAR = dict(reward="equivalent-fuel", gamma=0.0, lr=0.5, soc_feature="deviation", power_bins=80,
+                      soc_bins=12, deviation_range=0.1)
+
+
+@dataclass(frozen=True)
+class Entry:
+    key: str
+    label: str
+    config: TrainConfig
+    seeds: int
+    episodes: int
+
+
+def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int) -> list[Entry]:
+    base = TrainConfig(cycle=LEARN_CYCLE, soc0=0.5, episodes=episodes)
+    priced = replace(base, **PRICED_TABULAR)
+    dqn = replace(base, learners=("dqn",), episodes=dqn_episodes)
+    out = [
+        Entry("paper_exd", "EXD, paper reward", replace(base, learners=("exd",)), seeds, episodes),
+        Entry("paper_wbd", "SBD+EXD weighted 0.9, paper reward", replace(base, learners=("sbd", "exd"), mu=0.9), seeds,
+              episodes),
+        Entry("priced_exd", "EXD, priced reward", replace(priced, learners=("exd",)), seeds, episodes),
+        Entry("priced_sbd", "SBD, priced reward", replace(priced, learners=("sbd",)), seeds, episodes),
+        Entry("priced_wbd", "SBD+EXD weighted 0.9, priced reward", replace(priced, learners=("sbd", "exd"), mu=0.9),
+              seeds, episodes),
+        Entry("priced_max", "SBD+EXD maximum, priced reward", replace(priced, learners=("sbd", "exd"), lam="maximum"),
+              seeds, episodes),
+    ]
+    if dqn_seeds > 0:
+        out += [
+            Entry("paper_dqn", "DQN, paper reward", dqn, dqn_seeds, dqn_episodes),
+            Entry("priced_dqn", "DQN, priced reward", replace(dqn, reward="equivalent-fuel", gamma=0.0), dqn_seeds,
+                  dqn_episodes),
+        ]
+    return out
+
+
+def charged_oec(rows: list[dict]) -> np.ndarray:
+    """OEC plus the SoC correction of any shortfall below SoC_ref (no credit for ending above it)."""
+    raw = np.array([r["oec_MJ"] for r in rows])
+    corrected = np.array([r["oec_soc_corrected_MJ"] for r in rows])
+    return raw + np.clip(corrected - raw, 0.0, None)
+
+
+def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[float, ...]) -> list[dict]:
+    """The trained runs' frozen greedy policies on ``cycle`` from each SoC0: rows ``[socs * seeds]``."""
+    seeds = trainer.batch.seeds.tolist()
+    configs = [replace(entry.config, cycle=cycle, soc0=s) for s in socs for _ in seeds]
+    if trainer.learners is not None:  # tabular: copy the tables into a trainer on the other cycle
+        other = Trainer(RunBatch.build(configs, seeds * len(socs)))
+        other.learners.q.copy_(trainer.learners.q.repeat(len(socs), 1, 1, 1))
+        return other.evaluate_greedy()
+    rows = []
+    for s in socs:  # neural: the live ensemble as a controller, one vehicle per run
+        cyc = ems.cycles.load(cycle)
+        res = simulate(cyc, trainer.policy(), torch.full((len(seeds),), s, dtype=trainer.dtype), params=trainer.params,
+                       dtype=trainer.dtype, record_traces=False)
+        rows += res.metrics.rows()
+    return rows
+
+
+def _dp_table(dp_results: dict, cycle: str, soc: float) -> float:
+    return dp_results[cycle][f"{soc:g}"]["oec_MJ"]
+
+
+def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int,
+           progress: bool = False) -> dict:
+    """Train every entry, evaluate it frozen everywhere, and compare with DP and both ECMS."""
+    from tqdm.auto import tqdm
+
+    out: dict = {"entries": {}, "ecms": {}, "pairs": {}}
+    oec_by_key: dict[str, dict] = {}
+    todo = entries(episodes, seeds, dqn_episodes, dqn_seeds)
+    for e in tqdm(todo, desc="E7", disable=not progress, leave=False):
+        tr = Trainer(RunBatch.build([e.config] * e.seeds, list(range(e.seeds))))
+        for _ in range(e.episodes):
+            tr.train_episode()
+        cells = {}
+        for cycle in (LEARN_CYCLE,) + UNSEEN_CYCLES:
+            rows = _greedy_elsewhere(tr, e, cycle, SOCS)
+            raw = np.array([r["oec_MJ"] for r in rows]).reshape(len(SOCS), e.seeds)
+            charged = charged_oec(rows).reshape(len(SOCS), e.seeds)
+            end = np.array([r["end_soc"] for r in rows]).reshape(len(SOCS), e.seeds)
+            for i, s in enumerate(SOCS):
+                dp_oec = _dp_table(dp_results, cycle, s)
+                cells[f"{cycle}@{s:g}"] = {
+                    "pct_of_dp": summarize(100 * raw[i] / dp_oec).to_dict(),
+                    "charged_pct_of_dp": summarize(100 * charged[i] / dp_oec).to_dict(),
+                    "end_soc": summarize(end[i]).to_dict(), "charged_MJ": charged[i].tolist()}
+        out["entries"][e.key] = {"label": e.label, "config": e.config.to_dict(), "seeds": e.seeds,
+                                 "episodes": e.episodes, "cells": cells,
+                                 "engine": tr.backend}
+        oec_by_key[e.key] = cells
+    for a, b in (("priced_exd", "paper_exd"), ("priced_wbd", "paper_wbd"), ("priced_wbd", "priced_exd"),
+                 ("priced_max", "priced_exd"), ("priced_dqn", "paper_dqn"), ("priced_exd", "priced_dqn")):
+        if a in oec_by_key and b in oec_by_key:
+            n = min(len(oec_by_key[a]["tow1@0.5"]["charged_MJ"]), len(oec_by_key[b]["tow1@0.5"]["charged_MJ"]))
+            out["pairs"][f"{a}-{b}"] = {
+                cell: paired(np.array(oec_by_key[a][cell]["charged_MJ"][:n]),
+                             np.array(oec_by_key[b][cell]["charged_MJ"][:n])).to_dict()
+                for cell in ("tow1@0.5", "tow2@0.5", "tow3@0.5", "tow4@0.5")}
+    socs = torch.tensor(SOCS, dtype=torch.float64)
+    for cycle in (LEARN_CYCLE,) + UNSEEN_CYCLES:
+        cyc = ems.cycles.load(cycle)
+        s, _ = ecms.tune(cyc, socs)
+        tuned = simulate(cyc, ecms.ECMSController(s), socs, record_traces=False).metrics.rows()
+        adaptive = simulate(cyc, ecms.AdaptiveECMSController(), socs, record_traces=False).metrics.rows()
+        for name, rows in (("tuned", tuned), ("adaptive", adaptive)):
+            charged = charged_oec(rows)
+            for i, soc in enumerate(SOCS):
+                dp_oec = _dp_table(dp_results, cycle, soc)
+                out["ecms"].setdefault(name, {})[f"{cycle}@{soc:g}"] = {
+                    "pct_of_dp": 100 * rows[i]["oec_MJ"] / dp_oec, "charged_pct_of_dp": 100 * charged[i] / dp_oec,
+                    "end_soc": rows[i]["end_soc"], **({"s": float(s[i])} if name == "tuned" else {})}
+    return out
+
+
+def best_entry(e7: dict) -> str:
+    """The learned configuration with the lowest mean charged OEC on tow1 at SoC0 50 %."""
+    return min(e7["entries"], key=lambda k: e7["entries"][k]["cells"]["tow1@0.5"]["charged_pct_of_dp"]["mean"])
+
+
+def report_lines(e7: dict) -> list[str]:
+    """The E7 section of report.md."""
+    from experiments.report import md_table
+
+    cells = [f"{c}@{s:g}" for c in (LEARN_CYCLE,) + UNSEEN_CYCLES for s in SOCS]
+
+    def fmt(d: dict) -> str:
+        if d["n"] > 1 and np.isfinite(d["ci_low"]):
+            return f"{d['mean']:.2f} ({d['ci_low']:.2f}..{d['ci_high']:.2f})"
+        return f"{d['mean']:.2f}"
+
+    rows = []
+    for key, e in e7["entries"].items():
+        rows.append([e["label"], f"{e['seeds']} x {e['episodes']}"] + [fmt(e["cells"][c]["charged_pct_of_dp"])
+                                                                      for c in cells])
+    for name, d in e7["ecms"].items():
+        rows.append([f"ECMS {name}", "-"] + [f"{d[c]['charged_pct_of_dp']:.2f}" for c in cells])
+    best = best_entry(e7)
+    b = e7["entries"][best]["cells"]
+    lines = [
+        "## E7: beyond the paper, a reward that prices battery energy",
+        "",
+        "The paper's reward prices a kJ of battery energy at par with a kJ of fuel, so every learner ends at "
+        "battery first, then the guard. The equivalent-fuel reward (`--reward equivalent-fuel`) prices it at "
+        "`s(t) = s0 + k (SoC_target(t) - SoC)` kJ of fuel (s0 = 2.85, k = 5, SoC_target falling linearly from SoC0 "
+        "to 28 %). Trained on tow1 from SoC0 50 %, judged frozen (greedy) everywhere. Cells: OEC charged for any "
+        "shortfall below 28 % (no credit above), as % of DP, mean and 95 % CI over seeds. The tuned ECMS fits its "
+        "factor per cycle and SoC0 in hindsight; the adaptive one needs no hindsight.",
+        "",
+        md_table(["method", "seeds x episodes"] + cells, rows),
+        "",
+        f"Best learned configuration on tow1 at SoC0 50 %: **{e7['entries'][best]['label']}**, "
+        f"{fmt(b['tow1@0.5']['charged_pct_of_dp'])} % of DP; frozen at SoC0 50 % on tow2 "
+        f"{fmt(b['tow2@0.5']['charged_pct_of_dp'])}, tow3 {fmt(b['tow3@0.5']['charged_pct_of_dp'])}, tow4 "
+        f"{fmt(b['tow4@0.5']['charged_pct_of_dp'])} %.",
+        "",
+        "Paired differences of the charged OEC (MJ, A - B, common seeds):",
+        "",
+        md_table(["A - B", "cell", "mean (MJ)", "95 % CI", "p (t)", "p (Wilcoxon)"],
+                 [[pair, cell, f"{d['mean_diff']:.3f}", f"{d['ci_low']:.3f} .. {d['ci_high']:.3f}",
+                   f"{d['p_value']:.3g}", f"{d['p_wilcoxon']:.3g}"]
+                  for pair, by_cell in e7["pairs"].items() for cell, d in by_cell.items()]),
+        "",
+        "Raw OEC % of DP and mean end SoC of each cell are in `results.json` (`e7`); where a policy ends below "
+        "28 % (the heavier tow3/tow4 from SoC0 30 %), its raw OEC falls under DP's, which is why the charged "
+        "figure is the one compared.",
+        "",
+    ]
+    return lines
