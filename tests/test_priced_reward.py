@@ -45,3 +45,80 @@ def short_speed_cycle(tmp_path_factory):
     path = tmp_path_factory.mktemp("cycles") / "speed.csv"
     path.write_text("\n".join(out) + "\n")
     return str(path)
+
+
+def test_priced_per_step_optimum_is_not_battery_first_where_the_paper_reward_is(demand_cycle):
+    from dataclasses import replace
+
+    from ems.params import RewardParams, TractorParams
+    from ems.physics import Powertrain
+
+    levels = torch.linspace(0.0, 86.2, 11, dtype=torch.float64)
+    soc = torch.full((11,), 0.35, dtype=torch.float64)
+    demand = torch.full((11,), 150.0, dtype=torch.float64)  # a tow's pull, well inside the pack's limits
+    best = {}
+    for mode in ("paper", "equivalent-fuel"):
+        pt = Powertrain(replace(TractorParams(), reward=replace(RewardParams(), mode=mode)), dtype=torch.float64)
+        flow = pt.step(soc, demand, levels)
+        # 45 % through a shift from SoC0 50 %: the reference is at 40 %, the pack five points below it
+        ref = pt.soc_reference(torch.full_like(soc, 0.5), 0.45)
+        best[mode] = int(pt.reward(soc, flow, ref).argmax())
+        assert float(flow.unmet_demand_kw.max()) == 0.0
+    assert best["paper"] == 0  # battery first: the engine stays off
+    assert best["equivalent-fuel"] == 10  # priced: the engine carries the peak at its best efficiency
+
+
+def test_the_priced_reward_needs_its_reference():
+    from dataclasses import replace
+
+    from ems.params import RewardParams, TractorParams
+    from ems.physics import Powertrain
+
+    pt = Powertrain(replace(TractorParams(), reward=replace(RewardParams(), mode="equivalent-fuel")))
+    flow = pt.step(torch.tensor([0.5]), torch.tensor([100.0]), torch.tensor([0.0]))
+    with pytest.raises(ValueError, match="reference"):
+        pt.reward(torch.tensor([0.5]), flow)
+
+
+def test_tuned_ecms_factor_is_not_zero_on_tow1_and_beats_battery_first():
+    import ems.cycles
+    from ems import ecms
+    from ems.simulate import simulate
+
+    cycle = ems.cycles.load("tow1")
+    s, end = ecms.tune(cycle, 0.5)
+    assert 2.0 < float(s[0]) < 4.0
+    tuned = simulate(cycle, ecms.ECMSController(s), 0.5, record_traces=False).metrics
+    battery_first = simulate(cycle, ecms.ECMSController(0.0), 0.5, record_traces=False).metrics
+    assert float(tuned.oec_MJ[0]) < 0.99 * float(battery_first.oec_MJ[0])
+    assert float(end[0]) >= 0.279
+
+
+def test_train_cli_with_the_priced_reward_reports_greedy_oec(tmp_path, capsys, short_speed_cycle):
+    import json
+
+    from experiments.cli import main
+
+    assert main(["train", "--json", "--no-tensorboard", "--reward", "equivalent-fuel", "--gamma", "0",
+                 "--soc-feature", "deviation", "--power-bins", "40", "--episodes", "2", "--runs", "2",
+                 "--cycle", short_speed_cycle, "--out", str(tmp_path / "r")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["config"]["reward"] == "equivalent-fuel" and out["config"]["power_bins"] == 40
+    assert all(r["greedy"]["oec_MJ"] > 0 for r in out["runs"])
+    assert main(["simulate", "--json", "--cycle", short_speed_cycle, "--controller",
+                 f"policy:{tmp_path / 'r'}@1"]) == 0
+    sim = json.loads(capsys.readouterr().out)
+    assert sim["oec_MJ"] == pytest.approx(out["runs"][1]["greedy"]["oec_MJ"], rel=1e-6)
+
+
+def test_simulate_json_reports_the_ecms_factor(capsys, short_speed_cycle):
+    import json
+
+    from experiments.cli import main
+
+    assert main(["simulate", "--json", "--cycle", short_speed_cycle, "--controller", "ecms-adaptive:2.5,4"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ecms_s0"] == 2.5 and out["ecms_k"] == 4.0
+    assert main(["simulate", "--json", "--cycle", short_speed_cycle, "--controller", "ecms-fixed:2.85"]) == 0
+    assert json.loads(capsys.readouterr().out)["ecms_equivalence"] == [2.85]
+    assert main(["simulate", "--cycle", short_speed_cycle, "--controller", "ecms-adaptive:x"]) == 2
