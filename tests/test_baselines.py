@@ -93,12 +93,22 @@ def test_dp_equal_terminal_mode_hits_the_target(demand_cycle):
     assert abs(float(out.metrics.end_soc[0]) - 0.40) < 5e-3
 
 
-def test_ecms_ends_at_or_above_the_target_with_the_smallest_factor(demand_cycle):
+def test_tuned_ecms_factor_minimizes_the_charged_oec_among_its_neighbours(demand_cycle):
     c = demand_cycle(cycles.load("tow2").power_demand_kw[:1500].tolist())
-    s, end = ecms.tune(c, torch.tensor([0.4, 0.45]), target_soc=0.35, rounds=4)
-    assert bool((end >= 0.35).all())
-    lower = simulate(c, ecms.ECMSController(s * 0.9), torch.tensor([0.5, 0.7]), record_traces=False)
-    assert bool((lower.metrics.end_soc < end).any())
+    soc0 = torch.tensor([0.4, 0.45], dtype=torch.float64)
+    s, end = ecms.tune(c, soc0, target_soc=0.35)
+
+    def charged(factor):
+        m = simulate(c, ecms.ECMSController(factor), soc0, record_traces=False, soc_reference=0.35).metrics
+        return m.oec_MJ + (m.oec_soc_corrected_MJ - m.oec_MJ).clamp(min=0.0)
+
+    best = charged(s)
+    for scale in (0.9, 1.1):
+        assert bool((best <= charged(s * scale) + 1e-9).all()), scale
+    assert bool((s > 0.5).all())  # not battery first
+    # a shortfall is charged at the SoC correction's price (the EGU's best efficiency), not forbidden, so the
+    # tuned run may end a little short of a target the guard does not hold
+    assert bool((end >= 0.35 - 0.05).all())
 
 
 def test_power_follower_tracks_demand_when_on():
