@@ -68,13 +68,14 @@ def run_plain(steps: int = 20000, cycle: str = "tow1", seed: int = 0, lr: float 
     q = np.zeros((grid.n_states, levels.size), dtype=np.float32)
     rng = np.random.default_rng(seed)
     soc = np.float32(0.5)
-    s = state_index(demand[0], soc, k, grid.power_bins, grid.soc_bins)
+    ref = np.float32(0.0)  # the SoC reference: unused by the paper's reward and state
+    s = state_index(demand[0], soc, ref, ref, k, grid.power_bins, grid.soc_bins)
     t0 = time.perf_counter()
     for t in range(steps):
         a = int(rng.integers(levels.size)) if rng.random() < theta else int(q[s].argmax())
-        soc_next, r, guard, *_ = step(soc, demand[t % demand.size], levels[a], k, ocv, res)
+        soc_next, r, guard, *_ = step(soc, demand[t % demand.size], levels[a], ref, k, ocv, res)
         a_exec = guard_action if guard else a
-        s2 = state_index(demand[(t + 1) % demand.size], soc_next, k, grid.power_bins, grid.soc_bins)
+        s2 = state_index(demand[(t + 1) % demand.size], soc_next, ref, ref, k, grid.power_bins, grid.soc_bins)
         q[s, a_exec] += lr * (r + gamma * q[s2].max() - q[s, a_exec])
         soc, s = soc_next, s2
     return steps / (time.perf_counter() - t0)
