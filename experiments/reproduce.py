@@ -34,14 +34,14 @@ class Budget:
     episodes: int
     seeds: int
     dp_step: float
-    dqn_episodes: int  # E7's DQN learners; 0 seeds leaves them out (the default: their training and frozen
-    dqn_seeds: int  # evaluation through the live network take minutes, past the 5-minute budget of make reproduce)
+    dqn_episodes: int = 5  # E7's DQN learners; 0 seeds leaves them out (the default: their training and frozen
+    dqn_seeds: int = 0  # evaluation through the live network take minutes, past the 5-minute budget of make reproduce)
 
     @classmethod
     def of(cls, quick: bool) -> "Budget":
         if quick:
-            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, dqn_seeds=0)
-        return cls(episodes=125, seeds=25, dp_step=1e-4, dqn_episodes=5, dqn_seeds=0)
+            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2)
+        return cls(episodes=125, seeds=25, dp_step=1e-4)
 
 
 def paper_study(budget: Budget) -> Study:
