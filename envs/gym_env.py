@@ -34,6 +34,7 @@ class SeriesHEVGymEnv(gym.Env):
         self.observation_space = gym.spaces.Box(low=np.zeros(2, dtype=np.float32), high=high, dtype=np.float32)
         self.action_space = gym.spaces.Discrete(n_levels)
         self._soc = torch.tensor([self.default_soc0], dtype=torch.float64)
+        self._soc0 = self._soc.clone()
         self._k = 0
         self._offset = self.default_offset
 
@@ -47,6 +48,7 @@ class SeriesHEVGymEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         self._soc = torch.tensor([float(options.get("soc0", self.default_soc0))], dtype=torch.float64)
+        self._soc0 = self._soc.clone()  # the start of the priced reward's SoC reference
         self._offset = int(options.get("cycle_offset", self.default_offset)) % len(self.cycle)
         self._k = 0
         return self._obs(), {}
@@ -57,7 +59,9 @@ class SeriesHEVGymEnv(gym.Env):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         soc = self._soc
         p_dem = self.demand_kw[self._index()].reshape(1)
-        flow, reward, executed = self.stepper.transition(soc, p_dem, torch.tensor([a]))
+        ref = (self.stepper.soc_reference(self._soc0, self.stepper.progress_at(self._k, self._offset))
+               if self.stepper.priced else None)
+        flow, reward, executed = self.stepper.transition(soc, p_dem, torch.tensor([a]), ref)
         reward = float(reward[0])
         self._soc = flow.soc_next
         self._k += 1

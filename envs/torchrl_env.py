@@ -158,7 +158,9 @@ class SeriesHEVEnv(EnvBase):
         step_count = tensordict["step_count"]
         offset = tensordict["cycle_offset"]
         p_dem = self.stepper.demand(step_count.reshape(b), offset.reshape(b))
-        flow, reward, executed = self.stepper.transition(soc, p_dem, action)
+        ref = (self.stepper.soc_reference(self.soc0, self.stepper.progress_at(step_count.reshape(b), offset.reshape(b)))
+               if self.stepper.priced else None)
+        flow, reward, executed = self.stepper.transition(soc, p_dem, action, ref)
         next_count = step_count + 1
         soc_next = flow.soc_next.unsqueeze(-1)
         truncated = next_count >= self.cycle_steps

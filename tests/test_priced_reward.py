@@ -122,3 +122,31 @@ def test_simulate_json_reports_the_ecms_factor(capsys, short_speed_cycle):
     assert main(["simulate", "--json", "--cycle", short_speed_cycle, "--controller", "ecms-fixed:2.85"]) == 0
     assert json.loads(capsys.readouterr().out)["ecms_equivalence"] == [2.85]
     assert main(["simulate", "--cycle", short_speed_cycle, "--controller", "ecms-adaptive:x"]) == 2
+
+
+def test_both_envs_step_under_the_priced_reward_with_the_episode_reference(short_speed_cycle):
+    from dataclasses import replace
+
+    from ems.params import RewardParams, TractorParams
+    from envs import SeriesHEVEnv
+    from envs.gym_env import SeriesHEVGymEnv
+
+    params = replace(TractorParams(), reward=replace(RewardParams(), mode="equivalent-fuel"))
+    env = SeriesHEVEnv(num_envs=2, cycle=short_speed_cycle, soc0=torch.tensor([0.45, 0.6]), cycle_offset=[0, 100],
+                       params=params)
+    td = env.reset()
+    gym_env = SeriesHEVGymEnv(cycle=short_speed_cycle, soc0=0.6, cycle_offset=100, params=params)
+    gym_env.reset()
+    n = env.cycle_steps
+    for t in range(5):
+        td["action"] = torch.tensor([3, 7])
+        soc = td["soc"].reshape(2).clone()
+        td = env.step(td)["next"]
+        _, gym_reward, *_ = gym_env.step(7)
+        pt = env.stepper.powertrain
+        demand = env.stepper.demand_kw[torch.tensor([t, (100 + t) % n])]
+        flow = pt.step(soc, demand, env.egu_levels_kw[torch.tensor([3, 7])])
+        # the reference falls from each vehicle's SoC0 with the time since its own episode started
+        ref = pt.soc_reference(env.soc0, torch.full((2,), t / n, dtype=soc.dtype))
+        assert torch.allclose(td["reward"].reshape(2), pt.reward(soc, flow, ref).float(), rtol=1e-5)
+        assert gym_reward == pytest.approx(float(td["reward"][1]), rel=1e-4)
