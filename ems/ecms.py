@@ -22,6 +22,7 @@ from torch import Tensor
 
 from ems.controllers import ControlInput
 from ems.cycles import Cycle
+from ems.metrics import shortfall_charged_oec
 from ems.params import TractorParams
 from ems.physics import Powertrain
 from ems.simulate import simulate
@@ -90,29 +91,30 @@ def tune(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
     Returns ``(s, end_soc)``, each ``[B]``. Round one simulates ``candidates`` factors evenly over
     ``[s_low, s_high]`` per vehicle in one batch; each later round a grid as fine again around the best.
     """
+    if rounds < 1 or candidates < 2:
+        raise ValueError(f"ECMS tuning needs rounds >= 1 and candidates >= 2, got {rounds} and {candidates}")
     target = params.supervisor.soc_ref if target_soc is None else target_soc
     soc0 = torch.as_tensor(soc0, dtype=dtype).reshape(-1)
     b = soc0.numel()
     lo = torch.full((b,), s_low, dtype=dtype)
     hi = torch.full((b,), s_high, dtype=dtype)
     frac = torch.linspace(0.0, 1.0, candidates, dtype=dtype)
-    best_s = lo.clone()
     for _ in range(rounds):
         s = lo.unsqueeze(-1) + (hi - lo).unsqueeze(-1) * frac  # [B, K]
         res = simulate(cycle, ECMSController(s.reshape(-1), params=params, n_levels=n_levels),
                        soc0.repeat_interleave(candidates), params=params, dtype=dtype, record_traces=False,
                        soc_reference=target)
         m = res.metrics
-        cost = m.oec_MJ + (m.oec_soc_corrected_MJ - m.oec_MJ).clamp(min=0.0)  # short of the target: charged
-        cost = cost.reshape(b, candidates) + 1e3 * res.metrics.unmet_demand_kWh.reshape(b, candidates)  # never trade unmet demand
-        k = cost.argmin(-1)
-        best_s = s.gather(-1, k.unsqueeze(-1))[:, 0]
+        cost = shortfall_charged_oec(m.oec_MJ, m.oec_soc_corrected_MJ).reshape(b, candidates)
+        cost = cost + 1e3 * m.unmet_demand_kWh.reshape(b, candidates)  # never trade unmet demand
+        k = cost.argmin(-1, keepdim=True)
+        best_s = s.gather(-1, k)[:, 0]
+        # the best candidate's run is the tuned run (a run gives the same numbers alone or in a batch)
+        end_soc = m.end_soc.reshape(b, candidates).gather(-1, k)[:, 0]
         step = (hi - lo) / (candidates - 1)
         lo, hi = (best_s - step).clamp(min=s_low), (best_s + step).clamp(max=s_high)
-    final = simulate(cycle, ECMSController(best_s, params=params, n_levels=n_levels), soc0, params=params, dtype=dtype,
-                     record_traces=False)
     at_edge = (best_s >= s_high - 1e-9) | (best_s <= s_low + 1e-9)
     if bool(at_edge.any()):
         log.warning("ECMS: the best equivalence factor lies at the edge of [%g, %g] for %d of %d vehicles",
                     s_low, s_high, int(at_edge.sum()), b)
-    return best_s, final.metrics.end_soc
+    return best_s, end_soc

@@ -114,6 +114,12 @@ class MetricAccumulator:
         )
 
 
+def shortfall_charged_oec(oec_MJ, oec_soc_corrected_MJ):
+    """OEC charged for any end SoC short of the correction's reference (the SoC correction where it adds) and given
+    no credit for ending above it: DP's terminal constraint ``SoC_T >= SoC_ref`` as a price. Tensors or arrays."""
+    return oec_MJ + (oec_soc_corrected_MJ - oec_MJ).clip(min=0.0)
+
+
 def savings(baseline_MJ: Tensor | float, method_MJ: Tensor | float):
     """Relative energy saving ``(E_base - E_method) / E_base`` [paper]."""
     return (baseline_MJ - method_MJ) / baseline_MJ

@@ -196,6 +196,11 @@ class RewardParams:
             raise ValueError(f"SoC reference must be one of {SOC_REFERENCES}, got {self.soc_reference!r}")
 
     @property
+    def progress_axis(self) -> str:
+        """The clock of the SoC reference, for :meth:`ems.cycles.Cycle.progress`: ``distance`` or ``time``."""
+        return "distance" if self.soc_reference == "distance" else "time"
+
+    @property
     def priced(self) -> bool:
         """Whether the reward needs the step's SoC reference (the equivalent-fuel mode)."""
         return self.mode == "equivalent-fuel"

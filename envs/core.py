@@ -39,8 +39,8 @@ class CycleStepper:
         self.demand_kw = self.cycle.demand_tensor(device=self.device, dtype=dtype)
         self.cycle_steps = len(self.cycle)
         # fraction of the cycle done at the start of each step (the SoC reference's clock), [T]
-        axis = "distance" if params.reward.soc_reference == "distance" else "time"
-        self.progress = torch.as_tensor(self.cycle.progress(axis), device=self.device, dtype=dtype)
+        self.progress = torch.as_tensor(self.cycle.progress(params.reward.progress_axis), device=self.device,
+                                        dtype=dtype)
         if egu_levels is None:
             levels = egu_levels_kw(n_levels, params.egu.max_power_kw, device=self.device, dtype=dtype)
         else:

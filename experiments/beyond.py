@@ -11,7 +11,6 @@ adaptive ECMS (no hindsight) stand beside them.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -19,12 +18,11 @@ import torch
 
 import ems.cycles
 from ems import ecms
+from ems.metrics import shortfall_charged_oec
 from ems.simulate import simulate
 from experiments.config import RunBatch, TrainConfig
 from experiments.stats import paired, summarize
 from experiments.trainer import Trainer
-
-log = logging.getLogger("ems.reproduce")
 
 LEARN_CYCLE = "tow1"
 UNSEEN_CYCLES = ("tow2", "tow3", "tow4")
@@ -70,20 +68,18 @@ def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int) -> lis
 
 
 def charged_oec(rows: list[dict]) -> np.ndarray:
-    """OEC plus the SoC correction of any shortfall below SoC_ref (no credit for ending above it)."""
-    raw = np.array([r["oec_MJ"] for r in rows])
-    corrected = np.array([r["oec_soc_corrected_MJ"] for r in rows])
-    return raw + np.clip(corrected - raw, 0.0, None)
+    """:func:`ems.metrics.shortfall_charged_oec` of metric rows."""
+    return shortfall_charged_oec(np.array([r["oec_MJ"] for r in rows]),
+                                 np.array([r["oec_soc_corrected_MJ"] for r in rows]))
 
 
 def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[float, ...]) -> list[dict]:
     """The trained runs' frozen greedy policies on ``cycle`` from each SoC0: rows ``[socs * seeds]``."""
+    from experiments.reproduce import frozen_trainer
+
     seeds = trainer.batch.seeds.tolist()
-    configs = [replace(entry.config, cycle=cycle, soc0=s) for s in socs for _ in seeds]
-    if trainer.learners is not None:  # tabular: copy the tables into a trainer on the other cycle
-        other = Trainer(RunBatch.build(configs, seeds * len(socs)))
-        other.learners.q.copy_(trainer.learners.q.repeat(len(socs), 1, 1, 1))
-        return other.evaluate_greedy()
+    if trainer.learners is not None:  # tabular: the tables in a trainer on the other cycle
+        return frozen_trainer(entry.config, seeds, trainer.learners.q, cycle, socs).evaluate_greedy()
     rows = []
     for s in socs:  # neural: the live ensemble as a controller, one vehicle per run
         cyc = ems.cycles.load(cycle)

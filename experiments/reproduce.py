@@ -62,14 +62,20 @@ def _find(results: list[ConfigResult], **fields) -> ConfigResult:
     raise KeyError(fields)
 
 
+def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor, cycle: str, socs: tuple[float, ...],
+                   device=None) -> Trainer:
+    """A trainer on ``cycle`` holding trained tables ``q`` ``[seeds, L, S, A]`` once per initial SoC (runs
+    ordered SoC-major), as if it had trained its ``config.episodes`` episodes there."""
+    configs = [replace(config, cycle=cycle, soc0=s) for s in socs for _ in seeds]
+    tr = Trainer(RunBatch.build(configs, [seed for _ in socs for seed in seeds], device=device))
+    tr.learners.q.copy_(q.repeat(len(socs), 1, 1, 1))
+    tr.episodes_done = config.episodes
+    return tr
+
+
 def _policy_trainer(result: ConfigResult, cycle: str, socs: tuple[float, ...], device=None) -> Trainer:
     """A trainer on another cycle holding the trained tables of ``result`` once per initial SoC."""
-    configs = [replace(result.config, cycle=cycle, soc0=s) for s in socs for _ in result.seeds]
-    seeds = [seed for _ in socs for seed in result.seeds]
-    tr = Trainer(RunBatch.build(configs, seeds, device=device))
-    tr.learners.q.copy_(result.q.repeat(len(socs), 1, 1, 1))
-    tr.episodes_done = result.config.episodes
-    return tr
+    return frozen_trainer(result.config, result.seeds, result.q, cycle, socs, device=device)
 
 
 def evaluate_elsewhere(result: ConfigResult, cycle: str, socs: tuple[float, ...]) -> dict[str, np.ndarray]:
