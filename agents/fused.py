@@ -153,8 +153,8 @@ def _step(soc, p_dem, cmd, ref, k, ocv_tab, res_tab):
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _episodes(q, demand, progress, soc_drop, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0, levels, k,
-              ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal, lam_table, use_table,
+def _episodes(q, demand, progress, soc_drop, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0,
+              levels, k, ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal, lam_table, use_table,
               out_sums, out_soc_end, out_reward, out_bad):
     n_runs, n_learners, _, n_actions = q.shape
     n_actions_f = np.float64(n_actions)
@@ -359,8 +359,8 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     lam_table = table.numpy() if use_table else np.zeros((n_runs, 1), dtype=np.uint8)
     target = pt.params.supervisor.soc_ref
     soc_drop = (target - b.soc0).numpy()  # as Powertrain.soc_reference computes it
-    _episodes(q, trainer.stepper.demand_kw.numpy(), trainer.stepper.progress.numpy(), soc_drop, b.seeds.numpy(), b.soc0.numpy(), b.gamma.numpy(),
-              b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(), theta, lr, episode0,
+    _episodes(q, trainer.stepper.demand_kw.numpy(), trainer.stepper.progress.numpy(), soc_drop, b.seeds.numpy(),
+              b.soc0.numpy(), b.gamma.numpy(), b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(), theta, lr, episode0,
               trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
               pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,
               trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", lam_table,

@@ -65,6 +65,7 @@ class TabularEnsemblePolicy:
         self.lam_method, self.weights, self.threshold, self.seeds = lam_method, weights, threshold, seeds
         self.run = run
         self.name = name
+        self.config: dict | None = None  # the training configuration, when loaded from a policy file
         self._select = None
 
     @property

@@ -194,7 +194,7 @@ def report_lines(e7: dict) -> list[str]:
                   for pair, by_cell in e7["pairs"].items() for cell, d in by_cell.items()]),
         "",
         "Raw OEC % of DP and mean end SoC of each cell are in `results.json` (`e7`); where a policy ends below "
-        "28 % (the heavier tow3/tow4 from SoC0 30 %), its raw OEC falls under DP's, which is why the charged "
+        "28 % (on the heavier tow3 and tow4 the guard cannot hold it), its raw OEC falls under DP's, which is why the charged "
         "figure is the one compared.",
         "",
     ]

@@ -17,19 +17,17 @@ ENGINES = ("auto", "fused", "general", "compiled")
 
 MAX_SEED = 2**32
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
-# keys that every run of one batch must share (they fix tensor shapes or the loop itself)
-BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype", "update", "learner_kinds",
-              "r_ini_kw", "mu_soc_kw", "reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature",
-              "deviation_range", "time_bins", "dqn_hidden", "dqn_input", "dqn_lr", "dqn_optimizer", "dqn_batch", "dqn_buffer",
-              "dqn_learning_starts", "dqn_train_every", "dqn_target", "dqn_tau", "dqn_target_every", "dqn_double",
-              "dqn_reward_scale", "dqn_bias", "dqn_init")
-
-
 # fields beyond the paper's set-up: left out of to_dict() at their defaults, so that the paper's configurations,
 # their files, checkpoints and study folders stay as they were
 REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
+# keys that every run of one batch must share (they fix tensor shapes or the loop itself)
+BATCH_KEYS = ("cycle", "episodes", "n_levels", "power_bins", "soc_bins", "dtype", "update", "learner_kinds",
+              "r_ini_kw", "mu_soc_kw", *REWARD_FIELDS, "dqn_hidden", "dqn_input", "dqn_lr", "dqn_optimizer",
+              "dqn_batch", "dqn_buffer", "dqn_learning_starts", "dqn_train_every", "dqn_target", "dqn_tau",
+              "dqn_target_every", "dqn_double", "dqn_reward_scale", "dqn_bias", "dqn_init")
 
-_FIELD_KINDS = {"reward": "str", "soc_ref": "str", "soc_feature": "str", "time_bins": "int", "learners": "names", "weights": "numbers", "lam": "str", "cycle": "str", "lr_schedule": "str",
+_FIELD_KINDS = {"reward": "str", "soc_ref": "str", "soc_feature": "str", "time_bins": "int",
+                "learners": "names", "weights": "numbers", "lam": "str", "cycle": "str", "lr_schedule": "str",
                 "update": "str", "dtype": "str", "episodes": "int", "n_levels": "int", "power_bins": "int",
                 "soc_bins": "int", "dqn_hidden": "ints", "dqn_input": "str", "dqn_optimizer": "str", "dqn_batch": "int",
                 "dqn_buffer": "int", "dqn_learning_starts": "int", "dqn_train_every": "int", "dqn_target": "str",
