@@ -22,7 +22,7 @@ from torch import Tensor
 
 from ems.controllers import ControlInput
 from ems.cycles import Cycle
-from ems.metrics import shortfall_charged_oec
+from ems.metrics import CycleMetrics, shortfall_charged_oec
 from ems.params import TractorParams
 from ems.physics import Powertrain
 from ems.simulate import simulate
@@ -82,14 +82,22 @@ class AdaptiveECMSController(ECMSController):
         return super().__call__(obs)
 
 
-def tune(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
-         params: TractorParams = TractorParams(), s_low: float = 0.0, s_high: float = 6.0, rounds: int = 2,
-         candidates: int = 21, n_levels: int = 11, dtype=torch.float64) -> tuple[Tensor, Tensor]:
+def tune(cycle: Cycle, soc0: Tensor | float, **kwargs) -> tuple[Tensor, Tensor]:
     """Equivalence factor per initial SoC minimizing the OEC plus the SoC correction of any shortfall below
-    ``target_soc`` (no credit for ending above it).
+    ``target_soc`` (no credit for ending above it): ``(s, end_soc)``, each ``[B]``. Options as
+    :func:`tune_metrics`."""
+    s, metrics = tune_metrics(cycle, soc0, **kwargs)
+    return s, metrics.end_soc
 
-    Returns ``(s, end_soc)``, each ``[B]``. Round one simulates ``candidates`` factors evenly over
-    ``[s_low, s_high]`` per vehicle in one batch; each later round a grid as fine again around the best.
+
+def tune_metrics(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
+                 params: TractorParams = TractorParams(), s_low: float = 0.0, s_high: float = 6.0, rounds: int = 2,
+                 candidates: int = 21, n_levels: int = 11, dtype=torch.float64) -> tuple[Tensor, CycleMetrics]:
+    """:func:`tune`, returning the tuned runs' whole-cycle metrics (SoC correction to ``target_soc``) beside the
+    factors, so that a caller need not simulate them again.
+
+    Round one simulates ``candidates`` factors evenly over ``[s_low, s_high]`` per vehicle in one batch; each
+    later round a grid as fine again around the best.
     """
     if rounds < 1 or candidates < 2:
         raise ValueError(f"ECMS tuning needs rounds >= 1 and candidates >= 2, got {rounds} and {candidates}")
@@ -110,11 +118,11 @@ def tune(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
         k = cost.argmin(-1, keepdim=True)
         best_s = s.gather(-1, k)[:, 0]
         # the best candidate's run is the tuned run (a run gives the same numbers alone or in a batch)
-        end_soc = m.end_soc.reshape(b, candidates).gather(-1, k)[:, 0]
+        best = m.select(torch.arange(b) * candidates + k[:, 0])
         step = (hi - lo) / (candidates - 1)
         lo, hi = (best_s - step).clamp(min=s_low), (best_s + step).clamp(max=s_high)
     at_edge = (best_s >= s_high - 1e-9) | (best_s <= s_low + 1e-9)
     if bool(at_edge.any()):
         log.warning("ECMS: the best equivalence factor lies at the edge of [%g, %g] for %d of %d vehicles",
                     s_low, s_high, int(at_edge.sum()), b)
-    return best_s, end_soc
+    return best_s, best

@@ -41,6 +41,10 @@ class CycleMetrics:
         """Plain floats of vehicle ``i``, for JSON and tables."""
         return {f.name: float(getattr(self, f.name).reshape(-1)[i]) for f in fields(self)}
 
+    def select(self, index: Tensor) -> "CycleMetrics":
+        """The metrics of vehicles ``index`` (an integer tensor), in that order."""
+        return CycleMetrics(**{f.name: getattr(self, f.name).reshape(-1)[index] for f in fields(self)})
+
     def rows(self) -> list[dict[str, float]]:
         return [self.row(i) for i in range(self.oec_MJ.numel())]
 

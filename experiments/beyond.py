@@ -132,8 +132,8 @@ def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dq
     socs = torch.tensor(SOCS, dtype=torch.float64)
     for cycle in (LEARN_CYCLE,) + UNSEEN_CYCLES:
         cyc = ems.cycles.load(cycle)
-        s, _ = ecms.tune(cyc, socs)
-        tuned = simulate(cyc, ecms.ECMSController(s), socs, record_traces=False).metrics.rows()
+        s, tuned_metrics = ecms.tune_metrics(cyc, socs)
+        tuned = tuned_metrics.rows()
         adaptive = simulate(cyc, ecms.AdaptiveECMSController(), socs, record_traces=False).metrics.rows()
         for name, rows in (("tuned", tuned), ("adaptive", adaptive)):
             charged = charged_oec(rows)

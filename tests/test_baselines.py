@@ -144,3 +144,11 @@ def test_fused_dp_engine_equals_the_torch_engine_bit_for_bit(terminal_mode):
     assert torch.equal(fused.policy, ref.policy)
     # both the feasible path and the unmet-demand penalty path are exercised
     assert (fused.cost_to_go_start_kJ < 1e5).any() and (fused.cost_to_go_start_kJ > 1e9).any()
+
+
+def test_tuned_runs_metrics_equal_a_fresh_simulation_of_the_tuned_factors(demand_cycle):
+    c = demand_cycle(cycles.load("tow1").power_demand_kw[1500:2100].tolist())
+    soc0 = torch.tensor([0.3, 0.45], dtype=torch.float64)
+    s, metrics = ecms.tune_metrics(c, soc0, candidates=7)
+    fresh = simulate(c, ecms.ECMSController(s), soc0, record_traces=False).metrics
+    assert metrics.rows() == fresh.rows()
