@@ -92,7 +92,7 @@ def tune(cycle: Cycle, soc0: Tensor | float, **kwargs) -> tuple[Tensor, Tensor]:
 
 def tune_metrics(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None = None,
                  params: TractorParams = TractorParams(), s_low: float = 0.0, s_high: float = 6.0, rounds: int = 2,
-                 candidates: int = 21, n_levels: int = 11, dtype=torch.float64) -> tuple[Tensor, CycleMetrics]:
+                 candidates: int = 41, n_levels: int = 11, dtype=torch.float64) -> tuple[Tensor, CycleMetrics]:
     """:func:`tune`, returning the tuned runs' whole-cycle metrics (SoC correction to ``target_soc``) beside the
     factors, so that a caller need not simulate them again.
 

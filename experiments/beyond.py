@@ -93,12 +93,12 @@ def _dp_table(dp_results: dict, cycle: str, soc: float) -> float:
     return dp_results[cycle][f"{soc:g}"]["oec_MJ"]
 
 
-def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int,
+def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int, ecms_rounds: int = 2,
            progress: bool = False) -> dict:
     """Train every entry, evaluate it frozen everywhere, and compare with DP and both ECMS."""
     from tqdm.auto import tqdm
 
-    out: dict = {"entries": {}, "ecms": {}, "pairs": {}}
+    out: dict = {"entries": {}, "ecms": {}, "pairs": {}, "ecms_rounds": ecms_rounds}
     oec_by_key: dict[str, dict] = {}
     todo = entries(episodes, seeds, dqn_episodes, dqn_seeds)
     for e in tqdm(todo, desc="E7", disable=not progress, leave=False):
@@ -132,7 +132,7 @@ def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dq
     socs = torch.tensor(SOCS, dtype=torch.float64)
     for cycle in (LEARN_CYCLE,) + UNSEEN_CYCLES:
         cyc = ems.cycles.load(cycle)
-        s, tuned_metrics = ecms.tune_metrics(cyc, socs)
+        s, tuned_metrics = ecms.tune_metrics(cyc, socs, rounds=ecms_rounds)
         tuned = tuned_metrics.rows()
         adaptive = simulate(cyc, ecms.AdaptiveECMSController(), socs, record_traces=False).metrics.rows()
         for name, rows in (("tuned", tuned), ("adaptive", adaptive)):
@@ -177,7 +177,8 @@ def report_lines(e7: dict) -> list[str]:
         "`s(t) = s0 + k (SoC_target(t) - SoC)` kJ of fuel (s0 = 2.85, k = 5, SoC_target falling linearly from SoC0 "
         "to 28 %). Trained on tow1 from SoC0 50 %, judged frozen (greedy) everywhere. Cells: OEC charged for any "
         "shortfall below 28 % (no credit above), as % of DP, mean and 95 % CI over seeds. The tuned ECMS fits its "
-        "factor per cycle and SoC0 in hindsight; the adaptive one needs no hindsight.",
+        f"factor per cycle and SoC0 in hindsight ({e7.get('ecms_rounds', 2)} round(s) of a 41-factor grid, "
+        "`ems.ecms.tune`); the adaptive one needs no hindsight.",
         "",
         md_table(["method", "seeds x episodes"] + cells, rows),
         "",

@@ -174,7 +174,8 @@ def claims(data: dict, rob: list[dict]) -> list[dict]:
                    data["e1_pairs"], "sbd-exd"),
         diff_claim("E1: SBD ends above RBD (pp)", PAPER["e1_sbd_minus_rbd"], e1["sbd"], e1["rbd"], data["e1_pairs"],
                    "sbd-rbd"),
-        {"claim": "E1: SBD improves most from first to last episodes (%)", "paper": f"{PAPER['e1_sbd_improvement']}",
+        {"claim": "E1: SBD improves most from first to last episodes (%; direction only: mechanical from the schedules, "
+                  "SBD starts the most random)", "paper": f"{PAPER['e1_sbd_improvement']}",
          "ours": ", ".join(f"{n.upper()} {impr[n]:.2f}" for n in ("sbd", "exd", "rbd")),
          "supported": impr["sbd"] >= max(impr.values())},
         diff_claim("E2: weighted ends above maximum (pp)", PAPER["e2_w_minus_max"], e2["weighted"], e2["maximum"],
@@ -184,6 +185,9 @@ def claims(data: dict, rob: list[dict]) -> list[dict]:
         {"claim": "E3: the best proportion is 90 % SBD / 10 % EXD", "paper": "mu = 0.9",
          "ours": f"mu = {best_mu:g} (CI overlaps: {', '.join(f'{m:g}' for m in tied)})",
          "supported": best_mu == PAPER["e3_best_mu"]},
+        *([{"claim": "E3 by greedy OEC: the best proportion is 90 % SBD / 10 % EXD", "paper": "mu = 0.9",
+            "ours": f"mu = {e3['best_mu_by_greedy_oec']:g} (lowest mean greedy OEC)",
+            "supported": e3["best_mu_by_greedy_oec"] == PAPER["e3_best_mu"]}] if "best_mu_by_greedy_oec" in e3 else []),
         {"claim": "E4: best weighted ends above EXD (pp)", "paper": f"+{PAPER['e4_w_minus_exd']}",
          "ours": f"{100 * e4['pairs']['exd']['mean_diff']:+.3f} (p={e4['pairs']['exd']['p_value']:.3g})",
          "supported": sig("exd", e4["pairs"], n_mu)},
@@ -191,7 +195,8 @@ def claims(data: dict, rob: list[dict]) -> list[dict]:
          "ours": ", ".join(f"{n.upper()} {100 * e4['pairs'][n]['mean_diff']:+.3f}" for n in ("exd", "sbd", "rbd")),
          "supported": all(100 * e4["pairs"][n]["mean_diff"] >= PAPER["e4_min_margin"] and e4["pairs"][n]["p_value"]
                           * n_mu < ALPHA for n in ("exd", "sbd", "rbd"))},
-        {"claim": "E5: weighted loses less energy than EXD on the learning cycle (MJ)", "paper": "less loss",
+        {"claim": f"E5: weighted (mu = {best_mu:g}, picked by final efficiency in E3) loses less energy than EXD "
+                  "on the learning cycle (MJ)", "paper": "less loss",
          "ours": f"EXD {np.mean(data['e5']['exd']['total_loss_MJ']):.2f}, weighted "
                  f"{np.mean(data['e5']['wbd']['total_loss_MJ']):.2f}",
          "supported": bool(paired(data["e5"]["exd"]["total_loss_MJ"], data["e5"]["wbd"]["total_loss_MJ"]).mean_diff > 0
@@ -256,7 +261,9 @@ def write_report(out: Path, data: dict, results) -> None:
                  [[f"{100 * r['mu']:.0f} %", f"{100 * (1 - r['mu']):.0f} %", pct(r["final"]["mean"], 3),
                    ci_pct(r["final"], 3), f"{r['greedy_oec_MJ']['mean']:.2f}"] for r in data["e3"]["table"]]),
         "",
-        f"Best proportion: mu = {data['e3']['best_mu']:g}.",
+        f"Best proportion by final efficiency (the paper's metric, used by E4-E6): mu = {data['e3']['best_mu']:g}"
+        + (f"; by greedy OEC (the learned policy alone, without exploration): mu = "
+           f"{data['e3']['best_mu_by_greedy_oec']:g}" if "best_mu_by_greedy_oec" in data["e3"] else "") + ".",
         "",
         f"![E3]({figs['fig_e3_weights.png']})",
         "",
@@ -276,6 +283,8 @@ def write_report(out: Path, data: dict, results) -> None:
         f"![E4]({figs['fig9_best_vs_single.png']})",
         "",
         "## E5: real-time run on the learning cycle",
+        "",
+        f"EXD against the weighted LAM at mu = {data['e3']['best_mu']:g} (E3's pick by final efficiency).",
         "",
         f"![E5]({figs['fig10_realtime.png']})",
         "",

@@ -36,11 +36,12 @@ class Budget:
     dp_step: float
     dqn_episodes: int = 5  # E7's DQN learners; 0 seeds leaves them out (the default: their training and frozen
     dqn_seeds: int = 0  # evaluation through the live network take minutes, past the 5-minute budget of make reproduce)
+    ecms_rounds: int = 2  # E7's ECMS tuning: rounds of the factor grid (each a whole-cycle simulation per cycle)
 
     @classmethod
     def of(cls, quick: bool) -> "Budget":
         if quick:
-            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2)
+            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, ecms_rounds=1)
         return cls(episodes=125, seeds=25, dp_step=1e-4)
 
 
@@ -145,11 +146,12 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
 
         t_e7 = time.perf_counter()
         data["e7"] = run_e7(data["dp"], episodes=budget.episodes, seeds=budget.seeds, dqn_episodes=budget.dqn_episodes,
-                            dqn_seeds=budget.dqn_seeds, progress=progress)
+                            dqn_seeds=budget.dqn_seeds, ecms_rounds=budget.ecms_rounds, progress=progress)
         data["e7"]["wall_s"] = time.perf_counter() - t_e7
         data["timing_s"] = {"training": t_train, "total": time.perf_counter() - t0}
         data["budget"] = {"episodes": budget.episodes, "seeds": budget.seeds, "dp_soc_step": budget.dp_step,
-                          "dqn_episodes": budget.dqn_episodes, "dqn_seeds": budget.dqn_seeds, "quick": quick}
+                          "dqn_episodes": budget.dqn_episodes, "dqn_seeds": budget.dqn_seeds,
+                          "ecms_rounds": budget.ecms_rounds, "quick": quick}
         data["environment"] = environment_info()
         write_report(out_dir, data, results)
     return data
@@ -174,12 +176,13 @@ def analyse(results: list[ConfigResult], budget: Budget) -> dict:
     e1 = {n: describe(r) for n, r in singles.items()}
     e2 = {m: describe(r) for m, r in lams.items()}
     table3 = [{"mu": r.config.mu, **describe(r)} for r in weights]
-    best = max(table3, key=lambda row: row["final"]["mean"])
+    best = max(table3, key=lambda row: row["final"]["mean"])  # the paper's metric picks mu (E4, E5, E6 use it)
+    best_by_oec = min(table3, key=lambda row: row["greedy_oec_MJ"]["mean"])
     best_r = next(r for r in weights if r.config.mu == best["mu"])
     e4 = {n: paired(best_r.final(), singles[n].final()).to_dict() for n in singles}
     e1_pairs = {f"sbd-{n}": paired(singles["sbd"].final(), singles[n].final()).to_dict() for n in ("exd", "rbd")}
     e2_pairs = {f"weighted-{m}": paired(lams["weighted"].final(), lams[m].final()).to_dict()
                 for m in ("maximum", "random")}
     return {"e1": e1, "e1_pairs": e1_pairs, "e2": e2, "e2_pairs": e2_pairs,
-            "e3": {"table": table3, "best_mu": best["mu"]}, "e4": {"best": describe(best_r), "pairs": e4},
+            "e3": {"table": table3, "best_mu": best["mu"], "best_mu_by_greedy_oec": best_by_oec["mu"]}, "e4": {"best": describe(best_r), "pairs": e4},
             "seeds": results[0].seeds}

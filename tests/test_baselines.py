@@ -71,18 +71,20 @@ def test_dp_is_no_worse_than_any_controller_that_keeps_the_constraints(dp_tow1):
     assert float(best.metrics.end_soc[0]) >= 0.28 - 1e-6
     soc = best.traces["soc"][:, 0]
     assert float(soc.min()) >= 0.2 and float(soc.max()) <= 0.8
-    s, _ = ecms.tune(c, 0.5, rounds=3)
-    rivals = [ConstantController(0.0), ThermostatController(), ThermostatController(0.3, 0.5), PowerFollowerController(),
-              ecms.ECMSController(s)]
+    # ECMS around the factor ecms.tune finds on tow1 (2.88; the tuning itself is tested on its own), three
+    # factors as three vehicles of one batch
+    rivals = [(ConstantController(0.0), 1), (ThermostatController(), 1), (ThermostatController(0.3, 0.5), 1),
+              (PowerFollowerController(), 1), (ecms.ECMSController(torch.tensor([2.7, 2.88, 3.0])), 3)]
     compared = 0
-    for ctl in rivals:
-        res = simulate(c, ctl, 0.5, record_traces=True)
-        tr = res.traces["soc"][:, 0]
-        ok = float(res.metrics.end_soc[0]) >= 0.28 and float(tr.min()) >= 0.2 and float(tr.max()) <= 0.8
-        # a rival that leaves some demand unmet delivered less energy: DP must beat it all the same
-        if ok:
-            compared += 1
-            assert dp_oec <= float(res.metrics.oec_MJ[0]) * (1 + 1e-3), ctl.name
+    for ctl, n in rivals:
+        res = simulate(c, ctl, torch.full((n,), 0.5, dtype=torch.float64), record_traces=True)
+        for b in range(n):
+            tr = res.traces["soc"][:, b]
+            ok = float(res.metrics.end_soc[b]) >= 0.28 and float(tr.min()) >= 0.2 and float(tr.max()) <= 0.8
+            # a rival that leaves some demand unmet delivered less energy: DP must beat it all the same
+            if ok:
+                compared += 1
+                assert dp_oec <= float(res.metrics.oec_MJ[b]) * (1 + 1e-3), (ctl.name, b)
     assert compared >= 4
 
 

@@ -86,9 +86,9 @@ def test_tuned_ecms_factor_is_not_zero_on_tow1_and_beats_battery_first():
     from ems.simulate import simulate
 
     cycle = ems.cycles.load("tow1")
-    s, end = ecms.tune(cycle, 0.5)
+    s, tuned = ecms.tune_metrics(cycle, 0.5)
+    end = tuned.end_soc
     assert 2.0 < float(s[0]) < 4.0
-    tuned = simulate(cycle, ecms.ECMSController(s), 0.5, record_traces=False).metrics
     battery_first = simulate(cycle, ecms.ECMSController(0.0), 0.5, record_traces=False).metrics
     assert float(tuned.oec_MJ[0]) < 0.99 * float(battery_first.oec_MJ[0])
     assert float(end[0]) >= 0.279

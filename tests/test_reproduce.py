@@ -71,3 +71,15 @@ def test_report_tables_parse_and_every_number_comes_from_the_run(quick_report):
         cycle, soc = row["cycle"], f"{int(row['SoC0'].rstrip(' %')) / 100:g}"
         assert float(row["DP OEC (MJ)"]) == pytest.approx(results["dp"][cycle][soc]["oec_MJ"], abs=6e-3)
     assert re.search(r"E1: SBD ends above EXD", (quick_report / "report.md").read_text())
+
+
+def test_report_names_the_metric_behind_each_choice_of_mu(quick_report):
+    report = (quick_report / "report.md").read_text()
+    results = json.loads((quick_report / "results.json").read_text())
+    table3 = results["e3"]["table"]
+    by_oec = min(table3, key=lambda r: r["greedy_oec_MJ"]["mean"])["mu"]
+    assert results["e3"]["best_mu_by_greedy_oec"] == by_oec
+    assert f"by greedy OEC (the learned policy alone, without exploration): mu = {by_oec:g}" in report
+    assert "E3 by greedy OEC: the best proportion" in report
+    assert "direction only" in report
+    assert f"E5: weighted (mu = {results['e3']['best_mu']:g}, picked by final efficiency in E3)" in report
