@@ -155,6 +155,13 @@ def make_q_network(n_runs: int, in_features: int, n_actions: int, settings: DQNS
                device=device)
 
 
+def dqn_extra_inputs(grid) -> tuple[str, ...]:
+    """The continuous inputs a DQN adds to (demand, SoC) for a state grid's optional features: the deviation
+    from the SoC reference (``soc_feature="deviation"``) and the cycle's progress (``time_bins > 1``), the
+    neural counterparts of the tabular bins."""
+    return (("deviation",) if grid.soc_feature == "deviation" else ()) + (("progress",) if grid.time_bins > 1 else ())
+
+
 class DQNLearners:
     """``L`` DQN learners for each of ``R`` runs: the ensemble's group interface (see :mod:`agents.ensemble`).
 
@@ -166,13 +173,16 @@ class DQNLearners:
         gamma: ``[R]`` discount factors.
         lane_offset: index of the first of these learners in the ensemble.
         demand_scale_kw: demand that maps to 1 in the normalized input.
+        extra_inputs: continuous inputs after (demand, SoC) (:func:`dqn_extra_inputs`): ``"deviation"``,
+            ``(SoC - SoC_target) / deviation_range``, and ``"progress"``, the cycle's fraction in [0, 1].
     """
 
     kind = "dqn"
 
     def __init__(self, schedule: BatchedSchedule, seeds: Tensor, n_states: int, n_actions: int, gamma: Tensor,
                  settings: DQNSettings = DQNSettings(), *, lane_offset: int = 0, demand_scale_kw: float = 253.0,
-                 soc_range: tuple[float, float] = (0.0, 1.0), device=None):
+                 soc_range: tuple[float, float] = (0.0, 1.0), extra_inputs: tuple[str, ...] = (),
+                 deviation_range: float = 0.1, device=None):
         self.schedule = schedule
         self.settings = s = settings
         self.n_runs, self.n_learners = schedule.shape
@@ -182,7 +192,12 @@ class DQNLearners:
         self.seeds = seeds.to(self.device)
         self.demand_scale_kw = demand_scale_kw
         self.soc_range = soc_range
-        self.in_features = n_states if s.input == "one_hot" else 2
+        unknown = set(extra_inputs) - {"deviation", "progress"}
+        if unknown:
+            raise ValueError(f"unknown DQN inputs {sorted(unknown)}; expected deviation, progress")
+        self.extra_inputs = tuple(extra_inputs)
+        self.deviation_range = float(deviation_range)
+        self.in_features = n_states if s.input == "one_hot" else 2 + len(self.extra_inputs)
         self.env_steps = 0
         self.updates = 0
         self.members = [self._make_member(l, gamma) for l in range(self.n_learners)]
@@ -231,8 +246,18 @@ class DQNLearners:
         if self.settings.input == "one_hot":
             return nn.functional.one_hot(state.index, self.n_states).to(torch.float32)
         lo, hi = self.soc_range
-        return torch.stack((state.power_demand_kw.to(torch.float32) / self.demand_scale_kw,
-                            (state.soc.to(torch.float32) - lo) / (hi - lo)), dim=-1)
+        soc = state.soc.to(torch.float32)
+        cols = [state.power_demand_kw.to(torch.float32) / self.demand_scale_kw, (soc - lo) / (hi - lo)]
+        for name in self.extra_inputs:
+            if name == "deviation":
+                if state.soc_reference is None:
+                    raise ValueError("the DQN's deviation input needs the step's SoC reference")
+                cols.append((soc - state.soc_reference.to(torch.float32)) / self.deviation_range)
+            else:
+                if state.progress is None:
+                    raise ValueError("the DQN's progress input needs the step's progress")
+                cols.append(torch.as_tensor(state.progress, dtype=torch.float32, device=soc.device).expand_as(soc))
+        return torch.stack(cols, dim=-1)
 
     def q_values(self, x: Tensor, member: int) -> Tensor:
         """``[R, A]`` unscaled Q-values of member ``member`` at inputs ``x [R, in]``."""

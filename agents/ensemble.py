@@ -24,6 +24,8 @@ class AgentState(NamedTuple):
     index: Tensor  # int64 tabular state
     power_demand_kw: Tensor
     soc: Tensor
+    soc_reference: Tensor | None = None  # the reward's SoC target at this step (priced reward, deviation feature)
+    progress: Tensor | None = None  # the cycle's time (or distance) fraction at this step, a scalar
 
 
 class StepDraws(NamedTuple):

@@ -46,7 +46,7 @@ class EnsembleController:
         p_dem, soc = obs.power_demand_kw.to(dev, dtype), obs.soc.to(dev, dtype)
         ref = obs.soc_reference.to(dev, dtype) if obs.soc_reference is not None else None
         prog = obs.progress.to(dev, dtype) if obs.progress is not None else None
-        state = AgentState(self.grid.index(p_dem, soc, ref, prog), p_dem, soc)
+        state = AgentState(self.grid.index(p_dem, soc, ref, prog), p_dem, soc, ref, prog)
         y = rng.uniform(self.seeds, GREEDY_EPISODE, obs.step.to(dev), rng.Purpose.LAM, 0, dtype=torch.float64)
         action, _ = self.agent.act(state, None, None, None, y)
         return levels[action].to(obs.soc.dtype).to(obs.soc.device)

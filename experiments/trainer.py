@@ -126,11 +126,13 @@ class Trainer:
                 groups.append(TabularLearners(schedule, self.grid.n_states, self.stepper.n_actions, lane_offset=start,
                                               update=cfg.update, layout=layout, device=self.device, dtype=self.dtype))
             else:
-                from agents.dqn import DQNLearners
+                from agents.dqn import DQNLearners, dqn_extra_inputs
 
                 groups.append(DQNLearners(schedule, batch.seeds, self.grid.n_states, self.stepper.n_actions,
                                           batch.gamma, cfg.dqn_settings(), lane_offset=start,
-                                          demand_scale_kw=self.grid.power_max_kw, device=self.device))
+                                          demand_scale_kw=self.grid.power_max_kw,
+                                          extra_inputs=dqn_extra_inputs(self.grid),
+                                          deviation_range=self.grid.deviation_range, device=self.device))
             start = stop
         return groups
 
@@ -180,7 +182,7 @@ class Trainer:
 
         def observe(t: int, p_dem, soc_now) -> tuple[AgentState, torch.Tensor | None]:
             ref = stepper.powertrain.soc_reference(b.soc0, progress[t]) if with_ref else None
-            return AgentState(grid.index(p_dem, soc_now, ref, progress[t]), p_dem, soc_now), ref
+            return AgentState(grid.index(p_dem, soc_now, ref, progress[t]), p_dem, soc_now, ref, progress[t]), ref
 
         p_dem = demand[0].expand(n_runs)
         state, ref = observe(0, p_dem, soc)

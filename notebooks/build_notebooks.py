@@ -322,11 +322,18 @@ print(f"training {data['timing_s']['training']:.0f} s, everything {data['timing_
 # --- 03: tabular against neural learners -------------------------------------------------------------------
 TABULAR_VS_DQN = [
     md("""
-# Tabular against neural learners
+# Tabular against neural learners, on a reward that prices battery energy
 
-Three tabular learners (EXD, SBD and the SBD + EXD weighted ensemble at mu = 0.9) and two with a DQN
-(a DQN alone, exploring by EXD, and SBD + DQN weighted at mu = 0.9), trained on `tow1` from SoC 50 % with
-the same seeds. We compare
+Under the paper's reward every learner ends at the same battery-first policy (about 104 % of DP on `tow1`),
+so a tabular learner and a neural one compare equals. Here every learner is trained on the equivalent-fuel
+reward (`reward="equivalent-fuel"`: a kJ of battery energy costs `s(t) = 2.85 + 5 (SoC_target(t) - SoC)`
+kJ of fuel, the target falling from SoC0 to 28 % over the cycle; README "Beyond the paper"), with no
+discount (`gamma = 0`) and the SoC seen as its deviation from the target: as extra table bins for the
+tabular learners, as a continuous input for the DQN. The methods: EXD with the paper's reward (where the
+paper's learners end), EXD on the priced reward with the paper's 20 demand bins and with 80 (the priced
+reward's differences between actions are a few kW, so table resolution starts to matter), SBD + EXD
+weighted at mu = 0.9, a DQN exploring by EXD, and SBD + DQN weighted at mu = 0.9, all on `tow1` from
+SoC 50 % with the same seeds. We compare
 
 * learning curves: the energy efficiency of each training episode, mean and 95 % CI over seeds;
 * the final greedy policy's OEC as a percentage of the DP optimum from the same SoC;
@@ -350,6 +357,7 @@ from IPython.display import Markdown, display
 import ems.cycles
 from ems import dp
 from ems.simulate import simulate
+from experiments.beyond import PRICED_TABULAR
 from experiments.config import TrainConfig
 from experiments.stats import band, paired, summarize
 from experiments.trainer import train
@@ -367,18 +375,22 @@ DP_SOC_STEP = 1e-2 if SMALL else 1e-4
     md("""
 ## The methods
 
-Every field not named keeps its default (`experiments/config.py`): learning rate 0.5 and gamma 0.9 for the
-tables; for the DQN a 64-64 MLP on the normalized (demand, SoC), Adam at 1e-3, a 20 000-step replay, a
-minibatch of 32 every 4 steps after 500 warm-up steps, a soft target network (tau 0.01).
+Every field not named keeps its default (`experiments/config.py`): learning rate 0.5 for the tables; for the
+DQN a 64-64 MLP on the normalized demand, SoC and deviation from the SoC target, Adam at 1e-3, a 20 000-step
+replay, a minibatch of 32 every 4 steps after 500 warm-up steps, a soft target network (tau 0.01).
+`PRICED_TABULAR` is E7's best tabular set-up (`experiments/beyond.py`): the priced reward, gamma 0, the
+deviation axis over +-10 % in 12 bins, 80 demand bins.
 """),
     code('''
 base = TrainConfig(episodes=EPISODES, cycle=CYCLE, soc0=SOC0)
+priced = replace(base, **PRICED_TABULAR)
 METHODS = {
-    "EXD": replace(base, learners=("exd",)),
-    "SBD": replace(base, learners=("sbd",)),
-    "SBD+EXD mu=0.9": replace(base, learners=("sbd", "exd"), lam="weighted", mu=0.9),
-    "DQN": replace(base, learners=("dqn",)),
-    "SBD+DQN mu=0.9": replace(base, learners=("sbd", "dqn"), lam="weighted", mu=0.9),
+    "EXD paper reward": replace(base, learners=("exd",)),
+    "EXD 20 bins": replace(priced, learners=("exd",), power_bins=20),
+    "EXD": replace(priced, learners=("exd",)),
+    "SBD+EXD mu=0.9": replace(priced, learners=("sbd", "exd"), lam="weighted", mu=0.9),
+    "DQN": replace(priced, learners=("dqn",)),
+    "SBD+DQN mu=0.9": replace(priced, learners=("sbd", "dqn"), lam="weighted", mu=0.9),
 }
 NEURAL = {"DQN", "SBD+DQN mu=0.9"}
 '''),
@@ -488,7 +500,7 @@ def compare(a, b):
     return text, t.mean_diff, bool(np.isfinite(t.p_value) and t.p_value < 0.05)
 
 
-tab = min((n for n in rows if n not in NEURAL), key=lambda n: rows[n]["pct_dp"].mean)
+tab = min((n for n in rows if n not in NEURAL | {"EXD paper reward"}), key=lambda n: rows[n]["pct_dp"].mean)
 net = min((n for n in rows if n in NEURAL), key=lambda n: rows[n]["pct_dp"].mean)
 best_text, diff, significant = compare(net, tab)
 if significant:
@@ -496,6 +508,8 @@ if significant:
 else:
     verdict = "the best tabular and the best DQN-based learner end level within the noise"
 like_text, _, _ = compare("DQN", "EXD")
+bins_text, _, _ = compare("EXD 20 bins", "EXD")
+reward_text, _, _ = compare("EXD paper reward", "EXD")
 curve = {n: 100 * results[n].history["energy_efficiency"].numpy().mean(1) for n in ("DQN", "EXD")}
 curve_gap = float(np.abs(curve["DQN"] - curve["EXD"]).max())
 thermo_pct = 100 * thermostat["oec_MJ"] / dp_oec
@@ -509,9 +523,10 @@ else:
 wall_ratio = rows["DQN"]["wall_s"] / rows["EXD"]["wall_s"]
 steps = ", ".join(f"{n} {rows[n]['steps95'].mean / 1e3:.1f} k" for n in rows)
 pct_list = ", ".join(f"{n} {rows[n]['pct_dp'].mean:.2f} %" for n in rows)
-conclusion = f"""**Conclusion ({len(SEEDS)} seeds x {EPISODES} episodes of {len(cycle)} steps, from SoC {100 * SOC0:.0f} %).**
+conclusion = f"""**Conclusion ({len(SEEDS)} seeds x {EPISODES} episodes of {len(cycle)} steps, from SoC {100 * SOC0:.0f} %, priced reward).**
 On this budget {verdict}: of the best of each kind, {best_text}. Like for like (the same EXD
-exploration schedule and random draws), {like_text}; their training curves differ by at most
+exploration schedule and random draws), {like_text}; table resolution: {bins_text}; the reward:
+{reward_text}; their training curves differ by at most
 {curve_gap:.2f} percentage points of efficiency in any episode. Greedy OEC as a percentage of the DP optimum
 ({dp_oec:.1f} MJ): {pct_list}; the thermostat is at {thermo_pct:.2f} %, and the DQN alone {dqn_vs_thermo}.
 Training the DQN took {rows['DQN']['wall_s']:.1f} s against {rows['EXD']['wall_s']:.2f} s for EXD

@@ -150,3 +150,23 @@ def test_both_envs_step_under_the_priced_reward_with_the_episode_reference(short
         ref = pt.soc_reference(env.soc0, torch.full((2,), t / n, dtype=soc.dtype))
         assert torch.allclose(td["reward"].reshape(2), pt.reward(soc, flow, ref).float(), rtol=1e-5)
         assert gym_reward == pytest.approx(float(td["reward"][1]), rel=1e-4)
+
+
+def test_dqn_sees_the_deviation_and_the_progress_as_continuous_inputs(short_speed_cycle):
+    from agents.dqn import DQNLearners
+    from agents.ensemble import AgentState
+
+    cfg = TrainConfig(learners=("dqn",), episodes=1, cycle=short_speed_cycle, soc0=0.45, reward="equivalent-fuel",
+                      gamma=0.0, soc_feature="deviation", deviation_range=0.05, time_bins=4, dqn_learning_starts=50)
+    tr = Trainer(RunBatch.build([cfg] * 2, [0, 1]))
+    (group,) = [g for g in tr.agent.groups if isinstance(g, DQNLearners)]
+    assert group.extra_inputs == ("deviation", "progress") and group.in_features == 4
+    soc, ref = torch.tensor([0.40, 0.47]), torch.tensor([0.42, 0.42])
+    state = AgentState(torch.zeros(2, dtype=torch.long), torch.tensor([10.0, 20.0]), soc, ref, torch.tensor(0.25))
+    x = group.features(state)
+    assert torch.allclose(x[:, 2], (soc - ref) / 0.05) and torch.equal(x[:, 3], torch.full((2,), 0.25))
+    metrics = tr.train_episode()
+    assert torch.isfinite(metrics["oec_MJ"]).all() and group.updates > 0
+    # the plain features stay (demand, SoC) alone
+    plain = Trainer(RunBatch.build([TrainConfig(learners=("dqn",), episodes=1, cycle=short_speed_cycle)], [0]))
+    assert [g for g in plain.agent.groups if isinstance(g, DQNLearners)][0].in_features == 2
