@@ -14,7 +14,8 @@ from ems.params import TractorParams
 from ems.physics import FiniteWatch, PowerFlow, Powertrain
 
 TRACE_FIELDS = ("soc", "power_demand_kw", "egu_command_kw", "egu_power_kw", "batt_power_kw", "engine_loss_kw",
-                "batt_loss_kw", "fuel_power_kw", "unmet_demand_kw", "guard_active")
+                "batt_loss_kw", "fuel_power_kw", "unmet_demand_kw", "guard_active", "batt_chem_power_kw",
+                "batt_cell_current_a", "egu_surplus_kw", "flagged")
 
 
 @dataclass

@@ -133,7 +133,7 @@ def cmd_simulate(args) -> int:
 
         params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller))
     result = simulate(cycle, controller, args.soc0, params=params, device=_device(args.device),
-                      record_traces=bool(args.plot))
+                      record_traces=bool(args.plot or args.trace))
     row = result.metrics.row(0)
     out = {"cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
            **{k: row[k] for k in SIMULATE_KEYS}, **equivalence_info(controller)}
@@ -142,6 +142,14 @@ def cmd_simulate(args) -> int:
 
         plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}")
         out["plot"] = str(args.plot)
+    if args.trace:
+        from experiments.io import trace_columns, write_trace
+
+        try:
+            write_trace(args.trace, trace_columns(result, params.egu.kw_per_L_per_h))
+        except OSError as exc:
+            raise InputError(f"{args.trace}: cannot write the trace ({exc.strerror or exc})", field="--trace") from exc
+        out["trace"] = str(args.trace)
     if args.json:
         print(json.dumps(out))
     else:
@@ -373,6 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "ecms[:TARGET_SOC] | ecms-fixed:S | ecms-adaptive[:S0,K] | policy:PATH[@RUN]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", type=Path, help="save power-flow and SoC traces to this PNG")
+    p.add_argument("--trace", type=Path, help="write every step (time, demand, SoC, EGU and battery power and "
+                   "current, fuel rate, losses, flags) to this CSV (or .parquet, with pyarrow)")
     p.add_argument("--device", help="torch device (default cpu)")
     p.set_defaults(func=cmd_simulate)
 

@@ -63,3 +63,36 @@ def test_thermostat_keeps_its_band():
     on = res.traces["egu_command_kw"][:, 0] > 0
     assert not bool(on[soc > 0.45].any())
     assert bool(on[soc < 0.4].all())
+
+
+def test_simulate_trace_writes_every_step_and_sums_to_the_metrics(capsys, tmp_path):
+    import csv
+
+    from experiments.io import TRACE_COLUMNS
+
+    path = tmp_path / "trace.csv"
+    assert main(["simulate", "--cycle", "tow2", "--soc0", "0.5", "--controller", "thermostat", "--json",
+                 "--trace", str(path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["trace"] == str(path)
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == TRACE_COLUMNS
+    assert len(rows) == 4800  # one row per step of tow2
+    col = {k: [float(r[k]) for r in rows] for k in TRACE_COLUMNS}
+    assert col["soc"][0] == pytest.approx(0.5)
+    assert {r["guard_active"] for r in rows} <= {"0", "1"} and {r["flagged"] for r in rows} <= {"0", "1"}
+    # the per-step fuel rate integrates to the run's fuel (1 s steps)
+    assert sum(col["fuel_rate_L_per_h"]) / 3600.0 == pytest.approx(out["fuel_L"], rel=1e-9)
+    # power balance of each step: EGU plus battery meets the demand less what was unmet
+    for p, e, b, u, s in zip(col["power_demand_kw"], col["egu_power_kw"], col["batt_power_kw"],
+                             col["unmet_demand_kw"], col["egu_surplus_kw"]):
+        assert abs(e + b - (p - u)) < 1e-6 * max(1.0, p) or s > 0
+
+
+def test_simulate_trace_to_an_unwritable_place_is_one_line(capsys, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["simulate", "--cycle", "tow2", "--controller", "constant:0", "--trace", str(blocker / "t.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "cannot write the trace" in err and err.count("\n") == 1
