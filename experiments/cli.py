@@ -394,9 +394,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", help="torch device (default cpu)")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("train", help="train tabular Q-learners (optionally a LAM ensemble), many runs at once")
+    p = sub.add_parser("train", help="train tabular or DQN learners (optionally a LAM ensemble), many runs at once",
+                       description="Train tabular Q-learners, DQN learners or a LAM ensemble of them, many runs "
+                                   "at once.")
     p.add_argument("--learner", action="append",
-                   help="repeatable, learner A first: exd | sbd | rbd | constant:EPS (tabular) or dqn | dqn:SCHEDULE")
+                   help="repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | "
+                        "dqn:SCHEDULE (a DQN exploring by that schedule; dqn explores by exd)")
     p.add_argument("--lam", choices=["maximum", "random", "weighted"], help="ensemble method (default weighted)")
     p.add_argument("--mu", type=probability, help="weighted LAM: proportion of learner A (default 0.5)")
     p.add_argument("--weights", type=float, nargs="+", help="weighted LAM: one proportion per learner")

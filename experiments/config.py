@@ -229,7 +229,8 @@ class TrainConfig:
             try:
                 ScheduleSpec.parse(learner_schedule(name))
             except InputError as exc:
-                bad("learners", f"{name!r}: {exc.message}; expected exd, sbd, rbd, constant:EPS, dqn or dqn:SCHEDULE")
+                why = "unknown learner" if exc.message.startswith("unknown schedule") else exc.message
+                bad("learners", f"{name!r}: {why}; expected exd, sbd, rbd, constant:EPS, dqn or dqn:SCHEDULE")
         self._validate_dqn(bad)
         LamMethod.parse(self.lam)
         for name in ("mu", "lam_threshold", "soc0", "alpha1", "sbd_factor", "gamma"):

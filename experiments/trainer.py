@@ -62,6 +62,16 @@ class TrainResult:
     wall_s: float = 0.0
     env_steps: int = 0
     backend: str = ""
+    first_episode_s: float = 0.0  # wall time of the first episode of this call (it holds any kernel compilation)
+    episodes_run: int = 0  # episodes trained by this call (fewer than the history's after a resume)
+
+    @property
+    def env_steps_per_s_after_first(self) -> float | None:
+        """Env-steps per second over the episodes after the first (None with one episode): the steady speed."""
+        n = self.episodes_run
+        steps_after = self.env_steps - (self.env_steps // n if n else 0)
+        rest = self.wall_s - self.first_episode_s
+        return steps_after / rest if n > 1 and steps_after > 0 and rest > 0 else None
 
     def to_json(self) -> dict:
         runs = []
@@ -78,6 +88,7 @@ class TrainResult:
         out["backend"] = self.backend
         out["wall_s"] = self.wall_s
         out["env_steps_per_s"] = self.env_steps / self.wall_s if self.wall_s > 0 else None
+        out["env_steps_per_s_after_first"] = self.env_steps_per_s_after_first
         return out
 
 
@@ -517,11 +528,15 @@ def _loop(trainer: Trainer, episodes: int, ckpt: Path | None, tb: TensorBoardLog
     start = trainer.episodes_done
     steps_per_episode = trainer.n_runs * trainer.stepper.cycle_steps
     t0 = time.perf_counter()
+    first_s = 0.0
     bar = tqdm(total=episodes, initial=start, desc="train", unit="ep", disable=not progress, leave=False)
     for _ in range(start, episodes):
         te = time.perf_counter()
         metrics = trainer.train_episode()
-        sps = steps_per_episode / max(time.perf_counter() - te, 1e-9)
+        took = time.perf_counter() - te
+        if trainer.episodes_done == start + 1:
+            first_s = took
+        sps = steps_per_episode / max(took, 1e-9)
         ep = trainer.episodes_done
         if tb is not None:
             tb.log_episode(ep, metrics, trainer.theta_history[-1], sps, names)
@@ -542,7 +557,8 @@ def _loop(trainer: Trainer, episodes: int, ckpt: Path | None, tb: TensorBoardLog
     hist = trainer.history_tensors()
     result = TrainResult(batch=trainer.batch, history=hist,
                          theta=torch.stack(trainer.theta_history) if trainer.theta_history else torch.empty(0),
-                         wall_s=wall, env_steps=(episodes - start) * steps_per_episode, backend=trainer.backend)
+                         wall_s=wall, env_steps=(episodes - start) * steps_per_episode, backend=trainer.backend,
+                         first_episode_s=first_s, episodes_run=episodes - start)
     if evaluate:
         result.greedy = trainer.evaluate_greedy()
     if compare_thermostat:
@@ -574,13 +590,20 @@ def environment_info() -> dict:
 def summary_lines(result: TrainResult) -> list[str]:
     """Human summary: learning curve ends, greedy policy beside the thermostat."""
     h = result.history
-    first = h["energy_efficiency"][: min(10, len(h["energy_efficiency"]))].mean(0)
-    last = h["energy_efficiency"][-min(10, len(h["energy_efficiency"])):].mean(0)
+    k = min(10, len(h["energy_efficiency"]))
+    first = h["energy_efficiency"][:k].mean(0)
+    last = h["energy_efficiency"][-k:].mean(0)
     n = result.batch.n_runs
-    lines = [f"{result.batch.base.label()}: {n} run(s), {h['oec_MJ'].shape[0]} episodes, "
-             f"{result.env_steps / max(result.wall_s, 1e-9) / 1e6:.2f} M env-steps/s ({result.backend} backend)"]
-    lines.append(f"  energy efficiency, mean of first 10 episodes {100 * float(first.mean()):.2f} %, "
-                 f"last 10 {100 * float(last.mean()):.2f} %")
+    speed = f"{result.env_steps / max(result.wall_s, 1e-9) / 1e6:.2f} M env-steps/s"
+    steady = result.env_steps_per_s_after_first
+    if steady is not None:  # the first episode holds any compilation of the kernel
+        speed += (f" over all episodes, {steady / 1e6:.2f} M after the first ({result.first_episode_s:.1f} s, "
+                  "with any compilation)")
+    lines = [f"{result.batch.base.label()}: {n} run(s), {h['oec_MJ'].shape[0]} episodes, {speed} "
+             f"({result.backend} backend)"]
+    episodes_word = "episode" if k == 1 else f"{k} episodes"
+    lines.append(f"  energy efficiency, mean of the first {episodes_word} {100 * float(first.mean()):.2f} %, "
+                 f"of the last {k} {100 * float(last.mean()):.2f} %")
     if result.greedy:
         oec = sum(g["oec_MJ"] for g in result.greedy) / n
         corr = sum(g["oec_soc_corrected_MJ"] for g in result.greedy) / n

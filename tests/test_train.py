@@ -233,3 +233,25 @@ def test_compiled_general_pipeline_equals_the_fused_kernel(short_cycle):
     for ef, ec in zip(hist["fused"], hist["compiled"]):
         for k in ef:
             assert torch.equal(ef[k], ec[k]), k
+
+
+def test_summary_names_the_episodes_it_averages_and_the_speed_after_the_first(capsys, tmp_path, short_cycle):
+    from experiments.trainer import summary_lines
+
+    result = train([TrainConfig(learners=("exd",), episodes=5, cycle=short_cycle)] * 2, [0, 1], progress=False,
+                   compare_thermostat=False)
+    text = "\n".join(summary_lines(result))
+    assert "first 5 episodes" in text and "last 5" in text and "10 episodes" not in text
+    steady = result.env_steps_per_s_after_first
+    assert steady is not None and f"{steady / 1e6:.2f} M after the first" in text
+    assert 0 < result.first_episode_s < result.wall_s
+    assert result.to_json()["env_steps_per_s_after_first"] == steady
+    one = train([TrainConfig(learners=("exd",), episodes=1, cycle=short_cycle)], [0], progress=False,
+                compare_thermostat=False, evaluate=False)
+    assert one.env_steps_per_s_after_first is None and "first episode" in "\n".join(summary_lines(one))
+
+
+def test_unknown_learner_says_what_is_expected_once(capsys):
+    assert main(["train", "--learner", "foo", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("expected") == 1 and "unknown learner" in err and "dqn:SCHEDULE" in err
