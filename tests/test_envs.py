@@ -92,3 +92,63 @@ def test_tabular_transform_index_and_one_hot():
     soc_bins = (idx % grid.soc_bins).tolist()
     assert soc_bins[0] == 0 and soc_bins[3] == grid.soc_bins - 1  # out-of-range SoC clamps to the end bins
     assert grid.index(torch.tensor([253.0]), torch.tensor([0.8])).item() == grid.n_states - 1
+
+
+def _vector_pair(cycle, n, **kwargs):
+    from gymnasium.vector import SyncVectorEnv
+
+    from envs.gym_env import SeriesHEVGymEnv
+
+    ours = gym.make_vec(envs.GYM_ID, num_envs=n, vectorization_mode="vector_entry_point", cycle=cycle, **kwargs)
+    ref = SyncVectorEnv([lambda: SeriesHEVGymEnv(cycle=cycle, **kwargs) for _ in range(n)])
+    return ours, ref
+
+
+@pytest.mark.parametrize("priced", [False, True])
+def test_vector_env_equals_gymnasiums_sync_vector_env_across_autoresets(demand_cycle, priced):
+    import numpy as np
+
+    from ems.params import RewardParams, TractorParams
+    from envs.gym_vector import SeriesHEVVectorEnv
+
+    cycle = demand_cycle([0.0, 40.0, 120.0, 230.0, 10.0, 80.0, 60.0])
+    params = TractorParams(reward=RewardParams(mode="equivalent-fuel")) if priced else TractorParams()
+    ours, ref = _vector_pair(cycle, 4, params=params)
+    assert isinstance(ours.unwrapped, SeriesHEVVectorEnv)
+    assert ours.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
+    assert ours.action_space == ref.action_space and ours.observation_space == ref.observation_space
+    options = {"soc0": 0.3, "cycle_offset": 2}
+    oa, _ = ours.reset(seed=0, options=options)
+    ob, _ = ref.reset(seed=0, options=options)
+    assert np.array_equal(oa, ob)
+    rng = np.random.default_rng(0)
+    truncations = 0
+    for _ in range(3 * len(cycle) + 2):  # several episodes: truncation, then the next-step autoreset
+        act = rng.integers(0, 11, size=4)
+        oa, ra, ta, ua, ia = ours.step(act)
+        ob, rb, tb, ub, ib = ref.step(act)
+        assert np.array_equal(oa, ob) and np.array_equal(ra, rb)
+        assert np.array_equal(ta, tb) and np.array_equal(ua, ub)
+        assert ours.observation_space.contains(oa)
+        for key in ("egu_power_kw", "fuel_power_kw", "executed_action"):
+            stepped = ib.get(f"_{key}", np.zeros(4, dtype=bool))  # Sync gives no key when every env reset
+            assert np.array_equal(ia[f"_{key}"], stepped)
+            if stepped.any():
+                assert np.array_equal(ia[key][stepped], ib[key][stepped])
+        truncations += int(ua.sum())
+    assert truncations >= 8
+
+
+def test_vector_env_partial_reset_and_bad_actions():
+    import numpy as np
+
+    env = gym.make_vec(envs.GYM_ID, num_envs=3, vectorization_mode="vector_entry_point", soc0=0.6)
+    env.reset(seed=1)
+    for _ in range(5):
+        obs, *_ = env.step(np.array([0, 0, 0]))
+    obs, _ = env.reset(options={"reset_mask": np.array([True, False, False]), "soc0": [0.4, 0.9, 0.9]})
+    assert obs[0, 1] == pytest.approx(0.4) and obs[1, 1] < 0.6 and obs[2, 1] < 0.6
+    with pytest.raises(ValueError, match="not in"):
+        env.step(np.array([0, 11, 0]))
+    with pytest.raises(ValueError, match="not in"):
+        env.step(np.array([0, 0]))
