@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from agents import rng
+from ems.jit import compile_notice
 from ems.jit import numba as nb  # the project's threading layer (see ems.jit)
 
 _M = np.uint64(0xFFFFFFFF)
@@ -359,12 +360,14 @@ def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, 
     lam_table = table.numpy() if use_table else np.zeros((n_runs, 1), dtype=np.uint8)
     target = pt.params.supervisor.soc_ref
     soc_drop = (target - b.soc0).numpy()  # as Powertrain.soc_reference computes it
-    _episodes(q, trainer.stepper.demand_kw.numpy(), trainer.stepper.progress.numpy(), soc_drop, b.seeds.numpy(),
-              b.soc0.numpy(), b.gamma.numpy(), b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(), theta, lr, episode0,
-              trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
-              pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,
-              trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", lam_table,
-              use_table, sums, soc_end, reward, bad)
+    with compile_notice("the fused training kernel", _episodes):
+        _episodes(q, trainer.stepper.demand_kw.numpy(), trainer.stepper.progress.numpy(), soc_drop, b.seeds.numpy(),
+                  b.soc0.numpy(), b.gamma.numpy(), b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(),
+                  theta, lr, episode0,
+                  trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
+                  pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,
+                  trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", lam_table,
+                  use_table, sums, soc_end, reward, bad)
     hit = np.flatnonzero(bad >= 0)
     if hit.size:
         from ems.errors import NumericalError

@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 from ems.controllers import ControlInput
 from ems.cycles import Cycle
 from ems.errors import InputError
+from ems.jit import compile_notice
 from ems.jit import numba as nb
 from ems.params import TractorParams
 from ems.physics import Powertrain
@@ -152,7 +153,10 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
     n_act = levels_kw.numel()
     tabs = (np.empty((n, n_act)), np.empty((n, n_act), dtype=np.bool_), np.empty((n, n_act), dtype=np.int64),
             np.empty((n, n_act)))
-    _tabulate(d_tab, *args, consts, *tabs)
+    with compile_notice("the fused DP kernels", _tabulate, _backward_kernel):
+        _tabulate(d_tab, *args, consts, *tabs)
+        if not _backward_kernel.signatures:  # compile it inside the notice: one tiny stage-free call
+            _backward_kernel(j, policy, d_np, n_steps, n_steps, *args, consts, d_tab, *tabs)
     chunk = 256  # stages per kernel call, so that the progress bar moves
     with tqdm(total=n_steps, desc="dp", disable=not progress, leave=False) as bar:
         stop = n_steps

@@ -8,10 +8,59 @@ module with a Numba kernel (``ems.dp``, ``agents.fused``) imports numba from her
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
 import numba  # noqa: E402
 
-__all__ = ["numba"]
+__all__ = ["compile_notice", "is_compiled", "numba"]
+
+
+def is_compiled(*kernels) -> bool:
+    """Whether every Numba kernel has a machine-code version at hand: compiled in this process, or in the
+    on-disk cache for the current source (Numba's cache index; False when that cannot be read)."""
+    for k in kernels:
+        if k.signatures:
+            continue
+        try:
+            if not k._cache._cache_file._load_index():  # noqa: SLF001 - Numba has no public query for this
+                return False
+        except Exception:  # noqa: BLE001 - any failure means "unknown": say so by compiling with the notice
+            return False
+    return True
+
+
+@contextlib.contextmanager
+def compile_notice(what: str, *kernels):
+    """Tell the user, on stderr, that ``what`` is being compiled (the first call on a fresh install takes up to
+    a minute or two), with a seconds counter on a terminal; silent when the kernels are cached."""
+    if is_compiled(*kernels):
+        yield
+        return
+    import sys
+    import threading
+    import time
+
+    stream = sys.stderr
+    print(f"ems: compiling {what} (once per install, cached afterwards; `make install` does it ahead)",
+          file=stream, flush=True)
+    stop = threading.Event()
+    t0 = time.perf_counter()
+
+    def tick():
+        while not stop.wait(1.0):
+            print(f"\r  compiling ... {time.perf_counter() - t0:.0f} s", end="", file=stream, flush=True)
+
+    ticker = threading.Thread(target=tick, daemon=True) if stream.isatty() else None
+    if ticker is not None:
+        ticker.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        if ticker is not None:
+            ticker.join()
+            print("\r", end="", file=stream)
+        print(f"ems: compiled {what} in {time.perf_counter() - t0:.0f} s", file=stream, flush=True)
