@@ -23,6 +23,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -126,7 +127,14 @@ def study_from_dict(data, src: str = "study") -> Study:
         raise InputError("the grid is empty", source=src, field="grid")
     # a grid over DQN settings repeats its tabular configurations (their DQN settings are unused): train each once
     configs = list(dict.fromkeys(configs))
-    return Study(name=str(head.get("name", Path(src).stem)), configs=configs, seeds=seeds, source=src)
+    # without a name, the file's own, made safe
+    name = head.get("name", re.sub(r"[^A-Za-z0-9_.-]", "_", Path(src).stem).lstrip("._-").replace("..", "_")
+                    or "study")
+    # the name becomes a folder under runs/: one plain path component
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name) or ".." in name:
+        raise InputError(f"expected a plain name (letters, digits, _ . -, no '..', at most 100), got {name!r}",
+                         source=src, field="study.name")
+    return Study(name=name, configs=configs, seeds=seeds, source=src)
 
 
 def builtin_study(name: str) -> Study:
