@@ -10,7 +10,6 @@ runs (the batch speed-up).
 from __future__ import annotations
 
 import importlib.util
-import json
 import logging
 import statistics
 import time
@@ -19,6 +18,7 @@ from pathlib import Path
 import torch
 
 from experiments.config import RunBatch, TrainConfig
+from experiments.io import dumps as strict_dumps
 
 log = logging.getLogger("ems.bench")
 RUNS = (1, 64, 1024, 16384)
@@ -180,5 +180,5 @@ def cmd_bench(args) -> int:
     runs = tuple(args.runs) if args.runs else RUNS
     res = run_bench(runs=runs, repeats=args.repeats, compiled=args.compiled, device=args.device,
                     weight_study=not args.no_weight_study, dqn=not getattr(args, "no_dqn", False))
-    print(json.dumps(res) if args.json else format_table(res))
+    print(strict_dumps(res) if args.json else format_table(res))
     return 0

@@ -7,7 +7,6 @@ traceback for a user mistake (SPEC 6).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ from ems.errors import InputError, NumericalError
 from ems.params import TractorParams
 from ems.simulate import simulate
 from experiments.config import ENGINES
+from experiments.io import dumps as strict_dumps
 
 log = logging.getLogger("ems")
 
@@ -151,7 +151,7 @@ def cmd_simulate(args) -> int:
             raise InputError(f"{args.trace}: cannot write the trace ({exc.strerror or exc})", field="--trace") from exc
         out["trace"] = str(args.trace)
     if args.json:
-        print(json.dumps(out))
+        print(strict_dumps(out))
     else:
         width = max(len(k) for k in out)
         for k, v in out.items():
@@ -181,7 +181,7 @@ def cmd_compare(args) -> int:
             if r["cycle"] == cycle.name and r["soc0"] in dp_oec:
                 r["oec_pct_of_dp"] = 100.0 * r["oec_MJ"] / dp_oec[r["soc0"]]
     if args.json:
-        print(json.dumps(rows))
+        print(strict_dumps(rows))
     else:
         print(markdown_table(rows))
     return 0
@@ -212,7 +212,7 @@ def cmd_cycles(args) -> int:
 
         plot_cycles(cycles, args.plot)
     if args.json:
-        print(json.dumps(rows))
+        print(strict_dumps(rows))
     else:
         print("| cycle | duration (min) | demand (MJ) | peak (kW) | distance (km) |\n|---|---|---|---|---|")
         for r in rows:
@@ -359,7 +359,7 @@ def cmd_schedules(args) -> int:
 
         plot_schedules(episodes, table, args.plot)
     if args.json:
-        print(json.dumps({"episodes": episodes, "theta": table}))
+        print(strict_dumps({"episodes": episodes, "theta": table}))
     else:
         marks = [k for k in (1, 10, 20, 40, 60, 80, 100, 125) if k <= args.episodes]
         print("| K | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -40,8 +41,25 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def finite_json(obj):
+    """``obj`` with every float that is NaN or infinite replaced by ``None``: JSON has no NaN (our users'
+    parsers reject it), so an undefined figure (an efficiency of a cycle with no energy, say) is ``null``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
+def dumps(obj, **kwargs) -> str:
+    """Strict JSON (:func:`finite_json`, then ``allow_nan=False``) for every ``--json`` output and result file."""
+    return json.dumps(finite_json(obj), allow_nan=False, **kwargs)
+
+
 def atomic_write_json(path: str | Path, obj) -> Path:
-    return atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    return atomic_write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 def atomic_savefig(fig, path: str | Path, dpi: int = 120) -> Path:

@@ -21,7 +21,6 @@ batch; every configuration sees the same seeds, so methods are compared pairwise
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import re
 import tomllib
@@ -37,6 +36,7 @@ from experiments.config import BATCH_KEYS, MAX_SEED, TrainConfig, config_labels
 from experiments.io import atomic_write_json, atomic_write_text
 from experiments.stats import summarize
 from experiments.trainer import RunLock, TrainResult, environment_info, train
+from experiments.io import dumps as strict_dumps
 
 STUDY_DIR = Path(__file__).with_name("studies")
 
@@ -252,7 +252,7 @@ def cmd_sweep(args) -> int:
             results = run_study(study, out, backend=args.engine, progress=progress, resume=args.resume)
         write_sweep_outputs(study, results, out)
     if args.json:
-        print(json.dumps({"study": study.name, "summary": summary_rows(results)}))
+        print(strict_dumps({"study": study.name, "summary": summary_rows(results)}))
     else:
         print((out / "summary.md").read_text())
     return 0

@@ -32,6 +32,7 @@ from envs.core import CycleStepper
 from envs.spaces import StateGrid
 from experiments.config import DTYPES, ENGINES, RunBatch, TrainConfig
 from experiments.io import atomic_write_bytes, atomic_write_json
+from experiments.io import dumps as strict_dumps
 
 log = logging.getLogger("ems.train")
 
@@ -636,4 +637,4 @@ def summary_lines(result: TrainResult) -> list[str]:
 
 
 def dump_json(result: TrainResult) -> str:
-    return json.dumps(result.to_json())
+    return strict_dumps(result.to_json())

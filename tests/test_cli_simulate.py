@@ -96,3 +96,13 @@ def test_simulate_trace_to_an_unwritable_place_is_one_line(capsys, tmp_path):
     assert main(["simulate", "--cycle", "tow2", "--controller", "constant:0", "--trace", str(blocker / "t.csv")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "cannot write the trace" in err and err.count("\n") == 1
+
+
+def test_json_is_strict_where_a_figure_is_undefined(capsys, tmp_path, demand_cycle):
+    """A cycle with no demand: the energy efficiency is 0/0, printed as null, never NaN."""
+    path = tmp_path / "idle.csv"
+    path.write_text("time_s,power_demand_kw\n" + "".join(f"{t},0\n" for t in range(30)))
+    assert main(["simulate", "--cycle", str(path), "--controller", "constant:0", "--json"]) == 0
+    text = capsys.readouterr().out
+    out = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert out["energy_efficiency"] is None and out["oec_MJ"] == 0.0
