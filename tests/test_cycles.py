@@ -86,3 +86,49 @@ def test_both_formats_load(tmp_path):
     demand = cycles.load(_write(tmp_path, "time_s,power_demand_kw\n0,10\n1,20.5\n", "d.csv"))
     np.testing.assert_allclose(demand.power_demand_kw, [10, 20.5])
     assert demand.name == "d"
+
+
+@pytest.mark.parametrize("body, line, column, words", [
+    ("0,1_0\n1,2\n", 2, "power_demand_kw", "plain decimal"),
+    ("0,0x10\n1,2\n", 2, "power_demand_kw", "plain decimal"),
+    ("0,1\n1,NaN\n", 3, "power_demand_kw", "not a finite number"),
+    ("0,1\n1,-inf\n", 3, "power_demand_kw", "not a finite number"),
+])
+def test_only_plain_decimal_numbers_are_read(body, line, column, words):
+    with pytest.raises(InputError) as err:
+        cycles.parse_csv("time_s,power_demand_kw\n" + body, source="c.csv", name="c")
+    assert err.value.line == line and err.value.column == column and words in str(err.value)
+
+
+def test_a_byte_order_mark_is_accepted():
+    c = cycles.parse_csv("\ufefftime_s,power_demand_kw\n0,1.5\n1,2e1\n", source="c.csv", name="c")
+    assert c.power_demand_kw.tolist() == [1.5, 20.0]
+
+
+@pytest.mark.parametrize("header, body, column", [
+    ("time_s,speed_mps", "0,1\n1,60\n", "speed_mps"),
+    ("time_s,speed_mps,towed_mass_kg", "0,1,2e6\n1,1,0\n", "towed_mass_kg"),
+    ("time_s,speed_mps", "0,1\n1,1e300\n", "speed_mps"),
+])
+def test_speed_and_mass_have_upper_bounds(header, body, column):
+    with pytest.raises(InputError) as err:
+        cycles.parse_csv(f"{header}\n{body}", source="c.csv", name="c")
+    assert err.value.column == column and "outside" in str(err.value)
+
+
+def test_range_checks_catch_nan_in_derived_demand(monkeypatch):
+    """A derived demand that is NaN is outside the range (``x > hi`` alone is false for NaN)."""
+    import types
+
+    real = cycles.traction_demand
+
+    def nan_demand(*args, **kwargs):
+        chain = real(*args, **kwargs)
+        p = chain.power_demand_kw.clone()
+        p[1] = float("nan")
+        return types.SimpleNamespace(power_demand_kw=p)
+
+    monkeypatch.setattr(cycles, "traction_demand", nan_demand)
+    with pytest.raises(InputError) as err:
+        cycles.parse_csv("time_s,speed_mps\n0,1\n1,2\n2,2\n", source="c.csv", name="c")
+    assert err.value.line == 3 and err.value.column == "speed_mps"

@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -103,6 +104,8 @@ def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams 
 def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: VehicleParams = VehicleParams(),
               motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams()) -> Cycle:
     """Parse and validate the text of a cycle CSV file (see the module docstring for the formats)."""
+    if text.startswith("\ufeff"):  # a UTF-8 byte-order mark (spreadsheet exports): not part of the header
+        text = text[1:]
     rows = list(csv.reader(io.StringIO(text)))
     # keep physical line numbers: csv.reader yields one row per line for these simple files
     numbered = [(i + 1, row) for i, row in enumerate(rows) if row and any(cell.strip() for cell in row)]
@@ -121,10 +124,13 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
             raise InputError(f"expected {len(header)} fields ({','.join(header)}), found {len(row)}",
                              source=source, line=line)
         for col, cell in zip(header, row):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise InputError(f"non-numeric value {cell.strip()!r}", source=source, line=line, column=col) from None
+            if not _PLAIN_NUMBER.fullmatch(cell):  # Python's float() also reads '1_0', 'nan', 'infinity'
+                if cell.strip().lower().lstrip("+-") in ("nan", "inf", "infinity"):
+                    raise InputError(f"value {cell.strip()!r} is not a finite number", source=source, line=line,
+                                     column=col)
+                raise InputError(f"non-numeric value {cell.strip()!r} (expected a plain decimal number)",
+                                 source=source, line=line, column=col)
+            v = float(cell)
             if not math.isfinite(v):
                 raise InputError(f"value {cell.strip()!r} is not a finite number", source=source, line=line,
                                  column=col)
@@ -148,16 +154,16 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
         return Cycle(name=name, time_s=time_s, power_demand_kw=demand, dt_s=dt_s, source=source)
 
     speed = values["speed_mps"]
-    _check_range(speed, 0.0, math.inf, "speed_mps", "m/s", lines, source)
+    _check_range(speed, 0.0, MAX_SPEED_MPS, "speed_mps", "m/s", lines, source)
     towed = values.get("towed_mass_kg", np.zeros_like(speed))
-    _check_range(towed, 0.0, math.inf, "towed_mass_kg", "kg", lines, source)
+    _check_range(towed, 0.0, MAX_TOWED_MASS_KG, "towed_mass_kg", "kg", lines, source)
     grade = values.get("grade_pct", np.zeros_like(speed))
     _check_range(grade, -30.0, 30.0, "grade_pct", "%", lines, source)
     if abs(vehicle.dt_s - dt_s) > 1e-12:
         vehicle = _with_dt(vehicle, dt_s)
     chain = traction_demand(torch.from_numpy(speed), torch.from_numpy(towed), torch.from_numpy(grade), vehicle, motor)
     demand = chain.power_demand_kw.numpy()
-    over = np.flatnonzero(demand > max_kw)
+    over = np.flatnonzero(~(demand <= max_kw))  # NaN-safe: a NaN is outside too
     if over.size:
         k = int(over[0])
         raise InputError(
@@ -167,6 +173,11 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
         )
     return Cycle(name=name, time_s=time_s, power_demand_kw=demand, dt_s=dt_s, speed_mps=speed, towed_mass_kg=towed,
                  grade_pct=grade, source=source)
+
+
+_PLAIN_NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*")
+MAX_SPEED_MPS = 50.0  # [decision] 180 km/h: far above any towing tractor, below any overflow of the physics
+MAX_TOWED_MASS_KG = 1.0e6  # [decision] 1000 t: above the heaviest aircraft (about 640 t)
 
 
 def _check_header(header: list[str], source: str, line: int) -> str:
@@ -191,7 +202,7 @@ def _check_header(header: list[str], source: str, line: int) -> str:
 
 def _check_range(values: np.ndarray, low: float, high: float, column: str, unit: str, lines: list[int],
                  source: str) -> None:
-    bad = np.flatnonzero((values < low) | (values > high))
+    bad = np.flatnonzero(~((values >= low) & (values <= high)))  # NaN-safe
     if bad.size:
         k = int(bad[0])
         bound = f"[{low:g}, {high:g}]" if math.isfinite(high) else f">= {low:g}"
