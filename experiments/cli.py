@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -485,13 +486,63 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
-        return int(args.func(args) or 0)
+        stdout, sys.stdout = sys.stdout, _NamedStdout(sys.stdout)
+        try:
+            rc = int(args.func(args) or 0)
+            sys.stdout.flush()  # a full disk or a closed pipe on stdout shows here, not at the interpreter's exit
+        finally:
+            sys.stdout = stdout
+        return rc
     except (InputError, NumericalError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (`ems ... --json | head -c 10`): stop quietly, as Unix tools do
+        _silence_stdout()
+        return 141
+    except OSError as exc:  # a full or read-only disk, a permission, a device: one line, never a traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        _silence_stdout()
+        return 2
+
+
+class _NamedStdout:
+    """stdout whose write errors name it (``error: stdout: No space left on device``); a closed pipe stays a
+    :class:`BrokenPipeError`, which :func:`main` turns into a quiet exit."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _call(self, method, *args):
+        try:
+            return getattr(self._stream, method)(*args)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror, "stdout") from None
+
+    def write(self, text):
+        return self._call("write", text)
+
+    def flush(self):
+        return self._call("flush")
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's own flush at exit cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":
