@@ -314,6 +314,17 @@ class DQNLearners:
         if ready:
             self.updates += 1
 
+    def nonfinite_runs(self) -> Tensor:
+        """``[R]`` bool: runs any of whose members' network weights (online or target) hold a NaN or infinity."""
+        bad = torch.zeros(self.n_runs, dtype=torch.bool, device=self.device)
+        for m in self.members:
+            for p in m["loss"].parameters():
+                if p.dim() >= 1 and p.shape[0] == self.n_runs:
+                    bad |= ~torch.isfinite(p.detach()).flatten(1).all(1)
+                elif not bool(torch.isfinite(p.detach()).all()):
+                    bad |= True
+        return bad
+
     # --- checkpoints: plain tensors only -----------------------------------------------------------------
     def state_dict(self) -> dict:
         out = {"env_steps": torch.tensor(self.env_steps), "updates": torch.tensor(self.updates)}

@@ -128,6 +128,10 @@ class EnsembleAgent:
     def state_dict(self) -> dict:
         return {f"group{i}": g.state_dict() for i, g in enumerate(self.groups)}
 
+    def nonfinite_runs(self) -> Tensor:
+        """``[R]`` bool: runs whose learners (tables or network weights) hold a NaN or an infinity."""
+        return torch.stack([g.nonfinite_runs() for g in self.groups]).any(0)
+
     def load_state_dict(self, state: dict) -> None:
         for i, g in enumerate(self.groups):
             g.load_state_dict(state[f"group{i}"])

@@ -131,12 +131,39 @@ class TabularEnsemblePolicy:
                       name=f"policy:{source}" + (f"@{run}" if run is not None else ""))
         except (KeyError, AttributeError, TypeError) as exc:
             raise InputError(f"not an ems policy file (missing or bad entry {exc})", source=source) from None
+        _validate(pol, source)
         if run is not None and not 0 <= run < pol.n_runs:
             raise InputError(f"run {run} is not in this policy ({pol.n_runs} runs)", source=source)
         configs = state.get("configs")
         pol.config = configs[run or 0] if isinstance(configs, list) and configs and isinstance(configs[0], dict) \
             else None  # the training configuration (its reward's SoC reference drives the deviation feature)
         return pol
+
+
+def _validate(pol: "TabularEnsemblePolicy", source: str) -> None:
+    """A loaded policy's tables and settings must make sense together: one line naming what does not."""
+    from agents.lam import LamMethod
+    from ems.params import EGUParams
+
+    q, levels = pol.q, pol.levels_kw
+    if q.dim() != 4 or not q.is_floating_point():
+        raise InputError(f"Q-tables must be a float tensor [runs, learners, states, actions], got {tuple(q.shape)} "
+                         f"{q.dtype}", source=source)
+    runs, _, states, actions = q.shape
+    if states != pol.grid.n_states:
+        raise InputError(f"Q-tables have {states} states, the policy's grid {pol.grid.n_states} "
+                         f"({pol.grid.power_bins} x {pol.grid.soc_bins} x {pol.grid.time_bins})", source=source)
+    if levels.dim() != 1 or levels.numel() != actions:
+        raise InputError(f"Q-tables have {actions} actions, the policy {levels.numel()} EGU levels", source=source)
+    top = EGUParams().max_power_kw
+    if not bool(torch.isfinite(levels).all()) or bool((levels < 0).any()) or bool((levels > top + 1e-6).any()):
+        raise InputError(f"EGU levels must lie in [0, {top:g}] kW", source=source)
+    if not bool(torch.isfinite(q).all()):
+        run = int(torch.nonzero(~torch.isfinite(q).flatten(1).all(1)).flatten()[0])
+        raise InputError(f"Q-tables hold NaN or infinite values (run {run})", source=source)
+    codes = {int(m) for m in LamMethod}
+    if pol.lam_method.numel() != runs or any(int(c) not in codes for c in pol.lam_method.flatten().tolist()):
+        raise InputError(f"LAM methods must be {runs} codes among {sorted(codes)}", source=source)
 
 
 def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:

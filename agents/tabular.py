@@ -192,6 +192,10 @@ class TabularLearners:
     def state_dict(self) -> dict:
         return {"q": self.q.clone(memory_format=torch.contiguous_format)}
 
+    def nonfinite_runs(self) -> Tensor:
+        """``[R]`` bool: runs whose tables hold a NaN or an infinity."""
+        return ~torch.isfinite(self.q).flatten(1).all(1)
+
     def load_state_dict(self, state: dict) -> None:
         q = state["q"]
         if q.shape != self.q.shape:

@@ -23,7 +23,7 @@ from agents.ensemble import AgentState, EnsembleAgent
 from agents.policy import EnsembleController, TabularEnsemblePolicy, safe_load
 from agents.tabular import TabularLearners
 from ems.controllers import ThermostatController
-from ems.errors import InputError
+from ems.errors import InputError, NumericalError
 from ems.metrics import MetricAccumulator
 from ems.params import RewardParams, TractorParams
 from ems.physics import FiniteWatch
@@ -232,11 +232,21 @@ class Trainer:
             metrics = self._metrics_from_sums(sums[0], soc_end[0], reward[0])
         else:
             metrics = self.run_episode(episode)
+        self._check_learners(episode)
         for k in EPISODE_KEYS:
             self.history[k].append(metrics[k].cpu())
         self.theta_history.append(self.agent.theta(episode).cpu())
         self.episodes_done = episode
         return metrics
+
+    def _check_learners(self, episode: int) -> None:
+        """Stop at the first run whose tables or network weights stopped being finite (a diverging DQN, say),
+        before they reach a checkpoint, a policy or a report."""
+        bad = torch.nonzero(self.agent.nonfinite_runs()).flatten()
+        if bad.numel():
+            run = int(bad[0])
+            raise NumericalError(run, self.stepper.cycle_steps - 1, "a learner's Q-table or network weights",
+                                 episode, seed=int(self.batch.seeds[run]))
 
     def history_tensors(self) -> dict[str, torch.Tensor]:
         return {k: torch.stack(v) if v else torch.empty(0, self.n_runs) for k, v in self.history.items()}
@@ -288,11 +298,33 @@ class Trainer:
         if state["configs"] != mine or not torch.equal(state["seeds"], self.batch.seeds.cpu()):
             raise InputError("checkpoint was made with another configuration or other seeds; "
                              "resume with the same arguments or use another --out", source=source)
-        self.agent.load_state_dict({k: {kk: vv.to(self.device) for kk, vv in v.items()}
-                                    for k, v in state["agent"].items()})
-        self.episodes_done = int(state["episodes_done"])
-        self.history = {k: list(v.unbind(0)) if v.numel() else [] for k, v in state["history"].items()}
-        self.theta_history = list(state["theta"].unbind(0)) if state["theta"].numel() else []
+        try:
+            self.agent.load_state_dict({k: {kk: vv.to(self.device) for kk, vv in v.items()}
+                                        for k, v in state["agent"].items()})
+        except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
+            raise InputError(f"checkpoint's learners do not fit this configuration ({exc})", source=source) from None
+        bad = torch.nonzero(self.agent.nonfinite_runs()).flatten()
+        if bad.numel():
+            raise InputError(f"checkpoint's learners hold NaN or infinite values (run {int(bad[0])}); it cannot be "
+                             "resumed", source=source)
+        done = state.get("episodes_done")
+        episodes = self.batch.base.episodes
+        if not isinstance(done, int) or isinstance(done, bool) or not 0 <= done <= episodes:
+            raise InputError(f"checkpoint claims {done!r} episodes done; expected a whole number in [0, {episodes}]",
+                             source=source)
+        history, theta = state.get("history"), state.get("theta")
+        want = (done, self.n_runs)
+
+        def fits(v) -> bool:  # [episodes done, runs] (an empty tensor before the first episode)
+            return isinstance(v, torch.Tensor) and (tuple(v.shape[:2]) == want or (done == 0 and v.numel() == 0))
+
+        if not (isinstance(history, dict) and set(history) == set(EPISODE_KEYS)
+                and all(fits(v) and (v.dim() == 2 or v.numel() == 0) for v in history.values()) and fits(theta)):
+            raise InputError(f"checkpoint's history does not match its {done} episodes x {self.n_runs} runs",
+                             source=source)
+        self.episodes_done = done
+        self.history = {k: list(v.unbind(0)) if v.numel() else [] for k, v in history.items()}
+        self.theta_history = list(theta.unbind(0)) if theta.numel() else []
 
 
 def save_checkpoint(trainer: Trainer, path: Path) -> None:
