@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, fields
 
 import torch
@@ -23,7 +25,8 @@ class CycleMetrics:
     """Metrics of a batch of whole cycles, one entry per vehicle."""
 
     oec_MJ: Tensor
-    oec_soc_corrected_MJ: Tensor
+    oec_soc_corrected_MJ: Tensor  # the SoC gap to SoC_ref (28 %, DP's terminal constraint) priced at the EGU's best
+    oec_soc0_corrected_MJ: Tensor  # the same correction to the run's own SoC0 (charge sustaining): never < 0 fuel
     fuel_L: Tensor
     fuel_MJ: Tensor
     batt_chem_MJ: Tensor
@@ -60,8 +63,11 @@ class MetricAccumulator:
     """
 
     def __init__(self, powertrain: Powertrain, batch_shape, device=None, dtype=torch.float64,
-                 soc_reference: float | None = None):
+                 soc_reference: float | None = None, soc0: Tensor | float | None = None):
         self.powertrain = powertrain
+        # the run's initial SoC, for the charge-sustaining correction (NaN, i.e. null in JSON, when not given)
+        self.soc0 = torch.as_tensor(math.nan if soc0 is None else soc0, dtype=dtype, device=device).expand(
+            torch.Size(batch_shape)).clone()
         self.dt_s = powertrain.params.vehicle.dt_s
         self.soc_ref = powertrain.params.supervisor.soc_ref
         self.soc_reference = self.soc_ref if soc_reference is None else soc_reference
@@ -87,6 +93,15 @@ class MetricAccumulator:
         self.sums += step  # promoted to the sums' dtype element by element
         self.soc_end.copy_(flow.soc_next)
 
+    def _correction_MJ(self, ref: Tensor) -> Tensor:
+        """The SoC gap from the end SoC up to ``ref`` priced at the EGU's best efficiency (SPEC 4): the fuel
+        that refilling it would burn, less the energy itself already counted in the OEC."""
+        pt = self.powertrain
+        ocv_mid, _ = pt.cell_tables(0.5 * (ref + self.soc_end).to(pt.dtype))
+        bat = pt.params.battery
+        gap_MJ = (ref - self.soc_end) * bat.cell_capacity_Ah * 3600.0 * ocv_mid.to(ref.dtype) * bat.n_cells / 1e6
+        return gap_MJ * (1.0 / pt.params.egu.best_efficiency - 1.0)
+
     def result(self) -> CycleMetrics:
         pt = self.powertrain
         egu = pt.params.egu
@@ -94,15 +109,13 @@ class MetricAccumulator:
         chem_MJ = self.chem_kJ / 1000.0
         oec = fuel_MJ + chem_MJ
         traction = self.delivered_kJ / 1000.0
-        ref = torch.full_like(self.soc_end, self.soc_reference)
-        ocv_mid, _ = pt.cell_tables(0.5 * (ref + self.soc_end).to(pt.dtype))
-        bat = pt.params.battery
-        gap_MJ = (ref - self.soc_end) * bat.cell_capacity_Ah * 3600.0 * ocv_mid.to(ref.dtype) * bat.n_cells / 1e6
-        corrected = oec + gap_MJ * (1.0 / egu.best_efficiency - 1.0)
+        corrected = oec + self._correction_MJ(torch.full_like(self.soc_end, self.soc_reference))
+        corrected_soc0 = oec + self._correction_MJ(self.soc0.to(self.soc_end.dtype))
         safe_oec = torch.where(oec > 0, oec, torch.full_like(oec, float("nan")))
         return CycleMetrics(
             oec_MJ=oec,
             oec_soc_corrected_MJ=corrected,
+            oec_soc0_corrected_MJ=corrected_soc0,
             fuel_L=self.fuel_kJ / 3600.0 / egu.kw_per_L_per_h,
             fuel_MJ=fuel_MJ,
             batt_chem_MJ=chem_MJ,

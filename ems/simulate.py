@@ -34,7 +34,8 @@ def simulate(cycle: Cycle, controller: Controller, soc0: float | Tensor, *,
     batch = soc.numel()
     demand = cycle.demand_tensor(device=powertrain.device, dtype=dtype)
     controller.reset(batch, device=powertrain.device, dtype=dtype)
-    acc = MetricAccumulator(powertrain, (batch,), device=powertrain.device, soc_reference=soc_reference)
+    acc = MetricAccumulator(powertrain, (batch,), device=powertrain.device, soc_reference=soc_reference,
+                            soc0=soc.double())
     traces: dict[str, list[Tensor]] = {k: [] for k in TRACE_FIELDS} if record_traces else {}
     watch = FiniteWatch(("the controller's EGU command", "soc", "fuel power"), batch, powertrain.device)
     soc0_t = soc.clone()

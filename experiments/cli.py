@@ -24,7 +24,7 @@ from experiments.io import dumps as strict_dumps
 
 log = logging.getLogger("ems")
 
-SIMULATE_KEYS = ("oec_MJ", "oec_soc_corrected_MJ", "fuel_L", "end_soc", "energy_efficiency", "traction_MJ",
+SIMULATE_KEYS = ("oec_MJ", "oec_soc_corrected_MJ", "oec_soc0_corrected_MJ", "fuel_L", "end_soc", "energy_efficiency", "traction_MJ",
                  "unmet_demand_kWh", "egu_surplus_kWh", "time_below_soc_ref_s", "engine_loss_MJ", "batt_loss_MJ",
                  "flagged_steps")
 

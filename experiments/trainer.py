@@ -164,7 +164,8 @@ class Trainer:
 
     def _metrics_of(self, sums: torch.Tensor, soc_end: torch.Tensor):
         """Whole-cycle metrics from the fused kernel's ``[R, 9]`` sums and end SoCs (the same formulas as the loop)."""
-        acc = MetricAccumulator(self.stepper.powertrain, (self.n_runs,), device=self.device)
+        acc = MetricAccumulator(self.stepper.powertrain, (self.n_runs,), device=self.device,
+                                soc0=self.batch.soc0.double())
         acc.sums.copy_(sums.T)
         acc.soc_end.copy_(soc_end)
         return acc.result()
@@ -186,7 +187,7 @@ class Trainer:
         seeds = b.seeds
         lr = b.lr_schedule(episode).to(self.dtype)
         gamma = b.gamma
-        acc = MetricAccumulator(stepper.powertrain, (n_runs,), device=self.device)
+        acc = MetricAccumulator(stepper.powertrain, (n_runs,), device=self.device, soc0=b.soc0.double())
         reward_sum = torch.zeros(n_runs, dtype=torch.float64, device=self.device)
         # the SoC reference (priced reward, deviation feature) and the time fraction (time bins) of each step
         with_ref = stepper.priced or grid.needs_reference
@@ -657,12 +658,14 @@ def summary_lines(result: TrainResult) -> list[str]:
     if result.greedy:
         oec = sum(g["oec_MJ"] for g in result.greedy) / n
         corr = sum(g["oec_soc_corrected_MJ"] for g in result.greedy) / n
+        corr0 = sum(g.get("oec_soc0_corrected_MJ", math.nan) for g in result.greedy) / n
         end = sum(g["end_soc"] for g in result.greedy) / n
-        lines.append(f"  greedy policy:  OEC {oec:.2f} MJ (SoC-corrected {corr:.2f}), end SoC {100 * end:.2f} %")
+        lines.append(f"  greedy policy:  OEC {oec:.2f} MJ (SoC-corrected to 28 % {corr:.2f}, to SoC0 {corr0:.2f}), "
+                     f"end SoC {100 * end:.2f} %")
     if result.thermostat:
         t = result.thermostat
-        lines.append(f"  thermostat:     OEC {t['oec_MJ']:.2f} MJ (SoC-corrected {t['oec_soc_corrected_MJ']:.2f}), "
-                     f"end SoC {100 * t['end_soc']:.2f} %")
+        lines.append(f"  thermostat:     OEC {t['oec_MJ']:.2f} MJ (SoC-corrected to 28 % {t['oec_soc_corrected_MJ']:.2f}, "
+                     f"to SoC0 {t.get('oec_soc0_corrected_MJ', math.nan):.2f}), end SoC {100 * t['end_soc']:.2f} %")
     if not math.isfinite(float(last.mean())):
         lines.append("  warning: non-finite efficiency")
     return lines

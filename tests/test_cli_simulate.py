@@ -106,3 +106,17 @@ def test_json_is_strict_where_a_figure_is_undefined(capsys, tmp_path, demand_cyc
     text = capsys.readouterr().out
     out = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
     assert out["energy_efficiency"] is None and out["oec_MJ"] == 0.0
+
+
+def test_both_soc_corrections_on_a_short_trace(capsys, tmp_path):
+    """On a short trace from SoC0 50 % the correction to SoC_ref credits 22 % of the pack and goes negative; the
+    correction to the run's own SoC0 (charge sustaining) stays positive."""
+    path = tmp_path / "short.csv"
+    path.write_text("time_s,power_demand_kw\n" + "".join(f"{t},{40 + (t % 7)}\n" for t in range(160)))
+    assert main(["simulate", "--cycle", str(path), "--soc0", "0.5", "--controller", "constant:0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["oec_soc_corrected_MJ"] < 0 < out["oec_MJ"] < out["oec_soc0_corrected_MJ"]
+    # the two corrections differ by the gap between SoC0 and SoC_ref alone
+    assert main(["simulate", "--cycle", str(path), "--soc0", "0.28", "--controller", "constant:0", "--json"]) == 0
+    low = json.loads(capsys.readouterr().out)
+    assert low["oec_soc_corrected_MJ"] == pytest.approx(low["oec_soc0_corrected_MJ"], rel=1e-9)
