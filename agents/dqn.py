@@ -343,6 +343,14 @@ class DQNLearners:
                 out[f"m{l}/hard_counter"] = torch.tensor(int(m["updater"].counter))
         return out
 
+    def load_weights(self, state: dict) -> None:
+        """The networks only (online and target), from a :meth:`state_dict` without replay or optimizer
+        entries (a saved ``policy.pt``): enough to act greedily, not to resume training."""
+        for l, m in enumerate(self.members):
+            prefix = f"m{l}/loss/"
+            m["loss"].load_state_dict({k[len(prefix):]: v.to(self.device) for k, v in state.items()
+                                       if k.startswith(prefix)})
+
     def load_state_dict(self, state: dict) -> None:
         self.env_steps = int(state["env_steps"])
         self.updates = int(state["updates"])

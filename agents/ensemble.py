@@ -132,6 +132,11 @@ class EnsembleAgent:
         """``[R]`` bool: runs whose learners (tables or network weights) hold a NaN or an infinity."""
         return torch.stack([g.nonfinite_runs() for g in self.groups]).any(0)
 
+    def load_weights(self, state: dict) -> None:
+        """What acting greedily needs (tables, network weights) from a saved policy's learner states."""
+        for i, g in enumerate(self.groups):
+            (g.load_weights if hasattr(g, "load_weights") else g.load_state_dict)(state[f"group{i}"])
+
     def load_state_dict(self, state: dict) -> None:
         for i, g in enumerate(self.groups):
             g.load_state_dict(state[f"group{i}"])

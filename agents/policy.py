@@ -29,27 +29,41 @@ class EnsembleController:
     The LAM's random method draws from the same ``GREEDY_EPISODE`` stream as :class:`TabularEnsemblePolicy`.
     """
 
-    def __init__(self, agent, grid: StateGrid, seeds: Tensor, name: str = "ensemble"):
-        self.agent, self.grid, self.seeds, self.name = agent, grid, seeds, name
+    def __init__(self, agent, grid: StateGrid, seeds: Tensor, name: str = "ensemble", run: int | None = None):
+        self.agent, self.grid, self.seeds, self.name, self.run = agent, grid, seeds, name, run
+        self.config: dict | None = None  # the training configuration, when loaded from a policy file
 
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
-        if batch_size != self.seeds.numel():
+        if self.run is None and batch_size != self.seeds.numel():
             raise InputError(f"a batch of {batch_size} vehicles for an ensemble of {self.seeds.numel()} runs",
                              field="--controller")
 
     @torch.no_grad()
     def __call__(self, obs: ControlInput) -> Tensor:
+        if self.run is None:
+            return self._act(obs.power_demand_kw, obs.soc, obs.soc_reference, obs.progress, obs.step)
+        # every vehicle drives run ``run``: each one's state is given to all runs, and run ``run`` answers
+        r, n = self.run, self.seeds.numel()
+        out = torch.empty_like(obs.soc)
+        for b in range(obs.soc.numel()):
+            pick = lambda x: None if x is None else x.reshape(-1)[b].expand(n) if x.dim() else x  # noqa: E731
+            out[b] = self._act(pick(obs.power_demand_kw), pick(obs.soc), pick(obs.soc_reference), pick(obs.progress),
+                               obs.step.reshape(-1)[b].expand(n))[r]
+        return out
+
+    def _act(self, p_dem, soc, ref, prog, step) -> Tensor:
         from agents.ensemble import AgentState
 
         levels = self.agent.levels_kw
         dev, dtype = levels.device, levels.dtype
-        p_dem, soc = obs.power_demand_kw.to(dev, dtype), obs.soc.to(dev, dtype)
-        ref = obs.soc_reference.to(dev, dtype) if obs.soc_reference is not None else None
-        prog = obs.progress.to(dev, dtype) if obs.progress is not None else None
+        out_dtype, out_device = soc.dtype, soc.device
+        p_dem, soc = p_dem.to(dev, dtype), soc.to(dev, dtype)
+        ref = ref.to(dev, dtype) if ref is not None else None
+        prog = prog.to(dev, dtype) if prog is not None else None
         state = AgentState(self.grid.index(p_dem, soc, ref, prog), p_dem, soc, ref, prog)
-        y = rng.uniform(self.seeds, GREEDY_EPISODE, obs.step.to(dev), rng.Purpose.LAM, 0, dtype=torch.float64)
+        y = rng.uniform(self.seeds, GREEDY_EPISODE, step.to(dev), rng.Purpose.LAM, 0, dtype=torch.float64)
         action, _ = self.agent.act(state, None, None, None, y)
-        return levels[action].to(obs.soc.dtype).to(obs.soc.device)
+        return levels[action].to(out_dtype).to(out_device)
 
 
 class TabularEnsemblePolicy:
@@ -120,8 +134,8 @@ class TabularEnsemblePolicy:
     @classmethod
     def from_state(cls, state: dict, run: int | None = None, device=None, source: str = "policy") -> "TabularEnsemblePolicy":
         if state.get("format") == ENSEMBLE_POLICY_FORMAT:
-            raise InputError("this policy holds neural (DQN) learners; its greedy evaluation is in the run's "
-                             "result.json, and ems simulate reads tabular policies only", source=source)
+            raise InputError("this policy holds neural (DQN) learners: load it with "
+                             "experiments.trainer.load_policy_file (ems simulate does)", source=source)
         try:
             if state.get("format") != POLICY_FORMAT:
                 raise KeyError("format")
@@ -166,8 +180,8 @@ def _validate(pol: "TabularEnsemblePolicy", source: str) -> None:
         raise InputError(f"LAM methods must be {runs} codes among {sorted(codes)}", source=source)
 
 
-def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
-    """``PATH`` (a policy.pt, or a training folder holding one) with an optional ``@RUN`` suffix."""
+def policy_path(spec_path: str) -> tuple[Path, int, bool]:
+    """``PATH[@RUN]`` as ``(policy file, run, whether RUN was given)``; a folder means its ``policy.pt``."""
     path_text, _, run_text = spec_path.partition("@")
     path = Path(path_text)
     if path.is_dir():
@@ -181,9 +195,16 @@ def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
                              field="--controller") from None
     if not path.is_file():
         raise InputError("no such policy file", source=str(path))
+    return path, run, bool(run_text)
+
+
+def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
+    """``PATH`` (a policy.pt, or a training folder holding one) with an optional ``@RUN`` suffix; tabular
+    policies (``experiments.trainer.load_policy_file`` reads neural ones too)."""
+    path, run, explicit = policy_path(spec_path)
     state = safe_load(path)
     pol = TabularEnsemblePolicy.from_state(state, run=run, device=device, source=str(path))
-    if not run_text and pol.n_runs > 1:
+    if not explicit and pol.n_runs > 1:
         logging.getLogger("ems.policy").warning("%s holds %d runs; using run 0 (pick another with policy:PATH@RUN)",
                                                 path, pol.n_runs)
     return pol

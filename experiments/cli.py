@@ -55,9 +55,9 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     """
     name, _, arg = spec.partition(":")
     if name == "policy":
-        from agents.policy import load_policy
+        from experiments.trainer import load_policy_file
 
-        return load_policy(arg)
+        return load_policy_file(arg)
     if name == "dp":
         from ems import dp
 

@@ -354,6 +354,41 @@ def save_policy(trainer: Trainer, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def load_policy_file(spec: str, device=None):
+    """``PATH[@RUN]`` (a ``policy.pt`` or a training folder holding one) as a greedy controller, tabular or
+    neural: a :class:`~agents.policy.TabularEnsemblePolicy`, or for ensembles with DQN learners an
+    :class:`~agents.policy.EnsembleController` over the rebuilt learners with the saved weights."""
+    from agents.policy import ENSEMBLE_POLICY_FORMAT, EnsembleController, load_policy, policy_path, safe_load
+
+    path, run, explicit = policy_path(spec)
+    state = safe_load(path)
+    if state.get("format") != ENSEMBLE_POLICY_FORMAT:
+        return load_policy(spec, device=device)
+    source = str(path)
+    try:
+        configs = [TrainConfig.from_dict(c, source=source) for c in state["configs"]]
+        seeds = [int(x) for x in state["seeds"].tolist()]
+        trainer = Trainer(RunBatch.build(configs, seeds, device=device), device=device)
+        trainer.agent.load_weights({k: {kk: vv.to(trainer.device) for kk, vv in v.items()}
+                                    for k, v in state["agent"].items()})
+    except InputError:
+        raise
+    except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
+        raise InputError(f"not a loadable ems ensemble policy ({exc.__class__.__name__}: {exc})",
+                         source=source) from None
+    bad = torch.nonzero(trainer.agent.nonfinite_runs()).flatten()
+    if bad.numel():
+        raise InputError(f"the learners hold NaN or infinite values (run {int(bad[0])})", source=source)
+    if not 0 <= run < len(seeds):
+        raise InputError(f"run {run} is not in this policy ({len(seeds)} runs)", source=source)
+    if not explicit and len(seeds) > 1:
+        log.warning("%s holds %d runs; using run 0 (pick another with policy:PATH@RUN)", path, len(seeds))
+    ctl = EnsembleController(trainer.agent, trainer.grid, trainer.batch.seeds, run=run,
+                             name=f"policy:{source}@{run}")
+    ctl.config = configs[run].to_dict()
+    return ctl
+
+
 RUN_MARKER = ".ems-run"  # in every folder this project writes into; a non-empty folder without it is refused
 
 

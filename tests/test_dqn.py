@@ -97,8 +97,24 @@ def test_mixed_ensemble_trains_from_the_cli(capsys, tmp_path, short_cycle):
     assert 0 < out["runs"][0]["greedy"]["energy_efficiency"] < 1
     policy = torch.load(tmp_path / "mixed" / "policy.pt", weights_only=True)
     assert policy["format"] == "ems-ensemble-policy-v1"
-    assert main(["simulate", "--cycle", short_cycle, "--controller", f"policy:{tmp_path / 'mixed' / 'policy.pt'}"]) == 2
-    assert "neural" in capsys.readouterr().err
+    # the saved policy drives ems simulate: run 1 gives the training's own greedy evaluation of run 1 (the
+    # same decisions; the training evaluates in float32, ems simulate in float64)
+    assert main(["simulate", "--json", "--cycle", short_cycle, "--controller",
+                 f"policy:{tmp_path / 'mixed' / 'policy.pt'}@1"]) == 0
+    sim = json.loads(capsys.readouterr().out)
+    assert sim["oec_MJ"] == pytest.approx(out["runs"][1]["greedy"]["oec_MJ"], rel=1e-6)
+    assert sim["end_soc"] == pytest.approx(out["runs"][1]["greedy"]["end_soc"], rel=1e-6)
+    assert sim["oec_MJ"] != pytest.approx(out["runs"][0]["greedy"]["oec_MJ"], rel=1e-6)  # run 0 differs
+    # a policy whose network weights are not finite is refused in one line
+    bad = tmp_path / "bad.pt"
+    for k, v in policy["agent"]["group1"].items():
+        if k.endswith("weight") and v.is_floating_point():
+            v.view(-1)[0] = float("nan")
+            break
+    torch.save(policy, bad)
+    assert main(["simulate", "--cycle", short_cycle, "--controller", f"policy:{bad}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "NaN or infinite" in err and err.count("\n") == 1
 
 
 def test_dqn_alone_from_the_cli_and_bad_settings_exit_2(capsys, tmp_path, short_cycle):
