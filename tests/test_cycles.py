@@ -77,7 +77,8 @@ def test_malformed_cycle_through_the_console_script_gives_no_traceback(tmp_path)
     proc = subprocess.run([sys.executable, "-m", "experiments.cli", "simulate", "--cycle", str(path)],
                           capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == [f"error: {path}, line 3, column 'speed_mps': non-numeric value 'x'"]
+    assert proc.stderr.strip().splitlines() == [
+        f"error: {path}, line 3, column 'speed_mps': non-numeric value 'x' (expected a plain decimal number)"]
 
 
 def test_both_formats_load(tmp_path):
