@@ -506,7 +506,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:  # a full or read-only disk, a permission, a device: one line, never a traceback
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
-        _silence_stdout()
+        if exc.filename == "stdout":
+            _silence_stdout()
         return 2
 
 
@@ -536,7 +537,10 @@ class _NamedStdout:
 
 
 def _silence_stdout() -> None:
-    """Point stdout at /dev/null, so that the interpreter's own flush at exit cannot fail again."""
+    """Point the process's stdout at /dev/null, so that the interpreter's own flush at exit cannot fail again
+    (only when stdout is the process's own: a caller that replaced ``sys.stdout`` keeps its stream)."""
+    if sys.stdout is not sys.__stdout__:
+        return
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

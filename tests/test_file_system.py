@@ -25,7 +25,8 @@ def test_stdout_on_dev_full_is_one_line_and_exit_2():
 
 
 def test_a_closed_pipe_stops_quietly():
-    p = subprocess.Popen([EMS, "schedules", "--json", "--episodes", "200000"], stdout=subprocess.PIPE,
+    # about 290 kB of JSON: more than a pipe holds, so the writer meets the closed pipe
+    p = subprocess.Popen([EMS, "schedules", "--json", "--episodes", "4000"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE)
     p.stdout.read(10)
     p.stdout.close()
