@@ -82,8 +82,10 @@ def test_simulate_trace_writes_every_step_and_sums_to_the_metrics(capsys, tmp_pa
     col = {k: [float(r[k]) for r in rows] for k in TRACE_COLUMNS}
     assert col["soc"][0] == pytest.approx(0.5)
     assert {r["guard_active"] for r in rows} <= {"0", "1"} and {r["flagged"] for r in rows} <= {"0", "1"}
-    # the per-step fuel rate integrates to the run's fuel (1 s steps)
+    # the per-step fuel rate integrates to the run's fuel, fuel and chemical battery power to its OEC (1 s steps)
     assert sum(col["fuel_rate_L_per_h"]) / 3600.0 == pytest.approx(out["fuel_L"], rel=1e-9)
+    oec = sum(f + c for f, c in zip(col["fuel_power_kw"], col["batt_chem_power_kw"])) / 1000.0
+    assert oec == pytest.approx(out["oec_MJ"], rel=1e-9)
     # power balance of each step: EGU plus battery meets the demand less what was unmet
     for p, e, b, u, s in zip(col["power_demand_kw"], col["egu_power_kw"], col["batt_power_kw"],
                              col["unmet_demand_kw"], col["egu_surplus_kw"]):
