@@ -1,7 +1,9 @@
 """Reinforcement-learning environments over the ``ems`` physics.
 
 Importing this package registers the Gymnasium id ``ems/SeriesHEV-v0``, with the batched vector env as its
-``vector_entry_point`` (``gym.make_vec(..., vectorization_mode="vector_entry_point")``).
+``vector_entry_point`` (``gym.make_vec(..., vectorization_mode="vector_entry_point")``). The TorchRL env
+and transform load on first use (``envs.SeriesHEVEnv``), so that the trainers, which need only the state
+grid and the stepper, do not pay TorchRL's import time (about 4 s here).
 """
 
 import gymnasium as gym
@@ -9,12 +11,21 @@ import gymnasium as gym
 from envs.gym_env import GYM_ID, SeriesHEVGymEnv
 from envs.gym_vector import SeriesHEVVectorEnv
 from envs.spaces import StateGrid, egu_levels_kw
-from envs.torchrl_env import SeriesHEVEnv
-from envs.transforms import TabularStateTransform
 
 if GYM_ID not in gym.registry:
     gym.register(id=GYM_ID, entry_point="envs.gym_env:SeriesHEVGymEnv",
                  vector_entry_point="envs.gym_vector:SeriesHEVVectorEnv")
+
+_LAZY = {"SeriesHEVEnv": "envs.torchrl_env", "TabularStateTransform": "envs.transforms"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'envs' has no attribute {name!r}")
+
 
 __all__ = ["GYM_ID", "SeriesHEVEnv", "SeriesHEVGymEnv", "SeriesHEVVectorEnv", "StateGrid", "TabularStateTransform",
            "egu_levels_kw"]

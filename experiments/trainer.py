@@ -660,10 +660,12 @@ def environment_info() -> dict:
     import subprocess
 
     info = {"python": platform.python_version(), "torch": torch.__version__, "platform": platform.platform()}
+    from importlib.metadata import PackageNotFoundError, version
+
     for mod in ("torchrl", "tensordict", "numpy", "gymnasium"):
-        try:
-            info[mod] = __import__(mod).__version__
-        except Exception:  # noqa: BLE001 - versions are informative only
+        try:  # the installed distribution's version: no import (TorchRL's alone takes seconds)
+            info[mod] = version(mod)
+        except PackageNotFoundError:
             info[mod] = None
     try:
         info["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
