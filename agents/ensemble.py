@@ -128,9 +128,10 @@ class EnsembleAgent:
     def state_dict(self) -> dict:
         return {f"group{i}": g.state_dict() for i, g in enumerate(self.groups)}
 
-    def nonfinite_runs(self) -> Tensor:
-        """``[R]`` bool: runs whose learners (tables or network weights) hold a NaN or an infinity."""
-        return torch.stack([g.nonfinite_runs() for g in self.groups]).any(0)
+    def first_nonfinite_run(self) -> int | None:
+        """The first run whose learners (tables or network weights) hold a NaN or an infinity, else ``None``."""
+        bad = torch.nonzero(torch.stack([g.nonfinite_runs() for g in self.groups]).any(0)).flatten()
+        return int(bad[0]) if bad.numel() else None
 
     def load_weights(self, state: dict) -> None:
         """What acting greedily needs (tables, network weights) from a saved policy's learner states."""

@@ -243,9 +243,8 @@ class Trainer:
     def _check_learners(self, episode: int) -> None:
         """Stop at the first run whose tables or network weights stopped being finite (a diverging DQN, say),
         before they reach a checkpoint, a policy or a report."""
-        bad = torch.nonzero(self.agent.nonfinite_runs()).flatten()
-        if bad.numel():
-            run = int(bad[0])
+        run = self.agent.first_nonfinite_run()
+        if run is not None:
             raise NumericalError(run, self.stepper.cycle_steps - 1, "a learner's Q-table or network weights",
                                  episode, seed=int(self.batch.seeds[run]))
 
@@ -304,9 +303,9 @@ class Trainer:
                                         for k, v in state["agent"].items()})
         except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
             raise InputError(f"checkpoint's learners do not fit this configuration ({exc})", source=source) from None
-        bad = torch.nonzero(self.agent.nonfinite_runs()).flatten()
-        if bad.numel():
-            raise InputError(f"checkpoint's learners hold NaN or infinite values (run {int(bad[0])}); it cannot be "
+        bad = self.agent.first_nonfinite_run()
+        if bad is not None:
+            raise InputError(f"checkpoint's learners hold NaN or infinite values (run {bad}); it cannot be "
                              "resumed", source=source)
         done = state.get("episodes_done")
         episodes = self.batch.base.episodes
@@ -376,9 +375,9 @@ def load_policy_file(spec: str, device=None):
     except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
         raise InputError(f"not a loadable ems ensemble policy ({exc.__class__.__name__}: {exc})",
                          source=source) from None
-    bad = torch.nonzero(trainer.agent.nonfinite_runs()).flatten()
-    if bad.numel():
-        raise InputError(f"the learners hold NaN or infinite values (run {int(bad[0])})", source=source)
+    bad = trainer.agent.first_nonfinite_run()
+    if bad is not None:
+        raise InputError(f"the learners hold NaN or infinite values (run {bad})", source=source)
     if not 0 <= run < len(seeds):
         raise InputError(f"run {run} is not in this policy ({len(seeds)} runs)", source=source)
     if not explicit and len(seeds) > 1:
