@@ -15,12 +15,14 @@ from torch import Tensor
 from agents import rng
 from agents.lam import combine
 from ems.controllers import ControlInput
-from ems.errors import InputError
+from ems.errors import MiB, InputError, check_input_file
 from envs.spaces import StateGrid
 
 POLICY_FORMAT = "ems-policy-v1"
 ENSEMBLE_POLICY_FORMAT = "ems-ensemble-policy-v1"  # ensembles with neural learners: configs + learner states
 GREEDY_EPISODE = 0  # the episode key of the random LAM's draws when a policy is evaluated
+
+MAX_TENSOR_FILE_BYTES = 4096 * MiB  # [decision] a policy or checkpoint above 4 GiB is not one of ours
 
 
 class EnsembleController:
@@ -212,6 +214,7 @@ def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
 
 def safe_load(path: Path) -> dict:
     """``torch.load`` with ``weights_only=True``: tensors and plain data only, never pickled code."""
+    check_input_file(path, max_bytes=MAX_TENSOR_FILE_BYTES, what="policy or checkpoint file")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure is a refusal

@@ -41,3 +41,33 @@ class NumericalError(RuntimeError):
                  + (f", episode {episode}" if episode is not None else "") + f", step {step}")
         super().__init__(f"numerical failure at {where}: {quantity} is not finite (NaN or infinity); "
                          "the run was stopped before it could spread into tables and reports")
+
+
+MiB = 1024 * 1024
+
+
+def check_input_file(path, *, max_bytes: int, what: str = "file") -> None:
+    """Refuse, before any read, an input that is not a regular file or is larger than ``max_bytes``.
+
+    A character device (``/dev/zero``), a FIFO or a socket would hang a reader or feed it without end, and a
+    symlink to one is followed and judged by its target; a directory or a missing path is named as such.
+    """
+    import os
+    import stat
+
+    src = str(path)
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        raise InputError(f"no such {what}", source=src) from None
+    except OSError as exc:
+        raise InputError(f"cannot read the {what} ({exc.strerror or exc.__class__.__name__})", source=src) from None
+    mode = info.st_mode
+    if not stat.S_ISREG(mode):
+        kind = ("a directory" if stat.S_ISDIR(mode) else "a character device" if stat.S_ISCHR(mode)
+                else "a block device" if stat.S_ISBLK(mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(mode)
+                else "a socket" if stat.S_ISSOCK(mode) else "not a regular file")
+        raise InputError(f"expected a regular {what}, found {kind}", source=src)
+    if info.st_size > max_bytes:
+        raise InputError(f"the {what} is {info.st_size / MiB:.1f} MiB, above the {max_bytes / MiB:.0f} MiB limit "
+                         "for this kind of input", source=src)

@@ -9,8 +9,7 @@ import torch
 from ems.cycles import Cycle
 from ems.params import TractorParams
 from envs.core import CycleStepper
-
-GYM_ID = "ems/SeriesHEV-v0"
+from envs.gym_registration import GYM_ID
 
 
 class SeriesHEVGymEnv(gym.Env):

@@ -1,7 +1,9 @@
 """``SeriesHEVEnv``: the tractor as a natively batched TorchRL environment.
 
-The env is stateless in the TorchRL sense: the per-vehicle state (``soc``, ``step_count``,
-``cycle_offset``) travels in the tensordict, the cycle and the powertrain tables are fixed buffers.
+The env is stateless in the TorchRL sense: the per-vehicle state (``soc``, ``cycle_step``,
+``cycle_offset``) travels in the tensordict, the cycle and the powertrain tables are fixed buffers. The step
+index is ``cycle_step``, not ``step_count``: that key is TorchRL's ``StepCounter``'s, which composes with
+this env.
 One episode is one pass through the cycle, starting at each vehicle's ``cycle_offset`` and wrapping
 around; its end is a *truncation*, never a termination. Partial resets follow the ``"_reset"`` mask.
 
@@ -96,14 +98,14 @@ class SeriesHEVEnv(EnvBase):
                 shape=(*b, 2), dtype=torch.float32, device=self.device,
             ),
             soc=Bounded(0.0, 1.0, shape=(*b, 1), dtype=self.state_dtype, device=self.device),
-            step_count=Bounded(0, self.cycle_steps, shape=(*b, 1), dtype=torch.long, device=self.device),
+            cycle_step=Bounded(0, self.cycle_steps, shape=(*b, 1), dtype=torch.long, device=self.device),
             cycle_offset=Bounded(0, self.cycle_steps - 1, shape=(*b, 1), dtype=torch.long, device=self.device),
             flow=flow,
             shape=b, device=self.device,
         )
         self.state_spec = Composite(
             soc=self.observation_spec["soc"].clone(),
-            step_count=self.observation_spec["step_count"].clone(),
+            cycle_step=self.observation_spec["cycle_step"].clone(),
             cycle_offset=self.observation_spec["cycle_offset"].clone(),
             shape=b, device=self.device,
         )
@@ -113,34 +115,34 @@ class SeriesHEVEnv(EnvBase):
         self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=b,
                                    device=self.device)
 
-    def _observation(self, soc, step_count, cycle_offset):
-        p_dem = self.stepper.demand(step_count.squeeze(-1), cycle_offset.squeeze(-1))
+    def _observation(self, soc, cycle_step, cycle_offset):
+        p_dem = self.stepper.demand(cycle_step.squeeze(-1), cycle_offset.squeeze(-1))
         return torch.stack([p_dem.float(), soc.squeeze(-1).float()], dim=-1)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         b = self.batch_size
         soc = self.soc0.unsqueeze(-1)
-        step_count = torch.zeros((*b, 1), dtype=torch.long, device=self.device)
+        cycle_step = torch.zeros((*b, 1), dtype=torch.long, device=self.device)
         offset = self.cycle_offset.unsqueeze(-1)
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         if mask is not None and "soc" in tensordict.keys():
             mask = mask.reshape(*b, 1)
             soc = torch.where(mask, soc, tensordict["soc"])
-            step_count = torch.where(mask, step_count, tensordict["step_count"])
+            cycle_step = torch.where(mask, cycle_step, tensordict["cycle_step"])
             offset = torch.where(mask, offset, tensordict["cycle_offset"])
         zeros = torch.zeros((*b, 1), dtype=self.state_dtype, device=self.device)
         flow = {k: zeros.clone() for k in FLOW_KEYS}
         flow["executed_action"] = torch.zeros(b, dtype=torch.long, device=self.device)
         flow["guard_active"] = torch.zeros((*b, 1), dtype=torch.bool, device=self.device)
         done = torch.zeros((*b, 1), dtype=torch.bool, device=self.device)
-        return self._state_td(soc, step_count, offset, flow, done)
+        return self._state_td(soc, cycle_step, offset, flow, done)
 
-    def _state_td(self, soc, step_count, offset, flow: dict, truncated, reward=None) -> TensorDict:
+    def _state_td(self, soc, cycle_step, offset, flow: dict, truncated, reward=None) -> TensorDict:
         b = self.batch_size
         out = {
-            "observation": self._observation(soc, step_count, offset),
+            "observation": self._observation(soc, cycle_step, offset),
             "soc": soc,
-            "step_count": step_count,
+            "cycle_step": cycle_step,
             "cycle_offset": offset,
             "flow": TensorDict(flow, batch_size=b, device=self.device),
             "done": truncated,
@@ -155,13 +157,13 @@ class SeriesHEVEnv(EnvBase):
         b = self.batch_size
         action = tensordict["action"].reshape(b)
         soc = tensordict["soc"].reshape(b)
-        step_count = tensordict["step_count"]
+        cycle_step = tensordict["cycle_step"]
         offset = tensordict["cycle_offset"]
-        p_dem = self.stepper.demand(step_count.reshape(b), offset.reshape(b))
-        ref = (self.stepper.soc_reference(self.soc0, self.stepper.progress_at(step_count.reshape(b), offset.reshape(b)))
+        p_dem = self.stepper.demand(cycle_step.reshape(b), offset.reshape(b))
+        ref = (self.stepper.soc_reference(self.soc0, self.stepper.progress_at(cycle_step.reshape(b), offset.reshape(b)))
                if self.stepper.priced else None)
         flow, reward, executed = self.stepper.transition(soc, p_dem, action, ref)
-        next_count = step_count + 1
+        next_count = cycle_step + 1
         soc_next = flow.soc_next.unsqueeze(-1)
         truncated = next_count >= self.cycle_steps
         record = {k: getattr(flow, k).unsqueeze(-1) for k in FLOW_KEYS}

@@ -323,6 +323,9 @@ def cmd_train(args) -> int:
 
         out = Path("runs") / f"{Path(config.cycle).stem}__{'+'.join(learners).replace(':', '')}__{args.seed}__" \
                              f"{int(_time.time())}"
+    from experiments.preflight import check_training
+
+    check_training([(config, args.runs)], force=args.force)
     seeds = [args.seed + i for i in range(args.runs)]
     result = train([config] * args.runs, seeds, out, resume=args.resume, device=_device(args.device),
                    progress=not args.quiet and not args.json, checkpoint_every=args.checkpoint_every,
@@ -428,6 +431,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the per-episode metrics of every run as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--device", help="torch device (default cpu)")
+    p.add_argument("--force", action="store_true",
+                   help="skip the memory preflight (the estimate of the arrays against the available memory)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("sweep", help="a study file's grid x seeds, trained as batches, with a summary table")
@@ -445,6 +450,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gpus-per-shard", type=float, help="ray: GPUs each shard asks for; it then trains on its GPU "
                                                         "(default 0)")
     p.add_argument("--max-retries", type=nonnegative_int, help="ray: retries of a shard whose worker dies (default 3)")
+    p.add_argument("--force", action="store_true",
+                   help="skip the memory preflight (the estimate of the arrays against the available memory)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=lambda a: __import__("experiments.study", fromlist=["cmd_sweep"]).cmd_sweep(a))

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import yaml
 
-from ems.errors import InputError
+from ems.errors import MiB, InputError, check_input_file
 from experiments.config import BATCH_KEYS, MAX_SEED, TrainConfig, config_labels
 from experiments.io import atomic_write_json, atomic_write_text
 from experiments.stats import summarize
@@ -39,6 +39,10 @@ from experiments.trainer import RunLock, TrainResult, environment_info, train
 from experiments.io import dumps as strict_dumps
 
 STUDY_DIR = Path(__file__).with_name("studies")
+MAX_STUDY_FILE_BYTES = 1 * MiB  # [decision] bounds on a study file: its size, its nesting, its grid
+MAX_STUDY_DEPTH = 4  # file -> table -> list of values -> value (a schedule's list of pieces at most)
+MAX_GRID_POINTS = 10_000  # configurations; the paper's largest study has 9
+MAX_SEEDS = 100_000  # seeds per configuration; the paper uses 25
 
 
 @dataclass
@@ -58,8 +62,7 @@ def load_study(path: str | Path) -> Study:
     """Read and validate a study file; every mistake names the file and field."""
     path = Path(path)
     src = str(path)
-    if not path.is_file():
-        raise InputError("no such study file", source=src)
+    check_input_file(path, max_bytes=MAX_STUDY_FILE_BYTES, what="study file")
     text = path.read_text(encoding="utf-8", errors="replace")
     try:
         if path.suffix.lower() == ".toml":
@@ -68,13 +71,27 @@ def load_study(path: str | Path) -> Study:
             data = yaml.safe_load(text)
         else:
             raise InputError("expected a .toml, .yaml or .yml study file", source=src)
+    except RecursionError:
+        raise InputError(f"nested too deeply to parse (a study file needs {MAX_STUDY_DEPTH} levels at most)",
+                         source=src) from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML ({exc})", source=src) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         raise InputError(f"not valid YAML ({getattr(exc, 'problem', None) or exc.__class__.__name__})", source=src,
                          line=mark.line + 1 if mark is not None else None) from None
+    depth = _nesting_depth(data)
+    if depth > MAX_STUDY_DEPTH:
+        raise InputError(f"nested {depth} levels deep; a study file needs {MAX_STUDY_DEPTH} at most", source=src)
     return study_from_dict(data, src)
+
+
+def _nesting_depth(value, limit: int = MAX_STUDY_DEPTH + 1) -> int:
+    """Levels of tables and lists in ``value`` (a scalar is 0), counted no further than ``limit``."""
+    if limit <= 0 or not isinstance(value, (dict, list)):
+        return 0
+    items = value.values() if isinstance(value, dict) else value
+    return 1 + max((_nesting_depth(v, limit - 1) for v in items), default=0)
 
 
 def study_from_dict(data, src: str = "study") -> Study:
@@ -98,6 +115,9 @@ def study_from_dict(data, src: str = "study") -> Study:
         raise InputError(f"expected a whole number >= 0, got {seed0!r}", source=src, field="study.seed0")
     if isinstance(seeds_spec, bool):
         seeds_spec = None
+    count = seeds_spec if isinstance(seeds_spec, int) else len(seeds_spec) if isinstance(seeds_spec, list) else 0
+    if count > MAX_SEEDS:
+        raise InputError(f"{count} seeds; at most {MAX_SEEDS} per study file", source=src, field="study.seeds")
     if isinstance(seeds_spec, int) and 1 <= seeds_spec and seed0 + seeds_spec <= MAX_SEED:
         seeds = [seed0 + i for i in range(seeds_spec)]
     elif isinstance(seeds_spec, list) and seeds_spec and all(isinstance(s, int) and not isinstance(s, bool)
@@ -112,6 +132,11 @@ def study_from_dict(data, src: str = "study") -> Study:
     for k in keys:
         if not isinstance(grid[k], list) or not grid[k]:
             raise InputError("a grid entry needs a non-empty list of values", source=src, field=f"grid.{k}")
+    points = math.prod(len(grid[k]) for k in keys)
+    if points > MAX_GRID_POINTS:
+        sizes = " x ".join(f"{len(grid[k])} ({k})" for k in keys)
+        raise InputError(f"the grid has {sizes} = {points} points; at most {MAX_GRID_POINTS} per study file",
+                         source=src, field="grid")
     configs = []
     for combo in itertools.product(*(grid[k] for k in keys)):
         fields_ = dict(base)
@@ -242,6 +267,11 @@ def cmd_sweep(args) -> int:
     if args.backend != "ray" and given:
         raise InputError("applies to --backend ray only", field="--" + next(iter(given)).replace("_", "-"))
     progress = not args.quiet and not args.json
+    if args.backend != "ray":  # Ray shards are sized and placed by the cluster
+        from experiments.preflight import check_training
+
+        check_training([(study.configs[g[0]], len(g) * len(study.seeds)) for g in batch_groups(study.configs)],
+                       force=args.force, runs_flag="runs (configurations x seeds)", episodes_flag="episodes")
     with RunLock(out):
         if args.backend == "ray":
             from experiments.ray_backend import run_study_ray

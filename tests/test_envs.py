@@ -66,7 +66,7 @@ def test_truncation_at_cycle_end_and_partial_reset(demand_cycle):
     # reset only vehicle 1
     td["_reset"] = torch.tensor([[False], [True], [False]])
     td = env.reset(td)
-    assert td["step_count"].squeeze(-1).tolist() == [5, 0, 5]
+    assert td["cycle_step"].squeeze(-1).tolist() == [5, 0, 5]
     assert float(td["soc"][1]) == pytest.approx(0.5)
     assert torch.equal(td["soc"][[0, 2]], soc_end[[0, 2]])
 
@@ -152,3 +152,22 @@ def test_vector_env_partial_reset_and_bad_actions():
         env.step(np.array([0, 11, 0]))
     with pytest.raises(ValueError, match="not in"):
         env.step(np.array([0, 0]))
+
+
+def test_torchrl_step_counter_composes_without_touching_our_state(demand_cycle):
+    # our step index is `cycle_step`; TorchRL's StepCounter writes `step_count`, and must not change a reward
+    from torchrl.envs import StepCounter
+
+    torch.manual_seed(0)
+    actions = torch.randint(0, 11, (12, 2))
+    cycle = demand_cycle([20.0, 80.0, 150.0, 5.0, 60.0, 120.0, 40.0, 90.0, 10.0, 70.0])
+    plain = SeriesHEVEnv(num_envs=2, cycle=cycle, soc0=0.5)
+    counted = TransformedEnv(SeriesHEVEnv(num_envs=2, cycle=cycle, soc0=0.5), StepCounter(max_steps=7))
+    td_a, td_b = plain.reset(), counted.reset()
+    for k in range(6):
+        td_a["action"], td_b["action"] = actions[k], actions[k]
+        td_a, td_b = plain.step(td_a), counted.step(td_b)
+        assert torch.equal(td_a["next", "reward"], td_b["next", "reward"])
+        assert td_b["next", "step_count"].flatten().tolist() == [k + 1] * 2
+        assert torch.equal(td_a["next", "cycle_step"], td_b["next", "cycle_step"])
+        td_a, td_b = td_a["next"], td_b["next"]

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ems.errors import InputError
+from ems.errors import MiB, InputError, check_input_file
 from ems.params import MotorParams, SupervisorParams, VehicleParams
 from ems.physics import traction_demand
 
@@ -93,6 +93,7 @@ def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams 
         raise InputError(
             f"no such cycle file (built-in cycles: {', '.join(BUILTIN_CYCLES)})", source=str(path)
         )
+    check_input_file(path, max_bytes=MAX_CYCLE_FILE_BYTES, what="cycle file")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
@@ -176,6 +177,7 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
 
 
 _PLAIN_NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*")
+MAX_CYCLE_FILE_BYTES = 64 * MiB  # [decision] about 3 M rows of `time_s,power_demand_kw`: 5 weeks at 1 s
 MAX_SPEED_MPS = 50.0  # [decision] 180 km/h: far above any towing tractor, below any overflow of the physics
 MAX_TOWED_MASS_KG = 1.0e6  # [decision] 1000 t: above the heaviest aircraft (about 640 t)
 
