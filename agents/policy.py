@@ -195,8 +195,7 @@ def policy_path(spec_path: str) -> tuple[Path, int, bool]:
         except ValueError:
             raise InputError(f"expected policy:PATH@RUN with a whole-number RUN, got {spec_path!r}",
                              field="--controller") from None
-    if not path.is_file():
-        raise InputError("no such policy file", source=str(path))
+    check_input_file(path, max_bytes=MAX_TENSOR_FILE_BYTES, what="policy file")
     return path, run, bool(run_text)
 
 

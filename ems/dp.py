@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 from ems.controllers import ControlInput
 from ems.cycles import Cycle
 from ems.errors import InputError
+from ems.resources import Need, require
 from ems.jit import compile_notice
 from ems.jit import numba as nb
 from ems.params import TractorParams
@@ -92,10 +93,15 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
     if terminal_mode not in ("at_least", "equal"):
         raise InputError(f"terminal mode must be at_least or equal, got {terminal_mode!r}", field="dp")
     dtype = torch.float64
+    n = int(round((soc_max - soc_min) / soc_step)) + 1
+    n_act_estimate = n_levels if levels_kw is None else int(levels_kw.numel())
+    # the policy table (int16, steps x grid) and one step's float64 working arrays (grid x actions, a dozen)
+    require([Need("the DP policy table", 2.0 * len(cycle) * n, f"dp:{soc_step:g} (the SoC grid step)"),
+                       Need("the DP step's working arrays", 8.0 * 12 * n * n_act_estimate,
+                            f"dp:{soc_step:g} (the SoC grid step)")], force_flag=None)
     pt = Powertrain(params, device=device, dtype=dtype)
     dev = pt.device
     target = params.supervisor.soc_ref if terminal_soc is None else terminal_soc
-    n = int(round((soc_max - soc_min) / soc_step)) + 1
     grid = soc_min + soc_step * torch.arange(n, device=dev, dtype=dtype)
     if levels_kw is None:
         levels_kw = torch.linspace(0.0, params.egu.max_power_kw, n_levels, device=dev, dtype=dtype)

@@ -119,8 +119,15 @@ def _device(text: str | None) -> torch.device:
         dev = torch.device(text)
     except RuntimeError:
         raise InputError(f"unknown device {text!r}", field="--device") from None
+    if dev.type not in ("cpu", "cuda", "mps"):  # meta, xpu, ...: tensors there cannot run our steps
+        raise InputError(f"expected cpu, cuda[:N] or mps, got {text!r}", field="--device")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise InputError("CUDA was asked for but is not available on this machine", field="--device")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise InputError(f"this machine has {torch.cuda.device_count()} CUDA device(s); {text!r} is not one",
+                         field="--device")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise InputError("MPS was asked for but is not available on this machine", field="--device")
     return dev
 
 
@@ -356,6 +363,11 @@ def cmd_schedules(args) -> int:
 
     names = args.learner or ["exd", "sbd", "rbd"]
     specs = [ScheduleSpec.parse(n) for n in names]
+    from ems.resources import Need, require
+
+    # Python lists of floats: about 100 bytes per episode and learner once the JSON text is counted
+    require([Need("the schedule table", 100.0 * args.episodes * (len(specs) + 1), f"--episodes {args.episodes}")],
+            force_flag=None)
     episodes = list(range(1, args.episodes + 1))
     table = {s.label: [s.value_at(k) for k in episodes] for s in specs}
     if args.plot:

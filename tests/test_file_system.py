@@ -53,3 +53,57 @@ def test_a_full_disk_while_writing_keeps_the_earlier_file_and_names_the_new_one(
     assert main(["simulate", "--controller", "constant:0", "--plot", str(png)]) == 2
     out = capsys.readouterr().err
     assert out == f"error: {png}: No space left on device\n" and not png.exists()
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    """A real tmpfs of a chosen size (root only; skipped cleanly where mounting is not allowed)."""
+    mount_point = tmp_path / "disk"
+    mount_point.mkdir()
+    mounted = []
+
+    def mount(size_bytes: int, remount: bool = False):
+        size_kb = -(-size_bytes // 4096) * 4
+        opts = (["-o", f"remount,size={size_kb}k"] if remount else ["-o", f"size={size_kb}k"])
+        p = subprocess.run(["mount", "-t", "tmpfs", *opts, "tmpfs", str(mount_point)], capture_output=True,
+                           text=True)
+        if p.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here ({p.stderr.strip() or 'mount failed'})")
+        mounted.append(True)
+        return mount_point
+
+    yield mount
+    if mounted:
+        subprocess.run(["umount", str(mount_point)], capture_output=True)
+
+
+def test_enospc_on_a_real_small_disk_keeps_the_last_checkpoint_and_resume_gives_identical_results(
+        tmp_path, small_tmpfs):
+    from conftest import write_cycle_slice
+
+    from agents.policy import safe_load
+
+    cycle = write_cycle_slice(tmp_path, 240)
+    base = [EMS, "train", "--episodes", "3", "--runs", "64", "--cycle", cycle, "--quiet", "--no-tensorboard",
+            "--checkpoint-every", "1", "--json"]
+    ref = subprocess.run([*base, "--out", str(tmp_path / "ref")], capture_output=True, text=True, timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    ckpt_bytes = (tmp_path / "ref" / "checkpoint.pt").stat().st_size
+    config_bytes = (tmp_path / "ref" / "config.json").stat().st_size
+    # room for the config and one and a half checkpoints: the second checkpoint's temporary file cannot fit
+    disk = small_tmpfs(config_bytes + int(1.5 * ckpt_bytes) + 16 * 4096)
+    run = disk / "run"
+    full = subprocess.run([*base, "--out", str(run)], capture_output=True, text=True, timeout=300)
+    assert full.returncode != 0 and "Traceback" not in full.stderr, full.stderr
+    assert full.stderr.startswith("error: ") and full.stderr.count("\n") == 1, full.stderr
+    assert "No space left on device" in full.stderr and str(run) in full.stderr
+    state = safe_load(run / "checkpoint.pt")  # the last good checkpoint, whole
+    assert state["episodes_done"] == 1
+    assert not [p.name for p in run.iterdir() if p.name.endswith(".tmp") or p.name.startswith(".tmp")]
+    small_tmpfs(4 * ckpt_bytes + config_bytes + 64 * 4096 + 2 * 1024 * 1024, remount=True)  # space freed
+    resumed = subprocess.run([*base, "--out", str(run), "--resume"], capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    import json
+
+    a, b = json.loads(ref.stdout), json.loads(resumed.stdout)
+    assert a["runs"] == b["runs"]
