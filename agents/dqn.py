@@ -3,7 +3,7 @@
 Each of the ``R`` runs of a batch has its own Q-network, target network, replay buffer, optimizer state
 and exploration schedule; they are held as stacked tensors so that one call serves all runs:
 
-* the Q-network is TorchRL's :class:`~torchrl.modules.MLP` whose layers are :class:`StackedLinear`
+* the Q-network is TorchRL's :class:`~torchrl.modules.MLP` whose layers are :class:`~agents.dqn_modules.StackedLinear`
   (weights ``[R, out, in]``, evaluated with batched matrix products), wrapped in a
   :class:`~torchrl.modules.QValueActor`;
 * the loss is :class:`~torchrl.objectives.DQNLoss` (double DQN optional) with ``reduction="none"``: the
@@ -29,122 +29,23 @@ two make the same updates).
 from __future__ import annotations
 
 import logging
-import math
 import warnings
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from agents import rng
+from agents.dqn_modules import RunSampler, StackedLinear
+from agents.dqn_settings import DQNSettings
 from agents.schedules import BatchedSchedule
 
 # TorchRL logs storage initializations at INFO on stdout, which would corrupt ``--json`` outputs
 logging.getLogger("torchrl").setLevel(max(logging.WARNING, logging.getLogger("torchrl").level))
-
-
-@dataclass(frozen=True)
-class DQNSettings:
-    """Hyperparameters shared by every run of a batch (they fix shapes and the optimizer)."""
-
-    hidden: tuple[int, ...] = (64, 64)
-    input: str = "features"  # normalized [P_dem, SoC], or the one-hot tabular state code
-    lr: float = 1e-3
-    optimizer: str = "adam"
-    batch_size: int = 32
-    buffer_size: int = 20000
-    learning_starts: int = 500  # env steps before the first update
-    train_every: int = 1  # env steps between updates
-    target: str = "soft"
-    tau: float = 0.01  # soft target update rate
-    target_every: int = 1000  # hard target update period (updates)
-    double_dqn: bool = False
-    reward_scale: float = 0.01  # the network learns Q * reward_scale; values are reported unscaled
-    bias: bool = True
-    init: str = "default"
-
-
-class StackedLinear(nn.Module):
-    """``R`` independent linear layers: ``x [R, B, in] -> [R, B, out]`` in one batched matrix product.
-
-    A drop-in ``layer_class`` for :class:`torchrl.modules.MLP`.
-    """
-
-    def __init__(self, in_features: int, out_features: int, bias: bool = True, device=None, dtype=None, *,
-                 n_runs: int):
-        super().__init__()
-        self.in_features, self.out_features, self.n_runs = in_features, out_features, n_runs
-        kw = dict(device=device, dtype=dtype)
-        self.weight = nn.Parameter(torch.zeros(n_runs, out_features, in_features, **kw))
-        self.bias = nn.Parameter(torch.zeros(n_runs, out_features, **kw)) if bias else None
-
-    def reset_run(self, run: int, generator: torch.Generator) -> None:
-        """``nn.Linear``'s initialization for one run, from that run's generator."""
-        bound = 1.0 / math.sqrt(self.in_features) if self.in_features > 0 else 0.0
-        with torch.no_grad():
-            w = torch.empty(self.out_features, self.in_features, dtype=torch.float64)
-            w.uniform_(-bound, bound, generator=generator)
-            self.weight[run].copy_(w)
-            if self.bias is not None:
-                b = torch.empty(self.out_features, dtype=torch.float64).uniform_(-bound, bound, generator=generator)
-                self.bias[run].copy_(b)
-
-    def forward(self, x: Tensor) -> Tensor:
-        y = torch.bmm(x, self.weight.transpose(1, 2))
-        return y if self.bias is None else y + self.bias.unsqueeze(1)
-
-    def extra_repr(self) -> str:
-        return f"runs={self.n_runs}, in={self.in_features}, out={self.out_features}, bias={self.bias is not None}"
-
-
-class RunSampler(Sampler):
-    """Minibatch indices for a ``[time, run]`` storage: each run samples its own column with its own seed.
-
-    Before each ``sample`` the learner sets :attr:`key` to ``(episode, step)``; the draw for run ``r`` and
-    slot ``k`` is ``hash(seed_r, episode, step, REPLAY, lane_base + k) mod filled``.
-    """
-
-    def __init__(self, seeds: Tensor, per_run: int, lane_base: int = 0):
-        super().__init__()
-        self.seeds = seeds
-        self.per_run = per_run
-        self.lane_base = lane_base
-        self.key = (0, 0)
-
-    def sample(self, storage, batch_size: int):
-        n_runs = self.seeds.numel()
-        if batch_size != n_runs * self.per_run:
-            raise ValueError(f"batch of {batch_size} for {n_runs} runs x {self.per_run}")
-        filled = len(storage)  # time slots written (each holds every run)
-        if filled <= 0:
-            raise RuntimeError("the replay buffer is empty")
-        episode, step = self.key
-        lanes = torch.arange(self.lane_base, self.lane_base + self.per_run, device=self.seeds.device)
-        h = rng.hash_keys(self.seeds.unsqueeze(-1), episode, step, rng.Purpose.REPLAY, lanes)  # [R, K]
-        time_idx = rng.to_index(h, filled).reshape(-1)
-        run_idx = torch.arange(n_runs, device=self.seeds.device).repeat_interleave(self.per_run)
-        return (time_idx, run_idx), {}
-
-    def _empty(self):
-        pass
-
-    def dumps(self, path):
-        pass
-
-    def loads(self, path):
-        pass
-
-    def state_dict(self) -> dict:
-        return {}
-
-    def load_state_dict(self, state_dict) -> None:
-        pass
 
 
 def make_q_network(n_runs: int, in_features: int, n_actions: int, settings: DQNSettings, device=None) -> MLP:
@@ -200,6 +101,7 @@ class DQNLearners:
         self.in_features = n_states if s.input == "one_hot" else 2 + len(self.extra_inputs)
         self.env_steps = 0
         self.updates = 0
+        self._reset_stats()
         self.members = [self._make_member(l, gamma) for l in range(self.n_learners)]
 
     # --- construction ------------------------------------------------------------------------------------
@@ -275,6 +177,9 @@ class DQNLearners:
         for l in range(self.n_learners):
             q = self.q_values(x, l)
             greedy_q, greedy = q.max(-1)
+            if theta is not None:  # a training step: the episode's mean max-Q (the greedy evaluation is not counted)
+                self._stats["max_q"] += greedy_q.double() / self.n_learners
+                self._stat_steps += 1.0 / self.n_learners
             if theta is None:
                 a = greedy
             else:
@@ -308,11 +213,43 @@ class DQNLearners:
             objective = 0.5 * loss.mean(-1).sum()
             m["opt"].zero_grad(set_to_none=True)
             objective.backward()
+            self._record_update(loss.detach(), m["opt"], len(self.members))
             m["opt"].step()
             if m["updater"] is not None:
                 m["updater"].step()
         if ready:
             self.updates += 1
+            self._stat_updates += 1
+
+    # --- what the logs show: per-run means over an episode's updates (read-only: no number changes) ---------
+    def _reset_stats(self) -> None:
+        zeros = lambda: torch.zeros(self.n_runs, dtype=torch.float64, device=self.device)  # noqa: E731
+        self._stats = {"loss": zeros(), "td_error": zeros(), "grad_norm": zeros(), "max_q": zeros()}
+        self._stat_updates = 0
+        self._stat_steps = 0.0
+
+    def _record_update(self, loss: Tensor, opt: torch.optim.Optimizer, n_members: int) -> None:
+        """One gradient step's figures per run: loss (the network's scaled units), |TD error| (unscaled, kW of
+        reward) and the gradient norm of the run's own parameters, before the optimizer step."""
+        self._stats["loss"] += loss.mean(-1).double() / n_members
+        self._stats["td_error"] += loss.sqrt().mean(-1).double() / self.settings.reward_scale / n_members
+        sq = torch.zeros(self.n_runs, dtype=torch.float64, device=self.device)
+        for p in (p for group in opt.param_groups for p in group["params"]):  # what the step will move
+            if p.grad is not None and p.dim() >= 1 and p.shape[0] == self.n_runs:
+                sq += p.grad.detach().double().flatten(1).pow(2).sum(1)
+        self._stats["grad_norm"] += sq.sqrt() / n_members
+
+    def take_episode_stats(self) -> dict[str, Tensor]:
+        """``dqn_loss``, ``dqn_td_error``, ``dqn_grad_norm`` (means over the episode's updates, absent before
+        the first) and ``dqn_max_q`` (mean over its training steps), each ``[R]``; then starts afresh."""
+        out = {}
+        if self._stat_updates:
+            for k in ("loss", "td_error", "grad_norm"):
+                out[f"dqn_{k}"] = self._stats[k] / self._stat_updates
+        if self._stat_steps:
+            out["dqn_max_q"] = self._stats["max_q"] / self._stat_steps
+        self._reset_stats()
+        return out
 
     def nonfinite_runs(self) -> Tensor:
         """``[R]`` bool: runs any of whose members' network weights (online or target) hold a NaN or infinity."""

@@ -121,6 +121,16 @@ class EnsembleAgent:
                     step=step)
             start = stop
 
+    def take_episode_stats(self) -> dict[str, Tensor]:
+        """The learners' own per-episode figures for the logs (DQN loss, TD error, gradient norm, max-Q), each
+        ``[R]`` and averaged over the groups that report it; empty for tabular ensembles."""
+        found: dict[str, list[Tensor]] = {}
+        for g in self.groups:
+            take = getattr(g, "take_episode_stats", None)
+            for k, v in (take() if take is not None else {}).items():
+                found.setdefault(k, []).append(v)
+        return {k: torch.stack(v).mean(0) for k, v in found.items()}
+
     def theta(self, episode: int) -> Tensor:
         """Exploration probability ``[R, L]`` of every learner at ``episode``."""
         return torch.cat([g.theta(episode) for g in self.groups], dim=-1)

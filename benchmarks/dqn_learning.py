@@ -10,8 +10,8 @@ import argparse
 import json
 import time
 
-from experiments.config import TrainConfig
-from experiments.trainer import train
+from experiments.training import TrainConfig
+from experiments.training import train
 
 
 def main() -> None:

@@ -20,9 +20,9 @@ import ems.cycles
 from ems import ecms
 from ems.metrics import shortfall_charged_oec
 from ems.simulate import simulate
-from experiments.config import RunBatch, TrainConfig
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer
 from experiments.stats import paired, summarize
-from experiments.trainer import Trainer
+from experiments.tables import md_table
 
 LEARN_CYCLE = "tow1"
 UNSEEN_CYCLES = ("tow2", "tow3", "tow4")
@@ -75,7 +75,6 @@ def charged_oec(rows: list[dict]) -> np.ndarray:
 
 def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[float, ...]) -> list[dict]:
     """The trained runs' frozen greedy policies on ``cycle`` from each SoC0: rows ``[socs * seeds]``."""
-    from experiments.reproduce import frozen_trainer
 
     seeds = trainer.batch.seeds.tolist()
     if trainer.learners is not None:  # tabular: the tables in a trainer on the other cycle
@@ -152,8 +151,6 @@ def best_entry(e7: dict) -> str:
 
 def report_lines(e7: dict) -> list[str]:
     """The E7 section of report.md."""
-    from experiments.report import md_table
-
     cells = [f"{c}@{s:g}" for c in (LEARN_CYCLE,) + UNSEEN_CYCLES for s in SOCS]
 
     def fmt(d: dict) -> str:

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from ems.cycles import Cycle  # noqa: E402
 from ems.simulate import SimulationResult  # noqa: E402
-from experiments.io import atomic_savefig  # noqa: E402
+from experiments.training.io import atomic_savefig  # noqa: E402
 
 
 def plot_simulation(result: SimulationResult, cycle: Cycle, path: str | Path, title: str = "", vehicle: int = 0,

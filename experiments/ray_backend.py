@@ -213,7 +213,7 @@ class _Ledger:
         self.write(force=True)
 
     def write(self, force: bool = False) -> None:
-        from experiments.io import atomic_write_json
+        from experiments.training.io import atomic_write_json
 
         if self._dirty and (force or time.monotonic() - self._written > 0.2):
             atomic_write_json(self.path, {"shards": self.shards})
@@ -232,7 +232,7 @@ def run_study_ray(study, out_dir: Path, *, address: str | None = None, engine: s
     from tqdm.auto import tqdm
 
     from experiments import sharding
-    from experiments.config import ENGINES
+    from experiments.training import ENGINES
 
     out_dir = Path(out_dir)
     if engine not in ENGINES:

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from agents.schedules import ScheduleSpec
-from experiments.io import atomic_savefig, atomic_write_json, atomic_write_text
+from experiments.training.io import atomic_savefig, atomic_write_json, atomic_write_text
 from experiments.stats import band, paired, summarize
+from experiments.tables import md_table
 
 
 def beyond_lines(e7: dict) -> list[str]:
@@ -23,12 +24,6 @@ PAPER = {
     "e4_w_minus_exd": 1.15, "e4_min_margin": 0.5, "e6_min_saving": 1.04, "e6_max_saving": 2.61,
 }
 ALPHA = 0.05
-
-
-def md_table(headers: list[str], rows: list[list]) -> str:
-    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(out)
 
 
 def pct(x: float, nd: int = 2) -> str:

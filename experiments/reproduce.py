@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +18,9 @@ import torch
 import ems.cycles
 from ems import dp
 from ems.simulate import simulate
-from experiments.config import RunBatch, TrainConfig
 from experiments.stats import paired, summarize
 from experiments.study import ConfigResult, Study, builtin_study, run_study
-from experiments.trainer import RunLock, Trainer, environment_info
+from experiments.training import RunLock, TrainConfig, Trainer, environment_info, frozen_trainer
 
 log = logging.getLogger("ems.reproduce")
 
@@ -61,17 +60,6 @@ def _find(results: list[ConfigResult], **fields) -> ConfigResult:
         if all(getattr(r.config, k) == v for k, v in fields.items()):
             return r
     raise KeyError(fields)
-
-
-def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor, cycle: str, socs: tuple[float, ...],
-                   device=None) -> Trainer:
-    """A trainer on ``cycle`` holding trained tables ``q`` ``[seeds, L, S, A]`` once per initial SoC (runs
-    ordered SoC-major), as if it had trained its ``config.episodes`` episodes there."""
-    configs = [replace(config, cycle=cycle, soc0=s) for s in socs for _ in seeds]
-    tr = Trainer(RunBatch.build(configs, [seed for _ in socs for seed in seeds], device=device))
-    tr.learners.q.copy_(q.repeat(len(socs), 1, 1, 1))
-    tr.episodes_done = config.episodes
-    return tr
 
 
 def _policy_trainer(result: ConfigResult, cycle: str, socs: tuple[float, ...], device=None) -> Trainer:
@@ -130,7 +118,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
     t0 = time.perf_counter()
     with RunLock(out_dir):
         study = paper_study(budget)
-        results = run_study(study, out_dir / "study", backend=engine, progress=progress, resume=resume)
+        results = run_study(study, out_dir / "study", engine=engine, progress=progress, resume=resume)
         t_train = time.perf_counter() - t0
         data = analyse(results, budget)
         data["dp"] = dp_optimum(budget, progress)

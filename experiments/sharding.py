@@ -29,10 +29,10 @@ import torch
 import ems.cycles
 from agents.policy import safe_load
 from ems.errors import InputError, NumericalError
-from experiments.config import RunBatch, TrainConfig
-from experiments.io import atomic_write_bytes, atomic_write_json
 from experiments.study import ConfigResult, Study, batch_groups
-from experiments.trainer import EPISODE_KEYS, TensorBoardLog, Trainer, TrainResult, environment_info, save_policy
+from experiments.training import (EPISODE_KEYS, RunBatch, TensorBoardLog, TrainConfig, Trainer, TrainResult,
+                                  environment_info, learner_weights, save_ensemble_policy, save_tabular_policy)
+from experiments.training.io import atomic_write_bytes, atomic_write_json
 
 SHARD_FORMAT = "ems-study-shard-v1"
 SHARD_DIR = "shards"
@@ -121,7 +121,7 @@ def train_shard(spec: dict, engine: str = "auto", device: str = "cpu", on_episod
             local.write_text(spec["cycle_csv"], encoding="utf-8")
             configs = [replace(c, cycle=str(local)) for c in configs]
         batch = RunBatch.build(configs, seeds, device=device)
-        trainer = Trainer(batch, device=device, backend=engine)
+        trainer = Trainer(batch, device=device, engine=engine)
         episode_wall = []
         try:
             for _ in range(batch.base.episodes):
@@ -142,10 +142,12 @@ def train_shard(spec: dict, engine: str = "auto", device: str = "cpu", on_episod
             "history": {k: v.cpu().contiguous() for k, v in trainer.history_tensors().items()},
             "theta": torch.stack(trainer.theta_history).cpu(),
             "q": _q_tables(trainer),
+            # learners without tables (DQN, mixed ensembles): their weights, per-run tensors first along runs
+            "weights": learner_weights(trainer) if _q_tables(trainer) is None else None,
             "greedy": greedy,
             "episode_wall_s": torch.tensor(episode_wall, dtype=torch.float64),
             "cycle_steps": int(trainer.stepper.cycle_steps),
-            "engine": trainer.backend,
+            "engine": trainer.engine,
             "device": str(trainer.device),
             "wall_s": time.perf_counter() - t_start,
         }
@@ -177,7 +179,8 @@ def load_shard(path: Path) -> dict:
         r, e = len(seeds), configs[0].episodes
         ok = (len(configs) == r and len(state["greedy"]) == r and set(state["history"]) == set(EPISODE_KEYS)
               and all(tuple(v.shape) == (e, r) for v in state["history"].values())
-              and tuple(state["theta"].shape[:2]) == (e, r) and (state["q"] is None or state["q"].shape[0] == r))
+              and tuple(state["theta"].shape[:2]) == (e, r) and (state["q"] is None or state["q"].shape[0] == r)
+              and _weights_fit(state.get("weights"), r))
     except (KeyError, TypeError, AttributeError, IndexError, ValueError):
         ok = False
     if not ok:
@@ -186,6 +189,25 @@ def load_shard(path: Path) -> dict:
     state["configs"] = configs
     state["seeds"] = seeds
     return state
+
+
+def _weights_fit(weights, runs: int) -> bool:
+    """A shard's learner weights: absent, or ``{group: {key: tensor}}`` with every per-run tensor ``[runs, ...]``."""
+    if weights is None:
+        return True
+    return isinstance(weights, dict) and all(
+        isinstance(g, dict) and all(isinstance(v, torch.Tensor) and (v.dim() == 0 or v.shape[0] == runs)
+                                    for v in g.values()) for g in weights.values())
+
+
+def _merge_weights(cols: list[tuple[dict, int]]) -> dict | None:
+    """The learner weights of the group's runs in order, one row of each per-run tensor from its shard; the
+    batch-wide counters (env steps, updates: equal in every shard, all runs step together) from the first."""
+    if any(st.get("weights") is None for st, _ in cols):
+        return None
+    first = cols[0][0]["weights"]
+    return {g: {k: (v if v.dim() == 0 else torch.stack([st["weights"][g][k][j] for st, j in cols], 0))
+                for k, v in keys.items()} for g, keys in first.items()}
 
 
 def shard_files(folder: Path) -> list[Path]:
@@ -213,6 +235,7 @@ class MergedGroup:
     history: dict[str, torch.Tensor]  # each [episodes, R]
     theta: torch.Tensor  # [episodes, R, L]
     q: torch.Tensor | None  # [R, L, S, A]; None for learners without tables
+    weights: dict | None  # learners without tables: their weights ({group: {key: [R, ...]}}), else None
     greedy: list[dict]
     sps: torch.Tensor  # [episodes] env-steps per second summed over the group's shards
     engines: list[str]
@@ -234,7 +257,8 @@ def merge_group(configs: list[TrainConfig], seeds: list[int], runs: dict[str, tu
     greedy = [dict(st["greedy"][j]) for st, j in cols]
     # throughput of the group's shards as if they ran side by side (they usually do, on several workers)
     sps = sum(len(st["seeds"]) * st["cycle_steps"] / st["episode_wall_s"].clamp_min(1e-9) for st in shards)
-    return MergedGroup(configs=list(configs), seeds=list(seeds), history=history, theta=theta, q=q, greedy=greedy,
+    return MergedGroup(configs=list(configs), seeds=list(seeds), history=history, theta=theta, q=q,
+                       weights=_merge_weights(cols) if q is None else None, greedy=greedy,
                        sps=sps, engines=sorted({st["engine"] for st in shards}),
                        wall_s=float(sum(st["wall_s"] for st in shards)),
                        env_steps=sum(len(st["seeds"]) * st["cycle_steps"] * configs[0].episodes for st in shards))
@@ -265,22 +289,24 @@ def write_group_outputs(group: MergedGroup, folder: Path, backend: str) -> None:
     atomic_write_json(folder / "config.json", {"configs": [c.to_dict() for c in group.configs],
                                                "seeds": list(group.seeds), "environment": environment_info()})
     if group.q is not None:
-        trainer = Trainer(batch, backend="general")  # only to build the policy's state; it trains nothing
-        trainer.learners.q.copy_(group.q)
-        save_policy(trainer, folder / "policy.pt")
+        save_tabular_policy(batch, group.q, folder / "policy.pt")
+    elif group.weights is not None:  # DQN and mixed ensembles: the same policy file a local batch writes
+        save_ensemble_policy(batch, group.weights, folder / "policy.pt")
     result = TrainResult(batch=batch, history=group.history, theta=group.theta, greedy=group.greedy,
-                         wall_s=group.wall_s, env_steps=group.env_steps, backend=f"{backend}:{'+'.join(group.engines)}")
+                         wall_s=group.wall_s, env_steps=group.env_steps, engine=f"{backend}:{'+'.join(group.engines)}")
     atomic_write_json(folder / "result.json", result.to_json())
 
 
 def replay_tensorboard(group: MergedGroup, tb_dir: Path) -> None:
     """Write the group's TensorBoard runs (one per configuration) from its merged per-episode history.
 
-    The same :class:`~experiments.trainer.TensorBoardLog` as the local backend, fed the same per-episode
-    tensors, so every tag but ``charts/SPS`` holds the same values.
+    The same :class:`~experiments.training.TensorBoardLog` as the local backend, fed the same per-episode
+    tensors, so every tag but ``charts/SPS`` holds the same values (the ``dqn/`` figures, which live in the
+    shard's process only, are not replayed).
     """
     batch = RunBatch.build(group.configs, group.seeds)
-    tb = TensorBoardLog(Path(tb_dir), batch, name_runs=True)
+    steps = len(ems.cycles.load(group.configs[0].cycle))
+    tb = TensorBoardLog(Path(tb_dir), batch, name_runs=True, cycle_steps=steps)
     names = [list(c.learners) for c in group.configs]
     try:
         for e in range(group.theta.shape[0]):

@@ -32,11 +32,9 @@ import torch
 import yaml
 
 from ems.errors import MiB, InputError, check_input_file
-from experiments.config import BATCH_KEYS, MAX_SEED, TrainConfig, config_labels
-from experiments.io import atomic_write_json, atomic_write_text
+from experiments.training import BATCH_KEYS, MAX_SEED, TrainConfig, config_labels, environment_info, train
+from experiments.training.io import atomic_write_json, atomic_write_text
 from experiments.stats import summarize
-from experiments.trainer import RunLock, TrainResult, environment_info, train
-from experiments.io import dumps as strict_dumps
 
 STUDY_DIR = Path(__file__).with_name("studies")
 MAX_STUDY_FILE_BYTES = 1 * MiB  # [decision] bounds on a study file: its size, its nesting, its grid
@@ -58,11 +56,11 @@ class Study:
         return Study(self.name, configs, seeds, self.source)
 
 
-def load_study(path: str | Path) -> Study:
-    """Read and validate a study file; every mistake names the file and field."""
+def read_document(path: str | Path, what: str = "study file") -> dict:
+    """The table of a TOML or YAML file, bounded in size and nesting; every mistake names the file."""
     path = Path(path)
     src = str(path)
-    check_input_file(path, max_bytes=MAX_STUDY_FILE_BYTES, what="study file")
+    check_input_file(path, max_bytes=MAX_STUDY_FILE_BYTES, what=what)
     text = path.read_text(encoding="utf-8", errors="replace")
     try:
         if path.suffix.lower() == ".toml":
@@ -70,9 +68,9 @@ def load_study(path: str | Path) -> Study:
         elif path.suffix.lower() in (".yaml", ".yml"):
             data = yaml.safe_load(text)
         else:
-            raise InputError("expected a .toml, .yaml or .yml study file", source=src)
+            raise InputError(f"expected a .toml, .yaml or .yml {what}", source=src)
     except RecursionError:
-        raise InputError(f"nested too deeply to parse (a study file needs {MAX_STUDY_DEPTH} levels at most)",
+        raise InputError(f"nested too deeply to parse (a {what} needs {MAX_STUDY_DEPTH} levels at most)",
                          source=src) from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML ({exc})", source=src) from None
@@ -82,8 +80,29 @@ def load_study(path: str | Path) -> Study:
                          line=mark.line + 1 if mark is not None else None) from None
     depth = _nesting_depth(data)
     if depth > MAX_STUDY_DEPTH:
-        raise InputError(f"nested {depth} levels deep; a study file needs {MAX_STUDY_DEPTH} at most", source=src)
-    return study_from_dict(data, src)
+        raise InputError(f"nested {depth} levels deep; a {what} needs {MAX_STUDY_DEPTH} at most", source=src)
+    return data
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study file; every mistake names the file and field."""
+    return study_from_dict(read_document(path), str(path))
+
+
+def load_train_config(path: str | Path) -> dict:
+    """The fields of ``ems train --config FILE``: a flat table of configuration fields, or a study file whose
+    ``[base]`` table holds them (its grid must be empty: a grid is for ``ems sweep``)."""
+    data = read_document(path, "config file")
+    if not isinstance(data, dict):
+        raise InputError("expected a table of configuration fields", source=str(path))
+    if {"study", "base", "grid"} & set(data):
+        if data.get("grid"):
+            raise InputError("a grid trains many configurations: use ems sweep --config; ems train takes one",
+                             source=str(path), field="grid")
+        data = data.get("base") or {}
+        if not isinstance(data, dict):
+            raise InputError("expected a table", source=str(path), field="base")
+    return dict(data)
 
 
 def _nesting_depth(value, limit: int = MAX_STUDY_DEPTH + 1) -> int:
@@ -198,7 +217,7 @@ def batch_groups(configs: list[TrainConfig]) -> list[list[int]]:
     return list(groups.values())
 
 
-def run_study(study: Study, out_dir: Path, *, backend: str = "auto", progress: bool = True, device=None,
+def run_study(study: Study, out_dir: Path, *, engine: str = "auto", progress: bool = True, device=None,
               resume: bool = False) -> list[ConfigResult]:
     """Train every configuration of the study on every seed, batch by batch, into ``out_dir``."""
     out_dir = Path(out_dir)
@@ -208,7 +227,7 @@ def run_study(study: Study, out_dir: Path, *, backend: str = "auto", progress: b
         configs = [study.configs[i] for i in idx for _ in study.seeds]
         seeds = [s for _ in idx for s in study.seeds]
         res = train(configs, seeds, out_dir / "batches" / f"batch{k}", resume=resume, device=device,
-                    progress=progress, backend=backend, tb_dir=out_dir / "tb", compare_thermostat=False)
+                    progress=progress, engine=engine, tb_dir=out_dir / "tb", compare_thermostat=False)
         q = torch.load(out_dir / "batches" / f"batch{k}" / "policy.pt", weights_only=True).get("q")
         for j, i in enumerate(idx):
             sel = slice(j * n_seeds, (j + 1) * n_seeds)
@@ -255,34 +274,3 @@ def write_sweep_outputs(study: Study, results: list[ConfigResult], out_dir: Path
                    for r, label in zip(results, config_labels([r.config for r in results]))},
         "environment": environment_info(),
     })
-
-
-def cmd_sweep(args) -> int:
-    study = load_study(args.config)
-    if args.episodes or args.seeds:
-        study = study.with_budget(args.episodes, args.seeds)
-    out = Path(args.out) if args.out else Path("runs") / f"sweep__{study.name}"
-    ray_options = {"address": None, "shard_runs": None, "cpus_per_shard": 1, "gpus_per_shard": 0.0, "max_retries": 3}
-    given = {k: getattr(args, k) for k in ray_options if getattr(args, k, None) is not None}
-    if args.backend != "ray" and given:
-        raise InputError("applies to --backend ray only", field="--" + next(iter(given)).replace("_", "-"))
-    progress = not args.quiet and not args.json
-    if args.backend != "ray":  # Ray shards are sized and placed by the cluster
-        from experiments.preflight import check_training
-
-        check_training([(study.configs[g[0]], len(g) * len(study.seeds)) for g in batch_groups(study.configs)],
-                       force=args.force, runs_flag="runs (configurations x seeds)", episodes_flag="episodes")
-    with RunLock(out):
-        if args.backend == "ray":
-            from experiments.ray_backend import run_study_ray
-
-            results = run_study_ray(study, out, engine=args.engine, progress=progress, resume=args.resume,
-                                    **{**ray_options, **given})
-        else:
-            results = run_study(study, out, backend=args.engine, progress=progress, resume=args.resume)
-        write_sweep_outputs(study, results, out)
-    if args.json:
-        print(strict_dumps({"study": study.name, "summary": summary_rows(results)}))
-    else:
-        print((out / "summary.md").read_text())
-    return 0

@@ -18,15 +18,15 @@ from ems.jit import is_compiled
 
 def main() -> int:
     from agents import fused
-    from experiments.config import RunBatch, TrainConfig
-    from experiments.trainer import Trainer
+    from experiments.training import RunBatch, TrainConfig
+    from experiments.training import Trainer
 
     t0 = time.perf_counter()
     cycle = ems.cycles.load("tow1")
     was = is_compiled(fused._episodes), is_compiled(dp._tabulate, dp._backward_kernel)
     # one run of one episode, and a DP on a 1 % SoC grid: well under a second each once compiled
     Trainer(RunBatch.build([TrainConfig(learners=("sbd", "exd"), episodes=1, cycle="tow1")], [0]),
-            backend="fused").train_episode()
+            engine="fused").train_episode()
     dp.solve(cycle, soc_step=1e-2, engine="fused")
     print(f"ems: Numba kernels ready in {time.perf_counter() - t0:.1f} s "
           f"(training kernel {'cached' if was[0] else 'compiled'}, DP kernels {'cached' if was[1] else 'compiled'})",

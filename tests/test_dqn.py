@@ -12,8 +12,7 @@ from agents.ensemble import AgentState
 from agents.schedules import BatchedSchedule, ScheduleSpec
 from agents.tabular import TabularLearners
 from experiments.cli import main
-from experiments.config import RunBatch, TrainConfig
-from experiments.trainer import Trainer, train
+from experiments.training import RunBatch, TrainConfig, Trainer, train
 
 warnings.filterwarnings("ignore", message="To copy construct from a tensor")
 
@@ -92,7 +91,7 @@ def test_mixed_ensemble_trains_from_the_cli(capsys, tmp_path, short_cycle):
             "--dqn-learning-starts", "20", "--out", str(tmp_path / "mixed")]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["backend"] == "general"
+    assert out["engine"] == "general"
     assert len(out["runs"]) == 2 and len(out["runs"][0]["episodes"]) == 2
     assert 0 < out["runs"][0]["greedy"]["energy_efficiency"] < 1
     policy = torch.load(tmp_path / "mixed" / "policy.pt", weights_only=True)
@@ -135,7 +134,7 @@ def test_dqn_state_round_trips_with_empty_optimizer_state(optimizer, starts):
     """SGD keeps no state, and Adam none before its first step: both must still load back."""
     R = 2
     sched = BatchedSchedule([ScheduleSpec("exd")] * R, shape=(R, 1))
-    settings = DQNSettings(hidden=(8,), optimizer=optimizer, learning_starts=starts, batch_size=4)
+    settings = DQNSettings(hidden=(8,), optimizer=optimizer, learning_starts=starts, batch_size=4, train_every=1)
     a = DQNLearners(sched, torch.arange(R), S, A, torch.full((R,), 0.9), settings)
     g = torch.Generator().manual_seed(1)
     for t in range(12):
@@ -166,3 +165,33 @@ def test_dqn_checkpoint_resume_continues_identically(tmp_path, short_cycle):
     tr.episodes_done = 2
     last = tr.train_episode()
     assert torch.equal(last["oec_MJ"], straight.history["oec_MJ"][-1])
+
+
+def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cycle, tmp_path):
+    # Ray shards merge back into one batch folder: for DQN and mixed ensembles, a policy.pt of the learners'
+    # weights equal to the local batch's (runs own their streams, so a shard's runs match the batch's)
+    from agents.policy import safe_load
+    from experiments import sharding
+
+    cfg = TrainConfig(learners=("exd", "dqn"), episodes=2, cycle=short_cycle, dqn_hidden=(8,), dqn_learning_starts=10,
+                      dqn_batch=4, dqn_buffer=200)
+    seeds = [0, 1, 2]
+    train([cfg] * 3, seeds, tmp_path / "local", progress=False, tensorboard=False, engine="general")
+
+    def shard(part):
+        spec = {"configs": [cfg.to_dict()] * len(part), "seeds": part, "key": "k" + "".join(map(str, part)),
+                "positions": list(range(len(part)))}
+        payload = sharding.train_shard(spec, engine="general")
+        sharding.save_shard(tmp_path / "shards", payload)
+
+    shard([0, 1])
+    shard([2])
+    group = sharding.merge_group([cfg] * 3, seeds, sharding.finished_runs(tmp_path / "shards"))
+    sharding.write_group_outputs(group, tmp_path / "merged", "ray")
+    local, merged = safe_load(tmp_path / "local" / "policy.pt"), safe_load(tmp_path / "merged" / "policy.pt")
+    assert merged["format"] == local["format"] and merged["configs"] == local["configs"]
+    assert set(merged["agent"]) == set(local["agent"])
+    for g in local["agent"]:
+        assert set(merged["agent"][g]) == set(local["agent"][g])
+        for k, v in local["agent"][g].items():
+            assert torch.equal(merged["agent"][g][k], v), (g, k)

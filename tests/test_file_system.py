@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import io as ems_io
+from experiments.training import io as ems_io
 from experiments.cli import main
 
 EMS = str(Path(sys.executable).with_name("ems"))
@@ -107,3 +107,20 @@ def test_enospc_on_a_real_small_disk_keeps_the_last_checkpoint_and_resume_gives_
 
     a, b = json.loads(ref.stdout), json.loads(resumed.stdout)
     assert a["runs"] == b["runs"]
+
+
+@pytest.mark.parametrize("target", ["/dev/null", "fifo", "folder"])
+def test_an_output_path_that_is_a_device_fifo_or_folder_is_never_replaced(tmp_path, capsys, target):
+    # the atomic rename would replace the device node itself when run as root
+    if target == "fifo":
+        target = str(tmp_path / "out.csv")
+        os.mkfifo(target)
+    elif target == "folder":
+        target = str(tmp_path / "dir.csv")
+        os.mkdir(target)
+    before = os.stat(target)
+    assert main(["simulate", "--controller", "constant:0", "--trace", target]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "not a regular file" in err, err
+    after = os.stat(target)
+    assert (after.st_mode, after.st_ino, after.st_rdev) == (before.st_mode, before.st_ino, before.st_rdev)

@@ -5,8 +5,7 @@ from ems.controllers import ControlInput
 from ems.errors import NumericalError
 from ems.physics import Powertrain
 from ems.simulate import simulate
-from experiments.config import RunBatch, TrainConfig
-from experiments.trainer import Trainer
+from experiments.training import RunBatch, TrainConfig, Trainer
 
 
 class NaNAfter:

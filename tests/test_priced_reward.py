@@ -3,8 +3,7 @@
 import pytest
 import torch
 
-from experiments.config import RunBatch, TrainConfig
-from experiments.trainer import Trainer
+from experiments.training import RunBatch, TrainConfig, Trainer
 
 PRICED = [
     dict(reward="equivalent-fuel"),

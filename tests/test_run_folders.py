@@ -9,7 +9,7 @@ from conftest import write_cycle_slice
 
 from ems.errors import InputError
 from experiments.cli import main
-from experiments.trainer import RUN_MARKER, RunLock
+from experiments.training import RUN_MARKER, RunLock
 
 
 @pytest.fixture(scope="module")

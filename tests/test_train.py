@@ -12,8 +12,7 @@ import torch
 from conftest import write_cycle_slice
 
 from experiments.cli import main
-from experiments.config import TrainConfig
-from experiments.trainer import train
+from experiments.training import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +57,8 @@ def test_fused_path_equals_general_pipeline(short_cycle, lam):
     seeds = [0, 1, 2, 3]
     results = {}
     for backend in ("fused", "general"):
-        from experiments.config import RunBatch
-        from experiments.trainer import Trainer
+        from experiments.training import RunBatch
+        from experiments.training import Trainer
 
         runs = []
         for cfg in cfgs:  # the update rule is batch-wide, so one batch per config
@@ -222,8 +221,8 @@ def test_ctrl_c_finishes_the_episode_saves_and_resumes_to_the_same_tables(tmp_pa
 @pytest.mark.skipif(shutil.which("g++") is None and shutil.which("c++") is None,
                     reason="torch.compile on the CPU needs a C++ compiler")
 def test_compiled_general_pipeline_equals_the_fused_kernel(short_cycle):
-    from experiments.config import RunBatch
-    from experiments.trainer import Trainer
+    from experiments.training import RunBatch
+    from experiments.training import Trainer
 
     cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9, episodes=2, cycle=short_cycle)
     trainers = {backend: Trainer(RunBatch.build([cfg] * 3, [0, 1, 2]), backend=backend)
@@ -236,7 +235,7 @@ def test_compiled_general_pipeline_equals_the_fused_kernel(short_cycle):
 
 
 def test_summary_names_the_episodes_it_averages_and_the_speed_after_the_first(capsys, tmp_path, short_cycle):
-    from experiments.trainer import summary_lines
+    from experiments.training import summary_lines
 
     result = train([TrainConfig(learners=("exd",), episodes=5, cycle=short_cycle)] * 2, [0, 1], progress=False,
                    compare_thermostat=False)

@@ -1,0 +1,30 @@
+"""The DQN learners' settings, in a module of their own: the configuration reads them without importing
+TorchRL (which takes seconds), so a tabular training never pays for it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class DQNSettings:
+    """Hyperparameters shared by every run of a batch (they fix shapes and the optimizer).
+
+    These defaults are the project's one declaration of the DQN's settings: ``TrainConfig``'s ``dqn_*`` fields
+    take theirs from here (``experiments.training.config``)."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    input: str = "features"  # normalized [P_dem, SoC], or the one-hot tabular state code
+    lr: float = 1e-3
+    optimizer: str = "adam"
+    batch_size: int = 32
+    buffer_size: int = 20000
+    learning_starts: int = 500  # env steps before the first update
+    train_every: int = 4  # env steps between updates
+    target: str = "soft"
+    tau: float = 0.01  # soft target update rate
+    target_every: int = 250  # hard target update period (updates)
+    double_dqn: bool = False
+    reward_scale: float = 0.01  # the network learns Q * reward_scale; values are reported unscaled
+    bias: bool = True
+    init: str = "default"

@@ -1,0 +1,350 @@
+"""What each ``ems`` command does: one ``cmd_*`` function per command (the parser is :mod:`experiments.cli`).
+
+A user mistake raises :class:`ems.errors.InputError`; :func:`experiments.cli.main` turns it into one
+``error:`` line and exit 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import torch
+
+import ems.cycles
+from ems.controllers import Controller, parse_rule_controller
+from ems.errors import InputError
+from ems.params import TractorParams
+from ems.simulate import simulate
+from experiments.training.io import dumps as strict_dumps
+
+log = logging.getLogger("ems")
+
+SIMULATE_KEYS = ("oec_MJ", "oec_soc_corrected_MJ", "oec_soc0_corrected_MJ", "fuel_L", "end_soc", "energy_efficiency", "traction_MJ",
+                 "unmet_demand_kWh", "egu_surplus_kWh", "time_below_soc_ref_s", "engine_loss_MJ", "batt_loss_MJ",
+                 "flagged_steps")
+
+
+def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams = TractorParams()) -> Controller:
+    """A controller from its command-line spec.
+
+    ``thermostat[:LOW,HIGH[,KW]]``, ``follower[:LOW,HIGH]``, ``constant:KW``, ``policy:PATH[@RUN]``,
+    ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
+    ``soc0``), ``ecms-fixed:S`` (a given factor) and ``ecms-adaptive[:S0,K]`` (SoC feedback, no hindsight).
+    """
+    name, _, arg = spec.partition(":")
+    if name == "policy":
+        from experiments.training import load_policy_file
+
+        return load_policy_file(arg)
+    if name == "dp":
+        from ems import dp
+
+        step = _float_arg(arg, 1e-4, "dp:GRID_STEP")
+        return dp.solve(cycle, params=params, soc_step=step, progress=sys.stderr.isatty()).controller()
+    if name == "ecms":
+        from ems import ecms
+
+        target = _float_arg(arg, params.supervisor.soc_ref, "ecms:TARGET_SOC")
+        if not 0.0 < target < 1.0:
+            raise InputError(f"the target SoC must lie in (0, 1), got {target:g}", field="--controller")
+        s, _ = ecms.tune(cycle, soc0, target_soc=target, params=params)
+        return ecms.ECMSController(s, params=params, name="ecms" if not arg else f"ecms:{target:g}")
+    if name == "ecms-fixed":
+        from ems import ecms
+
+        s = _float_arg(arg, float("nan"), "ecms-fixed:S")
+        if not 0.0 <= s <= 100.0:
+            raise InputError(f"expected ecms-fixed:S with a factor S in [0, 100], got {arg!r}", field="--controller")
+        return ecms.ECMSController(s, params=params)
+    if name == "ecms-adaptive":
+        from ems import ecms
+
+        parts = arg.split(",") if arg else ["2.85", "5"]
+        try:
+            s0, k = (float(x) for x in parts)
+        except ValueError:
+            raise InputError(f"cannot read {arg!r}; expected ecms-adaptive[:S0,K]", field="--controller") from None
+        if not (0.0 <= s0 <= 100.0 and abs(k) <= 1000.0):
+            raise InputError(f"expected S0 in [0, 100] and |K| <= 1000, got {arg!r}", field="--controller")
+        return ecms.AdaptiveECMSController(s0, k, params=params)
+    return parse_rule_controller(spec, params.egu)
+
+
+def equivalence_info(controller) -> dict:
+    """The ECMS factor a controller used, for the JSON output (empty for other controllers)."""
+    from ems import ecms
+
+    if isinstance(controller, ecms.AdaptiveECMSController):
+        return {"ecms_s0": controller.s0, "ecms_k": controller.k}
+    if isinstance(controller, ecms.ECMSController):
+        return {"ecms_equivalence": [float(x) for x in controller.equivalence]}
+    return {}
+
+
+def _float_arg(arg: str, default: float, form: str) -> float:
+    if not arg:
+        return default
+    try:
+        return float(arg)
+    except ValueError:
+        raise InputError(f"cannot read {arg!r}; expected {form}", field="--controller") from None
+
+
+def _device(text: str | None) -> torch.device:
+    if text is None:
+        return torch.device("cpu")
+    try:
+        dev = torch.device(text)
+    except RuntimeError:
+        raise InputError(f"unknown device {text!r}", field="--device") from None
+    if dev.type not in ("cpu", "cuda", "mps"):  # meta, xpu, ...: tensors there cannot run our steps
+        raise InputError(f"expected cpu, cuda[:N] or mps, got {text!r}", field="--device")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError("CUDA was asked for but is not available on this machine", field="--device")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise InputError(f"this machine has {torch.cuda.device_count()} CUDA device(s); {text!r} is not one",
+                         field="--device")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise InputError("MPS was asked for but is not available on this machine", field="--device")
+    return dev
+
+
+def cmd_simulate(args) -> int:
+    cycle = ems.cycles.load(args.cycle)
+    controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64))
+    params = TractorParams()
+    if getattr(controller, "config", None):  # a trained policy: its reward's SoC reference, as in training
+        from experiments.training import TrainConfig
+        from experiments.training import tractor_params
+
+        params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller))
+    result = simulate(cycle, controller, args.soc0, params=params, device=_device(args.device),
+                      record_traces=bool(args.plot or args.trace))
+    row = result.metrics.row(0)
+    out = {"cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
+           **{k: row[k] for k in SIMULATE_KEYS}, **equivalence_info(controller)}
+    if args.plot:
+        from experiments.plots import plot_simulation
+
+        plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}")
+        out["plot"] = str(args.plot)
+    if args.trace:
+        from experiments.training.io import trace_columns, write_trace
+
+        try:
+            write_trace(args.trace, trace_columns(result, params.egu.kw_per_L_per_h))
+        except OSError as exc:
+            raise InputError(f"{args.trace}: cannot write the trace ({exc.strerror or exc})", field="--trace") from exc
+        out["trace"] = str(args.trace)
+    if args.json:
+        print(strict_dumps(out))
+    else:
+        width = max(len(k) for k in out)
+        for k, v in out.items():
+            print(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
+    socs = args.soc0 or [0.3, 0.5, 0.7]
+    specs = args.controller or ["thermostat"]
+    device = _device(args.device)
+    soc_t = torch.tensor(socs, dtype=torch.float64)
+    rows = []
+    for cycle in cycles:
+        dp_oec = {}
+        for spec in specs:
+            controller = resolve_controller(spec, cycle, soc_t)
+            res = simulate(cycle, controller, soc_t, device=device, record_traces=False)
+            info = equivalence_info(controller)
+            for i, (soc0, m) in enumerate(zip(socs, res.metrics.rows())):
+                if spec.startswith("dp"):
+                    dp_oec[soc0] = m["oec_MJ"]
+                extra = {k: (v[i] if isinstance(v, list) and len(v) == len(socs) else v) for k, v in info.items()}
+                rows.append({"cycle": cycle.name, "soc0": soc0, "controller": controller.name, **m, **extra})
+        for r in rows:
+            if r["cycle"] == cycle.name and r["soc0"] in dp_oec:
+                r["oec_pct_of_dp"] = 100.0 * r["oec_MJ"] / dp_oec[r["soc0"]]
+    if args.json:
+        print(strict_dumps(rows))
+    else:
+        print(markdown_table(rows))
+    return 0
+
+
+def markdown_table(rows: list[dict]) -> str:
+    with_dp = any("oec_pct_of_dp" in r for r in rows)
+    head = ["cycle", "SoC0", "controller", "OEC (MJ)", "OEC SoC-corr. (MJ)", "fuel (L)", "efficiency (%)",
+            "end SoC (%)", "unmet (kWh)"] + (["OEC % of DP"] if with_dp else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        line = (f"| {r['cycle']} | {100 * r['soc0']:.0f} % | {r['controller']} | {r['oec_MJ']:.1f} | "
+                f"{r['oec_soc_corrected_MJ']:.1f} | {r['fuel_L']:.2f} | {100 * r['energy_efficiency']:.2f} | "
+                f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} |")
+        if with_dp:
+            line += f" {r['oec_pct_of_dp']:.1f} |" if "oec_pct_of_dp" in r else " |"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def cmd_cycles(args) -> int:
+    cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
+    rows = [{"cycle": c.name, "duration_s": c.duration_s, "demand_MJ": round(c.demand_energy_MJ, 2),
+             "peak_kw": round(float(c.power_demand_kw.max()), 1), "distance_km": round(c.distance_km, 2)}
+            for c in cycles]
+    if args.plot:
+        from experiments.plots import plot_cycles
+
+        plot_cycles(cycles, args.plot)
+    if args.json:
+        print(strict_dumps(rows))
+    else:
+        print("| cycle | duration (min) | demand (MJ) | peak (kW) | distance (km) |\n|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['cycle']} | {r['duration_s'] / 60:.0f} | {r['demand_MJ']:.1f} | {r['peak_kw']:.0f} | "
+                  f"{r['distance_km']:.1f} |")
+    return 0
+
+
+def train_config(args):
+    """The configuration of ``ems train``: the ``--config`` file's fields, then the flags given (each field
+    declared once in :mod:`experiments.training.config`, its flag generated from the declaration)."""
+    from experiments.training.config import DECLARED, TrainConfig, learner_kind
+    from experiments.training.fields import flag_of, given
+
+    fields = {}
+    source = None
+    if args.config is not None:
+        from experiments.study import load_train_config
+
+        fields, source = load_train_config(args.config), str(args.config)
+    flags = given(args, DECLARED)
+    learners = tuple(flags.get("learners") or fields.get("learners") or ("exd",))
+    learners = (learners,) if isinstance(learners, str) else tuple(learners)
+    if len(learners) == 1 and ("lam" in flags or "mu" in flags):
+        raise InputError("--lam and --mu combine two or more learners; give a second --learner", field="--lam")
+    declared = {f.name: f for f in DECLARED}
+    for name in flags:
+        if name.startswith("dqn_") and "dqn" not in map(learner_kind, learners):
+            raise InputError("applies to DQN learners only; add --learner dqn", field=flag_of(declared[name]))
+    fields.update(flags)
+    try:
+        if source is not None:
+            return TrainConfig.from_dict(fields, source=source)
+        return TrainConfig(**fields)
+    except InputError as exc:
+        if exc.field in flags:  # a value given on the command line: name its flag
+            raise InputError(exc.message, field=flag_of(declared[exc.field])) from None
+        raise
+
+
+def cmd_train(args) -> int:
+    from experiments.training import dump_json, summary_lines, train
+
+    config = train_config(args)
+    import ems.cycles
+
+    ems.cycles.load(config.cycle)  # fail early on a bad cycle
+    out = args.out
+    if out is None:
+        import time as _time
+
+        out = Path("runs") / f"{Path(config.cycle).stem}__{'+'.join(config.learners).replace(':', '')}__" \
+                             f"{args.seed}__{int(_time.time())}"
+    from experiments.training.preflight import check_training
+
+    check_training([(config, args.runs)], force=args.force)
+    seeds = [args.seed + i for i in range(args.runs)]
+    result = train([config] * args.runs, seeds, out, resume=args.resume, device=_device(args.device),
+                   progress=not args.quiet and not args.json, checkpoint_every=args.checkpoint_every,
+                   tensorboard=not args.no_tensorboard, engine=args.engine, tb_per_run=args.tb_per_run)
+    if args.json:
+        print(dump_json(result))
+    else:
+        print("\n".join(summary_lines(result)))
+        print(f"  output: {out} (policy: {out / 'policy.pt'}, TensorBoard: {out / 'tb'})")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    from experiments.study import batch_groups, load_study, run_study, summary_rows, write_sweep_outputs
+    from experiments.training import RunLock
+
+    study = load_study(args.config)
+    if args.episodes or args.seeds:
+        study = study.with_budget(args.episodes, args.seeds)
+    out = Path(args.out) if args.out else Path("runs") / f"sweep__{study.name}"
+    ray_options = {"address": None, "shard_runs": None, "cpus_per_shard": 1, "gpus_per_shard": 0.0, "max_retries": 3}
+    given = {k: getattr(args, k) for k in ray_options if getattr(args, k, None) is not None}
+    if args.backend != "ray" and given:
+        raise InputError("applies to --backend ray only", field="--" + next(iter(given)).replace("_", "-"))
+    progress = not args.quiet and not args.json
+    if args.backend != "ray":  # Ray shards are sized and placed by the cluster
+        from experiments.training.preflight import check_training
+
+        check_training([(study.configs[g[0]], len(g) * len(study.seeds)) for g in batch_groups(study.configs)],
+                       force=args.force, runs_flag="runs (configurations x seeds)", episodes_flag="episodes")
+    with RunLock(out):
+        if args.backend == "ray":
+            from experiments.ray_backend import run_study_ray
+
+            results = run_study_ray(study, out, engine=args.engine, progress=progress, resume=args.resume,
+                                    **{**ray_options, **given})
+        else:
+            results = run_study(study, out, engine=args.engine, progress=progress, resume=args.resume)
+        write_sweep_outputs(study, results, out)
+    if args.json:
+        print(strict_dumps({"study": study.name, "summary": summary_rows(results)}))
+    else:
+        print((out / "summary.md").read_text())
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from experiments.reproduce import reproduce
+
+    out = args.out or Path("runs") / ("reproduce_quick" if args.quick else "reproduce")
+    reproduce(out, quick=args.quick, progress=not args.quiet, engine=args.engine, resume=True)
+    print(f"report: {out / 'report.md'}")
+    text = (out / "report.md").read_text()
+    start = text.index("## Claims")
+    end = text.index("## E1")
+    print(text[start:end].strip())
+    return 0
+
+
+def cmd_schedules(args) -> int:
+    from agents.schedules import ScheduleSpec
+
+    names = args.learner or ["exd", "sbd", "rbd"]
+    specs = [ScheduleSpec.parse(n) for n in names]
+    from ems.resources import Need, require
+
+    # Python lists of floats: about 100 bytes per episode and learner once the JSON text is counted
+    require([Need("the schedule table", 100.0 * args.episodes * (len(specs) + 1), f"--episodes {args.episodes}")],
+            force_flag=None)
+    episodes = list(range(1, args.episodes + 1))
+    table = {s.label: [s.value_at(k) for k in episodes] for s in specs}
+    if args.plot:
+        from experiments.plots import plot_schedules
+
+        plot_schedules(episodes, table, args.plot)
+    if args.json:
+        print(strict_dumps({"episodes": episodes, "theta": table}))
+    else:
+        marks = [k for k in (1, 10, 20, 40, 60, 80, 100, 125) if k <= args.episodes]
+        print("| K | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))
+        for k in marks:
+            print(f"| {k} | " + " | ".join(f"{table[n][k - 1]:.4g}" for n in table) + " |")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from experiments.export import export_policy
+
+    files = [str(f) for f in export_policy(args.policy, args.out, args.format)]
+    print(strict_dumps({"policy": args.policy, "files": files}) if args.json else "\n".join(files))
+    return 0

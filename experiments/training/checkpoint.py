@@ -1,0 +1,79 @@
+"""Training checkpoints: tensors and plain data only (``torch.load(weights_only=True)``), written atomically.
+
+A checkpoint is taken at episode boundaries only, so a resume continues to the same numbers as a run that
+never stopped (tested after SIGKILL, SIGINT, SIGTERM and a full disk).
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import torch
+
+from ems.errors import InputError
+from experiments.training.io import atomic_write_bytes
+from experiments.training.results import EPISODE_KEYS
+
+CHECKPOINT_FORMAT = "ems-train-checkpoint-v1"
+RNG_SCHEME = "lowbias32-chain-v1"
+
+
+def checkpoint_state(trainer) -> dict:
+    """Everything a resume needs: configurations, seeds, learners, history, the random scheme."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "configs": [c.to_dict() for c in trainer.batch.configs],
+        "seeds": trainer.batch.seeds.cpu(),
+        "episodes_done": trainer.episodes_done,
+        "rng": {"scheme": RNG_SCHEME, "next_episode": trainer.episodes_done + 1},
+        "agent": {k: {kk: vv.cpu() for kk, vv in v.items()} for k, v in trainer.agent.state_dict().items()},
+        "history": {k: torch.stack(v) if v else torch.empty(0) for k, v in trainer.history.items()},
+        "theta": torch.stack(trainer.theta_history) if trainer.theta_history else torch.empty(0),
+    }
+
+
+def restore_checkpoint(trainer, state: dict, source: str) -> None:
+    """Put ``state`` into ``trainer``, or refuse in one line naming ``source`` and what does not fit."""
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise InputError("not an ems training checkpoint", source=source)
+    if state.get("rng", {}).get("scheme") != RNG_SCHEME:
+        raise InputError("checkpoint uses another random-number scheme", source=source)
+    mine = [c.to_dict() for c in trainer.batch.configs]
+    if state["configs"] != mine or not torch.equal(state["seeds"], trainer.batch.seeds.cpu()):
+        raise InputError("checkpoint was made with another configuration or other seeds; "
+                         "resume with the same arguments or use another --out", source=source)
+    try:
+        trainer.agent.load_state_dict({k: {kk: vv.to(trainer.device) for kk, vv in v.items()}
+                                    for k, v in state["agent"].items()})
+    except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
+        raise InputError(f"checkpoint's learners do not fit this configuration ({exc})", source=source) from None
+    bad = trainer.agent.first_nonfinite_run()
+    if bad is not None:
+        raise InputError(f"checkpoint's learners hold NaN or infinite values (run {bad}); it cannot be "
+                         "resumed", source=source)
+    done = state.get("episodes_done")
+    episodes = trainer.batch.base.episodes
+    if not isinstance(done, int) or isinstance(done, bool) or not 0 <= done <= episodes:
+        raise InputError(f"checkpoint claims {done!r} episodes done; expected a whole number in [0, {episodes}]",
+                         source=source)
+    history, theta = state.get("history"), state.get("theta")
+    want = (done, trainer.n_runs)
+
+    def fits(v) -> bool:  # [episodes done, runs] (an empty tensor before the first episode)
+        return isinstance(v, torch.Tensor) and (tuple(v.shape[:2]) == want or (done == 0 and v.numel() == 0))
+
+    if not (isinstance(history, dict) and set(history) == set(EPISODE_KEYS)
+            and all(fits(v) and (v.dim() == 2 or v.numel() == 0) for v in history.values()) and fits(theta)):
+        raise InputError(f"checkpoint's history does not match its {done} episodes x {trainer.n_runs} runs",
+                         source=source)
+    trainer.episodes_done = done
+    trainer.history = {k: list(v.unbind(0)) if v.numel() else [] for k, v in history.items()}
+    trainer.theta_history = list(theta.unbind(0)) if theta.numel() else []
+
+
+def save_checkpoint(trainer, path: Path) -> None:
+    """Write :func:`checkpoint_state` to ``path`` atomically (the earlier checkpoint stays whole until then)."""
+    buf = io.BytesIO()
+    torch.save(checkpoint_state(trainer), buf)
+    atomic_write_bytes(path, buf.getvalue())

@@ -1,0 +1,292 @@
+"""Typed training configuration: one :class:`TrainConfig` per configuration of the method (SPEC 2).
+
+Every field is declared once, below: default, help, section, constraint, command-line flag and whether a
+batch must share it (:func:`experiments.training.fields.setting`). The validator, ``ems train``'s flags (and
+their ``--help``), ``BATCH_KEYS`` and the DQN's settings are all derived from these declarations. On disk
+(``config.json``, checkpoints, study files) a configuration stays one flat table of these names.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields, replace
+
+import torch
+
+from agents.dqn_settings import DQNSettings
+from agents.lam import LamMethod
+from agents.schedules import ScheduleSpec
+from ems.errors import InputError
+from experiments.training.fields import PROBABILITY, OneOf, Range, at_least, check_field, setting
+
+# how a batch is trained: the fused Numba kernel, the general tensor pipeline (eager or under torch.compile),
+# or auto (the kernel when it can run the configuration)
+ENGINES = ("auto", "fused", "general", "compiled")
+
+MAX_SEED = 2**32
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+DQN = DQNSettings()  # the DQN's defaults are declared once, there
+# fields beyond the paper's set-up: left out of to_dict() at their defaults, so that the paper's configurations,
+# their files, checkpoints and study folders stay as they were
+REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
+LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
+                "(a DQN exploring by that schedule; dqn explores by exd)")
+
+
+def learner_kind(name: str) -> str:
+    """``dqn`` for a DQN learner name (``dqn`` or ``dqn:SCHEDULE``), ``tabular`` otherwise."""
+    return "dqn" if name == "dqn" or name.startswith("dqn:") else "tabular"
+
+
+def learner_schedule(name: str) -> str:
+    """The exploration schedule of a learner name: ``dqn`` explores with exd, ``dqn:sbd`` with sbd, ..."""
+    if learner_kind(name) != "dqn":
+        return name
+    return name[len("dqn:"):] if name.startswith("dqn:") else "exd"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One configuration of the ensemble Q-learning method (SPEC 2). Defaults reproduce the paper's set-up."""
+
+    # --- method: learners and LAM ---
+    learners: tuple[str, ...] = setting(("exd",), LEARNER_HELP, section="method", flag="--learner",
+                                        check=lambda v: _check_learners(v))
+    lam: str = setting("weighted", "LAM method combining two or more learners: maximum, random or weighted",
+                       section="method", check=OneOf("maximum", "random", "weighted"))
+    mu: float = setting(0.5, "weighted LAM: proportion of learner A (learner B gets 1 - mu)", section="method",
+                        check=PROBABILITY)
+    weights: tuple[float, ...] | None = setting(None, "weighted LAM with more than two learners: one proportion "
+                                                "per learner, summing to 1", section="method")
+    lam_threshold: float = setting(0.5, "random LAM: deciding variable T (learner A when Y >= T)",
+                                   section="method", check=PROBABILITY)
+    # --- learning and exploration ---
+    episodes: int = setting(125, "learning episodes, one pass through the cycle each [paper: 125]",
+                            section="learning", check=at_least(1), batch=True)
+    cycle: str = setting("tow1", "training cycle: a built-in name or a CSV path", section="learning", batch=True)
+    soc0: float = setting(0.5, "initial SoC of every episode [paper: 0.5]", section="learning", check=PROBABILITY)
+    lr: float = setting(0.5, "initial learning rate [paper: 0.5]", section="learning",
+                        check=Range(0.0, 1.0, low_open=True, what="a learning rate"))
+    lr_schedule: str = setting("constant", "schedule of the learning rate: constant, or an E2E family (exd, sbd, "
+                               "rbd) started at lr", section="learning")
+    gamma: float = setting(0.9, "discount factor (0 suits --reward equivalent-fuel) [decision]", section="learning",
+                           check=PROBABILITY)
+    update: str = setting("executed", "Q update at the executed action (sound Q-learning), or literal: the "
+                          "paper's Step 3", section="learning", check=OneOf("executed", "literal"), batch=True)
+    alpha1: float = setting(0.8, "initial exploration probability of exd/sbd/rbd [paper: 0.8]", section="learning",
+                            check=PROBABILITY)
+    sbd_factor: float = setting(0.8, "SBD drop factor F [decision]", section="learning", check=PROBABILITY)
+    sbd_episodes: float = setting(10.0, "SBD drop period D in episodes [paper: 10]", section="learning",
+                                  check=Range(0.0, low_open=True))
+    rbd_decay: float = setting(1.0, "RBD decay rate R_decay [decision]", section="learning", check=Range(0.0))
+    # --- tabular state and actions ---
+    n_levels: int = setting(11, "EGU power levels from 0 to 86.2 kW (the actions)", section="state",
+                            check=at_least(2), batch=True)
+    power_bins: int = setting(20, "tabular bins over the demand range [0, 253] kW", section="state",
+                              check=at_least(1), batch=True)
+    soc_bins: int = setting(12, "tabular bins over the SoC range [20 %, 80 %] (or over the deviation)",
+                            section="state", check=at_least(1), batch=True)
+    soc_feature: str = setting("soc", "tabular SoC axis: soc (the paper's) or deviation (SoC - SoC_target(t))",
+                               section="state", check=OneOf("soc", "deviation"), batch=True)
+    deviation_range: float = setting(0.1, "half-width of the deviation axis (SoC units)", section="state",
+                                     check=Range(0.0, 1.0, low_open=True), batch=True)
+    time_bins: int = setting(1, "tabular bins over the cycle's time fraction (1: none, the paper's state)",
+                             section="state", check=at_least(1), batch=True)
+    # --- reward ---
+    r_ini_kw: float = setting(0.0, "merit function offset r_ini (kW)", section="reward", batch=True)
+    mu_soc_kw: float = setting(1000.0, "merit function SoC penalty (kW per unit of SoC below SoC_ref)",
+                               section="reward", batch=True)
+    reward: str = setting("paper", "paper (losses, battery energy at par with fuel) or equivalent-fuel (fuel "
+                          "plus s(t) x chemical battery power, s(t) = s0 + k (SoC_target(t) - SoC))",
+                          section="reward", check=OneOf("paper", "equivalent-fuel"), batch=True)
+    equivalence_s0: float = setting(2.85, "equivalent-fuel: base factor s0 (kJ of fuel per kJ of battery energy)",
+                                    section="reward", check=Range(0.0), flag="--s0", batch=True)
+    equivalence_k: float = setting(5.0, "equivalent-fuel: SoC feedback gain k (per unit of SoC)", section="reward",
+                                   flag="--k", batch=True)
+    soc_ref: str = setting("linear", "SoC_target(t): linear (SoC0 to SoC_ref with time), distance (with distance "
+                           "where the cycle has speed) or constant (SoC_ref)", section="reward",
+                           check=OneOf("linear", "distance", "constant"), batch=True)
+    # --- numerics ---
+    dtype: str = setting("float32", "float dtype of the physics and the Q-tables", section="numerics",
+                         check=OneOf(*DTYPES), batch=True)
+    # --- DQN learners (the settings of agents.dqn.DQNSettings, whose defaults these are) ---
+    dqn_hidden: tuple[int, ...] = setting(DQN.hidden, "hidden layer widths of the Q-network (none: linear)",
+                                          section="dqn", dqn="hidden", batch=True)
+    dqn_input: str = setting(DQN.input, "features (normalized demand, SoC and the priced reward's inputs) or "
+                             "one_hot (the tabular state code)", section="dqn", dqn="input",
+                             check=OneOf("features", "one_hot"), batch=True)
+    dqn_lr: float = setting(DQN.lr, "optimizer learning rate", section="dqn", dqn="lr", batch=True,
+                            check=Range(0.0, low_open=True, what="a learning rate"))
+    dqn_optimizer: str = setting(DQN.optimizer, "adam or sgd", section="dqn", dqn="optimizer",
+                                 check=OneOf("adam", "sgd"), batch=True)
+    dqn_batch: int = setting(DQN.batch_size, "minibatch size per run", section="dqn", dqn="batch_size",
+                             check=at_least(1), batch=True)
+    dqn_buffer: int = setting(DQN.buffer_size, "replay capacity per run (steps)", section="dqn", dqn="buffer_size",
+                              check=at_least(1), batch=True)
+    dqn_learning_starts: int = setting(DQN.learning_starts, "env steps before the first update", section="dqn",
+                                       dqn="learning_starts", check=at_least(0), batch=True)
+    dqn_train_every: int = setting(DQN.train_every, "env steps between gradient steps", section="dqn",
+                                   dqn="train_every", check=at_least(1), batch=True)
+    dqn_target: str = setting(DQN.target, "target network: soft (Polyak, rate dqn_tau), hard (copied every "
+                              "dqn_target_every updates) or none", section="dqn", dqn="target",
+                              check=OneOf("soft", "hard", "none"), batch=True)
+    dqn_tau: float = setting(DQN.tau, "soft target update rate", section="dqn", dqn="tau", batch=True,
+                             check=Range(0.0, 1.0, low_open=True, what="a rate"))
+    dqn_target_every: int = setting(DQN.target_every, "hard target update period (gradient steps)", section="dqn",
+                                    dqn="target_every", check=at_least(1), batch=True)
+    dqn_double: bool = setting(DQN.double_dqn, "double DQN targets", section="dqn", dqn="double_dqn",
+                               flag="--double-dqn", batch=True)
+    dqn_reward_scale: float = setting(DQN.reward_scale, "the network learns Q times this (rewards are hundreds of "
+                                      "kW); values are reported unscaled", section="dqn", dqn="reward_scale",
+                                      check=Range(0.0, low_open=True), batch=True)
+    dqn_bias: bool = setting(DQN.bias, "biases in the Q-network", section="dqn", dqn="bias", batch=True, cli=False)
+    dqn_init: str = setting(DQN.init, "default (nn.Linear's uniform init, per-run seeded) or zeros", section="dqn",
+                            dqn="init", check=OneOf("default", "zeros"), batch=True, cli=False)
+
+    def __post_init__(self):
+        names = self.learners if isinstance(self.learners, tuple) else ()
+        if not any(isinstance(n, str) and learner_kind(n) == "dqn" for n in names):
+            # unused DQN settings of a tabular configuration are reset, so that equality, batching and
+            # to_dict() agree (a study grid over dqn_lr must not split or relabel its tabular baseline)
+            for f in fields(self):
+                if f.name.startswith("dqn_"):
+                    object.__setattr__(self, f.name, f.default)
+        self.validate()
+
+    @property
+    def learners_count(self) -> int:
+        return len(self.learners)
+
+    @property
+    def learner_kinds(self) -> tuple[str, ...]:
+        return tuple(learner_kind(n) for n in self.learners)
+
+    @property
+    def has_dqn(self) -> bool:
+        return "dqn" in self.learner_kinds
+
+    def schedule_specs(self) -> list[ScheduleSpec]:
+        extra = dict(alpha1=self.alpha1, step_factor=self.sbd_factor, step_episodes=self.sbd_episodes,
+                     reciprocal_decay=self.rbd_decay)
+        out = []
+        for name in self.learners:
+            spec = ScheduleSpec.parse(learner_schedule(name))
+            out.append(spec if spec.kind == "constant" else replace(spec, **extra))
+        return out
+
+    def lr_spec(self) -> ScheduleSpec:
+        if self.lr_schedule == "constant":
+            return ScheduleSpec(kind="constant", value=self.lr)
+        return replace(ScheduleSpec.parse(self.lr_schedule), alpha1=self.lr, step_factor=self.sbd_factor,
+                       step_episodes=self.sbd_episodes, reciprocal_decay=self.rbd_decay)
+
+    def lam_weights(self) -> tuple[float, ...]:
+        n = len(self.learners)
+        if self.weights is not None:
+            return tuple(self.weights)
+        if n == 1:
+            return (1.0,)
+        if n == 2:
+            return (self.mu, 1.0 - self.mu)
+        return tuple([1.0 / n] * n)
+
+    def dqn_settings(self) -> DQNSettings:
+        """The DQN's settings, from the fields declared with ``dqn=`` (one mapping, in the declarations)."""
+        return DQNSettings(**{f.metadata["dqn"]: getattr(self, f.name) for f in fields(self) if f.metadata.get("dqn")})
+
+    def validate(self) -> None:
+        """Each field's declared kind and constraint, then the rules between fields."""
+        def bad(name, message):
+            raise InputError(message, field=name)
+
+        for f in fields(self):
+            message = check_field(f, getattr(self, f.name))
+            if message is not None:
+                bad(f.name, message)
+        if self.lr_schedule != "constant":
+            ScheduleSpec.parse(self.lr_schedule)
+        if self.weights is not None:
+            if len(self.weights) != len(self.learners):
+                bad("weights", f"{len(self.weights)} weights for {len(self.learners)} learners")
+            if any(w < 0 for w in self.weights) or not math.isclose(sum(self.weights), 1.0, abs_tol=1e-9):
+                bad("weights", f"proportions must be >= 0 and sum to 1, got {list(self.weights)}")
+        LamMethod.parse(self.lam)
+        if self.has_dqn and self.dtype != "float32":
+            bad("dtype", "DQN learners run in float32")
+        if self.dqn_double and self.dqn_target == "none":
+            bad("dqn_double", "double DQN needs a target network (dqn_target soft or hard)")
+        if self.has_dqn and self.update != "executed":
+            bad("update", "DQN learners learn at the executed action; the literal update is for tabular ensembles")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["learners"] = list(self.learners)
+        d["weights"] = list(self.weights) if self.weights is not None else None
+        d["dqn_hidden"] = list(self.dqn_hidden)
+        if not self.has_dqn:  # keep tabular configurations (and their files and tables) free of unused fields
+            d = {k: v for k, v in d.items() if not k.startswith("dqn_")}
+        defaults = {f.name: f.default for f in fields(self)}
+        return {k: v for k, v in d.items() if k not in REWARD_FIELDS or v != defaults[k]}
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "config") -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"unknown key; expected one of {', '.join(sorted(known))}", source=source,
+                             field=unknown[0])
+        data = dict(data)
+        for key in ("learners", "weights", "dqn_hidden"):
+            value = data.get(key)
+            if isinstance(value, str) and key == "learners":
+                value = [value]
+            if isinstance(value, list):
+                data[key] = tuple(value)
+        try:
+            return cls(**data)
+        except InputError as exc:
+            raise InputError(exc.message, source=source, field=exc.field) from None
+
+    def label(self) -> str:
+        """Short human name, e.g. ``sbd+exd weighted mu=0.9``."""
+        names = "+".join(self.learners)
+        if self.reward != "paper":
+            names = f"{names} [{self.reward}]"
+        if len(self.learners) == 1:
+            return names
+        if self.lam == "weighted":
+            return f"{names} weighted mu={self.mu:g}" if self.weights is None else f"{names} weighted"
+        return f"{names} {self.lam}"
+
+
+
+def _check_learners(names: tuple[str, ...]) -> str | None:
+    if not names:
+        return "at least one learner is needed"
+    for name in names:
+        try:
+            ScheduleSpec.parse(learner_schedule(name))
+        except InputError as exc:
+            why = "unknown learner" if exc.message.startswith("unknown schedule") else exc.message
+            return f"{name!r}: {why}; expected exd, sbd, rbd, constant:EPS, dqn or dqn:SCHEDULE"
+    return None
+
+
+DECLARED = fields(TrainConfig)
+# keys that every run of one batch must share (they fix tensor shapes or the loop itself)
+BATCH_KEYS = (*(f.name for f in DECLARED if f.metadata["batch"]), "learner_kinds")
+
+
+def config_labels(configs: list[TrainConfig]) -> list[str]:
+    """Short labels, made unique by naming the fields in which configurations with the same label differ."""
+    base = [c.label() for c in configs]
+    out = list(base)
+    for label in set(base):
+        same = [i for i, b in enumerate(base) if b == label]
+        if len(same) < 2:
+            continue
+        dicts = [configs[i].to_dict() for i in same]
+        differing = [k for k in dicts[0] if any(d.get(k) != dicts[0][k] for d in dicts[1:])]
+        for i, d in zip(same, dicts):
+            out[i] = label + " " + " ".join(f"{k}={d.get(k)}" for k in differing)
+    return out

@@ -1,0 +1,167 @@
+"""How a configuration field is declared once: its default, help, section, constraint and command-line flag.
+
+:func:`setting` wraps ``dataclasses.field`` and keeps everything else in the field's metadata, so that the one
+validator (:func:`check_field`), the flag generator (:func:`add_arguments`) and the docs all read the same
+declaration. A constraint is a small object that answers with an error message or ``None``, so that the
+located ``error:`` lines stay what they were (``field 'lr': expected a learning rate in (0, 1], got 0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import MISSING, Field, field
+
+SECTIONS = {
+    "method": "learners and LAM",
+    "learning": "learning and exploration schedules",
+    "state": "tabular state and actions",
+    "reward": "reward (defaults: the paper's)",
+    "dqn": "DQN learners",
+    "numerics": "numerics",
+}
+
+
+def setting(default, help: str, *, section: str, check=None, flag: str | None = None, batch: bool = False,
+            dqn: str | None = None, cli: bool = True):
+    """A declared field. ``batch``: every run of one batch must share it (it fixes shapes or the loop);
+    ``dqn``: the name of the :class:`agents.dqn.DQNSettings` field it sets; ``flag``: the command-line name
+    when it is not ``--`` plus the field's name with dashes; ``cli=False``: set by a study file only."""
+    if section not in SECTIONS:
+        raise ValueError(f"unknown section {section!r}")
+    meta = {"help": help, "section": section, "check": check, "flag": flag, "batch": batch, "dqn": dqn, "cli": cli}
+    return field(default=default, metadata=meta)
+
+
+# --- constraints ---------------------------------------------------------------------------------------------
+class Range:
+    """A number in an interval; ``low_open`` / ``high_open`` exclude an end; ``what`` names the quantity."""
+
+    def __init__(self, low=None, high=None, *, low_open=False, high_open=False, what="a number"):
+        self.low, self.high, self.low_open, self.high_open, self.what = low, high, low_open, high_open, what
+
+    def __call__(self, v) -> str | None:
+        ok = (self.low is None or (v > self.low if self.low_open else v >= self.low)) and \
+             (self.high is None or (v < self.high if self.high_open else v <= self.high))
+        return None if ok else f"expected {self.what} {self.describe()}, got {v!r}"
+
+    def describe(self) -> str:
+        if self.low is not None and self.high is not None:
+            return f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}{')' if self.high_open else ']'}"
+        if self.low is not None:
+            return f"{'>' if self.low_open else '>='} {self.low:g}"
+        return f"{'<' if self.high_open else '<='} {self.high:g}"
+
+
+class OneOf:
+    def __init__(self, *choices: str):
+        self.choices = choices
+
+    def __call__(self, v) -> str | None:
+        return None if v in self.choices else f"expected one of {', '.join(self.choices)}, got {v!r}"
+
+
+def at_least(n: int):
+    def check(v) -> str | None:
+        return None if v >= n else f"expected a whole number >= {n}, got {v!r}"
+
+    check.minimum = n
+    return check
+
+
+PROBABILITY = Range(0.0, 1.0)
+
+
+# --- kinds, from the annotation ------------------------------------------------------------------------------
+def kind_of(f: Field) -> str:
+    t = str(f.type).replace(" ", "")
+    return {"str": "str", "int": "int", "float": "float", "bool": "bool", "tuple[str,...]": "names",
+            "tuple[int,...]": "ints", "tuple[float,...]|None": "numbers"}[t]
+
+
+def check_kind(kind: str, v) -> str | None:
+    """The type part of a field's check (the message today's ``error:`` lines carry)."""
+    if kind == "str" and not isinstance(v, str):
+        return f"expected text, got {v!r}"
+    if kind == "int" and (not isinstance(v, int) or isinstance(v, bool)):
+        return f"expected a whole number, got {v!r}"
+    if kind == "float" and (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)):
+        return f"expected a finite number, got {v!r}"
+    if kind == "names" and (not isinstance(v, tuple) or not all(isinstance(x, str) for x in v)):
+        return f"expected a list of names, got {v!r}"
+    if kind == "ints" and (not isinstance(v, tuple) or not all(isinstance(x, int) and not isinstance(x, bool)
+                                                               and x >= 1 for x in v)):
+        return f"expected a list of whole numbers >= 1, got {v!r}"
+    if kind == "bool" and not isinstance(v, bool):
+        return f"expected true or false, got {v!r}"
+    if kind == "numbers" and v is not None and (
+            not isinstance(v, tuple) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                and math.isfinite(x) for x in v)):
+        return f"expected a list of numbers, got {v!r}"
+    return None
+
+
+def check_field(f: Field, v) -> str | None:
+    """The one validator of one field: its kind, then its declared constraint."""
+    message = check_kind(kind_of(f), v)
+    if message is None and f.metadata.get("check") is not None and v is not None:
+        message = f.metadata["check"](v)
+    return message
+
+
+# --- command-line flags, generated ---------------------------------------------------------------------------
+def flag_of(f: Field) -> str:
+    return f.metadata.get("flag") or "--" + f.name.replace("_", "-")
+
+
+def _number(parse, what):
+    def convert(text: str):
+        try:
+            return parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+    return convert
+
+
+def add_arguments(parser: argparse.ArgumentParser, declared: tuple[Field, ...], skip: tuple[str, ...] = ()) -> None:
+    """One flag per declared field (sections as argument groups), default ``None`` (= not given), with the
+    field's default shown in the help; the values are checked by the configuration's validator."""
+    groups = {}
+    for f in declared:
+        meta = f.metadata
+        if not meta.get("cli", True) or f.name in skip:
+            continue
+        group = groups.get(meta["section"]) or groups.setdefault(
+            meta["section"], parser.add_argument_group(SECTIONS[meta["section"]]))
+        kind = kind_of(f)
+        default = f.default if f.default is not MISSING else None
+        shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+        help_text = f"{meta['help']} (default: {shown if shown not in ('', None) else 'none'})"
+        kwargs = {"dest": f.name, "default": None, "help": help_text.replace("%", "%%")}
+        check = meta.get("check")
+        if isinstance(check, OneOf):
+            kwargs["choices"] = check.choices
+        if kind == "bool":
+            kwargs.update(action="store_const", const=True)
+        elif kind == "int":
+            kwargs.update(type=_number(int, "a whole number"))
+        elif kind == "float":
+            kwargs.update(type=_number(float, "a number"))
+        elif kind == "ints":
+            kwargs.update(type=_number(int, "a whole number"), nargs="*")
+        elif kind == "numbers":
+            kwargs.update(type=_number(float, "a number"), nargs="+")
+        elif kind == "names":
+            kwargs.update(action="append", metavar="NAME")
+        group.add_argument(flag_of(f), **kwargs)
+
+
+def given(args: argparse.Namespace, declared: tuple[Field, ...]) -> dict:
+    """The declared fields the user gave on the command line (lists as tuples)."""
+    out = {}
+    for f in declared:
+        v = getattr(args, f.name, None)
+        if v is not None:
+            out[f.name] = tuple(v) if isinstance(v, list) else v
+    return out

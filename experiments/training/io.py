@@ -1,0 +1,130 @@
+"""Atomic file output: write to a temporary file beside the target, then rename over it."""
+
+from __future__ import annotations
+
+import errno
+import io
+import json
+import math
+import os
+import stat
+import tempfile
+from pathlib import Path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``.
+
+    A target that exists and is not a regular file (a device such as ``/dev/null``, a FIFO, a folder) is
+    refused: the rename would replace the device node itself, as root.
+    """
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        mode = None  # absent (or a dangling link): a new file
+    if mode is not None and not stat.S_ISREG(mode):
+        raise OSError(errno.EEXIST, "exists and is not a regular file (a device, FIFO or folder): not replaced",
+                      str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600 files; give the usual permissions
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        if isinstance(exc, OSError) and not isinstance(exc, BrokenPipeError) and exc.filename is None:
+            raise OSError(exc.errno, exc.strerror, str(path)) from None  # say which file could not be written
+        raise
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def finite_json(obj):
+    """``obj`` with every float that is NaN or infinite replaced by ``None``: JSON has no NaN (our users'
+    parsers reject it), so an undefined figure (an efficiency of a cycle with no energy, say) is ``null``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    return obj
+
+
+def dumps(obj, **kwargs) -> str:
+    """Strict JSON (:func:`finite_json`, then ``allow_nan=False``) for every ``--json`` output and result file."""
+    return json.dumps(finite_json(obj), allow_nan=False, **kwargs)
+
+
+def atomic_write_json(path: str | Path, obj) -> Path:
+    return atomic_write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def atomic_savefig(fig, path: str | Path, dpi: int = 120) -> Path:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+# ``ems simulate --trace``: one row per step of vehicle 0, in this column order
+TRACE_COLUMNS = ("time_s", "power_demand_kw", "soc", "egu_command_kw", "egu_power_kw", "batt_power_kw",
+                 "batt_chem_power_kw", "batt_cell_current_a", "fuel_power_kw", "fuel_rate_L_per_h", "engine_loss_kw",
+                 "batt_loss_kw", "unmet_demand_kw", "egu_surplus_kw", "guard_active", "flagged")
+
+
+def trace_columns(result, kw_per_L_per_h: float, vehicle: int = 0) -> dict[str, list]:
+    """The per-step trace of one vehicle of a :class:`ems.simulate.SimulationResult` recorded with traces.
+
+    ``soc`` is the SoC at the start of each step; powers are the step's means (kW); the fuel rate is the fuel
+    power over the fuel's kW per L/h; ``guard_active`` and ``flagged`` (unmet demand or curtailed surplus) are
+    0/1."""
+    tr = result.traces
+    cols: dict[str, list] = {"time_s": result.time_s.double().tolist()}
+    for name in TRACE_COLUMNS[1:]:
+        if name == "fuel_rate_L_per_h":
+            cols[name] = (tr["fuel_power_kw"][:, vehicle].double() / kw_per_L_per_h).tolist()
+        elif name in ("guard_active", "flagged"):
+            cols[name] = tr[name][:, vehicle].to(int).tolist()
+        else:
+            cols[name] = tr[name][:, vehicle].double().tolist()
+    return cols
+
+
+def write_trace(path: str | Path, columns: dict[str, list]) -> Path:
+    """Write a trace atomically as CSV, or as Parquet for a ``.parquet`` path (needs pyarrow)."""
+    path = Path(path)
+    if path.suffix.lower() == ".parquet":
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError as exc:
+            from ems.errors import InputError
+
+            raise InputError(f"{path}: writing Parquet needs pyarrow (pip install pyarrow); or give a .csv path",
+                             field="--trace") from exc
+        buf = pa.BufferOutputStream()
+        pq.write_table(pa.table(columns), buf)
+        return atomic_write_bytes(path, buf.getvalue().to_pybytes())
+    out = io.StringIO()
+    out.write(",".join(columns) + "\n")
+    for row in zip(*columns.values()):
+        out.write(",".join(repr(v) if isinstance(v, float) else str(v) for v in row) + "\n")
+    return atomic_write_text(path, out.getvalue())

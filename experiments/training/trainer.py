@@ -1,0 +1,268 @@
+"""The batch engine: the agent, the physics and the per-episode history of one batch of runs.
+
+A :class:`Trainer` runs one episode of every run at a time, on one of three engines: the fused Numba kernel
+(``agents.fused``), the general step-major tensor pipeline, or that pipeline under ``torch.compile``. The
+loop around it (checkpoints, logs, Ctrl-C) is :func:`experiments.training.loop.train`.
+
+The loop is step-major: at every time step all runs act, step the physics and update their tables in
+a handful of tensor ops. Runs never interact, and every random number is keyed by the run's own seed,
+so a run gives the same numbers alone or inside any batch.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import torch
+
+from agents.ensemble import AgentState, EnsembleAgent
+from agents.policy import EnsembleController, TabularEnsemblePolicy
+from agents.tabular import TabularLearners
+from ems.errors import InputError, NumericalError
+from ems.metrics import MetricAccumulator
+from ems.params import RewardParams, TractorParams
+from ems.physics import FiniteWatch
+from ems.simulate import simulate
+from envs.core import CycleStepper
+from envs.spaces import StateGrid, egu_levels_kw
+from experiments.training.batch import RunBatch
+from experiments.training.config import DTYPES, ENGINES, TrainConfig
+from experiments.training.results import EPISODE_KEYS
+
+log = logging.getLogger("ems.train")
+
+
+def tractor_params(config: TrainConfig) -> TractorParams:
+    return replace(TractorParams(), reward=replace(RewardParams(), r_ini_kw=config.r_ini_kw, mu_soc_kw=config.mu_soc_kw,
+                                                   mode=config.reward, equivalence_s0=config.equivalence_s0,
+                                                   equivalence_k=config.equivalence_k, soc_reference=config.soc_ref))
+
+
+def state_grid(config: TrainConfig) -> StateGrid:
+    return StateGrid(power_bins=config.power_bins, soc_bins=config.soc_bins, soc_feature=config.soc_feature,
+                     deviation_range=config.deviation_range, time_bins=config.time_bins)
+
+
+class Trainer:
+    """The agent, the physics and the per-episode history of one batch of runs."""
+
+    def __init__(self, batch: RunBatch, device=None, engine: str = "auto", *, backend: str | None = None):
+        if backend is not None:  # the old name of `engine`, kept for scripts written before the rename
+            engine = backend
+        cfg = batch.base
+        self.batch = batch
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.dtype = DTYPES[cfg.dtype]
+        self.params = tractor_params(cfg)
+        self.stepper = CycleStepper(cfg.cycle, self.params, n_levels=cfg.n_levels, device=self.device,
+                                    dtype=self.dtype)
+        self.grid = state_grid(cfg)
+        self.engine = self._choose_engine(engine)
+        groups = self._learner_groups(batch)
+        # the one stacked table of an all-tabular ensemble (the fused kernel and policy files use it)
+        self.learners = groups[0] if len(groups) == 1 and groups[0].kind == "tabular" else None
+        self.agent = EnsembleAgent(groups, batch.lam_method, batch.weights.to(self.dtype), batch.threshold,
+                                   self.stepper.egu_levels_kw)
+        if self.engine == "compiled":
+            self.stepper.compile()
+            self.agent.compile()
+        self.episodes_done = 0
+        self.history: dict[str, list[torch.Tensor]] = {k: [] for k in EPISODE_KEYS}
+        self.theta_history: list[torch.Tensor] = []
+
+    @property
+    def n_runs(self) -> int:
+        return self.batch.n_runs
+
+    def _learner_groups(self, batch: RunBatch) -> list:
+        """One group per stretch of learners of one kind: tabular learners share a table, DQN learners a loss."""
+        cfg = batch.base
+        kinds = cfg.learner_kinds
+        groups, start = [], 0
+        while start < len(kinds):
+            stop = start
+            while stop < len(kinds) and kinds[stop] == kinds[start]:
+                stop += 1
+            schedule = batch.schedule.select(start, stop)
+            if kinds[start] == "tabular":
+                # the fused kernel walks one run at a time, the general pipeline one step of all runs
+                layout = "run" if self.engine == "fused" else "state"
+                groups.append(TabularLearners(schedule, self.grid.n_states, self.stepper.n_actions, lane_offset=start,
+                                              update=cfg.update, layout=layout, device=self.device, dtype=self.dtype))
+            else:
+                from agents.dqn import DQNLearners, dqn_extra_inputs
+
+                groups.append(DQNLearners(schedule, batch.seeds, self.grid.n_states, self.stepper.n_actions,
+                                          batch.gamma, cfg.dqn_settings(), lane_offset=start,
+                                          demand_scale_kw=self.grid.power_max_kw,
+                                          extra_inputs=dqn_extra_inputs(self.grid),
+                                          deviation_range=self.grid.deviation_range, device=self.device))
+            start = stop
+        return groups
+
+    @property
+    def backend(self) -> str:
+        """The old name of :attr:`engine` (``backend`` now means local or Ray, in ``ems sweep``)."""
+        return self.engine
+
+    def _choose_engine(self, engine: str) -> str:
+        if engine not in ENGINES:
+            raise InputError(f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}", field="--engine")
+        if engine in ("general", "compiled"):
+            return engine
+        from agents import fused
+
+        ok, why = fused.supported(self)
+        if engine == "fused" and not ok:
+            raise InputError(f"the fused path cannot run this configuration: {why}", field="--engine")
+        if not ok:
+            log.info("general pipeline: %s", why)
+        return "fused" if ok else "general"
+
+    def _metrics_of(self, sums: torch.Tensor, soc_end: torch.Tensor):
+        """Whole-cycle metrics from the fused kernel's ``[R, 9]`` sums and end SoCs (the same formulas as the loop)."""
+        acc = MetricAccumulator(self.stepper.powertrain, (self.n_runs,), device=self.device,
+                                soc0=self.batch.soc0.double())
+        acc.sums.copy_(sums.T)
+        acc.soc_end.copy_(soc_end)
+        return acc.result()
+
+    def _metrics_from_sums(self, sums: torch.Tensor, soc_end: torch.Tensor, reward: torch.Tensor) -> dict:
+        m = self._metrics_of(sums, soc_end)
+        out = {k: getattr(m, k) for k in EPISODE_KEYS if k != "reward_sum"}
+        out["reward_sum"] = reward.clone()
+        return out
+
+    def run_episode(self, episode: int, explore: bool = True, learn: bool = True) -> dict[str, torch.Tensor]:
+        """One pass through the cycle for every run; ``episode`` is 1-based (it keys schedules and draws)."""
+        b = self.batch
+        stepper, grid, agent = self.stepper, self.grid, self.agent
+        demand = stepper.demand_kw
+        n_steps = stepper.cycle_steps
+        n_runs = self.n_runs
+        soc = b.soc0.clone()
+        seeds = b.seeds
+        lr = b.lr_schedule(episode).to(self.dtype)
+        gamma = b.gamma
+        acc = MetricAccumulator(stepper.powertrain, (n_runs,), device=self.device, soc0=b.soc0.double())
+        reward_sum = torch.zeros(n_runs, dtype=torch.float64, device=self.device)
+        # the SoC reference (priced reward, deviation feature) and the time fraction (time bins) of each step
+        with_ref = stepper.priced or grid.needs_reference
+        progress = stepper.progress
+
+        def observe(t: int, p_dem, soc_now) -> tuple[AgentState, torch.Tensor | None]:
+            ref = stepper.powertrain.soc_reference(b.soc0, progress[t]) if with_ref else None
+            return AgentState(grid.index(p_dem, soc_now, ref, progress[t]), p_dem, soc_now, ref, progress[t]), ref
+
+        p_dem = demand[0].expand(n_runs)
+        state, ref = observe(0, p_dem, soc)
+        theta = agent.theta(episode).to(self.device) if explore else None
+        watch = FiniteWatch(("soc", "reward"), n_runs, self.device)
+        block = max(1, min(n_steps, (1 << 18) // max(1, n_runs * (2 * agent.n_learners + 1))))
+        for t in range(n_steps):
+            if t % block == 0:
+                draws = agent.draws(seeds, episode, t, min(t + block, n_steps))
+            k = t % block
+            action, proposals = agent.act(state, theta, draws.explore_u[k], draws.random_action[k], draws.lam_y[k])
+            p_dem = state.power_demand_kw
+            flow, reward, executed = stepper.transition(soc, p_dem, action, ref if stepper.priced else None)
+            soc_next = flow.soc_next
+            p_next = demand[(t + 1) % n_steps].expand(n_runs)
+            next_state, next_ref = observe((t + 1) % n_steps, p_next, soc_next)
+            if learn:
+                agent.learn(state, executed, reward, next_state, lr, gamma, proposals, episode=episode, step=t)
+            acc.add(soc, flow)
+            watch.observe(t, soc_next, reward)
+            reward_sum += reward
+            soc, state, ref = soc_next, next_state, next_ref
+        watch.check(b.seeds.tolist(), episode)
+        m = acc.result()
+        out = {k: getattr(m, k) for k in EPISODE_KEYS if k != "reward_sum"}
+        out["reward_sum"] = reward_sum
+        return out
+
+    def train_episode(self) -> dict[str, torch.Tensor]:
+        episode = self.episodes_done + 1
+        if self.engine == "fused":
+            from agents import fused
+
+            sums, soc_end, reward = fused.run_episodes(self, episode, 1)
+            metrics = self._metrics_from_sums(sums[0], soc_end[0], reward[0])
+        else:
+            metrics = self.run_episode(episode)
+        self._check_learners(episode)
+        metrics.update(self.agent.take_episode_stats())  # DQN loss, TD error, ...: for the logs, not the history
+        for k in EPISODE_KEYS:
+            self.history[k].append(metrics[k].cpu())
+        self.theta_history.append(self.agent.theta(episode).cpu())
+        self.episodes_done = episode
+        return metrics
+
+    def _check_learners(self, episode: int) -> None:
+        """Stop at the first run whose tables or network weights stopped being finite (a diverging DQN, say),
+        before they reach a checkpoint, a policy or a report."""
+        run = self.agent.first_nonfinite_run()
+        if run is not None:
+            raise NumericalError(run, self.stepper.cycle_steps - 1, "a learner's Q-table or network weights",
+                                 episode, seed=int(self.batch.seeds[run]))
+
+    def history_tensors(self) -> dict[str, torch.Tensor]:
+        return {k: torch.stack(v) if v else torch.empty(0, self.n_runs) for k, v in self.history.items()}
+
+    def policy(self, run: int | None = None):
+        """The greedy controller: a :class:`TabularEnsemblePolicy` for tabular ensembles, else an
+        :class:`EnsembleController` over the live learners (one vehicle per run)."""
+        if self.learners is None:
+            return EnsembleController(self.agent, self.grid, self.batch.seeds)
+        return tabular_policy(self.batch, self.learners.q, run=run)
+
+    def evaluate_greedy(self) -> list[dict]:
+        """Frozen greedy policy of every run (no exploration, no learning), one pass through the cycle.
+
+        The fused kernel and :func:`ems.simulate.simulate` with :meth:`policy` give the same numbers (tested);
+        the kernel is used when it can run the batch.
+        """
+        if self.engine == "fused":
+            from agents import fused
+            from agents.policy import GREEDY_EPISODE
+
+            sums, soc_end, _ = fused.run_episodes(self, GREEDY_EPISODE, 1, explore=False, learn=False)
+            return self._metrics_of(sums[0], soc_end[0]).rows()
+        res = simulate(self.stepper.cycle, self.policy(), self.batch.soc0, params=self.params, device=self.device,
+                       dtype=self.dtype, record_traces=False)
+        return res.metrics.rows()
+
+    def checkpoint_state(self) -> dict:
+        """Everything a resume needs (:mod:`experiments.training.checkpoint`)."""
+        from experiments.training.checkpoint import checkpoint_state
+
+        return checkpoint_state(self)
+
+    def load_checkpoint_state(self, state: dict, source: str) -> None:
+        """Continue from ``state``, refused in one line when it does not fit this batch."""
+        from experiments.training.checkpoint import restore_checkpoint
+
+        restore_checkpoint(self, state, source)
+
+
+def tabular_policy(batch: RunBatch, q: torch.Tensor, run: int | None = None) -> TabularEnsemblePolicy:
+    """The greedy policy of trained tables ``q`` ``[R, L, S, A]`` of ``batch``: no :class:`Trainer` needed."""
+    cfg = batch.base
+    dtype = DTYPES[cfg.dtype]
+    levels = egu_levels_kw(cfg.n_levels, tractor_params(cfg).egu.max_power_kw, device=q.device, dtype=dtype)
+    return TabularEnsemblePolicy(q, levels, state_grid(cfg), batch.lam_method.to(q.device),
+                                 batch.weights.to(device=q.device, dtype=dtype), batch.threshold.to(q.device),
+                                 batch.seeds.to(q.device), run=run)
+
+
+def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor, cycle: str, socs: tuple[float, ...],
+                   device=None) -> Trainer:
+    """A trainer on ``cycle`` holding trained tables ``q`` ``[seeds, L, S, A]`` once per initial SoC (runs
+    ordered SoC-major), as if it had trained its ``config.episodes`` episodes there: the fused kernel then
+    evaluates the frozen policies on a cycle they never saw."""
+    configs = [replace(config, cycle=cycle, soc0=s) for s in socs for _ in seeds]
+    tr = Trainer(RunBatch.build(configs, [seed for _ in socs for seed in seeds], device=device))
+    tr.learners.q.copy_(q.repeat(len(socs), 1, 1, 1))
+    tr.episodes_done = config.episodes
+    return tr
