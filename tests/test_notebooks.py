@@ -1,5 +1,5 @@
 """The notebooks: each runs headless through a real Jupyter kernel at the small budget, and the committed ones
-are the generator's cells with the outputs of a full-size run."""
+are their percent sources' cells with the outputs of a full-size run."""
 
 import importlib.util
 import json
@@ -9,6 +9,8 @@ from pathlib import Path
 
 import nbformat
 import pytest
+
+from experiments.comparison import RECORD_MIME, Comparison, conclusion_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
@@ -22,7 +24,7 @@ def _load_builder():
 
 
 builder = _load_builder()
-NAMES = list(builder.NOTEBOOKS)
+NAMES = builder.NAMES
 
 
 def _outputs(nb):
@@ -37,13 +39,29 @@ def _errors(nb) -> list:
     return [o for o in _outputs(nb) if o.output_type == "error"]
 
 
-def _conclusion(nb) -> str:
-    """The Markdown that the last cell of the comparison displays."""
+def _last_cell_data(nb, mime: str) -> list:
     last = nb.cells[-1]
     assert last.cell_type == "code"
-    texts = [o["data"]["text/markdown"] for o in last.outputs if "text/markdown" in o.get("data", {})]
+    return [o["data"][mime] for o in last.outputs if mime in o.get("data", {})]
+
+
+def _conclusion(nb) -> str:
+    """The Markdown that the last cell of the comparison displays."""
+    texts = _last_cell_data(nb, "text/markdown")
     assert len(texts) == 1, "the last cell displays the conclusion as Markdown"
     return texts[0]
+
+
+def _recorded(nb) -> Comparison:
+    """The numbers that the last cell of the comparison recorded."""
+    records = _last_cell_data(nb, RECORD_MIME)
+    assert len(records) == 1, "the last cell records the comparison's numbers"
+    return Comparison.from_dict(records[0])
+
+
+def _squash(text: str) -> str:
+    """Markdown as prose: no quote marks, bold or line breaks."""
+    return re.sub(r"\s+", " ", text.replace("> ", " ").replace("**", "")).strip()
 
 
 def test_there_are_three_notebooks():
@@ -52,12 +70,23 @@ def test_there_are_three_notebooks():
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_committed_notebook_is_the_generators_with_full_size_outputs(name):
+def test_source_is_plain_percent_cells(name):
+    """Every cell starts at a `# %%` marker and carries no jupytext metadata, so the .py reads as it runs."""
+    text = (NOTEBOOKS / f"{name}.py").read_text()
+    nb = builder.read_source(name)
+    markers = re.findall(r"^# %%(.*)$", text, flags=re.MULTILINE)
+    assert len(markers) == len(nb.cells) > 1
+    assert [m.strip() for m in markers] == ["[markdown]" if c.cell_type == "markdown" else "" for c in nb.cells]
+    assert all(not c.metadata for c in nb.cells)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_committed_notebook_is_the_sources_with_full_size_outputs(name):
     nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
     nbformat.validate(nb)
-    fresh = builder.build(name)
+    fresh = builder.read_source(name)
     assert [(c.cell_type, c.source) for c in nb.cells] == [(c.cell_type, c.source) for c in fresh.cells], \
-        "the notebook differs from notebooks/build_notebooks.py: rebuild it"
+        f"notebooks/{name}.ipynb differs from notebooks/{name}.py: run notebooks/build_notebooks.py {name}"
     assert nb.metadata["ems"]["budget"] == "full"
     code = [c for c in nb.cells if c.cell_type == "code"]
     assert code and all(c.execution_count is not None for c in code), "every cell was executed"
@@ -69,26 +98,35 @@ def test_committed_notebook_is_the_generators_with_full_size_outputs(name):
                 assert len(o["data"]["image/png"]) > 1000
 
 
-def test_readme_states_the_committed_comparison():
-    """The README's "Tabular vs neural learners" section quotes the full run's conclusion."""
+def test_committed_conclusion_is_the_modules_from_the_recorded_numbers():
     nb = nbformat.read(NOTEBOOKS / "03_tabular_vs_dqn.ipynb", as_version=4)
-    conclusion = _conclusion(nb)
+    comparison = _recorded(nb)
+    assert (comparison.seeds, comparison.episodes, comparison.cycle_steps) == (10, 30, 3600), "a full-size run"
+    assert conclusion_markdown(comparison) == _conclusion(nb)
+
+
+def test_readme_states_the_committed_comparison():
+    """The README's "Tabular vs neural learners" section quotes the conclusion written from the committed run."""
+    nb = nbformat.read(NOTEBOOKS / "03_tabular_vs_dqn.ipynb", as_version=4)
+    conclusion = conclusion_markdown(_recorded(nb))
     readme = (ROOT / "README.md").read_text()
     section = readme.split("## Tabular vs neural learners", 1)
     assert len(section) == 2, "README has a 'Tabular vs neural learners' section"
-    squash = lambda text: re.sub(r"\s+", " ", text.replace("> ", " ")).strip()  # noqa: E731
-    body = squash(section[1].split("\n## ", 1)[0])
-    assert squash(conclusion.replace("**", "")) in body.replace("**", "")
+    body = _squash(section[1].split("\n## ", 1)[0])
+    assert _squash(conclusion) in body
+
+
+def test_builder_refuses_an_unknown_name(capsys):
+    with pytest.raises(SystemExit):
+        builder.main(["04_nonexistent", "--build-only", "--no-save"])
+    assert "no notebook source 04_nonexistent" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_executes_at_the_small_budget(name, monkeypatch, tmp_path):
     monkeypatch.setenv(builder.BUDGET_VAR, "small")
     monkeypatch.setenv("TMPDIR", str(tmp_path))  # the notebooks' temporary folders land in pytest's
-    nb = nbformat.read(NOTEBOOKS / f"{name}.ipynb", as_version=4)
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            cell.outputs, cell.execution_count = [], None
+    nb = builder.read_source(name)
     probe = nbformat.v4.new_code_cell('import json, sys\nprint(json.dumps({"prefix": sys.prefix, "small": SMALL}))')
     nb.cells.append(probe)
     builder.execute(nb, timeout=300)  # raises CellExecutionError at the first failing cell
@@ -98,4 +136,8 @@ def test_notebook_executes_at_the_small_budget(name, monkeypatch, tmp_path):
     assert seen == {"prefix": sys.prefix, "small": True}, "the kernel is this interpreter and saw the small budget"
     if name == "03_tabular_vs_dqn":
         nb.cells.pop()
-        assert "Conclusion" in _conclusion(nb)
+        nb = nbformat.reads(nbformat.writes(nb), as_version=4)  # as saved: a file's JSON has its keys sorted
+        comparison = _recorded(nb)
+        assert comparison.seeds == 2 and comparison.episodes == 3
+        assert _conclusion(nb) == conclusion_markdown(comparison)
+        assert _conclusion(nb).startswith("**Conclusion (2 seeds x 3 episodes")
