@@ -1,183 +1,217 @@
 """Fused fast path for tabular ensembles: schedules, LAM, physics and Q update in one Numba kernel.
 
 The kernel runs whole episodes per call, in parallel over runs, each run's Q-tables staying in cache
-while it loops over time. It mirrors the general pipeline operation by operation in the same float
-precision and draws the same counter-based random numbers (``agents.rng``), so on the same seeds its
-Q-tables and metrics equal the general pipeline's bit for bit (a test checks it). Anything it does not
-cover (neural learners, a GPU device, float64 Q-tables) goes through the general pipeline.
+while it loops over time. It holds no arithmetic of its own: every step is a chain of scalar twins that
+live beside their tensor originals and are compiled here (:data:`TWINS`), in the same float precision, with
+the same counter-based random numbers (``agents.rng``), so on the same seeds its Q-tables and metrics equal
+the general pipeline's bit for bit (tested, and each twin against its original in ``tests/test_twins.py``).
+Its inputs are one :class:`KernelBatch` of plain arrays. Anything it does not cover (neural learners, a GPU
+device, float64 Q-tables) goes through the general pipeline.
 """
 
 from __future__ import annotations
 
+import hashlib
+import types
+from pathlib import Path
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
-from agents import rng
+from agents import lam, rng, tabular
+from ems import metrics, physics_scalar
 from ems.jit import compile_notice
 from ems.jit import numba as nb  # the project's threading layer (see ems.jit)
+from ems.physics_scalar import K_DT_S
+from envs import spaces
 
-_M = np.uint64(0xFFFFFFFF)
-_G = np.uint64(0x9E3779B9)
-_C1 = np.uint64(0x7FEB352D)
-_C2 = np.uint64(0x846CA68B)
-N_SUMS = 9  # the order of ems.metrics._SUMS
-
-# indices into the float32 constants vector
-(K_SOC_REF, K_GUARD_KW, K_EGU_MAX, K_IDIS_MAX, K_ICHG_MAX, K_CAP_AS, K_DT, K_SCALE, K_INV_SCALE, K_B2, K_B1, K_B0,
- K_R_INI, K_MU_SOC, K_UNMET_PEN, K_GRID_N, K_P_MIN, K_P_SCALE, K_S_MIN, K_S_SCALE, K_PRICED, K_EQ_S0, K_EQ_K,
- K_REF_CONSTANT, K_DEVIATION, K_TIME_BINS) = range(26)
-N_CONSTANTS = 26
+_EXPLORE, _RANDOM_ACTION, _LAM = int(rng.Purpose.EXPLORE), int(rng.Purpose.RANDOM_ACTION), int(rng.Purpose.LAM)
+_RANDOM = int(lam.LamMethod.RANDOM)
+N_SUMS = metrics.N_SUMS
 
 
-def physics_constants(powertrain, grid) -> np.ndarray:
-    """The float32 constants of the kernel, each cast exactly as torch casts a Python scalar."""
-    p = powertrain.params
-    bat, egu, sup, rew = p.battery, p.egu, p.supervisor, p.reward
-    values = [0.0] * N_CONSTANTS
-    values[K_SOC_REF] = sup.soc_ref
-    values[K_GUARD_KW] = sup.guard_power_kw
-    values[K_EGU_MAX] = egu.max_power_kw
-    values[K_IDIS_MAX] = bat.max_discharge_c_rate * bat.cell_capacity_Ah
-    values[K_ICHG_MAX] = bat.max_charge_c_rate * bat.cell_capacity_Ah
-    values[K_CAP_AS] = powertrain.cell_capacity_As
-    values[K_DT] = p.vehicle.dt_s
-    values[K_SCALE] = bat.n_cells / 1000.0
-    values[K_INV_SCALE] = 1000.0 / bat.n_cells
-    values[K_B2], values[K_B1], values[K_B0] = egu.fuel_b2_per_kw, egu.fuel_b1, egu.fuel_b0_kw
-    values[K_R_INI], values[K_MU_SOC], values[K_UNMET_PEN] = rew.r_ini_kw, rew.mu_soc_kw, rew.unmet_penalty
-    values[K_GRID_N] = len(bat.ocv_V) - 1
-    values[K_P_MIN] = grid.power_min_kw
-    values[K_P_SCALE] = grid.power_bins / (grid.power_max_kw - grid.power_min_kw)
-    lo, hi = grid.soc_axis
-    values[K_S_MIN] = lo
-    values[K_S_SCALE] = grid.soc_bins / (hi - lo)
-    values[K_PRICED] = 1.0 if rew.priced else 0.0
-    values[K_EQ_S0], values[K_EQ_K] = rew.equivalence_s0, rew.equivalence_k
-    values[K_REF_CONSTANT] = 1.0 if rew.soc_reference == "constant" else 0.0
-    values[K_DEVIATION] = 1.0 if grid.soc_feature == "deviation" else 0.0
-    values[K_TIME_BINS] = grid.time_bins
-    return np.array(values, dtype=np.float32)
+def _inline(fn, *callees):
+    """``fn`` (a twin in plain Python) compiled for inlining into the kernel, its calls to the twins it uses
+    going to their compiled versions ``callees`` (the plain originals cannot be called from compiled code)."""
+    scope = dict(fn.__globals__)
+    scope.update({c.py_func.__name__: c for c in callees})
+    clone = types.FunctionType(fn.__code__, scope, fn.__name__, fn.__defaults__, fn.__closure__)
+    clone.__qualname__, clone.__doc__ = fn.__qualname__, fn.__doc__
+    return nb.njit(inline="always")(clone)
 
 
-@nb.njit(inline="always")
-def _mix32(x):
-    x = x & _M
-    x = x ^ (x >> np.uint64(16))
-    x = (x * _C1) & _M
-    x = x ^ (x >> np.uint64(15))
-    x = (x * _C2) & _M
-    return x ^ (x >> np.uint64(16))
+_mix32 = _inline(rng.mix32_scalar)
+_absorb = _inline(rng.absorb_scalar, _mix32)
+_seed_hash = _inline(rng.seed_hash_scalar, _mix32)
+_uniform = _inline(rng.uniform_scalar)
+_draw_index = _inline(rng.index_scalar)
+_state_code = _inline(spaces.state_index_scalar)
+_cell_tables = _inline(physics_scalar.cell_tables_scalar)
+_pack_limits = _inline(physics_scalar.pack_power_limits_scalar)
+_fuel_power = _inline(physics_scalar.fuel_power_scalar)
+_power_step = _inline(physics_scalar.step_scalar, _cell_tables, _pack_limits, _fuel_power)
+_reward = _inline(physics_scalar.reward_scalar)
+_soc_reference = _inline(physics_scalar.soc_reference_scalar)
+_step_sums = _inline(metrics.step_sums_scalar)
+_snap = _inline(lam.snap_to_level_scalar)
+_combine = _inline(lam.combine_scalar, _snap)
+_first_argmax = _inline(tabular.first_argmax_scalar)
+_q_update = _inline(tabular.q_update_scalar, _first_argmax)
+
+TWINS = {f"{d.py_func.__module__}.{d.py_func.__name__}": d for d in (
+    _mix32, _absorb, _seed_hash, _uniform, _draw_index, _state_code, _cell_tables, _pack_limits, _fuel_power, _power_step,
+    _reward, _soc_reference, _step_sums, _snap, _combine, _first_argmax, _q_update)}
+"""Every twin the kernel runs, compiled, by the dotted name of its plain-Python source."""
 
 
-@nb.njit(inline="always")
-def _absorb(h, v):
-    return _mix32((h ^ (np.uint64(v) & _M)) + _G)
+class KernelBatch(NamedTuple):
+    """Everything the kernel reads: ``R`` runs of ``L`` learners, ``S`` states, ``A`` actions, ``T`` steps, ``E``
+    episodes. Arrays are C-contiguous NumPy, mostly views of the trainer's tensors (:func:`kernel_batch`)."""
+
+    q: np.ndarray  # [R, L, S, A] float32: the Q-tables, learnt in place
+    demand_kw: np.ndarray  # [T] float32: the cycle's DC-link demand
+    progress: np.ndarray  # [T] float32: the cycle's fraction done at each step (the SoC reference's clock)
+    seeds: np.ndarray  # [R] int64
+    soc0: np.ndarray  # [R] float32: initial SoC
+    soc_drop: np.ndarray  # [R] float32: SoC_ref - SoC0, as Powertrain.soc_reference computes it
+    gamma: np.ndarray  # [R] float32
+    lam_method: np.ndarray  # [R] int64, an agents.lam.LamMethod each
+    weights: np.ndarray  # [R, L] float32: the weighted method's proportions
+    threshold: np.ndarray  # [R] float64: the random method's T
+    lam_table: np.ndarray  # [R, A ** L] uint8 (agents.lam.weighted_table), or [R, 1] zeros when not used
+    use_table: bool
+    episode0: int  # the 1-based episode of theta[0] and lr[0] (it keys the draws)
+    theta: np.ndarray  # [E, R, L] float64: exploration probability of every learner
+    lr: np.ndarray  # [E, R] float32: learning rate
+    levels_kw: np.ndarray  # [A] float32: EGU power of each action
+    guard_action: int  # the action the SoC guard runs
+    literal: bool  # the paper's literal update (agents.tabular)
+    physics: np.ndarray  # [20] float32: ems.physics_scalar.step_constants
+    ocv_V: np.ndarray  # [G + 1] float32: Powertrain.cell_table_points
+    resistance_ohm: np.ndarray  # [G + 1] float32
+    grid: np.ndarray  # [6] float32: envs.spaces.StateGrid.scalar_constants
+    power_bins: int
+    soc_bins: int
 
 
-@nb.njit(inline="always")
-def _uniform(h):
-    return np.float64(h >> np.uint64(8)) * (1.0 / 16777216.0)
+_F32, _F64, _I64 = np.dtype(np.float32), np.dtype(np.float64), np.dtype(np.int64)
+_DTYPES = tuple((KernelBatch._fields.index(name), name, dtype) for name, dtype in (
+    ("q", _F32), ("demand_kw", _F32), ("progress", _F32), ("seeds", _I64), ("soc0", _F32), ("soc_drop", _F32),
+    ("gamma", _F32), ("lam_method", _I64), ("weights", _F32), ("threshold", _F64), ("lam_table", np.dtype(np.uint8)),
+    ("theta", _F64), ("lr", _F32), ("levels_kw", _F32), ("physics", _F32), ("ocv_V", _F32), ("resistance_ohm", _F32),
+    ("grid", _F32)))
 
 
-@nb.njit(inline="always")
-def _index(h, n_f):
-    """``h % n`` for a 32-bit ``h``, as ``agents.rng.to_index`` computes it (exact in float64; no integer
-    division on the step's path)."""
-    v = np.float64(h)
-    return np.int64(v - np.floor(v / n_f) * n_f)
+def supported(device, dtype, learner_kinds) -> tuple[bool, str]:
+    """Whether the fused kernel can run a batch on ``device`` in ``dtype`` with these learner kinds, and why not."""
+    device = torch.device(device)
+    if device.type != "cpu":
+        return False, f"device {device} (the fused kernel runs on the CPU)"
+    if dtype != torch.float32:
+        return False, "float64 (the fused kernel is float32)"
+    if any(kind != "tabular" for kind in learner_kinds):
+        return False, "non-tabular learners"
+    return True, ""
 
 
-@nb.njit(inline="always")
-def _state_index(p_dem, soc, ref, prog, k, power_bins, soc_bins):
-    """Twin of :meth:`envs.spaces.StateGrid.index` (the same float32 operations)."""
-    x = soc - ref if k[K_DEVIATION] == 1.0 else soc
-    pb = np.floor((p_dem - k[K_P_MIN]) * k[K_P_SCALE])
-    sb = np.floor((x - k[K_S_MIN]) * k[K_S_SCALE])
-    pb = min(max(pb, np.float32(0.0)), np.float32(power_bins - 1))
-    sb = min(max(sb, np.float32(0.0)), np.float32(soc_bins - 1))
-    code = np.int64(pb) * soc_bins + np.int64(sb)
-    n_time = k[K_TIME_BINS]
-    if n_time > 1.0:
-        tb = min(max(np.floor(prog * n_time), np.float32(0.0)), n_time - np.float32(1.0))
-        code = code * np.int64(n_time) + np.int64(tb)
-    return code
+def kernel_batch(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0: int,
+                 n_episodes: int = 1) -> KernelBatch:
+    """The :class:`KernelBatch` of an all-tabular :class:`~agents.ensemble.EnsembleAgent` on a
+    :class:`~envs.core.CycleStepper` and :class:`~envs.spaces.StateGrid`, for ``n_episodes`` episodes from 1-based
+    ``episode0``: per-run ``seeds``, ``soc0`` and ``gamma`` tensors and the learning-rate schedule. Its ``q`` shares
+    the learners' memory; build it right before the run (it drops the learners' kept rows)."""
+    if len(agent.groups) != 1 or agent.groups[0].kind != "tabular":
+        raise ValueError("the fused path runs one group of tabular learners")
+    learners = agent.groups[0]
+    if learners.layout != "run":
+        raise ValueError("the fused path needs the run-major Q-table layout (Trainer(engine='fused') builds it)")
+    learners.forget_rows()  # the kernel writes the table behind torch's back
+    pt = stepper.powertrain
+    episodes = range(episode0, episode0 + n_episodes)
+    table = agent.lam_table  # the weighted method's precomputed snaps (None when not built)
+    use_table = table is not None and table.dtype == torch.uint8
+    ocv, res = pt.cell_table_points()
+    return KernelBatch(
+        q=learners.q.numpy(), demand_kw=stepper.demand_kw.numpy(), progress=stepper.progress.numpy(),
+        seeds=seeds.numpy(), soc0=soc0.numpy(), soc_drop=(pt.params.supervisor.soc_ref - soc0).numpy(),
+        gamma=gamma.numpy(), lam_method=agent.lam_method.numpy(), weights=agent.weights.numpy(),
+        threshold=agent.threshold.numpy(),
+        lam_table=table.numpy() if use_table else np.zeros((learners.n_runs, 1), dtype=np.uint8), use_table=use_table,
+        episode0=episode0, theta=torch.stack([agent.theta(e) for e in episodes]).numpy(),
+        lr=torch.stack([lr_schedule(e).to(torch.float32) for e in episodes]).numpy(),
+        levels_kw=stepper.egu_levels_kw.numpy(), guard_action=int(stepper.guard_action),
+        literal=learners.update_rule == "literal", physics=physics_scalar.step_constants(pt), ocv_V=ocv.numpy(),
+        resistance_ohm=res.numpy(), grid=grid.scalar_constants(), power_bins=grid.power_bins, soc_bins=grid.soc_bins)
 
 
-@nb.njit(inline="always")
-def _step(soc, p_dem, cmd, ref, k, ocv_tab, res_tab):
-    """One powertrain step in float32, operation for operation as ``ems.physics.Powertrain.step``, and its reward
-    as ``Powertrain.reward`` (``ref``: the step's SoC reference, read by the equivalent-fuel reward).
+def _check(b: KernelBatch) -> None:
+    """Refuse a bundle the kernel was not compiled for (another dtype or layout would compile a new kernel)."""
+    for i, name, dtype in _DTYPES:
+        a = b[i]
+        if not isinstance(a, np.ndarray) or a.dtype != dtype or not a.flags.c_contiguous:
+            raise ValueError(f"KernelBatch.{name} must be a C-contiguous {dtype.name} array")
+    n_runs, n_learners, _, n_actions = b.q.shape
+    if b.theta.shape[1:] != (n_runs, n_learners) or b.lr.shape != b.theta.shape[:2] or b.levels_kw.shape != (n_actions,):
+        raise ValueError("KernelBatch: theta, lr and levels_kw do not match the Q-tables")
 
-    Returns the next SoC, the reward, the guard flag and the step's nine metric terms (float64, in the
-    order of ``ems.metrics._SUMS``)."""
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
-    guard = soc < k[K_SOC_REF]
-    egu_req = k[K_GUARD_KW] if guard else cmd
-    egu_req = min(max(egu_req, zero), k[K_EGU_MAX])
-    n = k[K_GRID_N]
-    x = min(max(soc, zero), one) * n
-    fi = min(np.floor(x), n - one)
-    f = x - fi
-    i = np.int64(fi)
-    ocv = ocv_tab[i] + f * (ocv_tab[i + 1] - ocv_tab[i])
-    res = res_tab[i] + f * (res_tab[i + 1] - res_tab[i])
-    i_dis = min(k[K_IDIS_MAX], (max(soc, zero) * k[K_CAP_AS]) / k[K_DT])
-    i_dis = min(i_dis, ocv / (np.float32(2.0) * res))
-    i_chg = min(k[K_ICHG_MAX], (max(one - soc, zero) * k[K_CAP_AS]) / k[K_DT])
-    p_dis = (ocv * i_dis - (res * i_dis) * i_dis) * k[K_SCALE]
-    p_chg = (ocv * i_chg + (res * i_chg) * i_chg) * k[K_SCALE]
-    batt_req = p_dem - egu_req
-    batt = min(max(batt_req, -p_chg), p_dis)
-    unmet = max(batt_req - p_dis, zero)
-    surplus = max(-p_chg - batt_req, zero)
-    egu = egu_req - surplus
-    p_cell = batt * k[K_INV_SCALE]
-    disc = max(ocv * ocv - (np.float32(4.0) * res) * p_cell, zero)
-    # a float32 square root is correctly rounded, so it equals the general pipeline's float64 root rounded back
-    current = (np.float32(2.0) * p_cell) / (ocv + np.sqrt(disc))
-    soc_next = min(max(soc - (current * k[K_DT]) / k[K_CAP_AS], zero), one)
-    chem = (ocv * current) * k[K_SCALE]
-    loss_b = ((res * current) * current) * k[K_SCALE]
-    fuel = ((k[K_B2] * egu + k[K_B1]) * egu + k[K_B0]) if egu > zero else zero
-    loss_e = fuel - egu
-    below = max(k[K_SOC_REF] - soc, zero)
-    if k[K_PRICED] == 1.0:
-        cost = fuel + (k[K_EQ_S0] + k[K_EQ_K] * (ref - soc)) * chem
-    else:
-        cost = loss_e + loss_b
-    reward = ((k[K_R_INI] - cost) - k[K_MU_SOC] * below) - k[K_UNMET_PEN] * unmet
-    dt = k[K_DT]
-    return (soc_next, reward, guard, np.float64(fuel * dt), np.float64(chem * dt), np.float64((p_dem - unmet) * dt),
-            np.float64(unmet * dt), np.float64(surplus * dt), np.float64(loss_e * dt), np.float64(loss_b * dt),
-            1.0 if soc < k[K_SOC_REF] else 0.0, 1.0 if (unmet > zero or surplus > zero) else 0.0)
+
+def run_episodes(batch, episode0: int | None = None, n_episodes: int | None = None, explore: bool = True,
+                 learn: bool = True):
+    """Run the episodes of ``batch`` (a :class:`KernelBatch`) in place on its Q-tables.
+
+    Returns ``(sums [E, R, N_SUMS] float64, soc_end [E, R], reward_sum [E, R])``, the sums in the order of
+    :data:`ems.metrics.METRIC_SUMS`. A run whose SoC or reward stops being finite stops at that step, before
+    the value reaches its tables, and raises :class:`~ems.errors.NumericalError`. An object with a
+    ``kernel_batch(episode0, n_episodes)`` method (a Trainer) may stand for ``batch``, with ``episode0`` and
+    ``n_episodes`` then naming the episodes (``experiments.bench`` calls it so).
+    """
+    if not isinstance(batch, KernelBatch):
+        batch = batch.kernel_batch(1 if episode0 is None else episode0, n_episodes or 1)
+    elif episode0 is not None or n_episodes is not None:
+        raise ValueError("a KernelBatch carries its episodes (episode0, theta, lr)")
+    _check(batch)
+    n_episodes, n_runs = batch.lr.shape
+    sums = np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64)
+    soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
+    reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
+    bad = np.full(n_runs, -1, dtype=np.int64)
+    with compile_notice("the fused training kernel", _episodes):
+        _episodes(batch, explore, learn, sums, soc_end, reward, bad)
+    hit = np.flatnonzero(bad >= 0)
+    if hit.size:
+        from ems.errors import NumericalError
+
+        i = int(hit[0])
+        e, t = divmod(int(bad[i]), batch.demand_kw.shape[0])
+        raise NumericalError(i, t, "soc or reward", batch.episode0 + e, seed=int(batch.seeds[i]))
+    return torch.from_numpy(sums), torch.from_numpy(soc_end), torch.from_numpy(reward)
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _episodes(q, demand, progress, soc_drop, seeds, soc0, gamma, lam_method, weights, threshold, theta, lr, episode0,
-              levels, k, ocv_tab, res_tab, power_bins, soc_bins, guard_action, explore, learn, literal, lam_table, use_table,
-              out_sums, out_soc_end, out_reward, out_bad):
+def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
+    q, demand, progress, k, levels = b.q, b.demand_kw, b.progress, b.physics, b.levels_kw
     n_runs, n_learners, _, n_actions = q.shape
     n_actions_f = np.float64(n_actions)
-    n_episodes = theta.shape[0]
+    n_episodes = b.theta.shape[0]
     n_steps = demand.shape[0]
     for r in nb.prange(n_runs):
         props = np.empty(n_learners, dtype=np.int64)
         pq = np.empty(n_learners, dtype=np.float32)
         greedy = np.empty(n_learners, dtype=np.int64)  # first argmax of each learner's row at ``state``
         qr = q[r]
-        h_seed = _mix32(np.uint64(seeds[r]) + _G)
+        method, weights, threshold, table = b.lam_method[r], b.weights[r], b.threshold[r], b.lam_table[r]
+        soc0, soc_drop, gamma = b.soc0[r], b.soc_drop[r], b.gamma[r]
+        h_seed = _seed_hash(b.seeds[r])
         for e in range(n_episodes):
-            h_ep = _absorb(h_seed, episode0 + e)
-            soc = soc0[r]
+            h_ep = _absorb(h_seed, b.episode0 + e)
+            soc = soc0
             s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
             reward_sum = 0.0
-            lr_e = lr[e, r]
-            theta_e = theta[e, r]
-            # the SoC reference of Powertrain.soc_reference: SoC0 + (SoC_ref - SoC0) * progress, or SoC_ref
-            ref_const = k[K_REF_CONSTANT] == 1.0
-            ref = k[K_SOC_REF] if ref_const else soc0[r] + soc_drop[r] * progress[0]
-            state = _state_index(demand[0], soc, ref, progress[0], k, power_bins, soc_bins)
+            lr_e = b.lr[e, r]
+            theta_e = b.theta[e, r]
+            ref = _soc_reference(soc0, soc_drop, progress[0], k)
+            state = _state_code(demand[0], soc, ref, progress[0], b.grid, b.power_bins, b.soc_bins)
             for l in range(n_learners):
                 greedy[l] = _first_argmax(qr[l, state], n_actions)
             for t in range(n_steps):
@@ -185,47 +219,23 @@ def _episodes(q, demand, progress, soc_drop, seeds, soc0, gamma, lam_method, wei
                 for l in range(n_learners):
                     a_l = greedy[l]
                     if explore:
-                        u = _uniform(_absorb(_absorb(h_t, 1), l))  # Purpose.EXPLORE
+                        u = _uniform(_absorb(_absorb(h_t, _EXPLORE), l))
                         # the random action is drawn every step and selected without a branch: exploring is a
                         # coin flip, which a branch predictor cannot learn
-                        a_rand = _index(_absorb(_absorb(h_t, 2), l), n_actions_f)  # Purpose.RANDOM_ACTION
+                        a_rand = _draw_index(_absorb(_absorb(h_t, _RANDOM_ACTION), l), n_actions_f)
                         a_l = a_rand if u < theta_e[l] else a_l
                     props[l] = a_l
                     pq[l] = qr[l, state, a_l]
-                if n_learners == 1:
-                    action = props[0]
-                else:
-                    method = lam_method[r]
-                    if method == 0:  # maximum
-                        best = 0
-                        for l in range(1, n_learners):
-                            if pq[l] > pq[best]:
-                                best = l
-                        action = props[best]
-                    elif method == 1:  # random
-                        y = _uniform(_absorb(_absorb(h_t, 3), 0))  # Purpose.LAM
-                        if n_learners == 2:
-                            action = props[0] if y >= threshold[r] else props[1]
-                        else:
-                            action = props[min(np.int64(y * n_learners), n_learners - 1)]
-                    elif use_table:  # weighted, from agents.lam.weighted_table: one load instead of a snap
-                        code = props[0]
-                        for l in range(1, n_learners):
-                            code = code * n_actions + props[l]
-                        action = np.int64(lam_table[r, code])
-                    else:  # weighted
-                        power = levels[props[0]] * weights[r, 0]
-                        for l in range(1, n_learners):
-                            power = power + levels[props[l]] * weights[r, l]
-                        # the nearest level lies next to the first level >= power (levels increase), as in
-                        # agents.lam.snap_to_level: the same index as a full argmin over the levels
-                        hi = 1
-                        while hi < n_actions - 1 and levels[hi] < power:
-                            hi += 1
-                        action = hi if abs(power - levels[hi]) < abs(power - levels[hi - 1]) else hi - 1
+                y = 0.0  # the LAM's Y, drawn for the random method only
+                if n_learners > 1 and method == _RANDOM:
+                    y = _uniform(_absorb(_absorb(h_t, _LAM), 0))
+                action = _combine(method, props, pq, n_learners, levels, weights, threshold, y, table, b.use_table)
                 p_dem = demand[t]
-                (soc_next, reward, guard, m0, m1, m2, m3, m4, m5, m6, m7, m8) = _step(
-                    soc, p_dem, levels[action], ref, k, ocv_tab, res_tab)
+                (soc_next, _, _, fuel, loss_e, _, chem, loss_b, _, met, unmet, surplus, guard,
+                 flagged) = _power_step(soc, p_dem, levels[action], k, b.ocv_V, b.resistance_ohm)
+                reward = _reward(soc, ref, fuel, chem, loss_e, loss_b, unmet, k)
+                m0, m1, m2, m3, m4, m5, m6, m7, m8 = _step_sums(fuel, chem, met, unmet, surplus, loss_e, loss_b, guard,
+                                                                flagged, k[K_DT_S])
                 s0 += m0
                 s1 += m1
                 s2 += m2
@@ -238,28 +248,17 @@ def _episodes(q, demand, progress, soc_drop, seeds, soc0, gamma, lam_method, wei
                 if not (np.isfinite(soc_next) and np.isfinite(reward)):
                     out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
                     break
-                executed = guard_action if guard else action
+                executed = b.guard_action if guard else action
                 t_next = (t + 1) % n_steps
-                ref_next = k[K_SOC_REF] if ref_const else soc0[r] + soc_drop[r] * progress[t_next]
-                next_state = _state_index(demand[t_next], soc_next, ref_next, progress[t_next], k, power_bins,
-                                          soc_bins)
+                ref_next = _soc_reference(soc0, soc_drop, progress[t_next], k)
+                next_state = _state_code(demand[t_next], soc_next, ref_next, progress[t_next], b.grid, b.power_bins,
+                                          b.soc_bins)
                 for l in range(n_learners):
-                    nrow = qr[l, next_state]
-                    nbest = _first_argmax(nrow, n_actions)
                     if learn:
-                        next_max = nrow[nbest]
-                        target = reward + gamma[r] * next_max
-                        current = qr[l, state, executed]
-                        cell = props[l] if literal else executed
-                        value = (qr[l, state, cell] if literal else current) + lr_e * (target - current)
-                        qr[l, state, cell] = value
-                        if next_state == state:  # the written cell is in the next row: keep its first argmax exact
-                            if cell == nbest:
-                                if value < next_max:
-                                    nbest = _first_argmax(nrow, n_actions)
-                            elif value > next_max or (value == next_max and cell < nbest):
-                                nbest = cell
-                    greedy[l] = nbest
+                        greedy[l] = _q_update(qr, l, state, next_state, executed, props[l], reward, gamma, lr_e,
+                                              b.literal)
+                    else:
+                        greedy[l] = _first_argmax(qr[l, next_state], n_actions)
                 reward_sum += np.float64(reward)
                 soc = soc_next
                 state = next_state
@@ -273,109 +272,20 @@ def _episodes(q, demand, progress, soc_drop, seeds, soc0, gamma, lam_method, wei
                 break
 
 
-@nb.njit(inline="always")
-def _first_argmax(row, n_actions):
-    """Index of the first maximum of ``row``: four interleaved scans (four short dependency chains instead of
-    one long one), each keeping its own first maximum, then combined with ties going to the lower index.
-    Q-values are always finite here (a run stops before a non-finite value reaches its tables), so NaN
-    ordering does not arise."""
-    if n_actions < 8:
-        best = 0
-        value = row[0]
-        for a in range(1, n_actions):
-            x = row[a]
-            better = x > value
-            best = a if better else best  # written as selects so that the compiler can avoid branches
-            value = x if better else value
-        return best
-    v0, v1, v2, v3 = row[0], row[1], row[2], row[3]
-    b0, b1, b2, b3 = 0, 1, 2, 3
-    a = 4
-    while a + 3 < n_actions:
-        x0, x1, x2, x3 = row[a], row[a + 1], row[a + 2], row[a + 3]
-        c0, c1, c2, c3 = x0 > v0, x1 > v1, x2 > v2, x3 > v3
-        b0 = a if c0 else b0
-        v0 = x0 if c0 else v0
-        b1 = a + 1 if c1 else b1
-        v1 = x1 if c1 else v1
-        b2 = a + 2 if c2 else b2
-        v2 = x2 if c2 else v2
-        b3 = a + 3 if c3 else b3
-        v3 = x3 if c3 else v3
-        a += 4
-    while a < n_actions:  # the rest into the first scan, whose indices stay increasing
-        x0 = row[a]
-        c0 = x0 > v0
-        b0 = a if c0 else b0
-        v0 = x0 if c0 else v0
-        a += 1
-    c = v1 > v0 or (v1 == v0 and b1 < b0)
-    b0 = b1 if c else b0
-    v0 = v1 if c else v0
-    c = v3 > v2 or (v3 == v2 and b3 < b2)
-    b2 = b3 if c else b2
-    v2 = v3 if c else v2
-    c = v2 > v0 or (v2 == v0 and b2 < b0)
-    return b2 if c else b0
+def _stamp_dependencies(kernel, modules) -> None:
+    """Make the kernel's on-disk cache depend on the twins' source files too.
+
+    Numba checks only the kernel's own file before reusing its cached machine code, so an edited twin in another
+    module would otherwise run stale (a limit its caching notes state); the contents of those files are folded
+    into the stamp it compares. Without Numba's cache internals, caching stays as Numba made it."""
+    digest = hashlib.sha256()
+    for m in modules:
+        digest.update(Path(m.__file__).read_bytes())
+    try:
+        cache_file = kernel._cache._cache_file  # noqa: SLF001 - Numba has no public hook for this
+        cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
+    except AttributeError:
+        pass
 
 
-def supported(trainer) -> tuple[bool, str]:
-    """Whether the fused kernel can run this trainer's batch, and why not."""
-    if trainer.device.type != "cpu":
-        return False, f"device {trainer.device} (the fused kernel runs on the CPU)"
-    if trainer.dtype != torch.float32:
-        return False, "float64 (the fused kernel is float32)"
-    if any(kind != "tabular" for kind in trainer.batch.base.learner_kinds):
-        return False, "non-tabular learners"
-    return True, ""
-
-
-def run_episodes(trainer, episode0: int, n_episodes: int, explore: bool = True, learn: bool = True):
-    """Run ``n_episodes`` episodes starting at 1-based ``episode0`` in place on the trainer's Q-tables.
-
-    Returns ``(sums [E, R, 9] float64, soc_end [E, R], reward_sum [E, R])``. A run whose SoC or reward stops
-    being finite stops at that step, before the value reaches its tables, and raises
-    :class:`~ems.errors.NumericalError`.
-    """
-    ok, why = supported(trainer)
-    if not ok:
-        raise ValueError(f"the fused path cannot run this batch: {why}")
-    b = trainer.batch
-    agent = trainer.agent
-    learners = agent.groups[0]
-    pt = trainer.stepper.powertrain
-    n_runs = trainer.n_runs
-    theta = torch.stack([agent.theta(episode0 + e) for e in range(n_episodes)]).numpy()
-    lr = torch.stack([b.lr_schedule(episode0 + e).to(torch.float32) for e in range(n_episodes)]).numpy()
-    if learners.layout != "run":
-        raise ValueError("the fused path needs the run-major Q-table layout (Trainer(backend='fused') builds it)")
-    learners.forget_rows()  # the kernel writes the table behind torch's back
-    q = learners.q.numpy()  # shares memory with the torch table
-    sums = np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64)
-    soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
-    reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
-    bad = np.full(n_runs, -1, dtype=np.int64)
-    table = agent.lam_table  # the weighted method's precomputed snaps (None when not built)
-    use_table = table is not None and table.dtype == torch.uint8
-    lam_table = table.numpy() if use_table else np.zeros((n_runs, 1), dtype=np.uint8)
-    target = pt.params.supervisor.soc_ref
-    soc_drop = (target - b.soc0).numpy()  # as Powertrain.soc_reference computes it
-    with compile_notice("the fused training kernel", _episodes):
-        _episodes(q, trainer.stepper.demand_kw.numpy(), trainer.stepper.progress.numpy(), soc_drop, b.seeds.numpy(),
-                  b.soc0.numpy(), b.gamma.numpy(), b.lam_method.numpy(), agent.weights.numpy(), b.threshold.numpy(),
-                  theta, lr, episode0,
-                  trainer.stepper.egu_levels_kw.numpy(), physics_constants(pt, trainer.grid), pt._ocv_V.numpy(),
-                  pt._resistance_ohm.numpy(), trainer.grid.power_bins, trainer.grid.soc_bins,
-                  trainer.stepper.guard_action, explore, learn, learners.update_rule == "literal", lam_table,
-                  use_table, sums, soc_end, reward, bad)
-    hit = np.flatnonzero(bad >= 0)
-    if hit.size:
-        from ems.errors import NumericalError
-
-        i = int(hit[0])
-        e, t = divmod(int(bad[i]), trainer.stepper.cycle_steps)
-        raise NumericalError(i, t, "soc or reward", episode0 + e, seed=int(b.seeds[i]))
-    return torch.from_numpy(sums), torch.from_numpy(soc_end), torch.from_numpy(reward)
-
-
-assert int(rng.Purpose.EXPLORE) == 1 and int(rng.Purpose.RANDOM_ACTION) == 2 and int(rng.Purpose.LAM) == 3
+_stamp_dependencies(_episodes, (rng, lam, tabular, physics_scalar, metrics, spaces))

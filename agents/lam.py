@@ -9,13 +9,16 @@ Methods (SPEC 2), each on batched tensors, holding no gradients, for any number 
 * ``weighted``: ``sum_i w_i * P(a_i)`` in power units, snapped to the nearest EGU level (ties to the lower
   level). For two learners ``w = (mu, 1 - mu)``; ``mu = 1`` is learner A exactly.
 
-The method is itself a per-run tensor, so one batch can compare methods.
+The method is itself a per-run tensor, so one batch can compare methods. :func:`combine_scalar` (with
+:func:`snap_to_level_scalar`) is :func:`combine` for one run, plain Python that the fused kernel
+(``agents.fused``) compiles with Numba.
 """
 
 from __future__ import annotations
 
 import enum
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -42,7 +45,7 @@ def snap_to_level(power_kw: Tensor, levels_kw: Tensor) -> Tensor:
 
     Only the two levels around ``power_kw`` can be nearest, so two gaps are compared instead of all of
     them: the same index as ``argmin |power - level|`` (whose rounded gaps are unimodal in the level),
-    at a fraction of the cost of a reduction over the levels.
+    at a fraction of the cost of a reduction over the levels. Twin: :func:`snap_to_level_scalar`.
     """
     hi = torch.searchsorted(levels_kw, power_kw.contiguous()).clamp(1, levels_kw.numel() - 1)
     lo = hi - 1
@@ -52,7 +55,8 @@ def snap_to_level(power_kw: Tensor, levels_kw: Tensor) -> Tensor:
 
 
 def _weighted_power(proposals: Tensor, levels_kw: Tensor, weights: Tensor) -> Tensor:
-    """``sum_i w_i * P(a_i)`` in kW, learner by learner (the one expression both weighted paths evaluate)."""
+    """``sum_i w_i * P(a_i)`` in kW, learner by learner (the one expression both weighted paths evaluate, and
+    :func:`combine_scalar` too)."""
     power = lookup(levels_kw, proposals[..., 0]) * weights[..., 0]
     for i in range(1, proposals.shape[-1]):
         power = power + lookup(levels_kw, proposals[..., i]) * weights[..., i]
@@ -86,7 +90,8 @@ def weighted_table(levels_kw: Tensor, weights: Tensor) -> Tensor | None:
 
 
 def table_lookup(table: Tensor, proposals: Tensor, n_actions: int) -> Tensor:
-    """The entry of :func:`weighted_table` for each run's proposals ``[R, L]``, in the proposals' dtype."""
+    """The entry of :func:`weighted_table` for each run's proposals ``[R, L]``, in the proposals' dtype.
+    Twin: the table branch of :func:`combine_scalar`."""
     code = proposals[..., 0]
     for i in range(1, proposals.shape[-1]):
         code = code * n_actions + proposals[..., i]
@@ -110,6 +115,8 @@ def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Te
         y: ``[R]`` the random comparing variable, uniform in [0, 1).
         methods: the methods that occur in ``method`` (a speed hint: the others are not computed).
         table: :func:`weighted_table` of these runs' weights, or ``None`` to compute the weighted snap.
+
+    Twin: :func:`combine_scalar` (one run, in the fused kernel).
     """
     n_learners = proposals.shape[-1]
     if n_learners == 1:
@@ -135,3 +142,42 @@ def combine(method: Tensor, proposals: Tensor, proposal_q: Tensor, levels_kw: Te
     for m in order[1:]:
         out = torch.where(method == m, picks[m], out)
     return out
+
+
+_MAXIMUM, _RANDOM = int(LamMethod.MAXIMUM), int(LamMethod.RANDOM)  # plain ints: Numba reads them as constants
+
+
+def snap_to_level_scalar(power_kw, levels_kw):
+    """:func:`snap_to_level` of one power: the nearest level lies next to the first level >= ``power_kw`` (the
+    levels increase), found by a scan instead of a search."""
+    hi = 1
+    while hi < levels_kw.shape[0] - 1 and levels_kw[hi] < power_kw:
+        hi += 1
+    return hi if abs(power_kw - levels_kw[hi]) < abs(power_kw - levels_kw[hi - 1]) else hi - 1
+
+
+def combine_scalar(method, proposals, proposal_q, n_learners, levels_kw, weights, threshold, y, table, use_table):
+    """:func:`combine` for one run: the executed action from the first ``n_learners`` entries of ``proposals`` and
+    ``proposal_q``, with the run's ``weights`` ``[L]``, ``threshold`` and ``y`` (read by the random method only) and,
+    where ``use_table``, its row ``table`` ``[A ** L]`` of :func:`weighted_table`."""
+    if n_learners == 1:
+        return proposals[0]
+    if method == _MAXIMUM:  # ties go to the first learner, as argmax
+        best = 0
+        for i in range(1, n_learners):
+            if proposal_q[i] > proposal_q[best]:
+                best = i
+        return proposals[best]
+    if method == _RANDOM:
+        if n_learners == 2:
+            return proposals[0] if y >= threshold else proposals[1]
+        return proposals[min(np.int64(y * n_learners), n_learners - 1)]
+    if use_table:  # one load instead of a snap (table_lookup's code: learner 0 the most significant digit)
+        code = proposals[0]
+        for i in range(1, n_learners):
+            code = code * levels_kw.shape[0] + proposals[i]
+        return np.int64(table[code])
+    power = levels_kw[proposals[0]] * weights[0]  # _weighted_power, learner by learner
+    for i in range(1, n_learners):
+        power = power + levels_kw[proposals[i]] * weights[i]
+    return snap_to_level_scalar(power, levels_kw)

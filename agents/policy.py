@@ -137,7 +137,7 @@ class TabularEnsemblePolicy:
     def from_state(cls, state: dict, run: int | None = None, device=None, source: str = "policy") -> "TabularEnsemblePolicy":
         if state.get("format") == ENSEMBLE_POLICY_FORMAT:
             raise InputError("this policy holds neural (DQN) learners: load it with "
-                             "experiments.trainer.load_policy_file (ems simulate does)", source=source)
+                             "experiments.training.load_policy_file (ems simulate does)", source=source)
         try:
             if state.get("format") != POLICY_FORMAT:
                 raise KeyError("format")
@@ -201,7 +201,7 @@ def policy_path(spec_path: str) -> tuple[Path, int, bool]:
 
 def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
     """``PATH`` (a policy.pt, or a training folder holding one) with an optional ``@RUN`` suffix; tabular
-    policies (``experiments.trainer.load_policy_file`` reads neural ones too)."""
+    policies (``experiments.training.load_policy_file`` reads neural ones too)."""
     path, run, explicit = policy_path(spec_path)
     state = safe_load(path)
     pol = TabularEnsemblePolicy.from_state(state, run=run, device=device, source=str(path))
@@ -270,6 +270,8 @@ class SingleVehiclePolicy:
         f32 = self._f32
         p0, ps, pn = self._p
         s0, ss, sn = self._s
+        # StateGrid.index of the paper's grid in float32 scalars (a twin: tests/test_twins.py checks it); calling
+        # envs.spaces.state_index_scalar instead gives the same states at three to four times the latency
         pb = int((f32(power_demand_kw) - p0) * ps // 1)
         sb = int((f32(soc) - s0) * ss // 1)
         state = min(max(pb, 0), pn) * self._soc_bins + min(max(sb, 0), sn)

@@ -6,13 +6,16 @@ CPU or GPU, and a resumed run continues exactly where it stopped. The hash is Ch
 products and sums wrap modulo 2**32 on every backend (two's complement), and logical right shifts are an
 arithmetic shift plus a mask. That is about six times cheaper than emulating the arithmetic in int64.
 :func:`as_uint32` turns patterns into the plain values (int64) and :func:`hash_int` is the same hash in
-Python ints, the reference the tests check the tensors against.
+Python ints, the reference the tests check the tensors against. The ``*_scalar`` functions are the same
+hash on one value held in a NumPy ``uint64``, in plain Python that Numba compiles: the fused kernel's twin
+(``agents.fused`` compiles them; ``tests/test_twins.py`` checks them against the tensor versions).
 """
 
 from __future__ import annotations
 
 import enum
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -39,6 +42,8 @@ def _signed(c: int) -> int:
 
 
 _GOLDEN_S, _C1_S, _C2_S = _signed(_GOLDEN), _signed(_C1), _signed(_C2)
+# the same constants as uint64 for the scalar twins (Numba reads module globals as compile-time constants)
+_MASK_U, _GOLDEN_U, _C1_U, _C2_U = np.uint64(MASK32), np.uint64(_GOLDEN), np.uint64(_C1), np.uint64(_C2)
 
 
 def as_pattern(x: Tensor | int, device=None) -> Tensor:
@@ -56,7 +61,7 @@ def as_uint32(h: Tensor) -> Tensor:
 
 
 def mix32(x: Tensor) -> Tensor:
-    """lowbias32 finalizer on int32 bit patterns, in place on ``x`` (which it returns)."""
+    """lowbias32 finalizer on int32 bit patterns, in place on ``x`` (which it returns). Twin: :func:`mix32_scalar`."""
     for shift, mult in ((16, _C1_S), (15, _C2_S), (16, None)):
         t = x >> shift
         x.bitwise_xor_(t.bitwise_and_((1 << (32 - shift)) - 1))  # a logical shift: arithmetic, then a mask
@@ -66,13 +71,14 @@ def mix32(x: Tensor) -> Tensor:
 
 
 def _absorb(h: Tensor, value) -> Tensor:
+    """The next link of the chain: ``mix32((h ^ value) + golden)``. Twin: :func:`absorb_scalar`."""
     if isinstance(value, int):
         return mix32((h ^ _signed(value)).add_(_GOLDEN_S))
     return mix32((h ^ as_pattern(value, h.device)).add_(_GOLDEN_S))
 
 
 def seed_hash(seed: Tensor) -> Tensor:
-    """First link of the chain, from the run seeds (any integer tensor)."""
+    """First link of the chain, from the run seeds (any integer tensor). Twin: :func:`seed_hash_scalar`."""
     return mix32(as_pattern(seed).add(_GOLDEN_S))
 
 
@@ -85,7 +91,8 @@ def hash_keys(seed: Tensor, episode, step, purpose: int, lane=0) -> Tensor:
 
 
 def to_uniform(h: Tensor, dtype=torch.float32) -> Tensor:
-    """Hashes to uniform draws in [0, 1) with 24 bits of resolution (exact in float32 and float64)."""
+    """Hashes to uniform draws in [0, 1) with 24 bits of resolution (exact in float32 and float64).
+    Twin: :func:`uniform_scalar`."""
     return ((h >> 8) & 0xFFFFFF).to(dtype) * (1.0 / 16777216.0)
 
 
@@ -98,7 +105,7 @@ def to_index(h: Tensor, n: int, dtype=torch.int64) -> Tensor:
     separates it from the next integer, so the floor is exact; int64 division has no vector kernel on the
     CPU and is several times slower. CUDA (and inductor off the CPU) divides by a scalar as a multiply by
     its reciprocal, which can put an exact multiple of ``n`` just below the integer; the remainder is then
-    ``n`` and one subtraction corrects it, so every device gives the same integers.
+    ``n`` and one subtraction corrects it, so every device gives the same integers. Twin: :func:`index_scalar`.
     """
     if n > 1 << 20:
         return (as_uint32(h) % n).to(dtype)
@@ -154,6 +161,38 @@ def hashes_of_steps(episode_hash: Tensor, steps: Tensor, pairs: tuple[tuple[int,
 def episode_hash(seed: Tensor, episode: int) -> Tensor:
     """The chain after the seed and the episode: ``[R]`` int32 patterns."""
     return _absorb(seed_hash(seed), episode)
+
+
+def mix32_scalar(x):
+    """:func:`mix32` of one 32-bit value held in a ``np.uint64`` (the plain value, not the int32 pattern)."""
+    x = x & _MASK_U
+    x = x ^ (x >> np.uint64(16))
+    x = (x * _C1_U) & _MASK_U
+    x = x ^ (x >> np.uint64(15))
+    x = (x * _C2_U) & _MASK_U
+    return x ^ (x >> np.uint64(16))
+
+
+def absorb_scalar(h, v):
+    """:func:`_absorb` of one ``np.uint64`` hash and one non-negative integer ``v`` (its low 32 bits count)."""
+    return mix32_scalar((h ^ (np.uint64(v) & _MASK_U)) + _GOLDEN_U)
+
+
+def seed_hash_scalar(seed):
+    """:func:`seed_hash` of one non-negative integer seed, as a ``np.uint64``."""
+    return mix32_scalar(np.uint64(seed) + _GOLDEN_U)
+
+
+def uniform_scalar(h):
+    """:func:`to_uniform` of one ``np.uint64`` hash, in float64."""
+    return np.float64(h >> np.uint64(8)) * (1.0 / 16777216.0)
+
+
+def index_scalar(h, n_f):
+    """:func:`to_index` of one ``np.uint64`` hash with ``n_f = float(n)``, ``n <= 2**20``: the same float64
+    remainder, whose quotient is correctly rounded on the CPU (so no correction step), with no integer division."""
+    v = np.float64(h)
+    return np.int64(v - np.floor(v / n_f) * n_f)
 
 
 def _mix32_int(x: int) -> int:

@@ -9,6 +9,9 @@ Q-learning at the *executed* action ``a_final``::
 The paper's literal Step 3 is offered as ``update="literal"``: it writes at the learner's own proposal
 ``a_i`` with the error measured at ``a_final``, ``Q(s, a_i) <- Q(s, a_i) + lr * (r + gamma * max Q(s') -
 Q(s, a_final))`` (the paper has ``lr = gamma = 1``).
+
+:func:`first_argmax_scalar` and :func:`q_update_scalar` are the greedy choice and the update for one learner
+of one run, plain Python that the fused kernel (``agents.fused``) compiles with Numba.
 """
 
 from __future__ import annotations
@@ -141,7 +144,7 @@ class TabularLearners:
         """Epsilon-greedy proposals and each learner's value of its own proposal, both ``[R, L]``.
 
         A learner explores (takes ``random_action``) when ``explore_u < theta``; with ``theta=None`` it is greedy.
-        Ties between greedy actions go to the lowest index.
+        Ties between greedy actions go to the lowest index. Twin of the greedy choice: :func:`first_argmax_scalar`.
         """
         _, block = self._rows_at(self._index(state))
         greedy_q, greedy = block.max(-1)
@@ -160,7 +163,7 @@ class TabularLearners:
 
         The rows at ``state`` come from the last update when it read them as its ``next_state``; the rows at
         ``next_state`` are read once, for the target here and, with the cell just written patched in where
-        the row is the same, for the next step.
+        the row is the same, for the next step. Twin: :func:`q_update_scalar` (one learner of one run).
         """
         state, next_state = self._index(state), self._index(next_state)
         dtype = self._table.dtype
@@ -202,3 +205,72 @@ class TabularLearners:
             raise ValueError(f"Q-table shape {tuple(q.shape)} does not match {tuple(self.q.shape)}")
         self.q.copy_(q)
         self.forget_rows()
+
+
+def first_argmax_scalar(row, n_actions):
+    """Index of the first maximum of ``row[:n_actions]`` (``max(-1)``'s index in :meth:`TabularLearners.propose`).
+
+    Four interleaved scans (four short dependency chains instead of one long one), each keeping its own first
+    maximum, then combined with ties going to the lower index. Q-values are finite here (the fused kernel stops a
+    run before a non-finite value reaches its tables), so NaN ordering does not arise."""
+    if n_actions < 8:
+        best = 0
+        value = row[0]
+        for a in range(1, n_actions):
+            x = row[a]
+            better = x > value
+            best = a if better else best  # written as selects so that the compiler can avoid branches
+            value = x if better else value
+        return best
+    v0, v1, v2, v3 = row[0], row[1], row[2], row[3]
+    b0, b1, b2, b3 = 0, 1, 2, 3
+    a = 4
+    while a + 3 < n_actions:
+        x0, x1, x2, x3 = row[a], row[a + 1], row[a + 2], row[a + 3]
+        c0, c1, c2, c3 = x0 > v0, x1 > v1, x2 > v2, x3 > v3
+        b0 = a if c0 else b0
+        v0 = x0 if c0 else v0
+        b1 = a + 1 if c1 else b1
+        v1 = x1 if c1 else v1
+        b2 = a + 2 if c2 else b2
+        v2 = x2 if c2 else v2
+        b3 = a + 3 if c3 else b3
+        v3 = x3 if c3 else v3
+        a += 4
+    while a < n_actions:  # the rest into the first scan, whose indices stay increasing
+        x0 = row[a]
+        c0 = x0 > v0
+        b0 = a if c0 else b0
+        v0 = x0 if c0 else v0
+        a += 1
+    c = v1 > v0 or (v1 == v0 and b1 < b0)
+    b0 = b1 if c else b0
+    v0 = v1 if c else v0
+    c = v3 > v2 or (v3 == v2 and b3 < b2)
+    b2 = b3 if c else b2
+    v2 = v3 if c else v2
+    c = v2 > v0 or (v2 == v0 and b2 < b0)
+    return b2 if c else b0
+
+
+def q_update_scalar(tables, learner, state, next_state, executed, proposal, reward, gamma, lr, literal):
+    """:meth:`TabularLearners.learn` for one learner of one run, in place on the run's float32 tables ``[L, S, A]``:
+    the update at ``executed`` (or, ``literal``, at the learner's own ``proposal`` with the error measured at
+    ``executed``). Returns the first argmax of the learner's row at ``next_state`` after the write (its next
+    greedy action), kept exact without a second scan unless the written cell was that row's maximum."""
+    n_actions = tables.shape[2]
+    nrow = tables[learner, next_state]
+    nbest = first_argmax_scalar(nrow, n_actions)
+    next_max = nrow[nbest]
+    target = reward + gamma * next_max  # a multiply, then an add, as the original (no fused multiply-add)
+    current = tables[learner, state, executed]
+    cell = proposal if literal else executed
+    value = (tables[learner, state, cell] if literal else current) + lr * (target - current)
+    tables[learner, state, cell] = value
+    if next_state == state:  # the written cell is in the next row: keep its first argmax exact
+        if cell == nbest:
+            if value < next_max:
+                nbest = first_argmax_scalar(nrow, n_actions)
+        elif value > next_max or (value == next_max and cell < nbest):
+            nbest = cell
+    return nbest

@@ -51,17 +51,17 @@ def run(steps: int = 2000, cycle: str = "tow1", seed: int = 0, lr: float = 0.5, 
 def run_plain(steps: int = 20000, cycle: str = "tow1", seed: int = 0, lr: float = 0.5, gamma: float = 0.9,
               theta: float = 0.3) -> float:
     """The same learner without any environment object: the physics is the fused kernel's float32 step run
-    as plain Python (``_step.py_func``) on NumPy scalars, the way a hand-written loop usually looks."""
+    as plain Python (the twins in ``ems.physics_scalar`` and ``envs.spaces``) on NumPy scalars, the way a
+    hand-written loop usually looks."""
     import ems.cycles
-    from agents.fused import _state_index, _step, physics_constants
     from ems.physics import Powertrain
-    from envs.spaces import egu_levels_kw
+    from ems.physics_scalar import reward_scalar, step_constants, step_scalar
+    from envs.spaces import egu_levels_kw, state_index_scalar
 
-    step, state_index = _step.py_func, _state_index.py_func
     grid = StateGrid()
     pt = Powertrain()
-    k = physics_constants(pt, grid)
-    ocv, res = pt._ocv_V.numpy(), pt._resistance_ohm.numpy()
+    k, g = step_constants(pt), grid.scalar_constants()
+    ocv, res = (t.numpy() for t in pt.cell_table_points())
     demand = ems.cycles.load(cycle).power_demand_kw.astype(np.float32)
     levels = egu_levels_kw().numpy()
     guard_action = int(np.abs(levels - pt.params.supervisor.guard_power_kw).argmin())
@@ -69,13 +69,15 @@ def run_plain(steps: int = 20000, cycle: str = "tow1", seed: int = 0, lr: float 
     rng = np.random.default_rng(seed)
     soc = np.float32(0.5)
     ref = np.float32(0.0)  # the SoC reference: unused by the paper's reward and state
-    s = state_index(demand[0], soc, ref, ref, k, grid.power_bins, grid.soc_bins)
+    s = state_index_scalar(demand[0], soc, ref, ref, g, grid.power_bins, grid.soc_bins)
     t0 = time.perf_counter()
     for t in range(steps):
         a = int(rng.integers(levels.size)) if rng.random() < theta else int(q[s].argmax())
-        soc_next, r, guard, *_ = step(soc, demand[t % demand.size], levels[a], ref, k, ocv, res)
+        flow = step_scalar(soc, demand[t % demand.size], levels[a], k, ocv, res)
+        soc_next, guard = flow[0], flow[12]
+        r = reward_scalar(soc, ref, flow[3], flow[6], flow[4], flow[7], flow[10], k)
         a_exec = guard_action if guard else a
-        s2 = state_index(demand[(t + 1) % demand.size], soc_next, ref, ref, k, grid.power_bins, grid.soc_bins)
+        s2 = state_index_scalar(demand[(t + 1) % demand.size], soc_next, ref, ref, g, grid.power_bins, grid.soc_bins)
         q[s, a_exec] += lr * (r + gamma * q[s2].max() - q[s, a_exec])
         soc, s = soc_next, s2
     return steps / (time.perf_counter() - t0)

@@ -11,9 +11,9 @@
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -52,14 +52,26 @@ class CycleMetrics:
         return [self.row(i) for i in range(self.oec_MJ.numel())]
 
 
-_SUMS = ("fuel_kJ", "chem_kJ", "delivered_kJ", "unmet_kJ", "surplus_kJ", "engine_loss_kJ", "batt_loss_kJ",
-         "steps_below_ref", "flagged_steps")
+METRIC_SUMS = ("fuel_kJ", "chem_kJ", "delivered_kJ", "unmet_kJ", "surplus_kJ", "engine_loss_kJ", "batt_loss_kJ",
+               "steps_below_ref", "flagged_steps")
+"""The running sums behind :class:`CycleMetrics`, in the order of :attr:`MetricAccumulator.sums` (and of the fused
+kernel's sums, which :func:`step_sums_scalar` books)."""
+N_SUMS = len(METRIC_SUMS)
+
+
+def step_sums_scalar(fuel_kw, chem_kw, demand_met_kw, unmet_kw, surplus_kw, engine_loss_kw, batt_loss_kw, guard, flagged,
+                     dt_s):
+    """One vehicle's step terms of :data:`METRIC_SUMS` in float64, from its float32 powers (kW), flags and ``dt_s``:
+    the twin of :meth:`MetricAccumulator.add`, plain Python that the fused kernel (``agents.fused``) compiles."""
+    return (np.float64(fuel_kw * dt_s), np.float64(chem_kw * dt_s), np.float64(demand_met_kw * dt_s),
+            np.float64(unmet_kw * dt_s), np.float64(surplus_kw * dt_s), np.float64(engine_loss_kw * dt_s),
+            np.float64(batt_loss_kw * dt_s), 1.0 if guard else 0.0, 1.0 if flagged else 0.0)
 
 
 class MetricAccumulator:
     """Running sums of one batch of episodes; ``add`` once per step, ``result`` at the end.
 
-    The sums live in one ``[9, B]`` float64 tensor, so booking a step costs three tensor ops.
+    The sums (:data:`METRIC_SUMS`) live in one ``[9, B]`` float64 tensor, so booking a step costs three tensor ops.
     """
 
     def __init__(self, powertrain: Powertrain, batch_shape, device=None, dtype=torch.float64,
@@ -71,16 +83,16 @@ class MetricAccumulator:
         self.dt_s = powertrain.params.vehicle.dt_s
         self.soc_ref = powertrain.params.supervisor.soc_ref
         self.soc_reference = self.soc_ref if soc_reference is None else soc_reference
-        self.sums = torch.zeros((len(_SUMS), *torch.Size(batch_shape)), device=device, dtype=dtype)
+        self.sums = torch.zeros((N_SUMS, *torch.Size(batch_shape)), device=device, dtype=dtype)
         self.soc_end = torch.zeros(batch_shape, device=device, dtype=dtype)
 
     def __getattr__(self, name):
-        if name in _SUMS:
-            return self.sums[_SUMS.index(name)]
+        if name in METRIC_SUMS:
+            return self.sums[METRIC_SUMS.index(name)]
         raise AttributeError(name)
 
     def add(self, soc: Tensor, flow: PowerFlow) -> None:
-        """Book one step that started at ``soc``."""
+        """Book one step that started at ``soc``. Twin: :func:`step_sums_scalar` (one vehicle, in the fused kernel)."""
         dt = self.dt_s
         # the guard runs exactly when soc < soc_ref, so its mask counts the steps below the reference
         below = (soc < self.soc_ref).to(soc.dtype) if flow.guard_mask is None else flow.guard_mask

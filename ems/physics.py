@@ -8,7 +8,8 @@ One time step is an ordered chain of named sub-steps (FASTSim style):
    *unmet*, EGU output the pack cannot absorb is *surplus* and curtailed (the EGU delivers, and burns
    fuel for, only what the link takes). Both are recorded and flag the step, never hidden.
 
-Every function works on torch tensors of any batch shape, dtype and device.
+Every function works on torch tensors of any batch shape, dtype and device. Their one-vehicle float32 twins,
+which the fused training kernel compiles, are in :mod:`ems.physics_scalar` (tested step by step against these).
 """
 
 from __future__ import annotations
@@ -187,8 +188,14 @@ class Powertrain:
     def to(self, device=None, dtype=None) -> "Powertrain":
         return Powertrain(self.params, device or self.device, dtype or self.dtype)
 
+    def cell_table_points(self) -> tuple[Tensor, Tensor]:
+        """The cell's open-circuit voltage (V) and internal resistance (ohm) at the table's evenly spaced SoC points
+        ``0, 1/n, ..., 1``, in this powertrain's dtype (what :meth:`cell_tables` interpolates)."""
+        return self._ocv_V, self._resistance_ohm
+
     def cell_tables(self, soc: Tensor) -> tuple[Tensor, Tensor]:
-        """Open-circuit voltage (V) and internal resistance (ohm) of one cell at ``soc``."""
+        """Open-circuit voltage (V) and internal resistance (ohm) of one cell at ``soc``.
+        Twin: :func:`ems.physics_scalar.cell_tables_scalar`."""
         n = self._grid_intervals
         x = soc.clamp(0.0, 1.0) * n
         i = x.floor().clamp(max=n - 1)
@@ -201,14 +208,15 @@ class Powertrain:
         return ocv, res
 
     def fuel_power_kw(self, egu_power_kw: Tensor) -> Tensor:
-        """Fuel power (kW) of the EGU; zero when it is off."""
+        """Fuel power (kW) of the EGU; zero when it is off. Twin: :func:`ems.physics_scalar.fuel_power_scalar`."""
         egu = self.params.egu
         p = egu_power_kw
         fuel = (egu.fuel_b2_per_kw * p + egu.fuel_b1) * p + egu.fuel_b0_kw
         return fuel.mul_(_mask(p))  # fuel is finite and positive, so the mask selects exactly
 
     def pack_power_limits_kw(self, soc: Tensor, ocv: Tensor, res: Tensor) -> tuple[Tensor, Tensor]:
-        """Largest discharge and charge terminal powers (kW, both >= 0) the pack takes for one step."""
+        """Largest discharge and charge terminal powers (kW, both >= 0) the pack takes for one step.
+        Twin: :func:`ems.physics_scalar.pack_power_limits_scalar`."""
         bat = self.params.battery
         dt = self.params.vehicle.dt_s
         cap = self.cell_capacity_As
@@ -222,7 +230,8 @@ class Powertrain:
         return p_dis, p_chg
 
     def step(self, soc: Tensor, power_demand_kw: Tensor, egu_command_kw: Tensor) -> PowerFlow:
-        """Advance every vehicle of the batch by one step of ``dt_s`` seconds."""
+        """Advance every vehicle of the batch by one step of ``dt_s`` seconds.
+        Twin: :func:`ems.physics_scalar.step_scalar` (one vehicle, in the fused kernel)."""
         p = self.params
         bat = p.battery
         sup = p.supervisor
@@ -279,7 +288,7 @@ class Powertrain:
     def reward(self, soc: Tensor, flow: PowerFlow, soc_reference: Tensor | None = None) -> Tensor:
         """Merit function of the step that started at ``soc`` (kW units), in the mode of ``params.reward``
         (:class:`~ems.params.RewardParams`). The equivalent-fuel mode needs the step's ``soc_reference``
-        (:meth:`soc_reference`). Twin: ``agents.fused._step`` (the fused kernel's reward)."""
+        (:meth:`soc_reference`). Twin: :func:`ems.physics_scalar.reward_scalar`."""
         rp = self.params.reward
         soc_ref = self.params.supervisor.soc_ref
         below = (soc_ref - soc).clamp(min=0.0)
@@ -295,7 +304,7 @@ class Powertrain:
     def soc_reference(self, soc0: Tensor, progress: Tensor | float) -> Tensor:
         """The SoC reference trajectory of the equivalent-fuel reward at a fraction ``progress`` of the cycle
         (time or distance, see :meth:`ems.cycles.Cycle.progress`): from ``soc0`` down to SoC_ref, linearly,
-        or SoC_ref throughout (``constant``). Twin: ``agents.fused._episodes`` (``ref``)."""
+        or SoC_ref throughout (``constant``). Twin: :func:`ems.physics_scalar.soc_reference_scalar`."""
         target = self.params.supervisor.soc_ref
         if self.params.reward.soc_reference == "constant":
             return torch.full_like(soc0, target)

@@ -1,9 +1,14 @@
-"""The learning problem's discretizations: EGU power levels (actions) and the tabular state grid (SPEC 2)."""
+"""The learning problem's discretizations: EGU power levels (actions) and the tabular state grid (SPEC 2).
+
+:func:`state_index_scalar` is :meth:`StateGrid.index` for one vehicle in float32 scalars, plain Python that the
+fused kernel (``agents.fused``) compiles with Numba.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -32,7 +37,8 @@ class StateGrid:
     [decision]). With ``soc_feature="deviation"`` the SoC axis bins the deviation from the reward's SoC
     reference over ``[-deviation_range, +deviation_range]`` instead (the priced reward's own signal).
 
-    Twins: :meth:`index` here, ``agents.fused._state_index`` in the fused kernel.
+    Twins of :meth:`index`: :func:`state_index_scalar` with :meth:`scalar_constants` (the fused kernel's index), and
+    for the paper's grid ``agents.policy.SingleVehiclePolicy.action`` (plain Python for real-time decisions).
     """
 
     power_bins: int = 20
@@ -78,7 +84,7 @@ class StateGrid:
     def index(self, power_demand_kw: Tensor, soc: Tensor, soc_reference: Tensor | None = None,
               progress: Tensor | None = None) -> Tensor:
         """Tabular state index (int64), same shape as the inputs; ``soc_reference`` is needed for the deviation
-        feature and ``progress`` (the cycle's time fraction) for time bins."""
+        feature and ``progress`` (the cycle's time fraction) for time bins. Twin: :func:`state_index_scalar`."""
         lo, hi = self.soc_axis
         x = soc if self.soc_feature == "soc" else soc - soc_reference
         pb = ((power_demand_kw - self.power_min_kw) * (self.power_bins / (self.power_max_kw - self.power_min_kw)))
@@ -102,3 +108,38 @@ class StateGrid:
 
     def one_hot(self, index: Tensor, dtype=torch.float32) -> Tensor:
         return torch.nn.functional.one_hot(index, self.n_states).to(dtype)
+
+    def scalar_constants(self) -> np.ndarray:
+        """The float32 constants of :func:`state_index_scalar` (indices ``G_*``), each cast as torch casts the
+        Python scalar in :meth:`index`."""
+        lo, hi = self.soc_axis
+        values = [0.0] * N_GRID_CONSTANTS
+        values[G_P_MIN] = self.power_min_kw
+        values[G_P_SCALE] = self.power_bins / (self.power_max_kw - self.power_min_kw)
+        values[G_S_MIN] = lo
+        values[G_S_SCALE] = self.soc_bins / (hi - lo)
+        values[G_DEVIATION] = 1.0 if self.soc_feature == "deviation" else 0.0
+        values[G_TIME_BINS] = self.time_bins
+        return np.array(values, dtype=np.float32)
+
+
+# indices into StateGrid.scalar_constants
+G_P_MIN, G_P_SCALE, G_S_MIN, G_S_SCALE, G_DEVIATION, G_TIME_BINS = range(6)
+N_GRID_CONSTANTS = 6
+
+
+def state_index_scalar(power_demand_kw, soc, soc_reference, progress, g, power_bins, soc_bins):
+    """:meth:`StateGrid.index` of one vehicle (float32 inputs, finite; ``g``: :meth:`StateGrid.scalar_constants`),
+    as an int64: the same float32 operations, so the same bins at every edge. ``soc_reference`` counts only with
+    the deviation feature and ``progress`` only with time bins."""
+    x = soc - soc_reference if g[G_DEVIATION] == 1.0 else soc
+    pb = np.floor((power_demand_kw - g[G_P_MIN]) * g[G_P_SCALE])
+    sb = np.floor((x - g[G_S_MIN]) * g[G_S_SCALE])
+    pb = min(max(pb, np.float32(0.0)), np.float32(power_bins - 1))
+    sb = min(max(sb, np.float32(0.0)), np.float32(soc_bins - 1))
+    code = np.int64(pb) * soc_bins + np.int64(sb)
+    n_time = g[G_TIME_BINS]
+    if n_time > 1.0:
+        tb = min(max(np.floor(progress * n_time), np.float32(0.0)), n_time - np.float32(1.0))
+        code = code * np.int64(n_time) + np.int64(tb)
+    return code

@@ -4,7 +4,9 @@ Paths: the naive one-vehicle Python loops (``benchmarks/naive_loop.py``: through
 reference, and with plain Python physics), the general
 tensor pipeline eager and (optionally) under ``torch.compile``, and the fused Numba kernel, each at
 1, 64, 1024 and 16384 runs, as the median of repeated runs in one process; DQN training at 1 and 32
-runs (the batch speed-up).
+runs (the batch speed-up). Beside the kernel, at every batch size, a plain C loop of the same step
+(``benchmarks/c_reference``, built with ``cc`` when there is one) is timed call for call in turn with it,
+and ``fused_vs_c_reference`` is the kernel's speed as a fraction of the C loop's in that same run.
 """
 
 from __future__ import annotations
@@ -17,8 +19,7 @@ from pathlib import Path
 
 import torch
 
-from experiments.config import RunBatch, TrainConfig
-from experiments.io import dumps as strict_dumps
+from experiments.training import RunBatch, TrainConfig
 
 log = logging.getLogger("ems.bench")
 RUNS = (1, 64, 1024, 16384)
@@ -45,11 +46,11 @@ def _short_cycle(steps: int):
 
 def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool = False,
                  cfg: TrainConfig | None = None) -> float:
-    from experiments.trainer import Trainer
+    from experiments.training import Trainer
 
     cfg = cfg or TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
     tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device,
-                 backend="compiled" if compiled else "general")
+                 engine="compiled" if compiled else "general")
     tr.stepper.cycle = _short_cycle(steps)
     tr.stepper.demand_kw = tr.stepper.cycle.demand_tensor(device=tr.device, dtype=tr.dtype)
     tr.stepper.cycle_steps = steps
@@ -71,22 +72,73 @@ def dqn_rate(n_runs: int, steps: int, repeats: int, device) -> float:
     return general_rate(n_runs, steps, repeats, device, cfg=cfg)
 
 
-def fused_rate(n_runs: int, repeats: int) -> float:
+def _benchmark_module(name: str, *parts: str):
+    """``benchmarks/<parts>`` loaded as module ``name``, or None where the checkout has no such file."""
+    path = Path(__file__).resolve().parents[1].joinpath("benchmarks", *parts)
+    if not path.exists():
+        return None
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def c_reference_status():
+    """``(module, None)`` when the C reference builds here, else ``(None, reason)``."""
+    mod = _benchmark_module("c_reference", "c_reference", "reference.py")
+    if mod is None:
+        return None, "benchmarks/c_reference is not in this checkout"
+    try:
+        mod.check_layouts()
+        mod.build()
+    except mod.Unavailable as exc:
+        return None, str(exc)
+    return mod, None
+
+
+def _agrees(tr, ref, kernel_out, c_out) -> bool:
+    """Whether the kernel's and the C loop's episode gave the same Q-tables, metric sums and end SoCs (to float
+    rounding; they are equal bit for bit when both follow the same operations, which the tests check)."""
+    import numpy as np
+
+    pairs = ((tr.learners.q.numpy(), ref.q), (kernel_out[0].numpy(), c_out[0]), (kernel_out[1].numpy(), c_out[1]))
+    return all(np.allclose(a, b, rtol=1e-6, atol=1e-6) for a, b in pairs)
+
+
+def fused_rate(n_runs: int, repeats: int, c_reference=None) -> dict:
+    """Env-steps/s of the fused kernel (one episode of ``tow1`` per call, the paper's weighted ensemble).
+
+    With ``c_reference`` (the module of :func:`c_reference_status`), the C loop runs the same batch on its own
+    copy of the Q-tables, its calls alternating with the kernel's, and the result adds its rate, the ratio
+    (the median over the timed pairs of C time / kernel time) and whether the two warm-up episodes agreed."""
     from agents import fused
-    from experiments.trainer import Trainer
+    from experiments.training import Trainer
 
     cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
-    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs))), backend="fused")
-    return _median_rate(lambda: fused.run_episodes(tr, 1, 1), n_runs * tr.stepper.cycle_steps, repeats)
+    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs))), engine="fused")
+    steps = n_runs * tr.stepper.cycle_steps
+
+    def kernel():  # the call timed, as training makes it
+        return fused.run_episodes(tr.kernel_batch(1, 1))
+
+    if c_reference is None:
+        return {"fused": _median_rate(kernel, steps, repeats)}
+    ref = c_reference.CReference(tr.kernel_batch(1, 1))  # a copy of the tables before the warm-up
+    agrees = _agrees(tr, ref, kernel(), ref.run())  # warm-up: both from the same tables, then compared
+    kernel_s, c_s = [], []
+    for _ in range(repeats):
+        for fn, times in ((kernel, kernel_s), (ref.run, c_s)):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return {"fused": steps / statistics.median(kernel_s), "c_reference": steps / statistics.median(c_s),
+            "fused_vs_c_reference": statistics.median(c / k for k, c in zip(kernel_s, c_s)), "agrees": agrees}
 
 
 def naive_rate(steps: int, repeats: int, kind: str = "run") -> float | None:
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "naive_loop.py"
-    if not path.exists():
+    mod = _benchmark_module("naive_loop", "naive_loop.py")
+    if mod is None:
         return None
-    spec = importlib.util.spec_from_file_location("naive_loop", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     return statistics.median(getattr(mod, kind)(steps=steps) for _ in range(repeats))
 
 
@@ -141,7 +193,15 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
     else:
         rates["general_compiled"] = {str(r): None for r in runs}
     if dev.type == "cpu":
-        rates["fused"] = {str(r): fused_rate(r, repeats) for r in runs}
+        c_mod, note = c_reference_status()
+        fused = {str(r): fused_rate(r, repeats, c_mod) for r in runs}
+        rates["fused"] = {r: f["fused"] for r, f in fused.items()}
+        rates["c_reference"] = {r: f.get("c_reference") for r, f in fused.items()}
+        out["fused_vs_c_reference"] = ({r: f["fused_vs_c_reference"] for r, f in fused.items()} if c_mod else None)
+        out["c_reference"] = {"build": c_mod.build()[1] if c_mod else None,
+                              "threads": c_mod.CReference.default_threads() if c_mod else None,
+                              "agrees_with_kernel": {r: f["agrees"] for r, f in fused.items()} if c_mod else None,
+                              "note": note}
     if dqn:
         rates["dqn"] = {str(r): dqn_rate(r, general_steps, repeats, dev) for r in DQN_RUNS}
         out["dqn_batch_speedup"] = {str(r): rates["dqn"][str(r)] / rates["dqn"]["1"] for r in DQN_RUNS}
@@ -170,15 +230,15 @@ def format_table(res: dict) -> str:
     if res.get("weight_study_s") is not None:
         lines.append(f"weight study (225 runs x 125 episodes, fused): {res['weight_study_s']:.1f} s")
     lines.append(f"single-vehicle greedy decision: {res['decision_latency_us']:.2f} us (median)")
+    c = res.get("c_reference")
+    if c and res.get("fused_vs_c_reference"):
+        ratios = ", ".join(f"{v:.2f} at {r} runs" for r, v in res["fused_vs_c_reference"].items())
+        lines.append(f"fused kernel / C reference (`{c['build']}`, {c['threads']} threads), same run: {ratios}")
+        if not all(c["agrees_with_kernel"].values()):
+            lines.append("warning: the C reference's episode differed from the kernel's (see agrees_with_kernel)")
+    elif c:
+        lines.append(f"C reference skipped: {c['note']}")
     for r, ratio in res.get("dqn_batch_speedup", {}).items():
         if r != "1":
             lines.append(f"DQN: {r} runs in one batch make {ratio:.1f}x the env-steps/s of one run alone")
     return "\n".join(lines)
-
-
-def cmd_bench(args) -> int:
-    runs = tuple(args.runs) if args.runs else RUNS
-    res = run_bench(runs=runs, repeats=args.repeats, compiled=args.compiled, device=args.device,
-                    weight_study=not args.no_weight_study, dqn=not getattr(args, "no_dqn", False))
-    print(strict_dumps(res) if args.json else format_table(res))
-    return 0

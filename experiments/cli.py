@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from ems.errors import InputError, NumericalError
-from experiments.commands import (cmd_compare, cmd_cycles, cmd_export, cmd_reproduce, cmd_schedules, cmd_simulate,
+from experiments.commands import (cmd_bench, cmd_compare, cmd_cycles, cmd_export, cmd_reproduce, cmd_schedules, cmd_simulate,
                                   cmd_sweep, cmd_train, resolve_controller, train_config)
 from experiments.training import ENGINES
 
@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-dqn", action="store_true", help="skip the DQN batch timing")
     p.add_argument("--device", help="torch device for the general pipeline (default cpu)")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=lambda a: __import__("experiments.bench", fromlist=["cmd_bench"]).cmd_bench(a))
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("schedules", help="E2E schedule values (and the paper's Fig. 7 as a PNG)")
     p.add_argument("--learner", action="append", help="repeatable; default exd, sbd, rbd")

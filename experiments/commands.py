@@ -348,3 +348,13 @@ def cmd_export(args) -> int:
     files = [str(f) for f in export_policy(args.policy, args.out, args.format)]
     print(strict_dumps({"policy": args.policy, "files": files}) if args.json else "\n".join(files))
     return 0
+
+
+def cmd_bench(args) -> int:
+    from experiments.bench import RUNS, format_table, run_bench
+
+    runs = tuple(args.runs) if args.runs else RUNS
+    res = run_bench(runs=runs, repeats=args.repeats, compiled=args.compiled, device=args.device,
+                    weight_study=not args.no_weight_study, dqn=not getattr(args, "no_dqn", False))
+    print(strict_dumps(res) if args.json else format_table(res))
+    return 0

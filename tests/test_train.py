@@ -73,6 +73,47 @@ def test_fused_path_equals_general_pipeline(short_cycle, lam):
                 assert torch.equal(ef[k], eg[k]), k
 
 
+MANY_LEARNERS = [  # (learners, levels, LAM, weights, update, whether the weighted lookup table is built)
+    (("sbd", "exd", "rbd"), 5, "maximum", None, "executed", False),
+    (("rbd", "sbd", "exd", "constant:0.1"), 9, "maximum", None, "executed", False),
+    (("sbd", "exd", "rbd"), 21, "random", None, "literal", False),
+    (("sbd", "exd", "rbd", "constant:0.2"), 7, "random", None, "executed", False),
+    (("sbd", "exd", "rbd", "exd"), 7, "weighted", (0.4, 0.3, 0.2, 0.1), "executed", True),
+    (("sbd", "exd", "rbd"), 13, "weighted", (0.5, 0.3, 0.2), "executed", False),  # (literal: tables overflow by episode 3)
+    (("sbd", "exd", "rbd", "exd"), 21, "weighted", None, "executed", False),
+    (("sbd", "exd"), 11, "weighted", None, "literal", False),
+]
+
+
+@pytest.mark.parametrize("learners, n_levels, lam, weights, update, table", MANY_LEARNERS,
+                         ids=lambda v: "+".join(v) if isinstance(v, tuple) and isinstance(v[0], str) else None)
+def test_fused_path_equals_general_pipeline_for_more_learners_and_without_the_weighted_table(
+        short_cycle, monkeypatch, learners, n_levels, lam, weights, update, table):
+    """3 and 4 learners, 5-21 levels, every LAM method, and the weighted method computed per step (the lookup table
+    not built) as well as looked up; the greedy evaluation too (its general path never uses the table)."""
+    import agents.lam
+    from experiments.training import RunBatch
+    from experiments.training import Trainer
+
+    if lam == "weighted" and not table:
+        monkeypatch.setattr(agents.lam, "MAX_TABLE_ENTRIES", 0)  # as if the table were too large to build
+    cfg = TrainConfig(learners=learners, lam=lam, mu=0.7, weights=weights, n_levels=n_levels, episodes=3,
+                      cycle=short_cycle, update=update)
+    seeds = [0, 1, 2, 5]
+    runs = {}
+    for engine in ("fused", "general"):
+        tr = Trainer(RunBatch.build([cfg] * len(seeds), seeds), engine=engine)
+        assert tr.engine == engine and (tr.agent.lam_table is not None) == table
+        runs[engine] = (tr, [tr.train_episode() for _ in range(3)])
+    (tf, hf), (tg, hg) = runs["fused"], runs["general"]
+    assert torch.equal(tf.learners.q, tg.learners.q)
+    for ef, eg in zip(hf, hg):
+        for k in ef:
+            assert torch.equal(ef[k], eg[k]), k
+    assert tf.evaluate_greedy() == tg.evaluate_greedy()
+    assert not torch.equal(tf.learners.q[0], tf.learners.q[1])  # the seeds made different runs
+
+
 def test_every_schedule_learns_on_tow1_over_25_seeds(capsys):
     """SPEC E1 shape: 125 episodes on tow1 from SoC 50 %, 25 seeds each, one batch of 75 runs."""
     configs, seeds = [], []

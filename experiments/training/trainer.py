@@ -113,12 +113,21 @@ class Trainer:
             return engine
         from agents import fused
 
-        ok, why = fused.supported(self)
+        ok, why = fused.supported(self.device, self.dtype, self.batch.base.learner_kinds)
         if engine == "fused" and not ok:
             raise InputError(f"the fused path cannot run this configuration: {why}", field="--engine")
         if not ok:
             log.info("general pipeline: %s", why)
         return "fused" if ok else "general"
+
+    def kernel_batch(self, episode0: int, n_episodes: int = 1):
+        """The fused kernel's inputs (:class:`agents.fused.KernelBatch`) for ``n_episodes`` episodes from 1-based
+        ``episode0``, sharing this trainer's Q-tables."""
+        from agents import fused
+
+        b = self.batch
+        return fused.kernel_batch(self.agent, self.stepper, self.grid, b.seeds, b.soc0, b.gamma, b.lr_schedule, episode0,
+                                  n_episodes)
 
     def _metrics_of(self, sums: torch.Tensor, soc_end: torch.Tensor):
         """Whole-cycle metrics from the fused kernel's ``[R, 9]`` sums and end SoCs (the same formulas as the loop)."""
@@ -187,7 +196,7 @@ class Trainer:
         if self.engine == "fused":
             from agents import fused
 
-            sums, soc_end, reward = fused.run_episodes(self, episode, 1)
+            sums, soc_end, reward = fused.run_episodes(self.kernel_batch(episode))
             metrics = self._metrics_from_sums(sums[0], soc_end[0], reward[0])
         else:
             metrics = self.run_episode(episode)
@@ -227,7 +236,7 @@ class Trainer:
             from agents import fused
             from agents.policy import GREEDY_EPISODE
 
-            sums, soc_end, _ = fused.run_episodes(self, GREEDY_EPISODE, 1, explore=False, learn=False)
+            sums, soc_end, _ = fused.run_episodes(self.kernel_batch(GREEDY_EPISODE), explore=False, learn=False)
             return self._metrics_of(sums[0], soc_end[0]).rows()
         res = simulate(self.stepper.cycle, self.policy(), self.batch.soc0, params=self.params, device=self.device,
                        dtype=self.dtype, record_traces=False)
