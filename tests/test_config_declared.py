@@ -34,9 +34,13 @@ def test_every_settable_field_has_a_flag_with_its_default_in_the_help(capsys):
 
 def test_every_flag_sets_its_field():
     cfg = train_config(_args("--learner", "exd", "--learner", "dqn", "--soc-bins", "6", "--alpha1", "0.7",
-                             "--dqn-train-every", "2", "--double-dqn", "--s0", "2.5", "--lr", "0.25"))
+                             "--dqn-train-every", "2", "--double-dqn", "--s0", "2.5", "--lr", "0.25", "--no-dqn-bias",
+                             "--dqn-init", "zeros"))
     assert cfg.learners == ("exd", "dqn") and cfg.soc_bins == 6 and cfg.alpha1 == 0.7 and cfg.lr == 0.25
     assert cfg.dqn_train_every == 2 and cfg.dqn_double is True and cfg.equivalence_s0 == 2.5
+    assert cfg.dqn_bias is False and cfg.dqn_init == "zeros"
+    every = {f.name for f in DECLARED}
+    assert every == {f.name for f in DECLARED if f.metadata["cli"]}, "every field has a flag"
 
 
 def test_the_dqn_settings_have_one_set_of_defaults():

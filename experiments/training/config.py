@@ -139,9 +139,9 @@ class TrainConfig:
     dqn_reward_scale: float = setting(DQN.reward_scale, "the network learns Q times this (rewards are hundreds of "
                                       "kW); values are reported unscaled", section="dqn", dqn="reward_scale",
                                       check=Range(0.0, low_open=True), batch=True)
-    dqn_bias: bool = setting(DQN.bias, "biases in the Q-network", section="dqn", dqn="bias", batch=True, cli=False)
+    dqn_bias: bool = setting(DQN.bias, "biases in the Q-network", section="dqn", dqn="bias", batch=True)
     dqn_init: str = setting(DQN.init, "default (nn.Linear's uniform init, per-run seeded) or zeros", section="dqn",
-                            dqn="init", check=OneOf("default", "zeros"), batch=True, cli=False)
+                            dqn="init", check=OneOf("default", "zeros"), batch=True)
 
     def __post_init__(self):
         names = self.learners if isinstance(self.learners, tuple) else ()

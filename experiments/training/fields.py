@@ -142,8 +142,8 @@ def add_arguments(parser: argparse.ArgumentParser, declared: tuple[Field, ...], 
         check = meta.get("check")
         if isinstance(check, OneOf):
             kwargs["choices"] = check.choices
-        if kind == "bool":
-            kwargs.update(action="store_const", const=True)
+        if kind == "bool":  # --flag / --no-flag
+            kwargs.update(action=argparse.BooleanOptionalAction)
         elif kind == "int":
             kwargs.update(type=_number(int, "a whole number"))
         elif kind == "float":
