@@ -15,7 +15,6 @@ This module knows nothing of where shards run: :mod:`experiments.ray_backend` ru
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import shutil
@@ -32,7 +31,7 @@ from ems.errors import InputError, NumericalError
 from experiments.study import ConfigResult, Study, batch_groups
 from experiments.training import (EPISODE_KEYS, RunBatch, TensorBoardLog, TrainConfig, Trainer, TrainResult,
                                   environment_info, learner_weights, save_ensemble_policy, save_tabular_policy)
-from experiments.training.io import atomic_write_bytes, atomic_write_json
+from experiments.training.io import atomic_write_json, atomic_write_torch
 
 SHARD_FORMAT = "ems-study-shard-v1"
 SHARD_DIR = "shards"
@@ -134,6 +133,7 @@ def train_shard(spec: dict, engine: str = "auto", device: str = "cpu", on_episod
         except NumericalError as exc:
             return {"error": "numerical", "run": spec["positions"][exc.run], "step": exc.step,
                     "quantity": exc.quantity, "episode": exc.episode, "seed": exc.seed}
+        q = _q_tables(trainer)
         return {
             "format": SHARD_FORMAT,
             "key": spec["key"],
@@ -141,9 +141,9 @@ def train_shard(spec: dict, engine: str = "auto", device: str = "cpu", on_episod
             "seeds": seeds,
             "history": {k: v.cpu().contiguous() for k, v in trainer.history_tensors().items()},
             "theta": torch.stack(trainer.theta_history).cpu(),
-            "q": _q_tables(trainer),
+            "q": q,
             # learners without tables (DQN, mixed ensembles): their weights, per-run tensors first along runs
-            "weights": learner_weights(trainer) if _q_tables(trainer) is None else None,
+            "weights": learner_weights(trainer) if q is None else None,
             "greedy": greedy,
             "episode_wall_s": torch.tensor(episode_wall, dtype=torch.float64),
             "cycle_steps": int(trainer.stepper.cycle_steps),
@@ -162,9 +162,7 @@ def _q_tables(trainer: Trainer) -> torch.Tensor | None:
 
 # --- finished shards on disk ------------------------------------------------------------------------------
 def save_shard(folder: Path, payload: dict) -> Path:
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    return atomic_write_bytes(Path(folder) / f"{payload['key']}.pt", buf.getvalue())
+    return atomic_write_torch(Path(folder) / f"{payload['key']}.pt", payload)
 
 
 def load_shard(path: Path) -> dict:
@@ -238,6 +236,7 @@ class MergedGroup:
     weights: dict | None  # learners without tables: their weights ({group: {key: [R, ...]}}), else None
     greedy: list[dict]
     sps: torch.Tensor  # [episodes] env-steps per second summed over the group's shards
+    cycle_steps: int  # env steps of one run's episode
     engines: list[str]
     wall_s: float
     env_steps: int
@@ -259,7 +258,8 @@ def merge_group(configs: list[TrainConfig], seeds: list[int], runs: dict[str, tu
     sps = sum(len(st["seeds"]) * st["cycle_steps"] / st["episode_wall_s"].clamp_min(1e-9) for st in shards)
     return MergedGroup(configs=list(configs), seeds=list(seeds), history=history, theta=theta, q=q,
                        weights=_merge_weights(cols) if q is None else None, greedy=greedy,
-                       sps=sps, engines=sorted({st["engine"] for st in shards}),
+                       sps=sps, cycle_steps=int(cols[0][0]["cycle_steps"]),
+                       engines=sorted({st["engine"] for st in shards}),
                        wall_s=float(sum(st["wall_s"] for st in shards)),
                        env_steps=sum(len(st["seeds"]) * st["cycle_steps"] * configs[0].episodes for st in shards))
 
@@ -305,8 +305,7 @@ def replay_tensorboard(group: MergedGroup, tb_dir: Path) -> None:
     shard's process only, are not replayed).
     """
     batch = RunBatch.build(group.configs, group.seeds)
-    steps = len(ems.cycles.load(group.configs[0].cycle))
-    tb = TensorBoardLog(Path(tb_dir), batch, name_runs=True, cycle_steps=steps)
+    tb = TensorBoardLog(Path(tb_dir), batch, name_runs=True, cycle_steps=group.cycle_steps)
     names = [list(c.learners) for c in group.configs]
     try:
         for e in range(group.theta.shape[0]):

@@ -6,13 +6,12 @@ never stopped (tested after SIGKILL, SIGINT, SIGTERM and a full disk).
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import torch
 
 from ems.errors import InputError
-from experiments.training.io import atomic_write_bytes
+from experiments.training.io import atomic_write_torch
 from experiments.training.results import EPISODE_KEYS
 
 CHECKPOINT_FORMAT = "ems-train-checkpoint-v1"
@@ -74,6 +73,4 @@ def restore_checkpoint(trainer, state: dict, source: str) -> None:
 
 def save_checkpoint(trainer, path: Path) -> None:
     """Write :func:`checkpoint_state` to ``path`` atomically (the earlier checkpoint stays whole until then)."""
-    buf = io.BytesIO()
-    torch.save(checkpoint_state(trainer), buf)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_torch(path, checkpoint_state(trainer))

@@ -132,8 +132,9 @@ def add_arguments(parser: argparse.ArgumentParser, declared: tuple[Field, ...], 
         meta = f.metadata
         if not meta.get("cli", True) or f.name in skip:
             continue
-        group = groups.get(meta["section"]) or groups.setdefault(
-            meta["section"], parser.add_argument_group(SECTIONS[meta["section"]]))
+        if meta["section"] not in groups:
+            groups[meta["section"]] = parser.add_argument_group(SECTIONS[meta["section"]])
+        group = groups[meta["section"]]
         kind = kind_of(f)
         default = f.default if f.default is not MISSING else None
         shown = " ".join(map(str, default)) if isinstance(default, tuple) else default

@@ -78,6 +78,15 @@ def atomic_write_json(path: str | Path, obj) -> Path:
     return atomic_write_text(path, dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def atomic_write_torch(path: str | Path, obj) -> Path:
+    """``torch.save`` of ``obj`` (tensors and plain data: checkpoints, policies, shards), written atomically."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
 def atomic_savefig(fig, path: str | Path, dpi: int = 120) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")

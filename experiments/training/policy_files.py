@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import logging
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import torch
 from ems.errors import InputError
 from experiments.training.batch import RunBatch
 from experiments.training.config import TrainConfig
-from experiments.training.io import atomic_write_bytes
+from experiments.training.io import atomic_write_torch
 from experiments.training.trainer import tabular_policy
 
 log = logging.getLogger("ems.policy")
@@ -19,14 +18,10 @@ log = logging.getLogger("ems.policy")
 
 def save_policy(trainer, path: Path) -> None:
     """``policy.pt`` of a trained batch: its tables (tabular ensembles) or its learners' weights."""
-    buf = io.BytesIO()
-    configs = [c.to_dict() for c in trainer.batch.configs]
     if trainer.learners is not None:
-        state = trainer.policy().to_state(configs)
+        save_tabular_policy(trainer.batch, trainer.learners.q, path)
     else:
-        state = ensemble_policy_state(trainer.batch, learner_weights(trainer))
-    torch.save(state, buf)
-    atomic_write_bytes(path, buf.getvalue())
+        save_ensemble_policy(trainer.batch, learner_weights(trainer), path)
 
 
 def learner_weights(trainer) -> dict:
@@ -46,9 +41,7 @@ def ensemble_policy_state(batch: RunBatch, weights: dict) -> dict:
 
 def save_ensemble_policy(batch: RunBatch, weights: dict, path: Path) -> None:
     """``policy.pt`` of learner weights merged from study shards (DQN and mixed ensembles): no trainer."""
-    buf = io.BytesIO()
-    torch.save(ensemble_policy_state(batch, weights), buf)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_torch(path, ensemble_policy_state(batch, weights))
 
 
 def load_policy_file(spec: str, device=None):
@@ -89,7 +82,6 @@ def load_policy_file(spec: str, device=None):
 
 
 def save_tabular_policy(batch: RunBatch, q: torch.Tensor, path: Path) -> None:
-    """``policy.pt`` of trained tables ``q`` ``[R, L, S, A]`` of ``batch`` (a merged study shard): no trainer."""
-    buf = io.BytesIO()
-    torch.save(tabular_policy(batch, q).to_state([c.to_dict() for c in batch.configs]), buf)
-    atomic_write_bytes(path, buf.getvalue())
+    """``policy.pt`` of trained tables ``q`` ``[R, L, S, A]`` of ``batch`` (a trained batch or a merged study
+    shard's): no trainer needed."""
+    atomic_write_torch(path, tabular_policy(batch, q).to_state([c.to_dict() for c in batch.configs]))
