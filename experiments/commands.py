@@ -222,8 +222,8 @@ def train_config(args):
 
         fields, source = load_train_config(args.config), str(args.config)
     flags = given(args, DECLARED)
-    learners = tuple(flags.get("learners") or fields.get("learners") or ("exd",))
-    learners = (learners,) if isinstance(learners, str) else tuple(learners)
+    learners = flags.get("learners") or fields.get("learners") or ("exd",)
+    learners = (learners,) if isinstance(learners, str) else tuple(learners)  # a file may give one name as text
     if len(learners) == 1 and ("lam" in flags or "mu" in flags):
         raise InputError("--lam and --mu combine two or more learners; give a second --learner", field="--lam")
     declared = {f.name: f for f in DECLARED}

@@ -80,6 +80,9 @@ def test_config_file_then_flags(tmp_path):
     study = tmp_path / "s.toml"
     study.write_text('[study]\nname = "x"\n[base]\nlearners = ["exd"]\ngamma = 0.0\n')
     assert train_config(_args("--config", str(study))).gamma == 0.0
+    one = tmp_path / "one.toml"  # a single learner written as text, with a DQN flag on the command line
+    one.write_text('learners = "dqn"\n')
+    assert train_config(_args("--config", str(one), "--dqn-lr", "0.01")).dqn_lr == 0.01
     bad = tmp_path / "b.toml"
     bad.write_text("[base]\nlr = 2\n")
     with pytest.raises(InputError, match=r"b\.toml, field 'lr': expected a learning rate in \(0, 1\], got 2"):
