@@ -127,21 +127,29 @@ def kernel_batch(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0
     if learners.layout != "run":
         raise ValueError("the fused path needs the run-major Q-table layout (Trainer(engine='fused') builds it)")
     learners.forget_rows()  # the kernel writes the table behind torch's back
+    return batch_arrays(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0, n_episodes, learners.q.numpy(),
+                        learners.update_rule == "literal")
+
+
+def batch_arrays(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0: int, n_episodes: int, q: np.ndarray,
+                 literal: bool) -> KernelBatch:
+    """:func:`kernel_batch` around given tabular tables ``q`` ``[R, Lt, S, A]`` (``Lt`` may be 0 or fewer than the
+    agent's learners: the DQN kernel, :mod:`agents.dqn_kernel`, takes the other members from elsewhere)."""
     pt = stepper.powertrain
     episodes = range(episode0, episode0 + n_episodes)
     table = agent.lam_table  # the weighted method's precomputed snaps (None when not built)
     use_table = table is not None and table.dtype == torch.uint8
     ocv, res = pt.cell_table_points()
     return KernelBatch(
-        q=learners.q.numpy(), demand_kw=stepper.demand_kw.numpy(), progress=stepper.progress.numpy(),
+        q=q, demand_kw=stepper.demand_kw.numpy(), progress=stepper.progress.numpy(),
         seeds=seeds.numpy(), soc0=soc0.numpy(), soc_drop=(pt.params.supervisor.soc_ref - soc0).numpy(),
         gamma=gamma.numpy(), lam_method=agent.lam_method.numpy(), weights=agent.weights.numpy(),
         threshold=agent.threshold.numpy(),
-        lam_table=table.numpy() if use_table else np.zeros((learners.n_runs, 1), dtype=np.uint8), use_table=use_table,
+        lam_table=table.numpy() if use_table else np.zeros((seeds.numel(), 1), dtype=np.uint8), use_table=use_table,
         episode0=episode0, theta=torch.stack([agent.theta(e) for e in episodes]).numpy(),
         lr=torch.stack([lr_schedule(e).to(torch.float32) for e in episodes]).numpy(),
         levels_kw=stepper.egu_levels_kw.numpy(), guard_action=int(stepper.guard_action),
-        literal=learners.update_rule == "literal", physics=physics_scalar.step_constants(pt), ocv_V=ocv.numpy(),
+        literal=literal, physics=physics_scalar.step_constants(pt), ocv_V=ocv.numpy(),
         resistance_ohm=res.numpy(), grid=grid.scalar_constants(), power_bins=grid.power_bins, soc_bins=grid.soc_bins)
 
 

@@ -91,7 +91,7 @@ def test_mixed_ensemble_trains_from_the_cli(capsys, tmp_path, short_cycle):
             "--dqn-learning-starts", "20", "--out", str(tmp_path / "mixed")]
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["engine"] == "general"
+    assert out["engine"] == "fused"  # the DQN kernel takes one tabular and one DQN group
     assert len(out["runs"]) == 2 and len(out["runs"][0]["episodes"]) == 2
     assert 0 < out["runs"][0]["greedy"]["energy_efficiency"] < 1
     policy = torch.load(tmp_path / "mixed" / "policy.pt", weights_only=True)

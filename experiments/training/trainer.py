@@ -111,14 +111,27 @@ class Trainer:
             raise InputError(f"unknown engine {engine!r}; expected one of {', '.join(ENGINES)}", field="--engine")
         if engine in ("general", "compiled"):
             return engine
-        from agents import fused
-
-        ok, why = fused.supported(self.device, self.dtype, self.batch.base.learner_kinds)
+        ok, why = self._fused_support()
         if engine == "fused" and not ok:
             raise InputError(f"the fused path cannot run this configuration: {why}", field="--engine")
         if not ok:
             log.info("general pipeline: %s", why)
         return "fused" if ok else "general"
+
+    def _fused_support(self) -> tuple[bool, str]:
+        """Whether a fused kernel runs this batch: the tabular one (:mod:`agents.fused`) or, with DQN learners, the
+        DQN one (:mod:`agents.dqn_fused`); and why not."""
+        from agents import fused
+
+        cfg = self.batch.base
+        kinds = cfg.learner_kinds
+        ok, why = fused.supported(self.device, self.dtype, [k for k in kinds if k == "tabular"])
+        if ok and "dqn" in kinds:
+            from agents import dqn_fused
+
+            stretches = [k for i, k in enumerate(kinds) if i == 0 or kinds[i - 1] != k]
+            ok, why = dqn_fused.supported(stretches, cfg.dqn_settings())
+        return ok, why
 
     def kernel_batch(self, episode0: int, n_episodes: int = 1):
         """The fused kernel's inputs (:class:`agents.fused.KernelBatch`) for ``n_episodes`` episodes from 1-based
@@ -196,7 +209,12 @@ class Trainer:
         if self.engine == "fused":
             from agents import fused
 
-            sums, soc_end, reward = fused.run_episodes(self.kernel_batch(episode))
+            if self.learners is None:  # DQN learners among them
+                from agents import dqn_fused
+
+                sums, soc_end, reward = dqn_fused.run_episodes(self, episode)
+            else:
+                sums, soc_end, reward = fused.run_episodes(self.kernel_batch(episode))
             metrics = self._metrics_from_sums(sums[0], soc_end[0], reward[0])
         else:
             metrics = self.run_episode(episode)
@@ -232,7 +250,7 @@ class Trainer:
         The fused kernel and :func:`ems.simulate.simulate` with :meth:`policy` give the same numbers (tested);
         the kernel is used when it can run the batch.
         """
-        if self.engine == "fused":
+        if self.engine == "fused" and self.learners is not None:  # a DQN's greedy pass stays on torch (as simulate)
             from agents import fused
             from agents.policy import GREEDY_EPISODE
 

@@ -1,0 +1,238 @@
+"""The fused DQN engine: a batch's DQN learners trained by the Numba kernel of :mod:`agents.dqn_kernel`.
+
+The learners stay :class:`~agents.dqn.DQNLearners` (TorchRL modules, a TorchRL replay buffer, a torch
+optimizer); before each call the kernel's arrays are packed from them (:func:`pack`), and after it everything
+is put back (:func:`unpack`): weights, target weights, Adam's moments and step, the replay memory and its
+cursor, the step and update counters and the logs' sums. Checkpoints, policy files, greedy evaluation and
+``ems simulate`` therefore see the same objects whichever engine trained them, and a run can resume on the
+other engine. The kernel keeps one replay memory per run for all its DQN members (they store the same
+transitions); :func:`unpack` gives each member's buffer its copy.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from agents import dqn_kernel as K
+from agents import fused
+from agents.dqn_modules import StackedLinear
+from ems.jit import compile_notice
+
+MAX_BUFFER = 1 << 20  # the kernel draws replay indices with the float remainder, exact up to here (agents.rng)
+
+
+class NetBatch(NamedTuple):
+    """The DQN members of ``R`` runs for the kernel: ``M`` members, ``P`` flat weights each, ``N`` replay slots of
+    ``F`` inputs. The ``learner_*`` arrays map each ensemble learner to its kind (0 tabular, 1 DQN) and slot."""
+
+    params: np.ndarray  # [R, M, P] float32
+    target: np.ndarray  # [R, M, P] float32 (unused without a target network)
+    adam_m: np.ndarray  # [R, M, P] float32
+    adam_v: np.ndarray  # [R, M, P] float32
+    sizes: np.ndarray  # [layers + 1] int64: inputs, hidden widths, actions
+    settings_f: np.ndarray  # float64, agents.dqn_kernel.F_*
+    settings_i: np.ndarray  # int64, agents.dqn_kernel.I_*
+    replay_obs: np.ndarray  # [N, R, F] float32
+    replay_next: np.ndarray  # [N, R, F] float32
+    replay_action: np.ndarray  # [N, R] int64
+    replay_reward: np.ndarray  # [N, R] float32 (scaled)
+    member_lane: np.ndarray  # [M] int64: ensemble lane of each member (keys its replay draws)
+    learner_kind: np.ndarray  # [L] int64
+    learner_slot: np.ndarray  # [L] int64
+
+
+def supported(groups_kinds: list[str], settings) -> tuple[bool, str]:
+    """Whether the kernel runs an ensemble whose learner groups have these kinds, with these DQN settings."""
+    if groups_kinds.count("tabular") > 1 or groups_kinds.count("dqn") > 1:
+        return False, "tabular and DQN learners interleaved (the fused DQN kernel takes one group of each)"
+    if settings.input != "features":
+        return False, "the one-hot DQN input (the fused DQN kernel takes the normalized features)"
+    if settings.buffer_size > MAX_BUFFER:
+        return False, f"a replay memory over {MAX_BUFFER} steps"
+    return True, ""
+
+
+def _layers(member) -> list[StackedLinear]:
+    return [m for m in member["net"].modules() if isinstance(m, StackedLinear)]
+
+
+def _targets(member) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
+    """The target network's (weight, bias) per layer, in the online layers' order."""
+    params = member["loss"].target_value_network_params.flatten_keys(".")
+    weights = [k for k in params.keys() if k.endswith("weight")]
+    return [(params[k], params.get(k[: -len("weight")] + "bias", None)) for k in weights]
+
+
+def _flat(pairs, n_runs: int) -> np.ndarray:
+    """``[R, P]`` float32 from per-layer (``[R, out, in]`` weight, ``[R, out]`` bias or None) pairs."""
+    parts = []
+    for w, b in pairs:
+        parts.append(w.detach().transpose(1, 2).reshape(n_runs, -1))
+        if b is not None:
+            parts.append(b.detach())
+    return torch.cat(parts, 1).to(torch.float32).contiguous().numpy()
+
+
+def _unflat(flat: np.ndarray, pairs) -> None:
+    """Write ``[R, P]`` back into the (weight, bias) tensors in place."""
+    src = torch.from_numpy(flat)
+    o = 0
+    with torch.no_grad():
+        for w, b in pairs:
+            n_runs, n_out, n_in = w.shape
+            w.copy_(src[:, o:o + n_in * n_out].reshape(n_runs, n_in, n_out).transpose(1, 2))
+            o += n_in * n_out
+            if b is not None:
+                b.copy_(src[:, o:o + n_out])
+                o += n_out
+
+
+def _adam_pairs(member, key: str):
+    """Adam's ``key`` state of every (weight, bias), or None before the optimizer's first step."""
+    opt = member["opt"]
+    out = []
+    for layer in _layers(member):
+        states = [opt.state.get(p) for p in (layer.weight, layer.bias) if p is not None]
+        if not all(states):
+            return None
+        out.append((states[0][key], states[1][key] if layer.bias is not None else None))
+    return out
+
+
+def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch, NetBatch, np.ndarray]:
+    """The kernel's inputs for ``n_episodes`` from 1-based ``episode0`` and its counters."""
+    agent, b = trainer.agent, trainer.batch
+    tab = [g for g in agent.groups if g.kind == "tabular"]
+    dqn = next(g for g in agent.groups if g.kind == "dqn")
+    n_runs, s = b.n_runs, dqn.settings
+    if tab:
+        if tab[0].layout != "run":
+            raise ValueError("the fused path needs the run-major Q-table layout (Trainer(engine='fused') builds it)")
+        tab[0].forget_rows()
+        q, literal = tab[0].q.numpy(), tab[0].update_rule == "literal"
+    else:
+        q, literal = np.zeros((n_runs, 0, 1, trainer.stepper.n_actions), dtype=np.float32), False
+    kb = fused.batch_arrays(agent, trainer.stepper, trainer.grid, b.seeds, b.soc0, b.gamma, b.lr_schedule, episode0,
+                            n_episodes, q, literal)
+    members = dqn.members
+    stack = lambda arrays: np.ascontiguousarray(np.stack(arrays, 1))  # noqa: E731 - [R, M, P]
+    params = stack([_flat([(l.weight, l.bias) for l in _layers(m)], n_runs) for m in members])
+    target = stack([_flat(_targets(m), n_runs) for m in members]) if s.target != "none" else params.copy()
+    moments = [(_adam_pairs(m, "exp_avg"), _adam_pairs(m, "exp_avg_sq")) for m in members]
+    adam_m = stack([_flat(a, n_runs) if a else np.zeros_like(params[:, 0]) for a, _ in moments])
+    adam_v = stack([_flat(v, n_runs) if v else np.zeros_like(params[:, 0]) for _, v in moments])
+    step = 0
+    if moments[0][0] is not None and s.optimizer == "adam":
+        step = int(members[0]["opt"].state[_layers(members[0])[0].weight]["step"])
+    sizes = np.array([dqn.in_features, *s.hidden, dqn.n_actions], dtype=np.int64)
+    lo, hi = dqn.soc_range
+    settings_f = np.array([s.lr, 0.9, 0.999, 1e-8, 1.0 - (1.0 - s.tau), s.reward_scale, dqn.demand_scale_kw, lo,
+                           hi - lo, dqn.deviation_range], dtype=np.float64)
+    if s.optimizer == "adam":
+        group = members[0]["opt"].param_groups[0]
+        settings_f[K.F_BETA1], settings_f[K.F_BETA2] = group["betas"]
+        settings_f[K.F_EPS] = group["eps"]
+    target_mode = {"none": K.TARGET_NONE, "soft": K.TARGET_SOFT, "hard": K.TARGET_HARD}[s.target]
+    settings_i = np.array([s.optimizer == "adam", s.batch_size, s.buffer_size, s.learning_starts, s.train_every,
+                           target_mode, s.target_every, s.double_dqn, "deviation" in dqn.extra_inputs,
+                           "progress" in dqn.extra_inputs, s.bias], dtype=np.int64)
+    buf = members[0]["buffer"]
+    filled = len(buf)
+    n_feat = dqn.in_features
+    obs = np.zeros((s.buffer_size, n_runs, n_feat), dtype=np.float32)
+    nxt, act = np.zeros_like(obs), np.zeros((s.buffer_size, n_runs), dtype=np.int64)
+    rew = np.zeros((s.buffer_size, n_runs), dtype=np.float32)
+    if filled:
+        data = buf.storage._storage[:filled]
+        obs[:filled] = data["observation"].numpy()
+        nxt[:filled] = data["next", "observation"].numpy()
+        act[:filled] = data["action"].numpy()
+        rew[:filled] = data["next", "reward"].squeeze(-1).numpy()
+    hard = members[0]["updater"].counter if s.target == "hard" else 0
+    counters = np.array([dqn.env_steps, dqn.updates, int(buf._writer._cursor), filled, step, hard, 0, 0], dtype=np.int64)
+    kinds, slots, seen = [], [], {"tabular": 0, "dqn": 0}
+    for g in agent.groups:
+        for _ in range(g.n_learners):
+            kinds.append(0 if g.kind == "tabular" else 1)
+            slots.append(seen[g.kind])
+            seen[g.kind] += 1
+    nb_ = NetBatch(params=params, target=target, adam_m=adam_m, adam_v=adam_v, sizes=sizes, settings_f=settings_f,
+                   settings_i=settings_i, replay_obs=obs, replay_next=nxt, replay_action=act, replay_reward=rew,
+                   member_lane=np.arange(len(members), dtype=np.int64) + dqn.lane_offset,
+                   learner_kind=np.array(kinds, dtype=np.int64), learner_slot=np.array(slots, dtype=np.int64))
+    return kb, nb_, counters
+
+
+def unpack(trainer, n: NetBatch, counters: np.ndarray, stats: np.ndarray) -> None:
+    """Put the kernel's results back into the trainer's DQN learners (see the module's docstring)."""
+    dqn = next(g for g in trainer.agent.groups if g.kind == "dqn")
+    s, n_runs = dqn.settings, trainer.n_runs
+    adam_step = int(counters[K.C_ADAM_STEP])
+    filled = int(counters[K.C_FILLED])
+    data = None
+    if filled:
+        obs = torch.from_numpy(n.replay_obs[:filled])
+        no = torch.zeros(filled, n_runs, 1, dtype=torch.bool)
+        data = TensorDict({"observation": obs, "action": torch.from_numpy(n.replay_action[:filled]),
+                           "next": {"observation": torch.from_numpy(n.replay_next[:filled]),
+                                    "reward": torch.from_numpy(n.replay_reward[:filled]).unsqueeze(-1),
+                                    "done": no, "terminated": no.clone()}}, batch_size=[filled, n_runs])
+    for i, m in enumerate(dqn.members):
+        layers = _layers(m)
+        _unflat(n.params[:, i], [(l.weight, l.bias) for l in layers])
+        if s.target != "none":
+            _unflat(n.target[:, i], _targets(m))
+        if s.optimizer == "adam" and adam_step:
+            opt = m["opt"]
+            for layer in layers:
+                for p in (layer.weight, layer.bias):
+                    if p is not None and not opt.state.get(p):
+                        opt.state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
+                                        "exp_avg_sq": torch.zeros_like(p)}
+            _unflat(n.adam_m[:, i], _adam_pairs(m, "exp_avg"))
+            _unflat(n.adam_v[:, i], _adam_pairs(m, "exp_avg_sq"))
+            for layer in layers:
+                for p in (layer.weight, layer.bias):
+                    if p is not None:
+                        opt.state[p]["step"].fill_(float(adam_step))
+        buf = m["buffer"]
+        buf.empty()
+        if data is not None:
+            buf.extend(data)
+        buf._writer._cursor = int(counters[K.C_CURSOR])
+        if s.target == "hard":
+            m["updater"].counter = int(counters[K.C_HARD])
+    dqn.env_steps, dqn.updates = int(counters[K.C_ENV_STEPS]), int(counters[K.C_UPDATES])
+    st = torch.from_numpy(stats)
+    for j, key in enumerate(("loss", "td_error", "grad_norm", "max_q")):
+        dqn._stats[key] += st[:, j]
+    dqn._stat_updates += int(counters[K.C_STAT_UPDATES])
+    dqn._stat_steps += float(counters[K.C_STAT_STEPS])
+
+
+def run_episodes(trainer, episode0: int, n_episodes: int = 1):
+    """Train ``n_episodes`` of the trainer's batch in the kernel; returns the tabular kernel's
+    ``(sums [E, R, N_SUMS], soc_end [E, R], reward_sum [E, R])`` and raises
+    :class:`~ems.errors.NumericalError` at the first run whose SoC or reward stopped being finite."""
+    kb, n, counters = pack(trainer, episode0, n_episodes)
+    n_runs = trainer.n_runs
+    sums = np.zeros((n_episodes, n_runs, fused.N_SUMS), dtype=np.float64)
+    soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
+    reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
+    bad = np.full(n_runs, -1, dtype=np.int64)
+    stats = np.zeros((n_runs, K.N_STATS), dtype=np.float64)
+    with compile_notice("the fused DQN training kernel", K.episodes):
+        K.episodes(kb, n, sums, soc_end, reward, bad, stats, counters)
+    unpack(trainer, n, counters, stats)
+    hit = np.flatnonzero(bad >= 0)
+    if hit.size:
+        from ems.errors import NumericalError
+
+        i = int(hit[0])
+        e, t = divmod(int(bad[i]), kb.demand_kw.shape[0])
+        raise NumericalError(i, t, "soc or reward", episode0 + e, seed=int(kb.seeds[i]))
+    return torch.from_numpy(sums), torch.from_numpy(soc_end), torch.from_numpy(reward)
