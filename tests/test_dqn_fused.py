@@ -1,0 +1,116 @@
+"""The fused DQN engine (agents/dqn_kernel.py, agents/dqn_fused.py) against the general TorchRL pipeline."""
+
+import warnings
+from dataclasses import replace
+
+import pytest
+import torch
+from conftest import write_cycle_slice
+
+from agents import dqn_fused
+from agents.dqn import DQNSettings
+from experiments.training import RunBatch, TrainConfig, Trainer
+
+warnings.filterwarnings("ignore", message="To copy construct from a tensor")
+
+BASE = TrainConfig(learners=("dqn",), dqn_hidden=(16, 16), dqn_learning_starts=10, dqn_buffer=400)
+VARIANTS = {
+    "adam, soft target": BASE,
+    "hard target, double DQN": replace(BASE, dqn_target="hard", dqn_target_every=5, dqn_double=True),
+    "no target, SGD, no bias": replace(BASE, dqn_target="none", dqn_optimizer="sgd", dqn_lr=1e-2, dqn_bias=False),
+    "priced reward, deviation and progress inputs": replace(BASE, reward="equivalent-fuel", gamma=0.0,
+                                                            soc_feature="deviation", time_bins=3),
+    "tabular then DQN": replace(BASE, learners=("sbd", "dqn"), lam="weighted", mu=0.9),
+    "two DQNs then tabular, maximum LAM": replace(BASE, learners=("dqn", "dqn", "exd"), lam="maximum"),
+}
+
+
+@pytest.fixture(scope="module")
+def cycle(tmp_path_factory):
+    """Four minutes of tow1; the 400-step replay wraps in the second episode."""
+    return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 240)
+
+
+def _trainer(config, seeds, cycle, engine):
+    return Trainer(RunBatch.build([replace(config, cycle=cycle)] * len(seeds), seeds), engine=engine)
+
+
+def _dqn_groups(tr):
+    return [g for g in tr.agent.groups if g.kind == "dqn"]
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_fused_dqn_follows_the_general_pipeline(name, cycle):
+    """Same actions on every step (hence the same metrics to the last bit), weights equal to float rounding."""
+    config = VARIANTS[name]
+    runs = {}
+    for engine in ("general", "fused"):
+        tr = _trainer(config, [0, 1, 2], cycle, engine)
+        assert tr.engine == engine
+        runs[engine] = tr, [tr.train_episode() for _ in range(2)]
+    (general, m_general), (fused, m_fused) = runs["general"], runs["fused"]
+    for a, b in zip(m_general, m_fused):
+        for key in ("oec_MJ", "reward_sum", "end_soc"):
+            torch.testing.assert_close(b[key], a[key], rtol=1e-12, atol=0)
+    for g_general, g_fused in zip(_dqn_groups(general), _dqn_groups(fused)):
+        want, got = g_general.state_dict(), g_fused.state_dict()
+        assert want.keys() == got.keys()
+        for key, value in want.items():
+            if "/rb/data/" in key or not value.is_floating_point():
+                assert torch.equal(got[key], value), key  # replay contents, counters, cursors
+            else:
+                torch.testing.assert_close(got[key], value, rtol=1e-3, atol=1e-4, msg=key)
+        assert g_fused.updates == g_general.updates > 0
+    for tab_general, tab_fused in ((g, f) for g, f in zip(general.agent.groups, fused.agent.groups) if g.kind == "tabular"):
+        torch.testing.assert_close(tab_fused.q, tab_general.q, rtol=1e-6, atol=1e-4)
+
+
+def test_fused_dqn_logs_the_same_figures(cycle):
+    """Loss, TD error, gradient norm and max-Q per run, as the general pipeline's logs show them."""
+    stats = {}
+    for engine in ("general", "fused"):
+        tr = _trainer(BASE, [4, 5], cycle, engine)
+        stats[engine] = tr.train_episode()
+    for key in ("dqn_loss", "dqn_td_error", "dqn_grad_norm", "dqn_max_q"):
+        torch.testing.assert_close(stats["fused"][key], stats["general"][key], rtol=1e-3, atol=1e-6, msg=key)
+
+
+def test_a_run_gives_the_same_numbers_alone_or_in_a_batch(cycle):
+    config = VARIANTS["tabular then DQN"]
+    alone = _trainer(config, [7], cycle, "fused")
+    batch = _trainer(config, [3, 7, 11, 12], cycle, "fused")
+    for _ in range(2):
+        m_alone, m_batch = alone.train_episode(), batch.train_episode()
+        assert torch.equal(m_alone["reward_sum"], m_batch["reward_sum"][1:2])
+    for key, value in _dqn_groups(alone)[0].state_dict().items():
+        other = _dqn_groups(batch)[0].state_dict()[key]
+        if value.dim() >= 1 and value.shape[0] == 1 and other.shape[0] == 4:
+            assert torch.equal(other[1:2], value), key
+        elif value.dim() >= 2 and value.shape[1] == 1 and other.shape[1] == 4:  # replay slots x runs
+            assert torch.equal(other[:, 1:2], value), key
+
+
+def test_a_fused_run_resumes_from_its_checkpoint_with_the_same_numbers(cycle):
+    """The pack/unpack round trip keeps every state: weights, Adam's moments and step, replay and cursor."""
+    straight = _trainer(BASE, [0, 1], cycle, "fused")
+    for _ in range(3):
+        final = straight.train_episode()
+    first = _trainer(BASE, [0, 1], cycle, "fused")
+    first.train_episode()
+    state = first.checkpoint_state()
+    resumed = _trainer(BASE, [0, 1], cycle, "fused")
+    resumed.load_checkpoint_state(state, "memory")
+    resumed.train_episode()
+    again = resumed.train_episode()
+    assert torch.equal(again["reward_sum"], final["reward_sum"])
+    for key, value in _dqn_groups(straight)[0].state_dict().items():
+        assert torch.equal(_dqn_groups(resumed)[0].state_dict()[key], value), key
+
+
+def test_what_the_kernel_does_not_take_goes_to_the_general_pipeline(cycle):
+    interleaved = _trainer(replace(BASE, learners=("sbd", "dqn", "exd"), lam="weighted", mu=0.9), [0], cycle, "auto")
+    one_hot = _trainer(replace(BASE, dqn_input="one_hot"), [0], cycle, "auto")
+    assert interleaved.engine == one_hot.engine == "general"
+    assert _trainer(BASE, [0], cycle, "auto").engine == "fused"
+    ok, why = dqn_fused.supported(["dqn"], DQNSettings(buffer_size=dqn_fused.MAX_BUFFER + 1))
+    assert not ok and "replay" in why
