@@ -35,6 +35,15 @@ def _median_rate(fn, steps: int, repeats: int) -> float:
     return steps / statistics.median(times)
 
 
+def _shorten(tr, steps: int) -> None:
+    """Put a trainer on the first ``steps`` of tow1's busiest part (from minute 30)."""
+    st = tr.stepper
+    st.cycle = _short_cycle(steps)
+    st.demand_kw = st.cycle.demand_tensor(device=tr.device, dtype=tr.dtype)
+    st.cycle_steps = steps
+    st.progress = torch.as_tensor(st.cycle.progress(st.params.reward.progress_axis), device=tr.device, dtype=tr.dtype)
+
+
 def _short_cycle(steps: int):
     import ems.cycles
     from ems.cycles import Cycle
@@ -51,9 +60,7 @@ def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool =
     cfg = cfg or TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
     tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device,
                  engine="compiled" if compiled else "general")
-    tr.stepper.cycle = _short_cycle(steps)
-    tr.stepper.demand_kw = tr.stepper.cycle.demand_tensor(device=tr.device, dtype=tr.dtype)
-    tr.stepper.cycle_steps = steps
+    _shorten(tr, steps)
 
     def once():
         tr.run_episode(1)
@@ -63,13 +70,26 @@ def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool =
     return _median_rate(once, n_runs * steps, repeats)
 
 
-DQN_RUNS = (1, 32)
+DQN_RUNS = (1, 32, 256)
+DQN_STEPS = 1000  # env steps per run and timed episode of the fused DQN (its pack/unpack is per call)
 
 
-def dqn_rate(n_runs: int, steps: int, repeats: int, device) -> float:
-    """Env-steps/s of DQN training (a gradient step every 4 env steps, replay warm from the first step)."""
+def dqn_rate(n_runs: int, steps: int, repeats: int, device, engine: str = "auto") -> float:
+    """Env-steps/s of DQN training as ``ems train --learner dqn`` runs it (whole training episodes: the fused
+    kernel on the CPU, its packing of the TorchRL objects included; ``engine="general"``: the TorchRL pipeline),
+    a gradient step every 4 env steps, replay warm from the first step."""
+    from experiments.training import Trainer
+
     cfg = TrainConfig(learners=("dqn",), dqn_learning_starts=1)
-    return general_rate(n_runs, steps, repeats, device, cfg=cfg)
+    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device, engine=engine)
+    _shorten(tr, steps)
+
+    def once():
+        tr.train_episode()
+        if tr.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    return _median_rate(once, n_runs * steps, repeats)
 
 
 def _benchmark_module(name: str, *parts: str):
@@ -203,8 +223,10 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
                               "agrees_with_kernel": {r: f["agrees"] for r, f in fused.items()} if c_mod else None,
                               "note": note}
     if dqn:
-        rates["dqn"] = {str(r): dqn_rate(r, general_steps, repeats, dev) for r in DQN_RUNS}
+        rates["dqn"] = {str(r): dqn_rate(r, DQN_STEPS, repeats, dev) for r in DQN_RUNS}
+        rates["dqn_general"] = {str(r): dqn_rate(r, general_steps, repeats, dev, engine="general") for r in DQN_RUNS}
         out["dqn_batch_speedup"] = {str(r): rates["dqn"][str(r)] / rates["dqn"]["1"] for r in DQN_RUNS}
+        out["dqn_fused_vs_general"] = {str(r): rates["dqn"][str(r)] / rates["dqn_general"][str(r)] for r in DQN_RUNS}
     if naive:
         out["ratio_vs_naive"] = {path: {k: (v / naive if v else None) for k, v in d.items()}
                                  for path, d in rates.items() if path != "naive_loop"}
@@ -238,6 +260,9 @@ def format_table(res: dict) -> str:
             lines.append("warning: the C reference's episode differed from the kernel's (see agrees_with_kernel)")
     elif c:
         lines.append(f"C reference skipped: {c['note']}")
+    for r, ratio in res.get("dqn_fused_vs_general", {}).items():
+        lines.append(f"DQN at {r} runs: the engine `ems train` picks makes {ratio:.1f}x the env-steps/s of the "
+                     "general TorchRL pipeline, same run")
     for r, ratio in res.get("dqn_batch_speedup", {}).items():
         if r != "1":
             lines.append(f"DQN: {r} runs in one batch make {ratio:.1f}x the env-steps/s of one run alone")

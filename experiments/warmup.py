@@ -1,6 +1,6 @@
 """Compile the Numba kernels ahead of the first run: ``python -m experiments.warmup`` (``make install`` runs it).
 
-The fused training kernel and the fused DP kernels are compiled once per install and cached by Numba
+The fused training kernels (tabular and DQN) and the fused DP kernels are compiled once per install and cached by Numba
 beside their sources (``__pycache__``); without this step the first ``ems train`` or DP solve on a fresh
 install spends a minute or two compiling (with a notice on stderr). Small inputs compile the same
 machine code as real ones (Numba specializes on types, not sizes).
@@ -23,13 +23,20 @@ def main() -> int:
 
     t0 = time.perf_counter()
     cycle = ems.cycles.load("tow1")
-    was = is_compiled(fused._episodes), is_compiled(dp._tabulate, dp._backward_kernel)
+    from agents import dqn_kernel
+
+    was = (is_compiled(fused._episodes), is_compiled(dp._tabulate, dp._backward_kernel),
+           is_compiled(dqn_kernel.episodes))
     # one run of one episode, and a DP on a 1 % SoC grid: well under a second each once compiled
     Trainer(RunBatch.build([TrainConfig(learners=("sbd", "exd"), episodes=1, cycle="tow1")], [0]),
             engine="fused").train_episode()
     dp.solve(cycle, soc_step=1e-2, engine="fused")
+    # the DQN kernel, on a mixed ensemble (the same machine code serves every DQN set-up)
+    Trainer(RunBatch.build([TrainConfig(learners=("sbd", "dqn"), episodes=1, cycle="tow1", dqn_hidden=(8,))], [0]),
+            engine="fused").train_episode()
     print(f"ems: Numba kernels ready in {time.perf_counter() - t0:.1f} s "
-          f"(training kernel {'cached' if was[0] else 'compiled'}, DP kernels {'cached' if was[1] else 'compiled'})",
+          f"(training kernel {'cached' if was[0] else 'compiled'}, DP kernels {'cached' if was[1] else 'compiled'}, "
+          f"DQN kernel {'cached' if was[2] else 'compiled'})",
           file=sys.stderr)
     return 0
 

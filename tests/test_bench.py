@@ -21,7 +21,8 @@ def test_bench_json_has_every_path_and_figure(capsys):
     for path in ("general_eager", "fused"):
         assert set(rates[path]) == {"1", "2"} and all(v > 0 for v in rates[path].values())
     assert rates["naive_loop"]["1"] > 0 and rates["naive_python"]["1"] > 0
-    assert set(rates["dqn"]) == {"1", "32"} and res["dqn_batch_speedup"]["32"] > 1
+    assert set(rates["dqn"]) == set(rates["dqn_general"]) == {"1", "32", "256"}
+    assert res["dqn_batch_speedup"]["32"] > 1 and set(res["dqn_fused_vs_general"]) == {"1", "32", "256"}
     assert res["ratio_vs_naive"]["fused"]["1"] > 1
     assert res["decision_latency_us"] > 0
     c = res["c_reference"]
