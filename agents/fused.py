@@ -5,8 +5,9 @@ while it loops over time. It holds no arithmetic of its own: every step is a cha
 live beside their tensor originals and are compiled here (:data:`TWINS`), in the same float precision, with
 the same counter-based random numbers (``agents.rng``), so on the same seeds its Q-tables and metrics equal
 the general pipeline's bit for bit (tested, and each twin against its original in ``tests/test_twins.py``).
-Its inputs are one :class:`KernelBatch` of plain arrays. Anything it does not cover (neural learners, a GPU
-device, float64 Q-tables) goes through the general pipeline.
+Its inputs are one :class:`KernelBatch` of plain arrays. DQN learners run in its sibling,
+:mod:`agents.dqn_kernel`; anything neither covers (a GPU device, float64 Q-tables) goes through the general
+pipeline.
 """
 
 from __future__ import annotations

@@ -36,6 +36,7 @@ class MethodRuns:
     greedy_end_soc: np.ndarray  # [seeds] its end SoC (fraction)
     wall_s: float  # wall time of training all seeds as one batch
     neural: bool = False  # whether a DQN takes part
+    engine: str = ""  # the engine that trained it (fused, general, compiled); "" when not recorded
 
     def __post_init__(self):
         eff, oec, soc = (np.asarray(x) for x in (self.efficiency, self.greedy_oec_MJ, self.greedy_end_soc))
@@ -51,7 +52,7 @@ class MethodRuns:
         return cls(efficiency=result.history["energy_efficiency"].numpy(),
                    greedy_oec_MJ=np.array([g["oec_MJ"] for g in result.greedy]),
                    greedy_end_soc=np.array([g["end_soc"] for g in result.greedy]),
-                   wall_s=float(result.wall_s), neural=neural)
+                   wall_s=float(result.wall_s), neural=neural, engine=str(getattr(result, "backend", "") or ""))
 
 
 @dataclass(frozen=True)
@@ -152,7 +153,8 @@ class Comparison:
                     "efficiency_dtype": str(np.asarray(m.efficiency).dtype),
                     "greedy_oec_MJ": np.asarray(m.greedy_oec_MJ, dtype=np.float64).tolist(),
                     "greedy_end_soc": np.asarray(m.greedy_end_soc, dtype=np.float64).tolist(),
-                    "wall_s": float(m.wall_s), "neural": bool(m.neural)} for n, m in self.methods.items()]
+                    "wall_s": float(m.wall_s), "neural": bool(m.neural), "engine": m.engine}
+                   for n, m in self.methods.items()]
         return {"methods": methods, "dp_oec_MJ": self.dp_oec_MJ, "thermostat_oec_MJ": self.thermostat_oec_MJ,
                 "thermostat_end_soc": self.thermostat_end_soc, "thermostat_efficiency": self.thermostat_efficiency,
                 "cycle_steps": self.cycle_steps, "soc0": self.soc0}
@@ -162,7 +164,7 @@ class Comparison:
         methods = {m["name"]: MethodRuns(np.asarray(m["efficiency"], dtype=m["efficiency_dtype"]),
                                          np.asarray(m["greedy_oec_MJ"], dtype=np.float64),
                                          np.asarray(m["greedy_end_soc"], dtype=np.float64), float(m["wall_s"]),
-                                         bool(m["neural"])) for m in data["methods"]}
+                                         bool(m["neural"]), str(m.get("engine", ""))) for m in data["methods"]}
         return cls(methods, float(data["dp_oec_MJ"]), float(data["thermostat_oec_MJ"]),
                    float(data["thermostat_end_soc"]), float(data["thermostat_efficiency"]), int(data["cycle_steps"]),
                    float(data["soc0"]))
@@ -171,6 +173,20 @@ class Comparison:
         """For ``IPython.display.display(..., raw=True)``: a one-line text and the numbers as JSON."""
         text = f"<recorded comparison: {len(self.methods)} methods x {self.seeds} seeds x {self.episodes} episodes>"
         return {"text/plain": text, RECORD_MIME: self.to_dict()}
+
+
+ENGINE_WORDS = {"fused": "a fused Numba kernel", "general": "the general PyTorch pipeline",
+                "compiled": "the general pipeline under torch.compile"}
+
+
+def _engines(c: Comparison, tab: str, net: str) -> str:
+    """Which engine trained each side of the wall-time ratio, when the run recorded it."""
+    words = [ENGINE_WORDS.get(c.methods[n].engine) for n in (tab, net)]
+    if None in words:
+        return "engines not recorded"
+    if words[0] == words[1]:
+        return f"both in {words[0]}"
+    return f"the tables in {words[0]}, the DQN in {words[1]}"
 
 
 def table_markdown(comparison: Comparison) -> str:
@@ -224,5 +240,5 @@ exploration schedule and random draws), {like}; table resolution: {bins}; the re
 {curve_gap:.2f} percentage points of efficiency in any episode. Greedy OEC as a percentage of the DP optimum
 ({c.dp_oec_MJ:.1f} MJ): {pct_list}; the thermostat is at {c.thermostat_pct_dp:.2f} %, and the DQN alone {dqn_vs_thermo}.
 Training the DQN took {rows[net].wall_s:.1f} s against {rows[tab].wall_s:.2f} s for EXD
-({wall_ratio:.0f} x; the tables run in the fused Numba kernel, the DQN in the general PyTorch pipeline).
+({wall_ratio:.0f} x; {_engines(c, tab, net)}).
 Env steps per run to reach 95 % of the final training efficiency: {steps}."""

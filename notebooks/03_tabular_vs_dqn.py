@@ -102,11 +102,13 @@ NEURAL = {"DQN", "SBD+DQN mu=0.9"}
 # %% [markdown]
 # ## Train every method on the same seeds
 #
-# One short warm-up run first loads the compiled tabular kernel, so that no method's wall time includes it.
+# Two short warm-up runs first load the compiled kernels (tabular, and DQN), so that no method's wall time
+# includes a compilation.
 
 # %%
-train([replace(METHODS["EXD"], episodes=1)], [0], out_dir=None, progress=False, evaluate=False,
-      compare_thermostat=False)
+for warm_up in ("EXD", "SBD+DQN mu=0.9"):
+    train([replace(METHODS[warm_up], episodes=1)], [0], out_dir=None, progress=False, evaluate=False,
+          compare_thermostat=False)
 results = {}
 for name, config in METHODS.items():
     results[name] = res = train([config] * len(SEEDS), SEEDS, out_dir=None, progress=False)

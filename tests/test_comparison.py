@@ -1,6 +1,7 @@
 """experiments.comparison: notebook 03's figures, paired tests and conclusion, on hand-made per-seed results."""
 
 import json
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -82,7 +83,11 @@ def test_conclusion_states_the_run():
     c = _comparison(_methods(exd=101.0, dqn=101.5), wall_s={"DQN": 700.0, "EXD": 0.25})
     text = conclusion_markdown(c)
     assert text.startswith("**Conclusion (5 seeds x 6 episodes of 3600 steps, from SoC 50 %, priced reward).**")
-    assert "Training the DQN took 700.0 s against 0.25 s for EXD\n(2800 x;" in text
+    assert "Training the DQN took 700.0 s against 0.25 s for EXD\n(2800 x; engines not recorded)." in text
+    engines = {n: replace(m, engine="fused" if n in ("EXD", "DQN") else "general") for n, m in c.methods.items()}
+    text = conclusion_markdown(replace(c, methods=engines))
+    assert "(2800 x; both in a fused Numba kernel)." in text
+    assert Comparison.from_dict(replace(c, methods=engines).to_dict()).methods["DQN"].engine == "fused"
     assert "(200.0 MJ): EXD paper reward 104.00 %, EXD 20 bins 103.00 %, EXD 101.00 %" in text
     assert "the thermostat is at 110.00 %, and the DQN alone beats it." in text
     assert "their training curves differ by at most\n0.00 percentage points" in text

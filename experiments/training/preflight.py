@@ -52,6 +52,11 @@ def training_needs(config: TrainConfig, runs: int, *, runs_flag: str = "--runs",
         needs.append(Need("the DQN replay buffers", float(runs) * n_dqn * config.dqn_buffer * transition,
                           _culprit({runs_flag: (runs, 1), "--dqn-buffer": (config.dqn_buffer,
                                                                            DEFAULTS.dqn_buffer)})))
+        if config.dqn_input == "features":  # the fused DQN kernel's packed copy (agents.dqn_fused): one replay
+            needs.append(Need("the fused DQN kernel's copies", float(runs) * (config.dqn_buffer * (transition - 2)
+                                                                             + n_dqn * params * 4 * 4),
+                              _culprit({runs_flag: (runs, 1), "--dqn-buffer": (config.dqn_buffer,
+                                                                               DEFAULTS.dqn_buffer)})))
         activations = 4 * runs * n_dqn * config.dqn_batch * max(widths) * len(widths) * 3
         needs.append(Need("the DQN minibatch activations", float(activations),
                           _culprit({runs_flag: (runs, 1), "--dqn-batch": (config.dqn_batch, DEFAULTS.dqn_batch),

@@ -1,7 +1,8 @@
 """The batch engine: the agent, the physics and the per-episode history of one batch of runs.
 
-A :class:`Trainer` runs one episode of every run at a time, on one of three engines: the fused Numba kernel
-(``agents.fused``), the general step-major tensor pipeline, or that pipeline under ``torch.compile``. The
+A :class:`Trainer` runs one episode of every run at a time, on one of three engines: a fused Numba kernel
+(``agents.fused`` for tabular ensembles, ``agents.dqn_fused`` with DQN learners), the general step-major tensor
+pipeline, or that pipeline under ``torch.compile``. The
 loop around it (checkpoints, logs, Ctrl-C) is :func:`experiments.training.loop.train`.
 
 The loop is step-major: at every time step all runs act, step the physics and update their tables in
