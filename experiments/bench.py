@@ -71,6 +71,7 @@ def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool =
 
 
 DQN_RUNS = (1, 32, 256)
+DQN_RUNS_CUDA = (1024,)  # added on a GPU, where the batch is the point
 DQN_STEPS = 1000  # env steps per run and timed episode of the fused DQN (its pack/unpack is per call)
 
 
@@ -223,10 +224,14 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
                               "agrees_with_kernel": {r: f["agrees"] for r, f in fused.items()} if c_mod else None,
                               "note": note}
     if dqn:
-        rates["dqn"] = {str(r): dqn_rate(r, DQN_STEPS, repeats, dev) for r in DQN_RUNS}
-        rates["dqn_general"] = {str(r): dqn_rate(r, general_steps, repeats, dev, engine="general") for r in DQN_RUNS}
-        out["dqn_batch_speedup"] = {str(r): rates["dqn"][str(r)] / rates["dqn"]["1"] for r in DQN_RUNS}
-        out["dqn_fused_vs_general"] = {str(r): rates["dqn"][str(r)] / rates["dqn_general"][str(r)] for r in DQN_RUNS}
+        dqn_runs = DQN_RUNS + DQN_RUNS_CUDA if dev.type == "cuda" else DQN_RUNS
+        rates["dqn"] = {str(r): dqn_rate(r, DQN_STEPS, repeats, dev) for r in dqn_runs}
+        out["dqn_batch_speedup"] = {str(r): rates["dqn"][str(r)] / rates["dqn"]["1"] for r in dqn_runs}
+        if dev.type == "cpu":  # off the CPU the engine ems train picks is the general pipeline itself
+            rates["dqn_general"] = {str(r): dqn_rate(r, general_steps, repeats, dev, engine="general")
+                                    for r in dqn_runs}
+            out["dqn_fused_vs_general"] = {str(r): rates["dqn"][str(r)] / rates["dqn_general"][str(r)]
+                                           for r in dqn_runs}
     if naive:
         out["ratio_vs_naive"] = {path: {k: (v / naive if v else None) for k, v in d.items()}
                                  for path, d in rates.items() if path != "naive_loop"}
