@@ -16,7 +16,9 @@ warnings.filterwarnings("ignore", message="To copy construct from a tensor")
 BASE = TrainConfig(learners=("dqn",), dqn_hidden=(16, 16), dqn_learning_starts=10, dqn_buffer=400)
 VARIANTS = {
     "adam, soft target": BASE,
-    "hard target, double DQN": replace(BASE, dqn_target="hard", dqn_target_every=5, dqn_double=True),
+    "hard target, double DQN, small batches often": replace(BASE, dqn_target="hard", dqn_target_every=5,
+                                                           dqn_double=True, dqn_batch=8, dqn_train_every=2),
+    "zero init, one hidden layer": replace(BASE, dqn_init="zeros", dqn_hidden=(8,)),
     "no target, SGD, no bias": replace(BASE, dqn_target="none", dqn_optimizer="sgd", dqn_lr=1e-2, dqn_bias=False),
     "priced reward, deviation and progress inputs": replace(BASE, reward="equivalent-fuel", gamma=0.0,
                                                             soc_feature="deviation", time_bins=3),
