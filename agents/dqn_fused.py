@@ -214,8 +214,9 @@ def unpack(trainer, n: NetBatch, counters: np.ndarray, stats: np.ndarray) -> Non
     dqn._stat_steps += float(counters[K.C_STAT_STEPS])
 
 
-def run_episodes(trainer, episode0: int, n_episodes: int = 1):
-    """Train ``n_episodes`` of the trainer's batch in the kernel; returns the tabular kernel's
+def run_episodes(trainer, episode0: int, n_episodes: int = 1, explore: bool = True, learn: bool = True):
+    """Train ``n_episodes`` of the trainer's batch in the kernel (or, without ``explore`` and ``learn``, drive its
+    greedy policy; nothing is written back then); returns the tabular kernel's
     ``(sums [E, R, N_SUMS], soc_end [E, R], reward_sum [E, R])`` and raises
     :class:`~ems.errors.NumericalError` at the first run whose SoC or reward stopped being finite."""
     kb, n, counters = pack(trainer, episode0, n_episodes)
@@ -226,8 +227,9 @@ def run_episodes(trainer, episode0: int, n_episodes: int = 1):
     bad = np.full(n_runs, -1, dtype=np.int64)
     stats = np.zeros((n_runs, K.N_STATS), dtype=np.float64)
     with compile_notice("the fused DQN training kernel", K.episodes):
-        K.episodes(kb, n, sums, soc_end, reward, bad, stats, counters)
-    unpack(trainer, n, counters, stats)
+        K.episodes(kb, n, explore, learn, sums, soc_end, reward, bad, stats, counters)
+    if learn:
+        unpack(trainer, n, counters, stats)
     hit = np.flatnonzero(bad >= 0)
     if hit.size:
         from ems.errors import NumericalError

@@ -58,9 +58,9 @@ def _dense(w, off, n_in, n_out, bias, h_in, z_out, n_rows, relu):
             base = off + i * n_out
             for j in range(n_out):
                 z[j] += hi * w[base + j]
-        if relu:
+        if relu:  # torch.relu: a NaN stays NaN (so a diverging network still shows as non-finite)
             for j in range(n_out):
-                z[j] = z[j] if z[j] > np.float32(0.0) else np.float32(0.0)
+                z[j] = np.float32(0.0) if z[j] < np.float32(0.0) else z[j]
 
 
 @nb.njit(nogil=True, cache=True)
@@ -91,10 +91,10 @@ def _forward_rows(w, sizes, bias, acts, n_rows):
                 for j in range(n_out):
                     z[s, j] += w[off + j]
             off += n_out
-        if k < n_layers - 1:
+        if k < n_layers - 1:  # ReLU, NaN kept as in torch.relu
             for s in range(n_rows):
                 for j in range(n_out):
-                    z[s, j] = z[s, j] if z[s, j] > np.float32(0.0) else np.float32(0.0)
+                    z[s, j] = np.float32(0.0) if z[s, j] < np.float32(0.0) else z[s, j]
 
 
 @nb.njit(nogil=True, cache=True)
@@ -125,8 +125,8 @@ def _backward(w, sizes, bias, acts, delta, other, grad, n_rows):
             gp = gp_flat[: n_rows * n_in].reshape(n_rows, n_in)
             np.dot(g, w[o: o + n_in * n_out].reshape(n_in, n_out).T, gp)
             for s in range(n_rows):
-                for i in range(n_in):  # ReLU: h > 0 exactly where z > 0
-                    gp[s, i] = gp[s, i] if h[s, i] > np.float32(0.0) else np.float32(0.0)
+                for i in range(n_in):  # ReLU's gradient, as torch's threshold_backward: zero where h <= 0
+                    gp[s, i] = np.float32(0.0) if h[s, i] <= np.float32(0.0) else gp[s, i]
         g_flat, gp_flat = gp_flat, g_flat
 
 
@@ -235,9 +235,10 @@ def _member_values(w, sizes, bias, x, acts, q_row, reward_scale):
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def episodes(b, n, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_counters):
-    """Train ``b.theta.shape[0]`` episodes of every run of a :class:`~agents.fused.KernelBatch` ``b`` (its tabular
-    members, ``b.q`` ``[R, Lt, S, A]``) with the DQN members of ``n`` (:class:`agents.dqn_fused.NetBatch`)."""
+def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_counters):
+    """Run ``b.theta.shape[0]`` episodes of every run of a :class:`~agents.fused.KernelBatch` ``b`` (its tabular
+    members, ``b.q`` ``[R, Lt, S, A]``) with the DQN members of ``n`` (:class:`agents.dqn_fused.NetBatch`):
+    training ones, or, without ``explore`` and ``learn``, the greedy policy's pass."""
     q, demand, progress, k, levels = b.q, b.demand_kw, b.progress, b.physics, b.levels_kw
     n_runs = b.seeds.shape[0]
     n_learners = b.weights.shape[1]
@@ -304,10 +305,12 @@ def episodes(b, n, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_co
                         a_l = greedy[l]
                     else:
                         a_l = _first_argmax(qv[slot], n_actions)
-                        stats[3] += np.float64(qv[slot, a_l]) / n_members
-                    u = _uniform(_absorb(_absorb(h_t, _EXPLORE), l))
-                    a_rand = _draw_index(_absorb(_absorb(h_t, _RANDOM_ACTION), l), n_actions_f)
-                    a_l = a_rand if u < theta_e[l] else a_l
+                        if explore:  # a training step: the logs' max-Q (the greedy evaluation is not counted)
+                            stats[3] += np.float64(qv[slot, a_l]) / n_members
+                    if explore:
+                        u = _uniform(_absorb(_absorb(h_t, _EXPLORE), l))
+                        a_rand = _draw_index(_absorb(_absorb(h_t, _RANDOM_ACTION), l), n_actions_f)
+                        a_l = a_rand if u < theta_e[l] else a_l
                     props[l] = a_l
                     pq[l] = qr[slot, state, a_l] if n.learner_kind[l] == 0 else qv[slot, a_l]
                 y = 0.0
@@ -340,9 +343,12 @@ def episodes(b, n, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_co
                 _features(x_next, demand[t_next], soc_next, ref_next, progress[t_next], sf, si)
                 for l in range(n_learners):
                     if n.learner_kind[l] == 0:
-                        greedy[l] = _q_update(qr, n.learner_slot[l], state, next_state, executed, props[l], reward,
-                                              gamma, lr_e, b.literal)
-                if n_members:
+                        if learn:
+                            greedy[l] = _q_update(qr, n.learner_slot[l], state, next_state, executed, props[l],
+                                                  reward, gamma, lr_e, b.literal)
+                        else:
+                            greedy[l] = _first_argmax(qr[n.learner_slot[l], next_state], n_actions)
+                if n_members and learn:
                     c = counters[C_CURSOR]  # the replay memory's round-robin write, then the update on schedule
                     for f in range(n_feat):
                         replay_obs[c, r, f] = x[f]
@@ -363,6 +369,7 @@ def episodes(b, n, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_co
                             counters[C_HARD] = 0 if counters[C_HARD] + 1 >= si[I_TARGET_EVERY] else counters[C_HARD] + 1
                         counters[C_UPDATES] += 1
                         counters[C_STAT_UPDATES] += 1
+                if n_members:
                     for m in range(n_members):
                         _member_values(n.params[r, m], sizes, bias, x_next, row, qv[m], reward_scale)
                 for f in range(n_feat):
@@ -383,5 +390,8 @@ def episodes(b, n, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_co
                 out_counters[i] = counters[i]
 
 
-fused._stamp_dependencies(episodes, (fused.rng, fused.lam, fused.tabular, fused.physics_scalar, fused.metrics,
-                                     fused.spaces, fused))
+# every function here is cached on its own, and the kernel links the cached callees: each carries the twins' stamp
+for _kernel in (_dense, _forward, _forward_rows, _backward, _optimize, _features, _update_member, _member_values,
+                episodes):
+    fused._stamp_dependencies(_kernel, (fused.rng, fused.lam, fused.tabular, fused.physics_scalar, fused.metrics,
+                                        fused.spaces, fused))

@@ -47,6 +47,9 @@ def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int) -> lis
     base = TrainConfig(cycle=LEARN_CYCLE, soc0=0.5, episodes=episodes)
     priced = replace(base, **PRICED_TABULAR)
     dqn = replace(base, learners=("dqn",), episodes=dqn_episodes)
+    # the priced DQN sees what the priced tables see: gamma 0 and the SoC's deviation from the target (a
+    # continuous input; the tabular bin counts of PRICED_TABULAR do not reach a network)
+    priced_dqn = replace(priced, learners=("dqn",), episodes=dqn_episodes)
     out = [
         Entry("paper_exd", "EXD, paper reward", replace(base, learners=("exd",)), seeds, episodes),
         Entry("paper_wbd", "SBD+EXD weighted 0.9, paper reward", replace(base, learners=("sbd", "exd"), mu=0.9), seeds,
@@ -61,8 +64,7 @@ def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int) -> lis
     if dqn_seeds > 0:
         out += [
             Entry("paper_dqn", "DQN, paper reward", dqn, dqn_seeds, dqn_episodes),
-            Entry("priced_dqn", "DQN, priced reward", replace(dqn, reward="equivalent-fuel", gamma=0.0), dqn_seeds,
-                  dqn_episodes),
+            Entry("priced_dqn", "DQN, priced reward, deviation input", priced_dqn, dqn_seeds, dqn_episodes),
         ]
     return out
 
@@ -79,6 +81,9 @@ def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[fl
     seeds = trainer.batch.seeds.tolist()
     if trainer.learners is not None:  # tabular: the tables in a trainer on the other cycle
         return frozen_trainer(entry.config, seeds, trainer.learners.q, cycle, socs).evaluate_greedy()
+    if trainer.engine == "fused":  # DQN learners: their weights there, evaluated in the fused DQN kernel
+        frozen = frozen_trainer(entry.config, seeds, None, cycle, socs, agent_state=trainer.agent.state_dict())
+        return frozen.evaluate_greedy(kernel=True)
     rows = []
     for s in socs:  # neural: the live ensemble as a controller, one vehicle per run
         cyc = ems.cycles.load(cycle)

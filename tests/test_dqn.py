@@ -167,7 +167,8 @@ def test_dqn_checkpoint_resume_continues_identically(tmp_path, short_cycle):
     assert torch.equal(last["oec_MJ"], straight.history["oec_MJ"][-1])
 
 
-def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cycle, tmp_path):
+@pytest.mark.parametrize("engine", ["general", "fused"])
+def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cycle, tmp_path, engine):
     # Ray shards merge back into one batch folder: for DQN and mixed ensembles, a policy.pt of the learners'
     # weights equal to the local batch's (runs own their streams, so a shard's runs match the batch's)
     from agents.policy import safe_load
@@ -176,12 +177,12 @@ def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cy
     cfg = TrainConfig(learners=("exd", "dqn"), episodes=2, cycle=short_cycle, dqn_hidden=(8,), dqn_learning_starts=10,
                       dqn_batch=4, dqn_buffer=200)
     seeds = [0, 1, 2]
-    train([cfg] * 3, seeds, tmp_path / "local", progress=False, tensorboard=False, engine="general")
+    train([cfg] * 3, seeds, tmp_path / "local", progress=False, tensorboard=False, engine=engine)
 
     def shard(part):
         spec = {"configs": [cfg.to_dict()] * len(part), "seeds": part, "key": "k" + "".join(map(str, part)),
                 "positions": list(range(len(part)))}
-        payload = sharding.train_shard(spec, engine="general")
+        payload = sharding.train_shard(spec, engine=engine)
         sharding.save_shard(tmp_path / "shards", payload)
 
     shard([0, 1])

@@ -117,3 +117,69 @@ def test_what_the_kernel_does_not_take_goes_to_the_general_pipeline(cycle):
     assert _trainer(BASE, [0], cycle, "auto").engine == "fused"
     ok, why = dqn_fused.supported(["dqn"], DQNSettings(buffer_size=dqn_fused.MAX_BUFFER + 1))
     assert not ok and "replay" in why
+
+
+def test_a_general_checkpoint_resumes_on_the_fused_engine(cycle):
+    config = VARIANTS["tabular then DQN"]
+    straight = _trainer(config, [0, 1], cycle, "general")
+    for _ in range(2):
+        straight.train_episode()
+    first = _trainer(config, [0, 1], cycle, "general")
+    first.train_episode()
+    resumed = _trainer(config, [0, 1], cycle, "fused")
+    resumed.load_checkpoint_state(first.checkpoint_state(), "memory")
+    resumed.train_episode()
+    want, got = _dqn_groups(straight)[0].state_dict(), _dqn_groups(resumed)[0].state_dict()
+    for key, value in want.items():
+        if "/rb/data/" in key or not value.is_floating_point():
+            assert torch.equal(got[key], value), key
+        else:
+            torch.testing.assert_close(got[key], value, rtol=1e-3, atol=1e-4, msg=key)
+
+
+def test_the_kernels_greedy_pass_reads_the_learners_without_changing_them(cycle):
+    """``evaluate_greedy(kernel=True)`` (frozen studies) agrees with the torch pass that ems simulate makes."""
+    tr = _trainer(VARIANTS["tabular then DQN"], [0, 1, 2], cycle, "fused")
+    tr.train_episode()
+    before = {k: v.clone() for k, v in _dqn_groups(tr)[0].state_dict().items()}
+    fast, reference = tr.evaluate_greedy(kernel=True), tr.evaluate_greedy()
+    for key in ("oec_MJ", "end_soc", "fuel_MJ"):
+        torch.testing.assert_close(torch.tensor([r[key] for r in fast]), torch.tensor([r[key] for r in reference]),
+                                   rtol=1e-5, atol=0, msg=key)
+    for key, value in _dqn_groups(tr)[0].state_dict().items():
+        assert torch.equal(value, before[key]), key
+
+
+def test_a_frozen_dqn_trainer_drives_the_trained_networks_elsewhere(tmp_path, cycle):
+    from experiments.training import frozen_trainer
+    from ems.simulate import simulate
+
+    config = replace(VARIANTS["tabular then DQN"], cycle=cycle)
+    tr = _trainer(config, [3, 4], cycle, "fused")
+    tr.train_episode()
+    other = write_cycle_slice(tmp_path, 200, start=600, name="other.csv")
+    frozen = frozen_trainer(config, [3, 4], None, other, (0.4, 0.6), agent_state=tr.agent.state_dict())
+    rows = frozen.evaluate_greedy(kernel=True)  # SoC-major: 0.4 for both seeds, then 0.6
+    import ems.cycles
+
+    for i, soc in enumerate((0.4, 0.6)):
+        ref = simulate(ems.cycles.load(other), tr.policy(), torch.full((2,), soc), params=tr.params, dtype=tr.dtype,
+                       record_traces=False).metrics.rows()
+        torch.testing.assert_close(torch.tensor([r["oec_MJ"] for r in rows[2 * i:2 * i + 2]]),
+                                   torch.tensor([r["oec_MJ"] for r in ref]), rtol=1e-5, atol=0)
+
+
+def test_the_kernels_relu_keeps_a_nan_as_torch_does():
+    """A finite network whose hidden unit overflows (inf - inf) must give NaN values, which the trainer's check
+    then stops, not a silent 0."""
+    import numpy as np
+
+    from agents import dqn_kernel
+
+    sizes = np.array([2, 1, 1], dtype=np.int64)
+    w = np.array([3e38, -3e38, 1.0], dtype=np.float32)  # W0 [in, out] = [[3e38], [-3e38]], W1 = [[1]]
+    acts = np.zeros((3, 2), dtype=np.float32)
+    acts[0, :2] = 2.0
+    dqn_kernel._forward_rows(w, sizes, False, acts, 1)
+    want = torch.relu(torch.tensor([[2.0, 2.0]]) @ torch.tensor([[3e38], [-3e38]])) @ torch.tensor([[1.0]])
+    assert np.isnan(acts[2, 0]) and torch.isnan(want).all()

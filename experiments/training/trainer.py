@@ -245,17 +245,26 @@ class Trainer:
             return EnsembleController(self.agent, self.grid, self.batch.seeds)
         return tabular_policy(self.batch, self.learners.q, run=run)
 
-    def evaluate_greedy(self) -> list[dict]:
+    def evaluate_greedy(self, *, kernel: bool = False) -> list[dict]:
         """Frozen greedy policy of every run (no exploration, no learning), one pass through the cycle.
 
         The fused kernel and :func:`ems.simulate.simulate` with :meth:`policy` give the same numbers (tested);
-        the kernel is used when it can run the batch.
+        the kernel is used when it can run the batch. A batch with DQN learners is evaluated through
+        :meth:`policy` (so that the OEC equals what ``ems simulate`` gives its ``policy.pt`` to 1e-6), or, with
+        ``kernel``, in the fused DQN kernel: much faster, and equal to float rounding only (the kernel's sums
+        run in another order, which can flip a near-tie between two actions), as frozen studies use it.
         """
-        if self.engine == "fused" and self.learners is not None:  # a DQN's greedy pass stays on torch (as simulate)
-            from agents import fused
+        if self.engine == "fused" and (self.learners is not None or kernel):
             from agents.policy import GREEDY_EPISODE
 
-            sums, soc_end, _ = fused.run_episodes(self.kernel_batch(GREEDY_EPISODE), explore=False, learn=False)
+            if self.learners is not None:
+                from agents import fused
+
+                sums, soc_end, _ = fused.run_episodes(self.kernel_batch(GREEDY_EPISODE), explore=False, learn=False)
+            else:
+                from agents import dqn_fused
+
+                sums, soc_end, _ = dqn_fused.run_episodes(self, GREEDY_EPISODE, explore=False, learn=False)
             return self._metrics_of(sums[0], soc_end[0]).rows()
         res = simulate(self.stepper.cycle, self.policy(), self.batch.soc0, params=self.params, device=self.device,
                        dtype=self.dtype, record_traces=False)
@@ -284,13 +293,21 @@ def tabular_policy(batch: RunBatch, q: torch.Tensor, run: int | None = None) -> 
                                  batch.seeds.to(q.device), run=run)
 
 
-def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor, cycle: str, socs: tuple[float, ...],
-                   device=None) -> Trainer:
+def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor | None, cycle: str, socs: tuple[float, ...],
+                   device=None, *, agent_state: dict | None = None) -> Trainer:
     """A trainer on ``cycle`` holding trained tables ``q`` ``[seeds, L, S, A]`` once per initial SoC (runs
     ordered SoC-major), as if it had trained its ``config.episodes`` episodes there: the fused kernel then
-    evaluates the frozen policies on a cycle they never saw."""
+    evaluates the frozen policies on a cycle they never saw. Any other ensemble (DQN learners) passes its
+    ``agent_state`` (:meth:`~agents.ensemble.EnsembleAgent.state_dict`) instead of ``q``; its weights and tables
+    are repeated the same way."""
     configs = [replace(config, cycle=cycle, soc0=s) for s in socs for _ in seeds]
-    tr = Trainer(RunBatch.build(configs, [seed for _ in socs for seed in seeds], device=device))
-    tr.learners.q.copy_(q.repeat(len(socs), 1, 1, 1))
+    tr = Trainer(RunBatch.build(configs, [seed for _ in socs for seed in seeds], device=device), device=device)
+    if agent_state is None:
+        tr.learners.q.copy_(q.repeat(len(socs), 1, 1, 1))
+    else:
+        def per_soc(v: torch.Tensor) -> torch.Tensor:  # every per-run tensor leads with the run axis
+            return v.repeat(len(socs), *([1] * (v.dim() - 1))) if v.dim() >= 1 and v.shape[0] == len(seeds) else v
+
+        tr.agent.load_weights({g: {k: per_soc(v) for k, v in state.items()} for g, state in agent_state.items()})
     tr.episodes_done = config.episodes
     return tr
