@@ -43,7 +43,7 @@ class Entry:
     episodes: int
 
 
-def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int) -> list[Entry]:
+def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int, paper_dqn: bool = False) -> list[Entry]:
     base = TrainConfig(cycle=LEARN_CYCLE, soc0=0.5, episodes=episodes)
     priced = replace(base, **PRICED_TABULAR)
     dqn = replace(base, learners=("dqn",), episodes=dqn_episodes)
@@ -62,10 +62,9 @@ def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int) -> lis
               seeds, episodes),
     ]
     if dqn_seeds > 0:
-        out += [
-            Entry("paper_dqn", "DQN, paper reward", dqn, dqn_seeds, dqn_episodes),
-            Entry("priced_dqn", "DQN, priced reward, deviation input", priced_dqn, dqn_seeds, dqn_episodes),
-        ]
+        if paper_dqn:
+            out.append(Entry("paper_dqn", "DQN, paper reward", dqn, dqn_seeds, dqn_episodes))
+        out.append(Entry("priced_dqn", "DQN, priced reward, deviation input", priced_dqn, dqn_seeds, dqn_episodes))
     return out
 
 
@@ -97,14 +96,14 @@ def _dp_table(dp_results: dict, cycle: str, soc: float) -> float:
     return dp_results[cycle][f"{soc:g}"]["oec_MJ"]
 
 
-def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int, ecms_rounds: int = 2,
-           progress: bool = False) -> dict:
+def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int, paper_dqn: bool = False,
+           ecms_rounds: int = 2, progress: bool = False) -> dict:
     """Train every entry, evaluate it frozen everywhere, and compare with DP and both ECMS."""
     from tqdm.auto import tqdm
 
     out: dict = {"entries": {}, "ecms": {}, "pairs": {}, "ecms_rounds": ecms_rounds}
     oec_by_key: dict[str, dict] = {}
-    todo = entries(episodes, seeds, dqn_episodes, dqn_seeds)
+    todo = entries(episodes, seeds, dqn_episodes, dqn_seeds, paper_dqn)
     for e in tqdm(todo, desc="E7", disable=not progress, leave=False):
         tr = Trainer(RunBatch.build([e.config] * e.seeds, list(range(e.seeds))))
         for _ in range(e.episodes):

@@ -33,14 +33,17 @@ class Budget:
     episodes: int
     seeds: int
     dp_step: float
-    dqn_episodes: int = 5  # E7's DQN learners; 0 seeds leaves them out (the default: their training and frozen
-    dqn_seeds: int = 0  # evaluation through the live network take minutes, past the 5-minute budget of make reproduce)
+    # E7's DQN learners, trained in the fused DQN kernel: the priced one (notebook 03's set-up) and, with
+    # ``paper_dqn``, the same network on the paper's reward; 0 seeds leaves them out
+    dqn_episodes: int = 30
+    dqn_seeds: int = 25
+    paper_dqn: bool = True
     ecms_rounds: int = 2  # E7's ECMS tuning: rounds of the factor grid (each a whole-cycle simulation per cycle)
 
     @classmethod
     def of(cls, quick: bool) -> "Budget":
         if quick:
-            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, ecms_rounds=1)
+            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, dqn_seeds=2, ecms_rounds=1)
         return cls(episodes=125, seeds=25, dp_step=1e-4)
 
 
@@ -134,7 +137,8 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
 
         t_e7 = time.perf_counter()
         data["e7"] = run_e7(data["dp"], episodes=budget.episodes, seeds=budget.seeds, dqn_episodes=budget.dqn_episodes,
-                            dqn_seeds=budget.dqn_seeds, ecms_rounds=budget.ecms_rounds, progress=progress)
+                            dqn_seeds=budget.dqn_seeds, paper_dqn=budget.paper_dqn, ecms_rounds=budget.ecms_rounds,
+                            progress=progress)
         data["e7"]["wall_s"] = time.perf_counter() - t_e7
         data["timing_s"] = {"training": t_train, "total": time.perf_counter() - t0}
         data["budget"] = {"episodes": budget.episodes, "seeds": budget.seeds, "dp_soc_step": budget.dp_step,
