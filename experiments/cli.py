@@ -105,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-tensorboard", action="store_true")
     p.add_argument("--tb-per-run", action="store_true", help="TensorBoard: one curve per run as well (opt-in)")
     p.add_argument("--engine", choices=ENGINES, default="auto",
-                   help="fused Numba kernel, general tensor pipeline (compiled: under torch.compile), "
-                        "or auto (fused when possible; default)")
+                   help="fused Numba kernel (tabular, or with DQN learners the fused DQN kernel), general tensor "
+                        "pipeline (compiled: under torch.compile), or auto (fused when possible; default)")
     p.add_argument("--json", action="store_true", help="print the per-episode metrics of every run as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--device", help="torch device (default cpu)")
