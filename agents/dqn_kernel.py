@@ -24,12 +24,11 @@ from __future__ import annotations
 import numpy as np
 
 from agents import fused
-from agents.fused import (_absorb, _combine, _draw_index, _first_argmax, _power_step, _q_update, _reward, _seed_hash,
-                          _soc_reference, _state_code, _step_sums, _uniform)
+from agents.fused import (_absorb, _draw_index, _first_argmax, _q_update, _seed_hash, _soc_reference, _state_code,
+                          _uniform, store_episode, vehicle_step)
 from ems.jit import numba as nb
-from ems.physics_scalar import K_DT_S
 
-_EXPLORE, _RANDOM_ACTION, _LAM, _RANDOM = fused._EXPLORE, fused._RANDOM_ACTION, fused._LAM, fused._RANDOM
+_EXPLORE, _RANDOM_ACTION = fused._EXPLORE, fused._RANDOM_ACTION
 _REPLAY = int(fused.rng.Purpose.REPLAY)
 _FAST = {"reassoc", "contract", "nsz"}  # no 'nnan'/'ninf': a diverging network must still show as non-finite
 
@@ -285,7 +284,7 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
             episode = b.episode0 + e
             h_ep = _absorb(h_seed, episode)
             soc = soc0
-            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
             reward_sum = 0.0
             lr_e = b.lr[e, r]
             theta_e = b.theta[e, r]
@@ -313,33 +312,12 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
                         a_l = a_rand if u < theta_e[l] else a_l
                     props[l] = a_l
                     pq[l] = qr[slot, state, a_l] if n.learner_kind[l] == 0 else qv[slot, a_l]
-                y = 0.0
-                if n_learners > 1 and method == _RANDOM:
-                    y = _uniform(_absorb(_absorb(h_t, _LAM), 0))
-                action = _combine(method, props, pq, n_learners, levels, weights, threshold, y, table, b.use_table)
-                p_dem = demand[t]
-                (soc_next, _, _, fuel, loss_e, _, chem, loss_b, _, met, unmet, surplus, guard,
-                 flagged) = _power_step(soc, p_dem, levels[action], k, b.ocv_V, b.resistance_ohm)
-                reward = _reward(soc, ref, fuel, chem, loss_e, loss_b, unmet, k)
-                m0, m1, m2, m3, m4, m5, m6, m7, m8 = _step_sums(fuel, chem, met, unmet, surplus, loss_e, loss_b, guard,
-                                                                flagged, k[K_DT_S])
-                s0 += m0
-                s1 += m1
-                s2 += m2
-                s3 += m3
-                s4 += m4
-                s5 += m5
-                s6 += m6
-                s7 += m7
-                s8 += m8
-                if not (np.isfinite(soc_next) and np.isfinite(reward)):
+                (finite, executed, soc_next, reward, ref_next, next_state, t_next, s0, s1, s2, s3, s4, s5, s6, s7,
+                 s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
+                                    pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
+                if not finite:
                     out_bad[r] = e * n_steps + t
                     break
-                executed = b.guard_action if guard else action
-                t_next = (t + 1) % n_steps
-                ref_next = _soc_reference(soc0, soc_drop, progress[t_next], k)
-                next_state = _state_code(demand[t_next], soc_next, ref_next, progress[t_next], b.grid, b.power_bins,
-                                          b.soc_bins)
                 _features(x_next, demand[t_next], soc_next, ref_next, progress[t_next], sf, si)
                 for l in range(n_learners):
                     if n.learner_kind[l] == 0:
@@ -378,11 +356,8 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
                 soc = soc_next
                 state = next_state
                 ref = ref_next
-            sums = out_sums[e, r]
-            sums[0], sums[1], sums[2], sums[3], sums[4] = s0, s1, s2, s3, s4
-            sums[5], sums[6], sums[7], sums[8] = s5, s6, s7, s8
-            out_soc_end[e, r] = np.float64(soc)
-            out_reward[e, r] = reward_sum
+            store_episode(r, e, s0, s1, s2, s3, s4, s5, s6, s7, s8, soc, reward_sum, out_sums, out_soc_end,
+                          out_reward)
             if out_bad[r] >= 0:
                 break
         if r == 0:

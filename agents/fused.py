@@ -66,6 +66,46 @@ TWINS = {f"{d.py_func.__module__}.{d.py_func.__name__}": d for d in (
 """Every twin the kernel runs, compiled, by the dotted name of its plain-Python source."""
 
 
+@nb.njit(inline="always")
+def vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props, pq, n_learners, soc,
+                 ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8):
+    """One step of a run once its learners have proposed (``props``, values ``pq``): the LAM's choice, the physics,
+    the reward, the step's metric terms, and what the learners see next. Shared by this kernel and the DQN kernel
+    (``agents.dqn_kernel``). ``k`` .. ``progress`` are ``b``'s physics constants, levels, demand and progress, and
+    ``method`` .. ``table`` the run's LAM parameters, all taken out of ``b`` once per call or run by the caller
+    (a per-step array view costs a reference-count pair, about 5 % of the step). ``s0..s8`` are the episode's metric sums so far (scalars, so that they
+    stay in registers; the parallel loop's analysis fails on a nested tuple). Returns ``(finite, executed,
+    soc_next, reward, ref_next, next_state, t_next)`` and the nine sums with this step's terms added; ``finite``
+    is False when the SoC or the reward stopped being finite."""
+    y = 0.0  # the LAM's Y, drawn for the random method only
+    if n_learners > 1 and method == _RANDOM:
+        y = _uniform(_absorb(_absorb(h_t, _LAM), 0))
+    action = _combine(method, props, pq, n_learners, levels, weights, threshold, y, table, b.use_table)
+    (soc_next, _, _, fuel, loss_e, _, chem, loss_b, _, met, unmet, surplus, guard,
+     flagged) = _power_step(soc, demand[t], levels[action], k, b.ocv_V, b.resistance_ohm)
+    reward = _reward(soc, ref, fuel, chem, loss_e, loss_b, unmet, k)
+    m0, m1, m2, m3, m4, m5, m6, m7, m8 = _step_sums(fuel, chem, met, unmet, surplus, loss_e, loss_b, guard, flagged,
+                                                    k[K_DT_S])
+    finite = np.isfinite(soc_next) and np.isfinite(reward)
+    executed = b.guard_action if guard else action
+    t_next = (t + 1) % demand.shape[0]
+    ref_next = _soc_reference(soc0, soc_drop, progress[t_next], k)
+    next_state = _state_code(demand[t_next], soc_next, ref_next, progress[t_next], b.grid, b.power_bins, b.soc_bins)
+    return (finite, executed, soc_next, reward, ref_next, next_state, t_next, s0 + m0, s1 + m1, s2 + m2, s3 + m3,
+            s4 + m4, s5 + m5, s6 + m6, s7 + m7, s8 + m8)
+
+
+@nb.njit(inline="always")
+def store_episode(r, e, s0, s1, s2, s3, s4, s5, s6, s7, s8, soc, reward_sum, out_sums, out_soc_end,
+                  out_reward) -> None:
+    """An episode's results of run ``r``: its nine metric sums, end SoC and reward sum."""
+    row = out_sums[e, r]
+    row[0], row[1], row[2], row[3], row[4] = s0, s1, s2, s3, s4
+    row[5], row[6], row[7], row[8] = s5, s6, s7, s8
+    out_soc_end[e, r] = np.float64(soc)
+    out_reward[e, r] = reward_sum
+
+
 class KernelBatch(NamedTuple):
     """Everything the kernel reads: ``R`` runs of ``L`` learners, ``S`` states, ``A`` actions, ``T`` steps, ``E``
     episodes. Arrays are C-contiguous NumPy, mostly views of the trainer's tensors (:func:`kernel_batch`)."""
@@ -235,33 +275,12 @@ def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
                         a_l = a_rand if u < theta_e[l] else a_l
                     props[l] = a_l
                     pq[l] = qr[l, state, a_l]
-                y = 0.0  # the LAM's Y, drawn for the random method only
-                if n_learners > 1 and method == _RANDOM:
-                    y = _uniform(_absorb(_absorb(h_t, _LAM), 0))
-                action = _combine(method, props, pq, n_learners, levels, weights, threshold, y, table, b.use_table)
-                p_dem = demand[t]
-                (soc_next, _, _, fuel, loss_e, _, chem, loss_b, _, met, unmet, surplus, guard,
-                 flagged) = _power_step(soc, p_dem, levels[action], k, b.ocv_V, b.resistance_ohm)
-                reward = _reward(soc, ref, fuel, chem, loss_e, loss_b, unmet, k)
-                m0, m1, m2, m3, m4, m5, m6, m7, m8 = _step_sums(fuel, chem, met, unmet, surplus, loss_e, loss_b, guard,
-                                                                flagged, k[K_DT_S])
-                s0 += m0
-                s1 += m1
-                s2 += m2
-                s3 += m3
-                s4 += m4
-                s5 += m5
-                s6 += m6
-                s7 += m7
-                s8 += m8
-                if not (np.isfinite(soc_next) and np.isfinite(reward)):
+                (finite, executed, soc_next, reward, ref_next, next_state, t_next, s0, s1, s2, s3, s4, s5, s6, s7,
+                 s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
+                                    pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
+                if not finite:
                     out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
                     break
-                executed = b.guard_action if guard else action
-                t_next = (t + 1) % n_steps
-                ref_next = _soc_reference(soc0, soc_drop, progress[t_next], k)
-                next_state = _state_code(demand[t_next], soc_next, ref_next, progress[t_next], b.grid, b.power_bins,
-                                          b.soc_bins)
                 for l in range(n_learners):
                     if learn:
                         greedy[l] = _q_update(qr, l, state, next_state, executed, props[l], reward, gamma, lr_e,
@@ -272,11 +291,8 @@ def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
                 soc = soc_next
                 state = next_state
                 ref = ref_next
-            sums = out_sums[e, r]
-            sums[0], sums[1], sums[2], sums[3], sums[4] = s0, s1, s2, s3, s4
-            sums[5], sums[6], sums[7], sums[8] = s5, s6, s7, s8
-            out_soc_end[e, r] = np.float64(soc)
-            out_reward[e, r] = reward_sum
+            store_episode(r, e, s0, s1, s2, s3, s4, s5, s6, s7, s8, soc, reward_sum, out_sums, out_soc_end,
+                          out_reward)
             if out_bad[r] >= 0:
                 break
 
