@@ -1,7 +1,7 @@
 """The priced-reward DQN trained on tow1 and frozen on tow1..tow4: greedy OEC as % of DP, charged for any SoC
 shortfall as E7 charges it (``experiments.beyond``), mean and 95 % CI over seeds.
 
-Run: ``.venv/bin/python benchmarks/dqn_frozen.py [--episodes 30] [--seeds 25] [--soc0 0.5] [--json]``
+Run: ``.venv/bin/python benchmarks/dqn_frozen.py [--episodes 30] [--seeds 25] [--soc0 0.5] [--hidden 64 64] [--json]``
 (about 2 minutes on 2 cores: training in the fused DQN kernel, the frozen passes through ``ems.simulate``).
 The configuration is notebook 03's DQN: E7's best tabular set-up (``PRICED_TABULAR``: the priced reward,
 gamma 0, the SoC seen as its deviation from the target, a continuous input for the DQN) with a DQN learner.
@@ -34,12 +34,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=25)
     parser.add_argument("--soc0", type=float, default=0.5)
     parser.add_argument("--dp-step", type=float, default=1e-4, help="DP's SoC grid step")
+    parser.add_argument("--hidden", type=int, nargs="*", default=None, help="hidden widths (default: 64 64)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", message="To copy construct from a tensor")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     config = replace(TrainConfig(episodes=args.episodes, cycle=LEARN_CYCLE, soc0=args.soc0), **PRICED_TABULAR,
                      learners=("dqn",))
+    if args.hidden is not None:
+        config = replace(config, dqn_hidden=tuple(args.hidden))
     seeds = list(range(args.seeds))
     t0 = time.perf_counter()
     trainer = Trainer(RunBatch.build([config] * len(seeds), seeds))
@@ -62,12 +65,12 @@ def main() -> None:
     if args.json:
         print(json.dumps(out))
         return
-    print(f"DQN, priced reward, {len(seeds)} seeds x {args.episodes} episodes on {LEARN_CYCLE} from SoC0 "
+    print(f"DQN {'-'.join(map(str, config.dqn_hidden))}, priced reward, {len(seeds)} seeds x {args.episodes} episodes on {LEARN_CYCLE} from SoC0 "
           f"{100 * args.soc0:.0f} % ({out['engine']} engine, trained in {out['train_s']:.0f} s, "
           f"{out['wall_s']:.0f} s in all); charged greedy OEC, % of DP (mean +- 95 % CI half-width):")
     for name, cell in out["cycles"].items():
         c = cell["charged_pct_of_dp"]
-        print(f"  {name}: {c['mean']:.2f} +- {(c['ci_high'] - c['ci_low']) / 2:.2f}  (raw {cell['pct_of_dp']['mean']:.2f}, "
+        print(f"  {name}: {c['mean']:.3f} +- {(c['ci_high'] - c['ci_low']) / 2:.3f}  (raw {cell['pct_of_dp']['mean']:.2f}, "
               f"end SoC {100 * cell['end_soc']:.1f} %)")
 
 
