@@ -220,21 +220,10 @@ def run_episodes(trainer, episode0: int, n_episodes: int = 1, explore: bool = Tr
     ``(sums [E, R, N_SUMS], soc_end [E, R], reward_sum [E, R])`` and raises
     :class:`~ems.errors.NumericalError` at the first run whose SoC or reward stopped being finite."""
     kb, n, counters = pack(trainer, episode0, n_episodes)
-    n_runs = trainer.n_runs
-    sums = np.zeros((n_episodes, n_runs, fused.N_SUMS), dtype=np.float64)
-    soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
-    reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
-    bad = np.full(n_runs, -1, dtype=np.int64)
-    stats = np.zeros((n_runs, K.N_STATS), dtype=np.float64)
+    out = fused.episode_outputs(n_episodes, trainer.n_runs)
+    stats = np.zeros((trainer.n_runs, K.N_STATS), dtype=np.float64)
     with compile_notice("the fused DQN training kernel", K.episodes):
-        K.episodes(kb, n, explore, learn, sums, soc_end, reward, bad, stats, counters)
+        K.episodes(kb, n, explore, learn, *out, stats, counters)
     if learn:
         unpack(trainer, n, counters, stats)
-    hit = np.flatnonzero(bad >= 0)
-    if hit.size:
-        from ems.errors import NumericalError
-
-        i = int(hit[0])
-        e, t = divmod(int(bad[i]), kb.demand_kw.shape[0])
-        raise NumericalError(i, t, "soc or reward", episode0 + e, seed=int(kb.seeds[i]))
-    return torch.from_numpy(sums), torch.from_numpy(soc_end), torch.from_numpy(reward)
+    return fused.episode_results(kb, *out)

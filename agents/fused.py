@@ -220,13 +220,21 @@ def run_episodes(batch, episode0: int | None = None, n_episodes: int | None = No
     elif episode0 is not None or n_episodes is not None:
         raise ValueError("a KernelBatch carries its episodes (episode0, theta, lr)")
     _check(batch)
-    n_episodes, n_runs = batch.lr.shape
-    sums = np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64)
-    soc_end = np.zeros((n_episodes, n_runs), dtype=np.float64)
-    reward = np.zeros((n_episodes, n_runs), dtype=np.float64)
-    bad = np.full(n_runs, -1, dtype=np.int64)
+    out = episode_outputs(*batch.lr.shape)
     with compile_notice("the fused training kernel", _episodes):
-        _episodes(batch, explore, learn, sums, soc_end, reward, bad)
+        _episodes(batch, explore, learn, *out)
+    return episode_results(batch, *out)
+
+
+def episode_outputs(n_episodes: int, n_runs: int) -> tuple[np.ndarray, ...]:
+    """The arrays a kernel fills: metric sums ``[E, R, N_SUMS]``, end SoCs and reward sums ``[E, R]``, and each
+    run's first non-finite step (``-1``: none)."""
+    return (np.zeros((n_episodes, n_runs, N_SUMS), dtype=np.float64), np.zeros((n_episodes, n_runs), dtype=np.float64),
+            np.zeros((n_episodes, n_runs), dtype=np.float64), np.full(n_runs, -1, dtype=np.int64))
+
+
+def episode_results(batch: KernelBatch, sums, soc_end, reward, bad):
+    """:func:`episode_outputs` as tensors, or :class:`~ems.errors.NumericalError` at the first run that stopped."""
     hit = np.flatnonzero(bad >= 0)
     if hit.size:
         from ems.errors import NumericalError

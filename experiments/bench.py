@@ -60,14 +60,19 @@ def general_rate(n_runs: int, steps: int, repeats: int, device, compiled: bool =
     cfg = cfg or TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
     tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device,
                  engine="compiled" if compiled else "general")
+    return _episode_rate(tr, steps, repeats, lambda: tr.run_episode(1))
+
+
+def _episode_rate(tr, steps: int, repeats: int, episode) -> float:
+    """Env-steps/s of ``episode()`` on trainer ``tr`` put on ``steps`` steps of tow1 (:func:`_shorten`)."""
     _shorten(tr, steps)
 
     def once():
-        tr.run_episode(1)
+        episode()
         if tr.device.type == "cuda":
             torch.cuda.synchronize()
 
-    return _median_rate(once, n_runs * steps, repeats)
+    return _median_rate(once, tr.n_runs * steps, repeats)
 
 
 DQN_RUNS = (1, 32, 256)
@@ -83,14 +88,7 @@ def dqn_rate(n_runs: int, steps: int, repeats: int, device, engine: str = "auto"
 
     cfg = TrainConfig(learners=("dqn",), dqn_learning_starts=1)
     tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device, engine=engine)
-    _shorten(tr, steps)
-
-    def once():
-        tr.train_episode()
-        if tr.device.type == "cuda":
-            torch.cuda.synchronize()
-
-    return _median_rate(once, n_runs * steps, repeats)
+    return _episode_rate(tr, steps, repeats, tr.train_episode)
 
 
 def _benchmark_module(name: str, *parts: str):
