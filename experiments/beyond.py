@@ -20,7 +20,7 @@ import ems.cycles
 from ems import ecms
 from ems.metrics import shortfall_charged_oec
 from ems.simulate import simulate
-from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
 from experiments.stats import paired, summarize
 from experiments.tables import md_table
 
@@ -81,7 +81,7 @@ def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[fl
     if trainer.learners is not None:  # tabular: the tables in a trainer on the other cycle
         return frozen_trainer(entry.config, seeds, trainer.learners.q, cycle, socs).evaluate_greedy()
     if trainer.engine == "fused":  # DQN learners: their weights there, evaluated in the fused DQN kernel
-        frozen = frozen_trainer(entry.config, seeds, None, cycle, socs, agent_state=trainer.agent.state_dict())
+        frozen = frozen_trainer(entry.config, seeds, None, cycle, socs, agent_state=learner_weights(trainer))
         return frozen.evaluate_greedy(kernel=True)
     rows = []
     for s in socs:  # neural: the live ensemble as a controller, one vehicle per run

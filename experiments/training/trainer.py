@@ -298,8 +298,8 @@ def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor | None
     """A trainer on ``cycle`` holding trained tables ``q`` ``[seeds, L, S, A]`` once per initial SoC (runs
     ordered SoC-major), as if it had trained its ``config.episodes`` episodes there: the fused kernel then
     evaluates the frozen policies on a cycle they never saw. Any other ensemble (DQN learners) passes its
-    ``agent_state`` (:meth:`~agents.ensemble.EnsembleAgent.state_dict`) instead of ``q``; its weights and tables
-    are repeated the same way."""
+    ``agent_state`` (``experiments.training.learner_weights``: the weights without replay or optimizer) instead
+    of ``q``; its weights and tables are repeated the same way."""
     configs = [replace(config, cycle=cycle, soc0=s) for s in socs for _ in seeds]
     tr = Trainer(RunBatch.build(configs, [seed for _ in socs for seed in seeds], device=device), device=device)
     if agent_state is None:
