@@ -76,6 +76,7 @@ class DQNLearners:
         demand_scale_kw: demand that maps to 1 in the normalized input.
         extra_inputs: continuous inputs after (demand, SoC) (:func:`dqn_extra_inputs`): ``"deviation"``,
             ``(SoC - SoC_target) / deviation_range``, and ``"progress"``, the cycle's fraction in [0, 1].
+        episodes: the training's number of episodes, where a ``linear`` learning-rate schedule ends.
     """
 
     kind = "dqn"
@@ -83,7 +84,7 @@ class DQNLearners:
     def __init__(self, schedule: BatchedSchedule, seeds: Tensor, n_states: int, n_actions: int, gamma: Tensor,
                  settings: DQNSettings = DQNSettings(), *, lane_offset: int = 0, demand_scale_kw: float = 253.0,
                  soc_range: tuple[float, float] = (0.0, 1.0), extra_inputs: tuple[str, ...] = (),
-                 deviation_range: float = 0.1, device=None):
+                 deviation_range: float = 0.1, episodes: int = 1, device=None):
         self.schedule = schedule
         self.settings = s = settings
         self.n_runs, self.n_learners = schedule.shape
@@ -98,6 +99,10 @@ class DQNLearners:
             raise ValueError(f"unknown DQN inputs {sorted(unknown)}; expected deviation, progress")
         self.extra_inputs = tuple(extra_inputs)
         self.deviation_range = float(deviation_range)
+        if s.lr_schedule not in ("constant", "linear"):
+            raise ValueError(f"unknown DQN learning-rate schedule {s.lr_schedule!r}; expected constant or linear")
+        self.episodes = int(episodes)  # the training's length: the linear learning rate reaches lr_end there
+        self._lr_episode = None  # the episode whose rate the optimizers hold (set_episode_lr)
         self.in_features = n_states if s.input == "one_hot" else 2 + len(self.extra_inputs)
         self.env_steps = 0
         self.updates = 0
@@ -170,6 +175,27 @@ class DQNLearners:
     def theta(self, episode: int) -> Tensor:
         return self.schedule(episode)
 
+    def lr_at(self, episode: int) -> float:
+        """The optimizer's learning rate during 1-based ``episode``: ``settings.lr``, or under the ``linear``
+        schedule ``lr + (lr_end - lr) * (episode - 1) / (episodes - 1)``, held at ``lr_end`` after ``episodes``.
+
+        Why [decision]: at ``gamma = 0`` a DQN regresses the step's reward, and at a constant rate its greedy
+        policy keeps moving with the last minibatches (E7: one seed's greedy OEC on ``tow1`` jumped between
+        100.2 % and 108 % of DP from one episode to the next); a rate decaying to ``lr_end`` lets it settle."""
+        s = self.settings
+        if s.lr_schedule == "constant":
+            return s.lr
+        f = min(1.0, max(0.0, (episode - 1) / max(1, self.episodes - 1)))
+        return s.lr + (s.lr_end - s.lr) * f
+
+    def set_episode_lr(self, episode: int) -> None:
+        """Every member's optimizer at :meth:`lr_at` ``(episode)`` (what the fused kernel uses for that episode)."""
+        lr = self.lr_at(episode)
+        self._lr_episode = episode
+        for m in self.members:
+            for group in m["opt"].param_groups:
+                group["lr"] = lr
+
     def propose(self, state, theta: Tensor | None = None, explore_u: Tensor | None = None,
                 random_action: Tensor | None = None):
         x = self.features(state)
@@ -192,9 +218,12 @@ class DQNLearners:
               proposals: Tensor, *, episode: int = 0, step: int = 0) -> None:
         """Store the transition of every run and, on schedule, take one gradient step per member.
 
-        ``lr`` (the tabular learning-rate schedule) and ``gamma`` (fixed in the loss) are not used here.
+        ``lr`` (the tabular learning-rate schedule) and ``gamma`` (fixed in the loss) are not used here; the
+        optimizer's own rate follows :meth:`lr_at` ``(episode)``.
         """
         s, R = self.settings, self.n_runs
+        if s.lr_schedule != "constant" and episode != self._lr_episode:
+            self.set_episode_lr(episode)
         x, x_next = self.features(state), self.features(next_state)
         r = (reward.to(torch.float32) * s.reward_scale).view(R, 1)
         no = torch.zeros(R, 1, dtype=torch.bool, device=self.device)

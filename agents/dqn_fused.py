@@ -35,6 +35,7 @@ class NetBatch(NamedTuple):
     adam_v: np.ndarray  # [R, M, P] float32
     sizes: np.ndarray  # [layers + 1] int64: inputs, hidden widths, actions
     settings_f: np.ndarray  # float64, agents.dqn_kernel.F_*
+    lr: np.ndarray  # [E] float64: the optimizer's learning rate in each episode (DQNLearners.lr_at)
     settings_i: np.ndarray  # int64, agents.dqn_kernel.I_*
     replay_obs: np.ndarray  # [N, R, F] float32
     replay_next: np.ndarray  # [N, R, F] float32
@@ -160,7 +161,8 @@ def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch
             kinds.append(0 if g.kind == "tabular" else 1)
             slots.append(seen[g.kind])
             seen[g.kind] += 1
-    nb_ = NetBatch(params=params, target=target, adam_m=adam_m, adam_v=adam_v, sizes=sizes, settings_f=settings_f,
+    lr = np.array([dqn.lr_at(episode0 + e) for e in range(n_episodes)], dtype=np.float64)
+    nb_ = NetBatch(params=params, target=target, adam_m=adam_m, adam_v=adam_v, sizes=sizes, settings_f=settings_f, lr=lr,
                    settings_i=settings_i, replay_obs=obs, replay_next=nxt, replay_action=act, replay_reward=rew,
                    member_lane=np.arange(len(members), dtype=np.int64) + dqn.lane_offset,
                    learner_kind=np.array(kinds, dtype=np.int64), learner_slot=np.array(slots, dtype=np.int64))
@@ -226,4 +228,7 @@ def run_episodes(trainer, episode0: int, n_episodes: int = 1, explore: bool = Tr
         K.episodes(kb, n, explore, learn, *out, stats, counters)
     if learn:
         unpack(trainer, n, counters, stats)
+        dqn = next(g for g in trainer.agent.groups if g.kind == "dqn")
+        if dqn.settings.lr_schedule != "constant":  # the optimizers hold the last episode's rate, as in learn()
+            dqn.set_episode_lr(episode0 + n_episodes - 1)
     return fused.episode_results(kb, *out)

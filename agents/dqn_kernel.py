@@ -32,7 +32,7 @@ _EXPLORE, _RANDOM_ACTION = fused._EXPLORE, fused._RANDOM_ACTION
 _REPLAY = int(fused.rng.Purpose.REPLAY)
 _FAST = {"reassoc", "contract", "nsz"}  # no 'nnan'/'ninf': a diverging network must still show as non-finite
 
-# NetBatch.settings_f (float64) and settings_i (int64) positions
+# NetBatch.settings_f (float64) and settings_i (int64) positions (F_LR: the base rate; each episode's is NetBatch.lr)
 F_LR, F_BETA1, F_BETA2, F_EPS, F_TARGET_W, F_REWARD_SCALE, F_DEMAND_SCALE, F_SOC_LO, F_SOC_SPAN, F_DEV_RANGE = range(10)
 (I_ADAM, I_BATCH, I_BUFFER, I_STARTS, I_EVERY, I_TARGET, I_TARGET_EVERY, I_DOUBLE, I_DEVIATION, I_PROGRESS,
  I_BIAS) = range(11)
@@ -164,9 +164,10 @@ def _features(x, p_dem, soc, ref, progress, sf, si):
 
 
 @nb.njit(nogil=True, cache=True)
-def _update_member(r, w, target, m_adam, v_adam, n, h_t, lane, gamma, counters, acts, tacts, oacts, delta, other,
+def _update_member(r, w, target, m_adam, v_adam, n, h_t, lane, gamma, lr, counters, acts, tacts, oacts, delta, other,
                    grad, idx, stats, n_members):
-    """One minibatch gradient step of one member of run ``r`` (the body of :meth:`DQNLearners.learn`)."""
+    """One minibatch gradient step of one member of run ``r`` at learning rate ``lr`` (the body of
+    :meth:`DQNLearners.learn`)."""
     sf, si, sizes = n.settings_f, n.settings_i, n.sizes
     bias = si[I_BIAS] != 0
     n_batch = si[I_BATCH]
@@ -211,7 +212,7 @@ def _update_member(r, w, target, m_adam, v_adam, n, h_t, lane, gamma, counters, 
     stats[0] += np.float64(loss_sum / np.float32(n_batch)) / n_members
     stats[1] += np.float64(td_sum / np.float32(n_batch)) / sf[F_REWARD_SCALE] / n_members
     stats[2] += np.sqrt(sq) / n_members
-    _optimize(w, m_adam, v_adam, grad, si[I_ADAM] != 0, np.float64(counters[C_ADAM_STEP] + 1), sf[F_LR], sf[F_BETA1],
+    _optimize(w, m_adam, v_adam, grad, si[I_ADAM] != 0, np.float64(counters[C_ADAM_STEP] + 1), lr, sf[F_BETA1],
               sf[F_BETA2], sf[F_EPS])
     if mode == TARGET_SOFT:
         tw = np.float32(sf[F_TARGET_W])
@@ -340,7 +341,7 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
                     if counters[C_ENV_STEPS] >= starts and counters[C_ENV_STEPS] % every == 0:
                         for m in range(n_members):
                             _update_member(r, n.params[r, m], n.target[r, m], n.adam_m[r, m], n.adam_v[r, m], n, h_t,
-                                           n.member_lane[m], gamma, counters, acts, tacts, oacts, delta, other, grad,
+                                           n.member_lane[m], gamma, n.lr[e], counters, acts, tacts, oacts, delta, other, grad,
                                            idx, stats, n_members)
                         counters[C_ADAM_STEP] += 1
                         if si[I_TARGET] == TARGET_HARD:

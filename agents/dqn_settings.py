@@ -16,6 +16,10 @@ class DQNSettings:
     hidden: tuple[int, ...] = (64, 64)
     input: str = "features"  # normalized [P_dem, SoC], or the one-hot tabular state code
     lr: float = 1e-3
+    # "linear": the learning rate falls from ``lr`` at episode 1 to ``lr_end`` at the last training episode, then
+    # stays there (DQNLearners.lr_at); "constant": ``lr`` throughout
+    lr_schedule: str = "constant"
+    lr_end: float = 1e-4
     optimizer: str = "adam"
     batch_size: int = 32
     buffer_size: int = 20000

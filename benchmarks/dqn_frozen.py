@@ -35,12 +35,22 @@ def main() -> None:
     parser.add_argument("--soc0", type=float, default=0.5)
     parser.add_argument("--dp-step", type=float, default=1e-4, help="DP's SoC grid step")
     parser.add_argument("--hidden", type=int, nargs="*", default=None, help="hidden widths (default: 64 64)")
+    parser.add_argument("--soc-ref", choices=("linear", "distance", "constant"), default=None,
+                        help="the reward's SoC reference (default: PRICED_TABULAR's)")
+    parser.add_argument("--s0", type=float, default=None, help="the reward's base factor (default: PRICED_TABULAR's)")
+    parser.add_argument("--k", type=float, default=None, help="the reward's SoC feedback gain (default: PRICED_TABULAR's)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", message="To copy construct from a tensor")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     config = replace(TrainConfig(episodes=args.episodes, cycle=LEARN_CYCLE, soc0=args.soc0), **PRICED_TABULAR,
                      learners=("dqn",))
+    if args.soc_ref is not None:
+        config = replace(config, soc_ref=args.soc_ref)
+    if args.s0 is not None:
+        config = replace(config, equivalence_s0=args.s0)
+    if args.k is not None:
+        config = replace(config, equivalence_k=args.k)
     if args.hidden is not None:
         config = replace(config, dqn_hidden=tuple(args.hidden))
     seeds = list(range(args.seeds))

@@ -25,6 +25,8 @@ VARIANTS = {
                                                             soc_feature="deviation", time_bins=3),
     "tabular then DQN": replace(BASE, learners=("sbd", "dqn"), lam="weighted", mu=0.9),
     "two DQNs then tabular, maximum LAM": replace(BASE, learners=("dqn", "dqn", "exd"), lam="maximum"),
+    "learning rate falling linearly over the two episodes": replace(BASE, episodes=2, dqn_lr=1e-2,
+                                                                    dqn_lr_schedule="linear", dqn_lr_end=1e-4),
 }
 
 
@@ -66,6 +68,27 @@ def test_fused_dqn_follows_the_general_pipeline(name, cycle):
         assert g_fused.updates == g_general.updates > 0
     for tab_general, tab_fused in ((g, f) for g, f in zip(general.agent.groups, fused.agent.groups) if g.kind == "tabular"):
         torch.testing.assert_close(tab_fused.q, tab_general.q, rtol=1e-6, atol=1e-4)
+
+
+@pytest.mark.parametrize("engine", ["general", "fused"])
+def test_linear_learning_rate_reaches_its_end_and_changes_the_training(engine, cycle):
+    """Under ``dqn_lr_schedule=linear`` the optimizers hold ``lr_at(episode)``: the first episode's rate, then
+    ``dqn_lr_end`` at the last; the weights differ from a constant rate's from the second episode on."""
+    decay = replace(BASE, episodes=3, dqn_lr=1e-2, dqn_lr_schedule="linear", dqn_lr_end=1e-4)
+    trainers = {}
+    for name, config in (("constant", replace(decay, dqn_lr_schedule="constant")), ("linear", decay)):
+        tr = _trainer(config, [3], cycle, engine)
+        group = _dqn_groups(tr)[0]
+        rates = []
+        for _ in range(3):
+            tr.train_episode()
+            rates.append(group.members[0]["opt"].param_groups[0]["lr"])
+        trainers[name] = tr, rates
+    assert trainers["constant"][1] == [1e-2] * 3
+    assert trainers["linear"][1] == pytest.approx([1e-2, (1e-2 + 1e-4) / 2, 1e-4], rel=1e-12)
+    assert _dqn_groups(trainers["linear"][0])[0].lr_at(10) == pytest.approx(1e-4)  # held after the last episode
+    w = {name: _dqn_groups(tr)[0].members[0]["net"].state_dict() for name, (tr, _) in trainers.items()}
+    assert any(not torch.equal(w["linear"][k], w["constant"][k]) for k in w["linear"])
 
 
 def test_fused_dqn_logs_the_same_figures(cycle):

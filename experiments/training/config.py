@@ -117,6 +117,12 @@ class TrainConfig:
                              check=OneOf("features", "one_hot"), batch=True)
     dqn_lr: float = setting(DQN.lr, "optimizer learning rate", section="dqn", dqn="lr", batch=True,
                             check=Range(0.0, low_open=True, what="a learning rate"))
+    dqn_lr_schedule: str = setting(DQN.lr_schedule, "constant (dqn_lr throughout) or linear (from dqn_lr at the "
+                                   "first episode to dqn_lr_end at the last)", section="dqn", dqn="lr_schedule",
+                                   check=OneOf("constant", "linear"), batch=True)
+    dqn_lr_end: float = setting(DQN.lr_end, "learning rate at the last episode under the linear schedule",
+                                section="dqn", dqn="lr_end", batch=True,
+                                check=Range(0.0, what="a learning rate"))
     dqn_optimizer: str = setting(DQN.optimizer, "adam or sgd", section="dqn", dqn="optimizer",
                                  check=OneOf("adam", "sgd"), batch=True)
     dqn_batch: int = setting(DQN.batch_size, "minibatch size per run", section="dqn", dqn="batch_size",

@@ -98,7 +98,8 @@ class Trainer:
                                           batch.gamma, cfg.dqn_settings(), lane_offset=start,
                                           demand_scale_kw=self.grid.power_max_kw,
                                           extra_inputs=dqn_extra_inputs(self.grid),
-                                          deviation_range=self.grid.deviation_range, device=self.device))
+                                          deviation_range=self.grid.deviation_range, episodes=cfg.episodes,
+                                          device=self.device))
             start = stop
         return groups
 
