@@ -1,10 +1,12 @@
 """The priced-reward DQN trained on tow1 and frozen on tow1..tow4: greedy OEC as % of DP, charged for any SoC
 shortfall as E7 charges it (``experiments.beyond``), mean and 95 % CI over seeds.
 
-Run: ``.venv/bin/python benchmarks/dqn_frozen.py [--episodes 30] [--seeds 25] [--soc0 0.5] [--hidden 64 64] [--json]``
-(about 2 minutes on 2 cores: training in the fused DQN kernel, the frozen passes through ``ems.simulate``).
-The configuration is notebook 03's DQN: E7's best tabular set-up (``PRICED_TABULAR``: the priced reward,
-gamma 0, the SoC seen as its deviation from the target, a continuous input for the DQN) with a DQN learner.
+Run: ``.venv/bin/python benchmarks/dqn_frozen.py [--episodes 30] [--seeds 25] [--soc0 0.5] [--hidden 64 64]
+[--constant-lr] [--soc-ref linear] [--s0 2.85] [--k 5] [--json]`` (about 2 minutes on 2 cores: training in the
+fused DQN kernel, the frozen passes through ``ems.simulate``). The configuration is E7's priced DQN: E7's best
+tabular set-up (``PRICED_TABULAR``: the priced reward, gamma 0, the SoC seen as its deviation from the target, a
+continuous input for the DQN) with a DQN learner whose learning rate falls from 1e-3 to 1e-4 (``DQN_LEARNING``;
+``--constant-lr`` keeps 1e-3, notebook 03's DQN).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import ems.cycles
 from ems import dp
 from ems.metrics import shortfall_charged_oec
 from ems.simulate import simulate
-from experiments.beyond import LEARN_CYCLE, PRICED_TABULAR, UNSEEN_CYCLES
+from experiments.beyond import DQN_LEARNING, LEARN_CYCLE, PRICED_TABULAR, UNSEEN_CYCLES
 from experiments.stats import summarize
 from experiments.training import RunBatch, TrainConfig, Trainer
 
@@ -39,12 +41,14 @@ def main() -> None:
                         help="the reward's SoC reference (default: PRICED_TABULAR's)")
     parser.add_argument("--s0", type=float, default=None, help="the reward's base factor (default: PRICED_TABULAR's)")
     parser.add_argument("--k", type=float, default=None, help="the reward's SoC feedback gain (default: PRICED_TABULAR's)")
+    parser.add_argument("--constant-lr", action="store_true",
+                        help="the DQN's learning rate constant (E7 lets it fall linearly, DQN_LEARNING)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", message="To copy construct from a tensor")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     config = replace(TrainConfig(episodes=args.episodes, cycle=LEARN_CYCLE, soc0=args.soc0), **PRICED_TABULAR,
-                     learners=("dqn",))
+                     learners=("dqn",), **({} if args.constant_lr else DQN_LEARNING))
     if args.soc_ref is not None:
         config = replace(config, soc_ref=args.soc_ref)
     if args.s0 is not None:

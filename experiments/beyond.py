@@ -32,6 +32,10 @@ SOCS = (0.3, 0.5, 0.7)
 # the reference, and fine demand bins (the priced reward's differences between actions are a few kW)
 PRICED_TABULAR = dict(reward="equivalent-fuel", gamma=0.0, lr=0.5, soc_feature="deviation", power_bins=80,
                       soc_bins=12, deviation_range=0.1)
+# E7's DQN learners (both rewards): a learning rate falling linearly from 1e-3 to 1e-4 over the episodes. At a
+# constant rate the greedy policy kept moving with the last minibatches (one seed's greedy OEC on tow1 jumped
+# between 100.2 % and 108 % of DP from one episode to the next; README "Beyond the paper")
+DQN_LEARNING = dict(dqn_lr_schedule="linear", dqn_lr_end=1e-4)
 
 
 @dataclass(frozen=True)
@@ -46,10 +50,10 @@ class Entry:
 def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int, paper_dqn: bool = False) -> list[Entry]:
     base = TrainConfig(cycle=LEARN_CYCLE, soc0=0.5, episodes=episodes)
     priced = replace(base, **PRICED_TABULAR)
-    dqn = replace(base, learners=("dqn",), episodes=dqn_episodes)
+    dqn = replace(base, learners=("dqn",), episodes=dqn_episodes, **DQN_LEARNING)
     # the priced DQN sees what the priced tables see: gamma 0 and the SoC's deviation from the target (a
     # continuous input; the tabular bin counts of PRICED_TABULAR do not reach a network)
-    priced_dqn = replace(priced, learners=("dqn",), episodes=dqn_episodes)
+    priced_dqn = replace(priced, learners=("dqn",), episodes=dqn_episodes, **DQN_LEARNING)
     out = [
         Entry("paper_exd", "EXD, paper reward", replace(base, learners=("exd",)), seeds, episodes),
         Entry("paper_wbd", "SBD+EXD weighted 0.9, paper reward", replace(base, learners=("sbd", "exd"), mu=0.9), seeds,
