@@ -157,6 +157,15 @@ def best_entry(e7: dict) -> str:
     return min(e7["entries"], key=lambda k: e7["entries"][k]["cells"]["tow1@0.5"]["charged_pct_of_dp"]["mean"])
 
 
+def goal_entries(e7: dict, learn_goal: float = 100.5, unseen_goal: float = 101.0) -> list[str]:
+    """The learned configurations whose mean charged OEC at SoC0 50 % is within ``learn_goal`` % of DP on tow1 and
+    within ``unseen_goal`` % frozen on every unseen cycle (issue 18's goals), in E7's order."""
+    def mean(key, cycle):
+        return e7["entries"][key]["cells"][f"{cycle}@0.5"]["charged_pct_of_dp"]["mean"]
+    return [k for k in e7["entries"] if mean(k, LEARN_CYCLE) <= learn_goal
+            and all(mean(k, c) <= unseen_goal for c in UNSEEN_CYCLES)]
+
+
 def report_lines(e7: dict) -> list[str]:
     """The E7 section of report.md."""
     cells = [f"{c}@{s:g}" for c in (LEARN_CYCLE,) + UNSEEN_CYCLES for s in SOCS]
@@ -183,7 +192,9 @@ def report_lines(e7: dict) -> list[str]:
         "to 28 %). Trained on tow1 from SoC0 50 %, judged frozen (greedy) everywhere. Cells: OEC charged for any "
         "shortfall below 28 % (no credit above), as % of DP, mean and 95 % CI over seeds. The tuned ECMS fits its "
         f"factor per cycle and SoC0 in hindsight ({e7.get('ecms_rounds', 2)} round(s) of a 41-factor grid, "
-        "`ems.ecms.tune`); the adaptive one needs no hindsight.",
+        "`ems.ecms.tune`); the adaptive one needs no hindsight. The DQN rows: a 64-64 network on the normalized "
+        "demand, SoC (and, priced, the SoC's deviation from the target), Adam with its learning rate falling "
+        "linearly from 1e-3 to 1e-4 over the episodes (`--dqn-lr-schedule linear`).",
         "",
         md_table(["method", "seeds x episodes"] + cells, rows),
         "",
@@ -191,6 +202,11 @@ def report_lines(e7: dict) -> list[str]:
         f"{fmt(b['tow1@0.5']['charged_pct_of_dp'])} % of DP; frozen at SoC0 50 % on tow2 "
         f"{fmt(b['tow2@0.5']['charged_pct_of_dp'])}, tow3 {fmt(b['tow3@0.5']['charged_pct_of_dp'])}, tow4 "
         f"{fmt(b['tow4@0.5']['charged_pct_of_dp'])} %.",
+        "",
+        "Within 100.5 % of DP on tow1 and within 101 % frozen on every unseen cycle (means at SoC0 50 %): "
+        + ("; ".join(f"**{e7['entries'][k]['label']}** (" + ", ".join(
+            f"{c} {fmt(e7['entries'][k]['cells'][f'{c}@0.5']['charged_pct_of_dp'])}"
+            for c in (LEARN_CYCLE,) + UNSEEN_CYCLES) + ")" for k in goal_entries(e7)) or "none") + ".",
         "",
         "Paired differences of the charged OEC (MJ, A - B, common seeds):",
         "",

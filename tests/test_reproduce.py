@@ -83,3 +83,24 @@ def test_report_names_the_metric_behind_each_choice_of_mu(quick_report):
     assert "E3 by greedy OEC: the best proportion" in report
     assert "direction only" in report
     assert f"E5: weighted (mu = {results['e3']['best_mu']:g}, picked by final efficiency in E3)" in report
+
+
+def test_e7_goal_line_names_only_configurations_meeting_both_goals():
+    """goal_entries keeps a configuration only when tow1 is within 100.5 % and every unseen cycle within 101 %."""
+    from experiments.beyond import goal_entries, report_lines
+
+    def entry(label, tow1, tow2, tow3, tow4):
+        cell = lambda m: {"charged_pct_of_dp": {"mean": m, "ci_low": m - 0.01, "ci_high": m + 0.01, "n": 25}}  # noqa: E731
+        cells = {f"{c}@{s:g}": cell(m) for c, m in zip(("tow1", "tow2", "tow3", "tow4"), (tow1, tow2, tow3, tow4))
+                 for s in (0.3, 0.5, 0.7)}
+        return {"label": label, "seeds": 25, "episodes": 30, "cells": cells}
+
+    e7 = {"entries": {"a": entry("A", 100.2, 100.1, 100.2, 101.8),  # best on tow1, misses tow4
+                      "b": entry("B", 100.3, 100.2, 100.5, 100.96),
+                      "c": entry("C", 100.6, 100.2, 100.5, 100.9)},  # misses tow1
+          "ecms": {}, "pairs": {}}
+    assert goal_entries(e7) == ["b"]
+    line = next(l for l in report_lines(e7) if l.startswith("Within 100.5 %"))
+    assert "**B**" in line and "**A**" not in line and "tow4 100.96" in line
+    e7["entries"].pop("b")
+    assert next(l for l in report_lines(e7) if l.startswith("Within 100.5 %")).endswith(": none.")
