@@ -53,7 +53,7 @@ from IPython.display import Markdown, display
 import ems.cycles
 from ems import dp
 from ems.simulate import simulate
-from experiments.beyond import PRICED_TABULAR
+from experiments.beyond import DQN_LEARNING, PRICED_TABULAR
 from experiments.comparison import Comparison, conclusion_markdown, table_markdown
 from experiments.config import TrainConfig
 from experiments.stats import band
@@ -81,8 +81,10 @@ print(f"{len(SEEDS)} seeds x {EPISODES} episodes of {len(cycle)} steps, DP at {1
 # ## The methods
 #
 # Every field not named keeps its default (`experiments/config.py`): learning rate 0.5 for the tables; for the
-# DQN a 64-64 MLP on the normalized demand, SoC and deviation from the SoC target, Adam at 1e-3, a 20 000-step
-# replay, a minibatch of 32 every 4 steps after 500 warm-up steps, a soft target network (tau 0.01).
+# DQN a 64-64 MLP on the normalized demand, SoC and deviation from the SoC target, Adam with its learning rate
+# falling linearly from 1e-3 to 1e-4 over the episodes (E7's `DQN_LEARNING`: at a constant rate the greedy
+# policy keeps moving with the last minibatches), a 20 000-step replay, a minibatch of 32 every 4 steps after
+# 500 warm-up steps, a soft target network (tau 0.01).
 # `PRICED_TABULAR` is E7's best tabular set-up (`experiments/beyond.py`): the priced reward, gamma 0, the
 # deviation axis over +-10 % in 12 bins, 80 demand bins.
 
@@ -94,8 +96,8 @@ METHODS = {
     "EXD 20 bins": replace(priced, learners=("exd",), power_bins=20),
     "EXD": replace(priced, learners=("exd",)),
     "SBD+EXD mu=0.9": replace(priced, learners=("sbd", "exd"), lam="weighted", mu=0.9),
-    "DQN": replace(priced, learners=("dqn",)),
-    "SBD+DQN mu=0.9": replace(priced, learners=("sbd", "dqn"), lam="weighted", mu=0.9),
+    "DQN": replace(priced, learners=("dqn",), **DQN_LEARNING),
+    "SBD+DQN mu=0.9": replace(priced, learners=("sbd", "dqn"), lam="weighted", mu=0.9, **DQN_LEARNING),
 }
 NEURAL = {"DQN", "SBD+DQN mu=0.9"}
 
