@@ -76,7 +76,8 @@ class DQNLearners:
         demand_scale_kw: demand that maps to 1 in the normalized input.
         extra_inputs: continuous inputs after (demand, SoC) (:func:`dqn_extra_inputs`): ``"deviation"``,
             ``(SoC - SoC_target) / deviation_range``, and ``"progress"``, the cycle's fraction in [0, 1].
-        episodes: the training's number of episodes, where a ``linear`` learning-rate schedule ends.
+        episodes: the training's number of episodes, where a ``linear`` learning-rate schedule ends (required
+            by that schedule).
     """
 
     kind = "dqn"
@@ -84,7 +85,7 @@ class DQNLearners:
     def __init__(self, schedule: BatchedSchedule, seeds: Tensor, n_states: int, n_actions: int, gamma: Tensor,
                  settings: DQNSettings = DQNSettings(), *, lane_offset: int = 0, demand_scale_kw: float = 253.0,
                  soc_range: tuple[float, float] = (0.0, 1.0), extra_inputs: tuple[str, ...] = (),
-                 deviation_range: float = 0.1, episodes: int = 1, device=None):
+                 deviation_range: float = 0.1, episodes: int | None = None, device=None):
         self.schedule = schedule
         self.settings = s = settings
         self.n_runs, self.n_learners = schedule.shape
@@ -101,7 +102,9 @@ class DQNLearners:
         self.deviation_range = float(deviation_range)
         if s.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"unknown DQN learning-rate schedule {s.lr_schedule!r}; expected constant or linear")
-        self.episodes = int(episodes)  # the training's length: the linear learning rate reaches lr_end there
+        if s.lr_schedule == "linear" and episodes is None:
+            raise ValueError("the linear DQN learning-rate schedule needs the training's number of episodes")
+        self.episodes = 1 if episodes is None else int(episodes)  # the linear rate reaches lr_end there
         self._lr_episode = None  # the episode whose rate the optimizers hold (set_episode_lr)
         self.in_features = n_states if s.input == "one_hot" else 2 + len(self.extra_inputs)
         self.env_steps = 0
@@ -320,6 +323,7 @@ class DQNLearners:
     def load_state_dict(self, state: dict) -> None:
         self.env_steps = int(state["env_steps"])
         self.updates = int(state["updates"])
+        self._lr_episode = None  # the loaded optimizers hold the saved rate; the next learn() sets its episode's
         for l, m in enumerate(self.members):
             prefix = f"m{l}/loss/"
             m["loss"].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})

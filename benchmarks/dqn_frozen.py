@@ -24,6 +24,7 @@ import torch
 import ems.cycles
 from ems import dp
 from ems.metrics import shortfall_charged_oec
+from ems.params import SOC_REFERENCES
 from ems.simulate import simulate
 from experiments.beyond import DQN_LEARNING, LEARN_CYCLE, PRICED_TABULAR, UNSEEN_CYCLES
 from experiments.stats import summarize
@@ -37,10 +38,10 @@ def main() -> None:
     parser.add_argument("--soc0", type=float, default=0.5)
     parser.add_argument("--dp-step", type=float, default=1e-4, help="DP's SoC grid step")
     parser.add_argument("--hidden", type=int, nargs="*", default=None, help="hidden widths (default: 64 64)")
-    parser.add_argument("--soc-ref", choices=("linear", "distance", "constant"), default=None,
+    parser.add_argument("--soc-ref", choices=SOC_REFERENCES, default=None,
                         help="the reward's SoC reference (default: PRICED_TABULAR's)")
-    parser.add_argument("--s0", type=float, default=None, help="the reward's base factor (default: PRICED_TABULAR's)")
-    parser.add_argument("--k", type=float, default=None, help="the reward's SoC feedback gain (default: PRICED_TABULAR's)")
+    parser.add_argument("--s0", type=float, default=None, help="the reward's base factor, kJ of fuel per kJ of battery energy (default: PRICED_TABULAR's)")
+    parser.add_argument("--k", type=float, default=None, help="the reward's SoC feedback gain, per unit of SoC (default: PRICED_TABULAR's)")
     parser.add_argument("--constant-lr", action="store_true",
                         help="the DQN's learning rate constant (E7 lets it fall linearly, DQN_LEARNING)")
     parser.add_argument("--json", action="store_true")

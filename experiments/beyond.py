@@ -36,6 +36,8 @@ PRICED_TABULAR = dict(reward="equivalent-fuel", gamma=0.0, lr=0.5, soc_feature="
 # constant rate the greedy policy kept moving with the last minibatches (one seed's greedy OEC on tow1 jumped
 # between 100.2 % and 108 % of DP from one episode to the next; README "Beyond the paper")
 DQN_LEARNING = dict(dqn_lr_schedule="linear", dqn_lr_end=1e-4)
+# issue 18's goals for a learned configuration: % of DP on the learning cycle, and frozen on every unseen one
+LEARN_GOAL_PCT, UNSEEN_GOAL_PCT = 100.5, 101.0
 
 
 @dataclass(frozen=True)
@@ -157,13 +159,26 @@ def best_entry(e7: dict) -> str:
     return min(e7["entries"], key=lambda k: e7["entries"][k]["cells"]["tow1@0.5"]["charged_pct_of_dp"]["mean"])
 
 
-def goal_entries(e7: dict, learn_goal: float = 100.5, unseen_goal: float = 101.0) -> list[str]:
+def goal_entries(e7: dict, learn_goal: float = LEARN_GOAL_PCT, unseen_goal: float = UNSEEN_GOAL_PCT) -> list[str]:
     """The learned configurations whose mean charged OEC at SoC0 50 % is within ``learn_goal`` % of DP on tow1 and
     within ``unseen_goal`` % frozen on every unseen cycle (issue 18's goals), in E7's order."""
     def mean(key, cycle):
         return e7["entries"][key]["cells"][f"{cycle}@0.5"]["charged_pct_of_dp"]["mean"]
     return [k for k in e7["entries"] if mean(k, LEARN_CYCLE) <= learn_goal
             and all(mean(k, c) <= unseen_goal for c in UNSEEN_CYCLES)]
+
+
+def _dqn_sentence(e7: dict) -> str:
+    """What the report says of its DQN rows' network and learning rate, read from their configurations."""
+    configs = [TrainConfig.from_dict(e["config"]) for e in e7["entries"].values()]
+    dqn = next((c for c in configs if c.has_dqn), None)
+    if dqn is None:
+        return ""
+    rate = (f"falling linearly from {dqn.dqn_lr:g} to {dqn.dqn_lr_end:g} over the episodes "
+            "(`--dqn-lr-schedule linear`)" if dqn.dqn_lr_schedule == "linear" else f"at {dqn.dqn_lr:g} throughout")
+    return (f" The DQN rows: a {'-'.join(map(str, dqn.dqn_hidden)) or 'linear'} network on the normalized demand, "
+            f"SoC (and, priced, the SoC's deviation from the target), {'Adam' if dqn.dqn_optimizer == 'adam' else 'SGD'} with its learning rate "
+            f"{rate}.")
 
 
 def report_lines(e7: dict) -> list[str]:
@@ -192,9 +207,7 @@ def report_lines(e7: dict) -> list[str]:
         "to 28 %). Trained on tow1 from SoC0 50 %, judged frozen (greedy) everywhere. Cells: OEC charged for any "
         "shortfall below 28 % (no credit above), as % of DP, mean and 95 % CI over seeds. The tuned ECMS fits its "
         f"factor per cycle and SoC0 in hindsight ({e7.get('ecms_rounds', 2)} round(s) of a 41-factor grid, "
-        "`ems.ecms.tune`); the adaptive one needs no hindsight. The DQN rows: a 64-64 network on the normalized "
-        "demand, SoC (and, priced, the SoC's deviation from the target), Adam with its learning rate falling "
-        "linearly from 1e-3 to 1e-4 over the episodes (`--dqn-lr-schedule linear`).",
+        "`ems.ecms.tune`); the adaptive one needs no hindsight." + _dqn_sentence(e7),
         "",
         md_table(["method", "seeds x episodes"] + cells, rows),
         "",
@@ -203,7 +216,8 @@ def report_lines(e7: dict) -> list[str]:
         f"{fmt(b['tow2@0.5']['charged_pct_of_dp'])}, tow3 {fmt(b['tow3@0.5']['charged_pct_of_dp'])}, tow4 "
         f"{fmt(b['tow4@0.5']['charged_pct_of_dp'])} %.",
         "",
-        "Within 100.5 % of DP on tow1 and within 101 % frozen on every unseen cycle (means at SoC0 50 %): "
+        f"Within {LEARN_GOAL_PCT:g} % of DP on tow1 and within {UNSEEN_GOAL_PCT:g} % frozen on every unseen cycle "
+        "(means at SoC0 50 %): "
         + ("; ".join(f"**{e7['entries'][k]['label']}** (" + ", ".join(
             f"{c} {fmt(e7['entries'][k]['cells'][f'{c}@0.5']['charged_pct_of_dp'])}"
             for c in (LEARN_CYCLE,) + UNSEEN_CYCLES) + ")" for k in goal_entries(e7)) or "none") + ".",

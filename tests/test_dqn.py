@@ -196,3 +196,24 @@ def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cy
         assert set(merged["agent"][g]) == set(local["agent"][g])
         for k, v in local["agent"][g].items():
             assert torch.equal(merged["agent"][g][k], v), (g, k)
+
+
+def test_linear_learning_rate_schedule_is_declared_once_and_needs_its_horizon():
+    """lr_at falls linearly over the episodes and holds; the schedule needs the horizon; the config leaves the
+    new fields out at their defaults (older DQN checkpoints and study labels stay as they were) and resets an
+    unused dqn_lr_end under the constant schedule."""
+    sched = BatchedSchedule([ScheduleSpec("exd")] * 2, shape=(2, 1))
+    linear = DQNSettings(hidden=(4,), lr=1e-3, lr_schedule="linear", lr_end=1e-4)
+    with pytest.raises(ValueError, match="number of episodes"):
+        DQNLearners(sched, torch.arange(2), S, A, torch.zeros(2), linear)
+    dqn = DQNLearners(sched, torch.arange(2), S, A, torch.zeros(2), linear, episodes=10)
+    assert [dqn.lr_at(e) for e in (1, 10, 11)] == pytest.approx([1e-3, 1e-4, 1e-4], rel=1e-12)
+    assert dqn.lr_at(4) == pytest.approx(1e-3 - 3 * (0.9e-3 / 9), rel=1e-12)
+    single = DQNLearners(sched, torch.arange(2), S, A, torch.zeros(2), linear, episodes=1)
+    assert single.lr_at(1) == 1e-3
+    plain = TrainConfig(learners=("dqn",))
+    assert "dqn_lr_schedule" not in plain.to_dict() and "dqn_lr_end" not in plain.to_dict()
+    assert TrainConfig(learners=("dqn",), dqn_lr_end=1e-5) == plain  # unused under the constant schedule
+    decaying = TrainConfig(learners=("dqn",), dqn_lr_schedule="linear", dqn_lr_end=1e-5)
+    assert decaying.to_dict()["dqn_lr_end"] == 1e-5 and decaying.dqn_settings().lr_end == 1e-5
+    assert TrainConfig.from_dict(decaying.to_dict()) == decaying

@@ -116,15 +116,21 @@ def test_a_run_gives_the_same_numbers_alone_or_in_a_batch(cycle):
             assert torch.equal(other[:, 1:2], value), key
 
 
-def test_a_fused_run_resumes_from_its_checkpoint_with_the_same_numbers(cycle):
-    """The pack/unpack round trip keeps every state: weights, Adam's moments and step, replay and cursor."""
-    straight = _trainer(BASE, [0, 1], cycle, "fused")
+LINEAR_LR = replace(BASE, episodes=3, dqn_lr=1e-2, dqn_lr_schedule="linear", dqn_lr_end=1e-4)
+
+
+@pytest.mark.parametrize("engine, config", [("fused", BASE), ("fused", LINEAR_LR), ("general", LINEAR_LR)],
+                         ids=["fused", "fused, linear rate", "general, linear rate"])
+def test_a_run_resumes_from_its_checkpoint_with_the_same_numbers(engine, config, cycle):
+    """The pack/unpack round trip keeps every state: weights, Adam's moments and step, replay and cursor; under
+    the linear learning rate the resumed optimizers pick up the rate of their episode, not the saved one."""
+    straight = _trainer(config, [0, 1], cycle, engine)
     for _ in range(3):
         final = straight.train_episode()
-    first = _trainer(BASE, [0, 1], cycle, "fused")
+    first = _trainer(config, [0, 1], cycle, engine)
     first.train_episode()
     state = first.checkpoint_state()
-    resumed = _trainer(BASE, [0, 1], cycle, "fused")
+    resumed = _trainer(config, [0, 1], cycle, engine)
     resumed.load_checkpoint_state(state, "memory")
     resumed.train_episode()
     again = resumed.train_episode()

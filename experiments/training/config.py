@@ -27,8 +27,10 @@ MAX_SEED = 2**32
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # fields beyond the paper's set-up: left out of to_dict() at their defaults, so that the paper's configurations,
-# their files, checkpoints and study folders stay as they were
+# their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
+# schedule existed)
 REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
+LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end")
 LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
                 "(a DQN exploring by that schedule; dqn explores by exd)")
 
@@ -118,11 +120,11 @@ class TrainConfig:
     dqn_lr: float = setting(DQN.lr, "optimizer learning rate", section="dqn", dqn="lr", batch=True,
                             check=Range(0.0, low_open=True, what="a learning rate"))
     dqn_lr_schedule: str = setting(DQN.lr_schedule, "constant (dqn_lr throughout) or linear (from dqn_lr at the "
-                                   "first episode to dqn_lr_end at the last)", section="dqn", dqn="lr_schedule",
-                                   check=OneOf("constant", "linear"), batch=True)
+                                   "first episode to dqn_lr_end at the last; dqn_lr with one episode)", section="dqn",
+                                   dqn="lr_schedule", check=OneOf("constant", "linear"), batch=True)
     dqn_lr_end: float = setting(DQN.lr_end, "learning rate at the last episode under the linear schedule",
                                 section="dqn", dqn="lr_end", batch=True,
-                                check=Range(0.0, what="a learning rate"))
+                                check=Range(0.0, low_open=True, what="a learning rate"))
     dqn_optimizer: str = setting(DQN.optimizer, "adam or sgd", section="dqn", dqn="optimizer",
                                  check=OneOf("adam", "sgd"), batch=True)
     dqn_batch: int = setting(DQN.batch_size, "minibatch size per run", section="dqn", dqn="batch_size",
@@ -157,6 +159,8 @@ class TrainConfig:
             for f in fields(self):
                 if f.name.startswith("dqn_"):
                     object.__setattr__(self, f.name, f.default)
+        if self.dqn_lr_schedule == "constant":  # unused then: it must not split or relabel a study either
+            object.__setattr__(self, "dqn_lr_end", DQN.lr_end)
         self.validate()
 
     @property
@@ -232,7 +236,7 @@ class TrainConfig:
         if not self.has_dqn:  # keep tabular configurations (and their files and tables) free of unused fields
             d = {k: v for k, v in d.items() if not k.startswith("dqn_")}
         defaults = {f.name: f.default for f in fields(self)}
-        return {k: v for k, v in d.items() if k not in REWARD_FIELDS or v != defaults[k]}
+        return {k: v for k, v in d.items() if k not in LATER_FIELDS or v != defaults[k]}
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> "TrainConfig":
