@@ -87,20 +87,28 @@ def test_report_names_the_metric_behind_each_choice_of_mu(quick_report):
 
 def test_e7_goal_line_names_only_configurations_meeting_both_goals():
     """goal_entries keeps a configuration only when tow1 is within 100.5 % and every unseen cycle within 101 %."""
-    from experiments.beyond import goal_entries, report_lines
+    from experiments.beyond import DQN_LEARNING, goal_entries, report_lines
+    from experiments.training import TrainConfig
 
-    def entry(label, tow1, tow2, tow3, tow4):
+    tables = TrainConfig(learners=("exd",)).to_dict()
+    dqn = TrainConfig(learners=("dqn",), dqn_hidden=(32, 16), **DQN_LEARNING).to_dict()
+
+    def entry(label, tow1, tow2, tow3, tow4, config=tables):
         cell = lambda m: {"charged_pct_of_dp": {"mean": m, "ci_low": m - 0.01, "ci_high": m + 0.01, "n": 25}}  # noqa: E731
         cells = {f"{c}@{s:g}": cell(m) for c, m in zip(("tow1", "tow2", "tow3", "tow4"), (tow1, tow2, tow3, tow4))
                  for s in (0.3, 0.5, 0.7)}
-        return {"label": label, "seeds": 25, "episodes": 30, "cells": cells}
+        return {"label": label, "seeds": 25, "episodes": 30, "cells": cells, "config": config}
 
     e7 = {"entries": {"a": entry("A", 100.2, 100.1, 100.2, 101.8),  # best on tow1, misses tow4
-                      "b": entry("B", 100.3, 100.2, 100.5, 100.96),
+                      "b": entry("B", 100.3, 100.2, 100.5, 100.96, dqn),
                       "c": entry("C", 100.6, 100.2, 100.5, 100.9)},  # misses tow1
           "ecms": {}, "pairs": {}}
     assert goal_entries(e7) == ["b"]
     line = next(l for l in report_lines(e7) if l.startswith("Within 100.5 %"))
     assert "**B**" in line and "**A**" not in line and "tow4 100.96" in line
+    assert "a 32-16 network" in "\n".join(report_lines(e7))  # the DQN sentence reads the entries' configurations
+    assert "falling linearly from 0.001 to 0.0001" in "\n".join(report_lines(e7))
     e7["entries"].pop("b")
-    assert next(l for l in report_lines(e7) if l.startswith("Within 100.5 %")).endswith(": none.")
+    lines = report_lines(e7)
+    assert next(l for l in lines if l.startswith("Within 100.5 %")).endswith(": none.")
+    assert "The DQN rows" not in "\n".join(lines)  # no DQN entry, no sentence about one
