@@ -225,7 +225,7 @@ class DQNLearners:
         optimizer's own rate follows :meth:`lr_at` ``(episode)``.
         """
         s, R = self.settings, self.n_runs
-        if s.lr_schedule != "constant" and episode != self._lr_episode:
+        if episode != self._lr_episode:
             self.set_episode_lr(episode)
         x, x_next = self.features(state), self.features(next_state)
         r = (reward.to(torch.float32) * s.reward_scale).view(R, 1)

@@ -131,8 +131,8 @@ def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch
         step = int(members[0]["opt"].state[_layers(members[0])[0].weight]["step"])
     sizes = np.array([dqn.in_features, *s.hidden, dqn.n_actions], dtype=np.int64)
     lo, hi = dqn.soc_range
-    settings_f = np.array([s.lr, 0.9, 0.999, 1e-8, 1.0 - (1.0 - s.tau), s.reward_scale, dqn.demand_scale_kw, lo,
-                           hi - lo, dqn.deviation_range], dtype=np.float64)
+    settings_f = np.array([0.9, 0.999, 1e-8, 1.0 - (1.0 - s.tau), s.reward_scale, dqn.demand_scale_kw, lo, hi - lo,
+                           dqn.deviation_range], dtype=np.float64)
     if s.optimizer == "adam":
         group = members[0]["opt"].param_groups[0]
         settings_f[K.F_BETA1], settings_f[K.F_BETA2] = group["betas"]
@@ -162,15 +162,16 @@ def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch
             slots.append(seen[g.kind])
             seen[g.kind] += 1
     lr = np.array([dqn.lr_at(episode0 + e) for e in range(n_episodes)], dtype=np.float64)
-    nb_ = NetBatch(params=params, target=target, adam_m=adam_m, adam_v=adam_v, sizes=sizes, settings_f=settings_f, lr=lr,
-                   settings_i=settings_i, replay_obs=obs, replay_next=nxt, replay_action=act, replay_reward=rew,
+    nb_ = NetBatch(params=params, target=target, adam_m=adam_m, adam_v=adam_v, sizes=sizes, settings_f=settings_f,
+                   lr=lr, settings_i=settings_i, replay_obs=obs, replay_next=nxt, replay_action=act, replay_reward=rew,
                    member_lane=np.arange(len(members), dtype=np.int64) + dqn.lane_offset,
                    learner_kind=np.array(kinds, dtype=np.int64), learner_slot=np.array(slots, dtype=np.int64))
     return kb, nb_, counters
 
 
-def unpack(trainer, n: NetBatch, counters: np.ndarray, stats: np.ndarray) -> None:
-    """Put the kernel's results back into the trainer's DQN learners (see the module's docstring)."""
+def unpack(trainer, n: NetBatch, counters: np.ndarray, stats: np.ndarray, last_episode: int) -> None:
+    """Put the kernel's results back into the trainer's DQN learners (see the module's docstring), their
+    optimizers at ``last_episode``'s learning rate, as :meth:`DQNLearners.learn` leaves them."""
     dqn = next(g for g in trainer.agent.groups if g.kind == "dqn")
     s, n_runs = dqn.settings, trainer.n_runs
     adam_step = int(counters[K.C_ADAM_STEP])
@@ -214,6 +215,7 @@ def unpack(trainer, n: NetBatch, counters: np.ndarray, stats: np.ndarray) -> Non
         dqn._stats[key] += st[:, j]
     dqn._stat_updates += int(counters[K.C_STAT_UPDATES])
     dqn._stat_steps += float(counters[K.C_STAT_STEPS])
+    dqn.set_episode_lr(last_episode)
 
 
 def run_episodes(trainer, episode0: int, n_episodes: int = 1, explore: bool = True, learn: bool = True):
@@ -227,8 +229,5 @@ def run_episodes(trainer, episode0: int, n_episodes: int = 1, explore: bool = Tr
     with compile_notice("the fused DQN training kernel", K.episodes):
         K.episodes(kb, n, explore, learn, *out, stats, counters)
     if learn:
-        unpack(trainer, n, counters, stats)
-        dqn = next(g for g in trainer.agent.groups if g.kind == "dqn")
-        if dqn.settings.lr_schedule != "constant":  # the optimizers hold the last episode's rate, as in learn()
-            dqn.set_episode_lr(episode0 + n_episodes - 1)
+        unpack(trainer, n, counters, stats, episode0 + n_episodes - 1)
     return fused.episode_results(kb, *out)

@@ -32,8 +32,8 @@ _EXPLORE, _RANDOM_ACTION = fused._EXPLORE, fused._RANDOM_ACTION
 _REPLAY = int(fused.rng.Purpose.REPLAY)
 _FAST = {"reassoc", "contract", "nsz"}  # no 'nnan'/'ninf': a diverging network must still show as non-finite
 
-# NetBatch.settings_f (float64) and settings_i (int64) positions (F_LR: the base rate; each episode's is NetBatch.lr)
-F_LR, F_BETA1, F_BETA2, F_EPS, F_TARGET_W, F_REWARD_SCALE, F_DEMAND_SCALE, F_SOC_LO, F_SOC_SPAN, F_DEV_RANGE = range(10)
+# NetBatch.settings_f (float64) and settings_i (int64) positions (the learning rate is per episode: NetBatch.lr)
+F_BETA1, F_BETA2, F_EPS, F_TARGET_W, F_REWARD_SCALE, F_DEMAND_SCALE, F_SOC_LO, F_SOC_SPAN, F_DEV_RANGE = range(9)
 (I_ADAM, I_BATCH, I_BUFFER, I_STARTS, I_EVERY, I_TARGET, I_TARGET_EVERY, I_DOUBLE, I_DEVIATION, I_PROGRESS,
  I_BIAS) = range(11)
 TARGET_NONE, TARGET_SOFT, TARGET_HARD = 0, 1, 2
@@ -341,8 +341,8 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
                     if counters[C_ENV_STEPS] >= starts and counters[C_ENV_STEPS] % every == 0:
                         for m in range(n_members):
                             _update_member(r, n.params[r, m], n.target[r, m], n.adam_m[r, m], n.adam_v[r, m], n, h_t,
-                                           n.member_lane[m], gamma, n.lr[e], counters, acts, tacts, oacts, delta, other, grad,
-                                           idx, stats, n_members)
+                                           n.member_lane[m], gamma, n.lr[e], counters, acts, tacts, oacts, delta,
+                                           other, grad, idx, stats, n_members)
                         counters[C_ADAM_STEP] += 1
                         if si[I_TARGET] == TARGET_HARD:
                             counters[C_HARD] = 0 if counters[C_HARD] + 1 >= si[I_TARGET_EVERY] else counters[C_HARD] + 1

@@ -23,10 +23,9 @@ import torch
 
 import ems.cycles
 from ems import dp
-from ems.metrics import shortfall_charged_oec
 from ems.params import SOC_REFERENCES
 from ems.simulate import simulate
-from experiments.beyond import DQN_LEARNING, LEARN_CYCLE, PRICED_TABULAR, UNSEEN_CYCLES
+from experiments.beyond import DQN_LEARNING, LEARN_CYCLE, PRICED_TABULAR, UNSEEN_CYCLES, charged_oec
 from experiments.stats import summarize
 from experiments.training import RunBatch, TrainConfig, Trainer
 
@@ -40,8 +39,10 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, nargs="*", default=None, help="hidden widths (default: 64 64)")
     parser.add_argument("--soc-ref", choices=SOC_REFERENCES, default=None,
                         help="the reward's SoC reference (default: PRICED_TABULAR's)")
-    parser.add_argument("--s0", type=float, default=None, help="the reward's base factor, kJ of fuel per kJ of battery energy (default: PRICED_TABULAR's)")
-    parser.add_argument("--k", type=float, default=None, help="the reward's SoC feedback gain, per unit of SoC (default: PRICED_TABULAR's)")
+    parser.add_argument("--s0", type=float, default=None,
+                        help="the reward's base factor, kJ of fuel per kJ of battery energy (default: PRICED_TABULAR's)")
+    parser.add_argument("--k", type=float, default=None,
+                        help="the reward's SoC feedback gain, per unit of SoC (default: PRICED_TABULAR's)")
     parser.add_argument("--constant-lr", action="store_true",
                         help="the DQN's learning rate constant (E7 lets it fall linearly, DQN_LEARNING)")
     parser.add_argument("--json", action="store_true")
@@ -71,8 +72,7 @@ def main() -> None:
                            record_traces=False).metrics.row(0)["oec_MJ"]
         rows = simulate(cycle, trainer.policy(), torch.full((len(seeds),), args.soc0), params=trainer.params,
                         dtype=trainer.dtype, record_traces=False).metrics.rows()
-        raw = np.array([r["oec_MJ"] for r in rows])
-        charged = shortfall_charged_oec(raw, np.array([r["oec_soc_corrected_MJ"] for r in rows]))
+        raw, charged = np.array([r["oec_MJ"] for r in rows]), charged_oec(rows)
         out["cycles"][name] = {"dp_oec_MJ": optimum, "pct_of_dp": summarize(100 * raw / optimum).to_dict(),
                                "charged_pct_of_dp": summarize(100 * charged / optimum).to_dict(),
                                "end_soc": float(np.mean([r["end_soc"] for r in rows]))}
@@ -80,13 +80,13 @@ def main() -> None:
     if args.json:
         print(json.dumps(out))
         return
-    print(f"DQN {'-'.join(map(str, config.dqn_hidden))}, priced reward, {len(seeds)} seeds x {args.episodes} episodes on {LEARN_CYCLE} from SoC0 "
-          f"{100 * args.soc0:.0f} % ({out['engine']} engine, trained in {out['train_s']:.0f} s, "
+    print(f"DQN {'-'.join(map(str, config.dqn_hidden))}, priced reward, {len(seeds)} seeds x {args.episodes} "
+          f"episodes on {LEARN_CYCLE} from SoC0 {100 * args.soc0:.0f} % ({out['engine']} engine, trained in {out['train_s']:.0f} s, "
           f"{out['wall_s']:.0f} s in all); charged greedy OEC, % of DP (mean +- 95 % CI half-width):")
     for name, cell in out["cycles"].items():
         c = cell["charged_pct_of_dp"]
-        print(f"  {name}: {c['mean']:.3f} +- {(c['ci_high'] - c['ci_low']) / 2:.3f}  (raw {cell['pct_of_dp']['mean']:.2f}, "
-              f"end SoC {100 * cell['end_soc']:.1f} %)")
+        print(f"  {name}: {c['mean']:.3f} +- {(c['ci_high'] - c['ci_low']) / 2:.3f}  "
+              f"(raw {cell['pct_of_dp']['mean']:.2f}, end SoC {100 * cell['end_soc']:.1f} %)")
 
 
 if __name__ == "__main__":

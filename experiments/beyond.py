@@ -176,9 +176,9 @@ def _dqn_sentence(e7: dict) -> str:
         return ""
     rate = (f"falling linearly from {dqn.dqn_lr:g} to {dqn.dqn_lr_end:g} over the episodes "
             "(`--dqn-lr-schedule linear`)" if dqn.dqn_lr_schedule == "linear" else f"at {dqn.dqn_lr:g} throughout")
+    optimizer = "Adam" if dqn.dqn_optimizer == "adam" else "SGD"
     return (f" The DQN rows: a {'-'.join(map(str, dqn.dqn_hidden)) or 'linear'} network on the normalized demand, "
-            f"SoC (and, priced, the SoC's deviation from the target), {'Adam' if dqn.dqn_optimizer == 'adam' else 'SGD'} with its learning rate "
-            f"{rate}.")
+            f"SoC (and, priced, the SoC's deviation from the target), {optimizer} with its learning rate {rate}.")
 
 
 def report_lines(e7: dict) -> list[str]:

@@ -94,7 +94,9 @@ def test_e7_goal_line_names_only_configurations_meeting_both_goals():
     dqn = TrainConfig(learners=("dqn",), dqn_hidden=(32, 16), **DQN_LEARNING).to_dict()
 
     def entry(label, tow1, tow2, tow3, tow4, config=tables):
-        cell = lambda m: {"charged_pct_of_dp": {"mean": m, "ci_low": m - 0.01, "ci_high": m + 0.01, "n": 25}}  # noqa: E731
+        def cell(m):
+            return {"charged_pct_of_dp": {"mean": m, "ci_low": m - 0.01, "ci_high": m + 0.01, "n": 25}}
+
         cells = {f"{c}@{s:g}": cell(m) for c, m in zip(("tow1", "tow2", "tow3", "tow4"), (tow1, tow2, tow3, tow4))
                  for s in (0.3, 0.5, 0.7)}
         return {"label": label, "seeds": 25, "episodes": 30, "cells": cells, "config": config}
