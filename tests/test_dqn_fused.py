@@ -1,5 +1,6 @@
 """The fused DQN engine (agents/dqn_kernel.py, agents/dqn_fused.py) against the general TorchRL pipeline."""
 
+import math
 import warnings
 from dataclasses import replace
 
@@ -199,16 +200,21 @@ def test_a_frozen_dqn_trainer_drives_the_trained_networks_elsewhere(tmp_path, cy
 
 
 def test_the_kernels_relu_keeps_a_nan_as_torch_does():
-    """A finite network whose hidden unit overflows (inf - inf) must give NaN values, which the trainer's check
-    then stops, not a silent 0."""
+    """A NaN pre-activation stays NaN through the kernel's ReLU (as ``torch.relu``), and an overflowing layer
+    gives a non-finite value, never a silent 0, so the trainer's finite check stops the run. Only our
+    semantics are pinned: whether an overflow sums to inf or NaN depends on the CPU's BLAS (AVX-512 kernels
+    give inf where others give NaN), so that case asserts non-finite only."""
     import numpy as np
 
     from agents import dqn_kernel
 
     sizes = np.array([2, 1, 1], dtype=np.int64)
-    w = np.array([3e38, -3e38, 1.0], dtype=np.float32)  # W0 [in, out] = [[3e38], [-3e38]], W1 = [[1]]
     acts = np.zeros((3, 2), dtype=np.float32)
+    acts[0, :2] = (np.nan, 1.0)  # NaN * w + 1 * w is NaN in any summation order
+    dqn_kernel._forward_rows(np.array([1.0, 1.0, 1.0], dtype=np.float32), sizes, False, acts, 1)
+    assert np.isnan(acts[1, 0]) and np.isnan(acts[2, 0]) and torch.isnan(torch.relu(torch.tensor(math.nan)))
+    overflow = np.array([3e38, -3e38, 1.0], dtype=np.float32)  # W0 [in, out] = [[3e38], [-3e38]], W1 = [[1]]
+    acts[:] = 0.0
     acts[0, :2] = 2.0
-    dqn_kernel._forward_rows(w, sizes, False, acts, 1)
-    want = torch.relu(torch.tensor([[2.0, 2.0]]) @ torch.tensor([[3e38], [-3e38]])) @ torch.tensor([[1.0]])
-    assert np.isnan(acts[2, 0]) and torch.isnan(want).all()
+    dqn_kernel._forward_rows(overflow, sizes, False, acts, 1)
+    assert not np.isfinite(acts[2, 0])
