@@ -4,12 +4,21 @@ Backward recursion over a uniform SoC grid on ``[soc_min, soc_max]`` (default 20
 vectorized in torch over grid points x actions. Each stage evaluates the real
 :meth:`ems.physics.Powertrain.step` (SoC guard, pack limits and all), costs the step's OEC contribution
 (fuel plus chemical battery energy, kJ), and reads the cost-to-go of the next SoC by linear
-interpolation. A next SoC outside the grid is infeasible, and so is a step that leaves demand unmet when
-another action would not. The terminal constraint is ``SoC_T >= target`` (default SoC_ref) or
-``|SoC_T - target| <= tolerance``.
+interpolation. A next SoC outside the grid is infeasible.
 
-The result carries the optimal cost, a policy table ``[T, N]`` (action per step and grid point) that
-:class:`DPController` replays through the same step function, and the replayed trajectory.
+Terminal modes:
+
+* ``charged`` (the default, the yardstick every "% of DP" uses): DP minimizes the charged OEC of
+  :mod:`ems.metrics` itself. The terminal cost is the standstill recharge to SoC_ref
+  (:func:`ems.metrics.shortfall_charge_kJ`, zero above it) and unmet demand costs the fuel that would have
+  delivered it at the EGU's best efficiency, so DP and every controller are scored by the same function and no
+  controller over the same EGU levels can end cheaper by falling short. The cost-to-go of every stage is kept
+  (``[T + 1, N]``), and :class:`DPController` replays by one-step lookahead on it: at the vehicle's own SoC it
+  takes the action minimizing the stage cost plus the interpolated cost-to-go of the next SoC, which removes the
+  nearest-grid-point error of a policy-table replay.
+* ``at_least`` / ``equal`` (the constrained DP of earlier releases): ``SoC_T >= target`` or
+  ``|SoC_T - target| <= tolerance`` as a hard constraint, a step that leaves demand unmet infeasible when another
+  action would not, and a replay of the policy table ``[T, N]`` at the grid point nearest to the SoC.
 
 Two engines solve the same recursion: ``torch`` (the original, batched tensor ops over grid x actions on
 any device) and ``fused`` (its twin, :func:`_backward_kernel`, a Numba loop over the grid in parallel that
@@ -35,10 +44,12 @@ from ems.errors import InputError
 from ems.resources import Need, require
 from ems.jit import compile_notice
 from ems.jit import numba as nb
+from ems.metrics import shortfall_charge_kJ, unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.physics import Powertrain
 
 DP_ENGINES = ("auto", "fused", "torch")
+TERMINAL_MODES = ("charged", "at_least", "equal")
 INFEASIBLE = 1e15  # cost-to-go of an infeasible state (finite, so interpolation never makes NaN)
 UNMET_PENALTY_KJ_PER_KW = 1e6  # unmet demand is allowed only where every action leaves some unmet
 
@@ -55,9 +66,15 @@ class DPResult:
     soc_min: float
     terminal_soc: float
     terminal_mode: str
+    params: TractorParams = TractorParams()
+    cost_to_go_kJ: Tensor | None = None  # [T + 1, N] float64, the ``charged`` mode's cost-to-go of every stage
+    unmet_kJ_per_kW: float = UNMET_PENALTY_KJ_PER_KW  # the stage cost of 1 kW unmet for one step
+    guard_split: int = -1  # grid points below the guard's threshold, read apart from the rest (``_interp``)
+    demand_kw: Tensor | None = None  # [T] float64 on the CPU, the cycle's demand (for ``replay_charged_MJ``)
 
     def optimal_oec_MJ(self, soc0: float) -> float:
-        """Optimal OEC (MJ) from ``soc0``, by interpolation of the stage-0 cost-to-go."""
+        """Optimal objective (MJ) from ``soc0``, by interpolation of the stage-0 cost-to-go: the charged OEC in the
+        ``charged`` mode, the OEC under the terminal constraint otherwise."""
         j = _interp(self.cost_to_go_start_kJ, torch.tensor([soc0], dtype=self.soc_grid.dtype), self.soc_min,
                     self.soc_step)
         value = float(j[0])
@@ -66,39 +83,91 @@ class DPResult:
     def controller(self) -> "DPController":
         return DPController(self)
 
+    def replay(self, soc0) -> dict[str, np.ndarray]:
+        """The ``charged`` mode's replay from each ``soc0`` without the simulator: ``charged_oec_MJ``, ``oec_MJ``,
+        ``unmet_demand_kWh`` and ``end_soc`` per start, from the lookahead kernel's own transitions (what
+        ``simulate(cycle, self.controller(), soc0)`` reports, to summation rounding; tested)."""
+        if self.cost_to_go_kJ is None:
+            raise ValueError("DPResult.replay needs the charged mode's cost-to-go")
+        soc = np.array(soc0, dtype=np.float64).reshape(-1).copy()
+        stage_sum, unmet_sum = np.zeros_like(soc), np.zeros_like(soc)
+        with compile_notice("the DP replay kernel", _replay_kernel):
+            _replay_kernel(soc, stage_sum, unmet_sum, self.demand_kw.numpy(), *lookahead_args(self))
+        terminal = shortfall_charge_kJ(torch.from_numpy(soc), self.params).numpy()
+        dt = self.params.vehicle.dt_s
+        return {"charged_oec_MJ": (stage_sum + terminal) / 1000.0,
+                "oec_MJ": (stage_sum - self.unmet_kJ_per_kW * unmet_sum) / 1000.0,
+                "unmet_demand_kWh": unmet_sum * dt / 3600.0, "end_soc": soc}
 
-def _interp(values: Tensor, soc: Tensor, soc_min: float, step: float) -> Tensor:
-    """Linear interpolation of grid ``values`` at ``soc``; outside the grid is infeasible."""
+
+def _interp(values: Tensor, soc: Tensor, soc_min: float, step: float, split: int = -1,
+            soc_ref: float = 0.0) -> Tensor:
+    """Linear interpolation of grid ``values`` at ``soc``; outside the grid is infeasible.
+
+    With ``split >= 0`` (the ``charged`` mode) the grid's first ``split`` points lie below the SoC guard's
+    threshold ``soc_ref`` and the rest at or above it, and a SoC on either side is read from the points of its
+    own side only (extrapolating across the last cell before the threshold): the cost-to-go jumps at the guard,
+    whose forced charge starts below it, and an interpolation across the jump would smear it over a grid cell.
+    There a SoC next to an infeasible grid point is infeasible too, so that every finite cost-to-go is a real
+    cost (a mixture with the infeasible cost could not be extrapolated)."""
     n = values.shape[-1]
     x = (soc - soc_min) / step
     inside = (x >= -1e-9) & (x <= n - 1 + 1e-9)
     x = x.clamp(0.0, n - 1)
-    i = x.floor().clamp(max=n - 2).long()
+    i = x.floor().clamp(max=n - 2)
+    if split >= 0:
+        below = soc < soc_ref
+        i = torch.where(below, i.clamp(max=split - 2), i.clamp(min=split, max=n - 2))
+    i = i.long()
     f = x - i
-    v = values[i] + f * (values[i + 1] - values[i])
+    lo, hi = values[i], values[i + 1]
+    v = lo + f * (hi - lo)
+    if split >= 0:  # strict: next to an infeasible point is infeasible (no mixture to extrapolate from)
+        inside = inside & (torch.maximum(lo, hi) < INFEASIBLE)
     return torch.where(inside, v, torch.full_like(v, INFEASIBLE))
 
 
-def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: float = 1e-4, soc_min: float = 0.20,
-          soc_max: float = 0.80, terminal_soc: float | None = None, terminal_mode: str = "at_least",
+def guard_split(grid: Tensor, soc_ref: float) -> int:
+    """How many grid points lie below ``soc_ref`` when both sides hold at least two (else -1: no split)."""
+    split = int((grid < soc_ref).sum())
+    return split if 2 <= split <= grid.numel() - 2 else -1
+
+
+CHARGED_SOC_MIN = 0.10  # the charged mode's grid floor: below SoC_ref's guard a heavy tow still drains the pack
+# (a tuned ECMS dips to 18.9 % on tow4 at minute 37-57), and DP must reach every SoC a controller reaches
+
+
+def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: float = 1e-4, soc_min: float | None = None,
+          soc_max: float = 0.80, terminal_soc: float | None = None, terminal_mode: str = "charged",
           terminal_tolerance: float = 1e-3, levels_kw: Tensor | None = None, n_levels: int = 11, device=None,
           progress: bool = False, engine: str = "auto") -> DPResult:
-    """Backward DP over the SoC grid; see the module docstring."""
+    """Backward DP over the SoC grid; see the module docstring. ``soc_min`` defaults to 10 % in the charged mode
+    (:data:`CHARGED_SOC_MIN`) and to 20 % in the constrained ones."""
     if engine not in DP_ENGINES:
         raise InputError(f"DP engine must be one of {', '.join(DP_ENGINES)}, got {engine!r}", field="dp")
+    if soc_min is None:
+        soc_min = CHARGED_SOC_MIN if terminal_mode == "charged" else 0.20
     if not 0 < soc_step <= 0.05:
         raise InputError(f"SoC grid step must lie in (0, 0.05], got {soc_step:g}", field="dp")
     if not 0.0 <= soc_min < soc_max <= 1.0:
         raise InputError("the DP SoC range is empty", field="dp")
-    if terminal_mode not in ("at_least", "equal"):
-        raise InputError(f"terminal mode must be at_least or equal, got {terminal_mode!r}", field="dp")
+    if terminal_mode not in TERMINAL_MODES:
+        raise InputError(f"terminal mode must be one of {', '.join(TERMINAL_MODES)}, got {terminal_mode!r}",
+                         field="dp")
+    charged = terminal_mode == "charged"
+    if charged and terminal_soc is not None and terminal_soc != params.supervisor.soc_ref:
+        raise InputError("the charged terminal cost recharges to SoC_ref; use terminal_mode='at_least' for "
+                         f"another target ({terminal_soc:g})", field="dp")
     dtype = torch.float64
     n = int(round((soc_max - soc_min) / soc_step)) + 1
     n_act_estimate = n_levels if levels_kw is None else int(levels_kw.numel())
     # the policy table (int16, steps x grid) and one step's float64 working arrays (grid x actions, a dozen)
-    require([Need("the DP policy table", 2.0 * len(cycle) * n, f"dp:{soc_step:g} (the SoC grid step)"),
-                       Need("the DP step's working arrays", 8.0 * 12 * n * n_act_estimate,
-                            f"dp:{soc_step:g} (the SoC grid step)")], force_flag=None)
+    needs = [Need("the DP policy table", 2.0 * len(cycle) * n, f"dp:{soc_step:g} (the SoC grid step)"),
+             Need("the DP step's working arrays", 8.0 * 12 * n * n_act_estimate, f"dp:{soc_step:g} (the SoC grid step)")]
+    if charged:
+        needs.append(Need("the DP cost-to-go of every stage", 8.0 * (len(cycle) + 1) * n,
+                          f"dp:{soc_step:g} (the SoC grid step)"))
+    require(needs, force_flag=None)
     pt = Powertrain(params, device=device, dtype=dtype)
     dev = pt.device
     target = params.supervisor.soc_ref if terminal_soc is None else terminal_soc
@@ -107,38 +176,52 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
         levels_kw = torch.linspace(0.0, params.egu.max_power_kw, n_levels, device=dev, dtype=dtype)
     levels_kw = levels_kw.to(device=dev, dtype=dtype)
     n_act = levels_kw.numel()
-    if terminal_mode == "at_least":
-        feasible_end = grid >= target - 1e-12
+    split = guard_split(grid, params.supervisor.soc_ref) if charged else -1
+    if charged:
+        j_next = shortfall_charge_kJ(grid, params).to(device=dev, dtype=dtype)
+        unmet_cost = params.vehicle.dt_s * unmet_price_per_kJ(params)
     else:
-        feasible_end = (grid - target).abs() <= terminal_tolerance + 1e-12
-    if not bool(feasible_end.any()):
-        raise InputError(f"no grid SoC satisfies the terminal constraint (target {target:g})", field="dp")
-    j_next = torch.where(feasible_end, torch.zeros_like(grid), torch.full_like(grid, INFEASIBLE))
+        if terminal_mode == "at_least":
+            feasible_end = grid >= target - 1e-12
+        else:
+            feasible_end = (grid - target).abs() <= terminal_tolerance + 1e-12
+        if not bool(feasible_end.any()):
+            raise InputError(f"no grid SoC satisfies the terminal constraint (target {target:g})", field="dp")
+        j_next = torch.where(feasible_end, torch.zeros_like(grid), torch.full_like(grid, INFEASIBLE))
+        unmet_cost = UNMET_PENALTY_KJ_PER_KW
     demand = cycle.demand_tensor(device=dev, dtype=dtype)
     n_steps = len(cycle)
     policy = torch.empty((n_steps, n), dtype=torch.int16, device=dev)
+    history = torch.empty((n_steps + 1, n), dtype=dtype, device=dev) if charged else None
+    if history is not None:
+        history[n_steps] = j_next
+    common = dict(soc_grid=grid, levels_kw=levels_kw, soc_step=soc_step, soc_min=soc_min, terminal_soc=target,
+                  terminal_mode=terminal_mode, params=params, cost_to_go_kJ=history, unmet_kJ_per_kW=unmet_cost,
+                  guard_split=split, demand_kw=demand.detach().to("cpu") if charged else None)
     soc_mat = grid.unsqueeze(-1).expand(n, n_act)
     cmd_mat = levels_kw.unsqueeze(0).expand(n, n_act)
     dt = params.vehicle.dt_s
     if engine == "fused" and dev.type != "cpu":
         raise InputError(f"the fused DP engine runs on the CPU, not on {dev}", field="dp")
     if engine != "torch" and dev.type == "cpu":
-        j0, pol = _solve_fused(pt, grid, levels_kw, demand, j_next, soc_min, soc_step, progress)
-        return DPResult(cost_to_go_start_kJ=j0, policy=pol, soc_grid=grid, levels_kw=levels_kw, soc_step=soc_step,
-                        soc_min=soc_min, terminal_soc=target, terminal_mode=terminal_mode)
+        j0, pol = _solve_fused(pt, grid, levels_kw, demand, j_next, soc_min, soc_step, progress, unmet_cost, history,
+                               split)
+        return DPResult(cost_to_go_start_kJ=j0, policy=pol, **common)
     for t in tqdm(range(n_steps - 1, -1, -1), desc="dp", disable=not progress, leave=False):
         flow = pt.step(soc_mat, demand[t].expand(n, n_act), cmd_mat)
-        stage = (flow.fuel_power_kw + flow.batt_chem_power_kw) * dt + UNMET_PENALTY_KJ_PER_KW * flow.unmet_demand_kw
-        total = stage + _interp(j_next, flow.soc_next, soc_min, soc_step)
+        stage = (flow.fuel_power_kw + flow.batt_chem_power_kw) * dt + unmet_cost * flow.unmet_demand_kw
+        total = stage + _interp(j_next, flow.soc_next, soc_min, soc_step, split, params.supervisor.soc_ref)
         best, arg = total.min(dim=-1)
         policy[t] = arg.to(torch.int16)
         j_next = best.clamp(max=INFEASIBLE)
-    return DPResult(cost_to_go_start_kJ=j_next, policy=policy, soc_grid=grid, levels_kw=levels_kw, soc_step=soc_step,
-                    soc_min=soc_min, terminal_soc=target, terminal_mode=terminal_mode)
+        if history is not None:
+            history[t] = j_next
+    return DPResult(cost_to_go_start_kJ=j_next, policy=policy, **common)
 
 
 def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor, j_end: Tensor, soc_min: float,
-                 soc_step: float, progress: bool) -> tuple[Tensor, Tensor]:
+                 soc_step: float, progress: bool, unmet_cost: float, history: Tensor | None,
+                 split: int) -> tuple[Tensor, Tensor]:
     """The fused engine: per-grid-point cell tables and pack limits once (they do not depend on the step, and
     are the torch step's own tensors), then the backward recursion in :func:`_backward_kernel`."""
     p = pt.params
@@ -150,7 +233,8 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
     j = j_end.numpy().copy()
     consts = np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
                        p.battery.n_cells / 1000.0, p.vehicle.dt_s, pt.cell_capacity_As, p.egu.fuel_b2_per_kw,
-                       p.egu.fuel_b1, p.egu.fuel_b0_kw, soc_min, soc_step, UNMET_PENALTY_KJ_PER_KW, INFEASIBLE, n],
+                       p.egu.fuel_b1, p.egu.fuel_b0_kw, soc_min, soc_step, unmet_cost, INFEASIBLE, n, split,
+                       p.supervisor.soc_ref],
                       dtype=np.float64)
     args = (grid.numpy(), ocv.numpy(), res.numpy(), p_dis.numpy(), p_chg.numpy(), guard.numpy(), levels_kw.numpy())
     d_np = demand.numpy()
@@ -159,16 +243,19 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
     n_act = levels_kw.numel()
     tabs = (np.empty((n, n_act)), np.empty((n, n_act), dtype=np.bool_), np.empty((n, n_act), dtype=np.int64),
             np.empty((n, n_act)))
+    # the charged mode keeps every stage's cost-to-go (a view of ``history``); the others a dummy row
+    hist = history.numpy() if history is not None else np.empty((1, n))
+    record = history is not None
     with compile_notice("the fused DP kernels", _tabulate, _backward_kernel):
         _tabulate(d_tab, *args, consts, *tabs)
         if not _backward_kernel.signatures:  # compile it inside the notice: one tiny stage-free call
-            _backward_kernel(j, policy, d_np, n_steps, n_steps, *args, consts, d_tab, *tabs)
+            _backward_kernel(j, policy, hist, record, d_np, n_steps, n_steps, *args, consts, d_tab, *tabs)
     chunk = 256  # stages per kernel call, so that the progress bar moves
     with tqdm(total=n_steps, desc="dp", disable=not progress, leave=False) as bar:
         stop = n_steps
         while stop > 0:
             start = max(0, stop - chunk)
-            _backward_kernel(j, policy, d_np, start, stop, *args, consts, d_tab, *tabs)
+            _backward_kernel(j, policy, hist, record, d_np, start, stop, *args, consts, d_tab, *tabs)
             bar.update(stop - start)
             stop = start
     return torch.from_numpy(j), torch.from_numpy(policy)
@@ -176,8 +263,9 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
 
 @nb.njit(inline="always")
 def _transition(i, level, d, grid, ocv, res, p_dis, p_chg, guard, c):
-    """Stage cost (kJ) and next-SoC interpolation point ``(inside, k, f)`` of one grid point and action: the
-    operations of :meth:`ems.physics.Powertrain.step` and :func:`_interp` in the same order, in float64."""
+    """Stage cost (kJ), next-SoC interpolation point ``(inside, k, f)`` and the next SoC of one grid point and
+    action: the operations of :meth:`ems.physics.Powertrain.step` and :func:`_interp` in the same order, in
+    float64."""
     guard_kw, egu_max, inv_scale, scale, dt, cap = c[0], c[1], c[2], c[3], c[4], c[5]
     b2, b1, b0, s_min, s_step, unmet_pen, n = c[6], c[7], c[8], c[9], c[10], c[11], c[13]
     g = guard[i]
@@ -199,7 +287,22 @@ def _transition(i, level, d, grid, ocv, res, p_dis, p_chg, guard, c):
     inside = x >= -1e-9 and x <= n - 1.0 + 1e-9
     x = min(max(x, 0.0), n - 1.0)
     k = min(np.floor(x), n - 2.0)
-    return stage, inside, np.int64(k), x - k
+    split = c[14]
+    if split >= 0.0:  # each side of the guard's threshold from its own points (_interp)
+        k = min(k, split - 2.0) if soc_next < c[15] else min(max(k, split), n - 2.0)
+    return stage, inside, np.int64(k), x - k, soc_next, unmet
+
+
+@nb.njit(inline="always")
+def _read(j, k, f, infeasible, strict):
+    """``j`` at the interpolation point ``(k, f)``, as :func:`_interp`; ``strict`` (the split grid of the charged
+    mode): a point next to an infeasible one is infeasible."""
+    lo = j[k]
+    hi = j[k + 1]
+    v = lo + f * (hi - lo)
+    if strict and max(lo, hi) >= infeasible:
+        v = infeasible
+    return v
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
@@ -207,20 +310,22 @@ def _tabulate(d, grid, ocv, res, p_dis, p_chg, guard, levels, c, stage, inside, 
     """:func:`_transition` of every grid point and action at demand ``d``, for the steps that share it."""
     for i in nb.prange(grid.shape[0]):
         for a in range(levels.shape[0]):
-            stage[i, a], inside[i, a], k[i, a], f[i, a] = _transition(i, levels[a], d, grid, ocv, res, p_dis, p_chg,
-                                                                      guard, c)
+            stage[i, a], inside[i, a], k[i, a], f[i, a], _, _ = _transition(i, levels[a], d, grid, ocv, res, p_dis,
+                                                                         p_chg, guard, c)
 
 
 @nb.njit(parallel=True, cache=True, nogil=True)
-def _backward_kernel(j, policy, demand, start, stop, grid, ocv, res, p_dis, p_chg, guard, levels, c, d_tab, stage_tab,
-                     inside_tab, k_tab, f_tab):
-    """Stages ``stop - 1`` down to ``start`` of the recursion, in place on the cost-to-go ``j`` [N].
+def _backward_kernel(j, policy, hist, record, demand, start, stop, grid, ocv, res, p_dis, p_chg, guard, levels, c, d_tab,
+                     stage_tab, inside_tab, k_tab, f_tab):
+    """Stages ``stop - 1`` down to ``start`` of the recursion, in place on the cost-to-go ``j`` [N] (and, when
+    ``record``, into ``hist[t]``).
 
     Twin of the torch engine's loop in :func:`solve` (which steps with :meth:`ems.physics.Powertrain.step`
     and interpolates with :func:`_interp`): the same float64 operations in the same order. Steps whose
     demand is ``d_tab`` (zero, about half of a towing cycle's steps) read their transitions from the
     ``*_tab`` tables made by :func:`_tabulate` instead of recomputing them."""
     infeasible = c[12]
+    strict = c[14] >= 0.0
     n = grid.shape[0]
     n_act = levels.shape[0]
     j_new = np.empty_like(j)
@@ -235,15 +340,15 @@ def _backward_kernel(j, policy, demand, start, stop, grid, ocv, res, p_dis, p_ch
             if tabulated:
                 for a in range(n_a):
                     k = k_tab[i, a]
-                    v = j[k] + f_tab[i, a] * (j[k + 1] - j[k]) if inside_tab[i, a] else infeasible
+                    v = _read(j, k, f_tab[i, a], infeasible, strict) if inside_tab[i, a] else infeasible
                     total = stage_tab[i, a] + v
                     if total < best:  # the first minimum, as torch's min(dim)
                         best = total
                         arg = a
             else:
                 for a in range(n_a):
-                    stage, inside, k, f = _transition(i, levels[a], d, grid, ocv, res, p_dis, p_chg, guard, c)
-                    v = j[k] + f * (j[k + 1] - j[k]) if inside else infeasible
+                    stage, inside, k, f, _, _ = _transition(i, levels[a], d, grid, ocv, res, p_dis, p_chg, guard, c)
+                    v = _read(j, k, f, infeasible, strict) if inside else infeasible
                     total = stage + v
                     if total < best:
                         best = total
@@ -251,19 +356,25 @@ def _backward_kernel(j, policy, demand, start, stop, grid, ocv, res, p_dis, p_ch
             j_new[i] = min(best, infeasible)
             policy[t, i] = arg
         j[:] = j_new
+        if record:
+            hist[t, :] = j_new
 
 
 class DPController:
-    """Replays a DP policy: the action of the grid point nearest to the vehicle's SoC at each step."""
+    """Replays a DP solution: by one-step lookahead on the cost-to-go where the result keeps it (``charged``),
+    else the policy table's action at the grid point nearest to the vehicle's SoC."""
 
     def __init__(self, result: DPResult):
         self.result = result
         self.name = f"dp:{result.soc_step:g}"
+        self._lookahead_args: tuple | None = None
 
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
         pass
 
     def __call__(self, obs: ControlInput) -> Tensor:
+        if self.result.cost_to_go_kJ is not None:
+            return self._lookahead(obs)
         r = self.result
         n = r.soc_grid.numel()
         dev = r.policy.device
@@ -272,3 +383,111 @@ class DPController:
         t = obs.step.to(dev).clamp(max=r.policy.shape[0] - 1)
         action = r.policy[t, idx].long()
         return r.levels_kw[action].to(device=obs.soc.device, dtype=obs.soc.dtype)
+
+    def _lookahead(self, obs: ControlInput) -> Tensor:
+        """The level minimizing the stage cost plus the interpolated cost-to-go of the next SoC, at the vehicle's own
+        SoC (:func:`_lookahead_kernel`, the recursion's own transition)."""
+        if self._lookahead_args is None:
+            self._lookahead_args = lookahead_args(self.result)
+        soc = obs.soc.detach().to(device="cpu", dtype=torch.float64).reshape(-1).numpy()
+        demand = obs.power_demand_kw.detach().to(device="cpu", dtype=torch.float64).reshape(-1).numpy()
+        t = obs.step.detach().to("cpu").reshape(-1).numpy().astype(np.int64)
+        actions = np.empty(soc.shape[0], dtype=np.int64)
+        with compile_notice("the DP replay kernel", _lookahead_kernel):
+            _lookahead_kernel(soc, demand, t, *self._lookahead_args, actions)
+        levels = self.result.levels_kw.to("cpu")[torch.from_numpy(actions)]
+        return levels.to(device=obs.soc.device, dtype=obs.soc.dtype)
+
+
+def lookahead_args(r: DPResult) -> tuple:
+    """The arrays :func:`_lookahead_kernel` reads after its per-step inputs: the cost-to-go, the levels, the cell
+    tables, the constants of :func:`_transition`."""
+    p = r.params
+    pt = Powertrain(p, dtype=torch.float64)
+    ocv_pts, res_pts = pt.cell_table_points()
+    n = r.soc_grid.numel()
+    consts = np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
+                       p.battery.n_cells / 1000.0, p.vehicle.dt_s, pt.cell_capacity_As, p.egu.fuel_b2_per_kw,
+                       p.egu.fuel_b1, p.egu.fuel_b0_kw, r.soc_min, r.soc_step, r.unmet_kJ_per_kW, INFEASIBLE, n,
+                       r.guard_split, p.supervisor.soc_ref], dtype=np.float64)
+    cell = np.array([p.battery.max_discharge_c_rate * p.battery.cell_capacity_Ah,
+                     p.battery.max_charge_c_rate * p.battery.cell_capacity_Ah], dtype=np.float64)
+    return (r.cost_to_go_kJ.detach().to("cpu").numpy(), r.levels_kw.detach().to("cpu").double().numpy(),
+            ocv_pts.numpy(), res_pts.numpy(), cell, consts)
+
+
+@nb.njit(cache=True, nogil=True)
+def _point_tables(soc, ocv_pts, res_pts, cell, c, out):
+    """Cell voltage and resistance, pack power limits and the guard at one SoC into ``out[0..5]`` (as
+    :meth:`ems.physics.Powertrain.cell_tables`, :meth:`~ems.physics.Powertrain.pack_power_limits_kw` and the guard
+    of :meth:`~ems.physics.Powertrain.step`, operation for operation in float64)."""
+    m = ocv_pts.shape[0] - 1
+    x = min(max(soc, 0.0), 1.0) * m
+    fi = min(np.floor(x), m - 1.0)
+    f = x - fi
+    i = np.int64(fi)
+    ocv = ocv_pts[i] + f * (ocv_pts[i + 1] - ocv_pts[i])
+    res = res_pts[i] + f * (res_pts[i + 1] - res_pts[i])
+    dt, cap, scale = c[4], c[5], c[3]
+    i_dis = min((max(soc, 0.0) * cap) / dt, cell[0])
+    i_dis = min(i_dis, ocv / (2.0 * res))
+    i_chg = min((max(1.0 - soc, 0.0) * cap) / dt, cell[1])
+    out[0], out[1] = soc, ocv
+    out[2] = res
+    out[3] = (ocv * i_dis - (res * i_dis) * i_dis) * scale
+    out[4] = (ocv * i_chg + (res * i_chg) * i_chg) * scale
+    out[5] = 1.0 if soc < c[15] else 0.0
+
+
+@nb.njit(cache=True, nogil=True)
+def _lookahead_kernel(soc, demand, step, history, levels, ocv_pts, res_pts, cell, c, actions):
+    """Per vehicle, the first action minimizing :func:`_transition`'s stage cost plus the cost-to-go of stage
+    ``step + 1`` read as the recursion reads it; twin of the recursion's inner loop at an off-grid SoC."""
+    infeasible = c[12]
+    strict = c[14] >= 0.0
+    last = history.shape[0] - 2
+    tab = np.empty(6)
+    for b in range(soc.shape[0]):
+        _point_tables(soc[b], ocv_pts, res_pts, cell, c, tab)
+        row = history[min(step[b], last) + 1]
+        best = np.inf
+        arg = 0
+        for a in range(levels.shape[0]):
+            stage, inside, k, f, _, _ = _transition(0, levels[a], demand[b], tab[0:1], tab[1:2], tab[2:3], tab[3:4],
+                                                 tab[4:5], tab[5:6], c)
+            v = _read(row, k, f, infeasible, strict) if inside else infeasible
+            total = stage + v
+            if total < best:
+                best = total
+                arg = a
+        actions[b] = arg
+
+
+@nb.njit(cache=True, nogil=True)
+def _replay_kernel(soc, stage_sum, unmet_sum, demand, history, levels, ocv_pts, res_pts, cell, c):
+    """:func:`_lookahead_kernel`'s choice at every step of the cycle for each vehicle, stepping its SoC and adding
+    the chosen transition's stage cost (kJ) into ``stage_sum`` and its unmet demand (kW) into ``unmet_sum``;
+    ``soc`` ends as the end SoC."""
+    infeasible = c[12]
+    strict = c[14] >= 0.0
+    tab = np.empty(6)
+    for b in range(soc.shape[0]):
+        for t in range(demand.shape[0]):
+            _point_tables(soc[b], ocv_pts, res_pts, cell, c, tab)
+            row = history[t + 1]
+            best = np.inf
+            best_stage = 0.0
+            best_soc = soc[b]
+            best_unmet = 0.0
+            for a in range(levels.shape[0]):
+                stage, inside, k, f, soc_next, unmet = _transition(0, levels[a], demand[t], tab[0:1], tab[1:2],
+                                                                   tab[2:3], tab[3:4], tab[4:5], tab[5:6], c)
+                v = _read(row, k, f, infeasible, strict) if inside else infeasible
+                if stage + v < best:
+                    best = stage + v
+                    best_stage = stage
+                    best_soc = soc_next
+                    best_unmet = unmet
+            stage_sum[b] += best_stage
+            unmet_sum[b] += best_unmet
+            soc[b] = best_soc

@@ -3,9 +3,9 @@
 At every step the controller evaluates each EGU level through the real step function and takes the one
 that minimizes ``P_fuel + s * P_batt,chem`` (both kW; unmet demand is penalized as infeasible).
 
-* :func:`tune` finds the constant factor ``s`` per vehicle that minimizes the cycle's OEC, charged for any
-  SoC it ends short of the target (SoC_ref by default) at the SoC correction's price and given no credit for
-  ending above it (as DP's terminal constraint ``SoC_T >= target``): a grid of candidates simulated in one
+* :func:`tune` finds the constant factor ``s`` per vehicle that minimizes the cycle's charged OEC
+  (:mod:`ems.metrics`, DP's own objective: any shortfall below SoC_ref charged as a standstill recharge, no credit
+  above; at another target the SoC correction's price of the shortfall): a grid of candidates simulated in one
   batch, then a finer grid around the best. (An earlier version took the smallest ``s`` whose run ends at or
   above the target; the SoC guard makes every ``s`` pass that test, so it returned ``s = 0``, battery first.)
 * :class:`AdaptiveECMSController` needs no hindsight: ``s(t) = s0 + k * (SoC_target(t) - SoC)``, with the
@@ -113,7 +113,9 @@ def tune_metrics(cycle: Cycle, soc0: Tensor | float, *, target_soc: float | None
                        soc0.repeat_interleave(candidates), params=params, dtype=dtype, record_traces=False,
                        soc_reference=target)
         m = res.metrics
-        cost = shortfall_charged_oec(m.oec_MJ, m.oec_soc_corrected_MJ).reshape(b, candidates)
+        # the charged OEC (DP's objective) at the default target; the SoC correction's shortfall price at another
+        cost = (m.charged_oec_MJ if target == params.supervisor.soc_ref
+                else shortfall_charged_oec(m.oec_MJ, m.oec_soc_corrected_MJ)).reshape(b, candidates)
         cost = cost + 1e3 * m.unmet_demand_kWh.reshape(b, candidates)  # never trade unmet demand
         k = cost.argmin(-1, keepdim=True)
         best_s = s.gather(-1, k)[:, 0]

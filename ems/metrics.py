@@ -6,17 +6,25 @@
   reference SoC with the EGU at its best efficiency, ``(E_ref - E_end) * (1 / eta_best - 1)``, where
   ``E_ref - E_end`` is the chemical energy between the two SoCs. A run ending above the reference is
   credited the same way (FASTSim's SoC correction, with our EGU as the charger).
+* charged OEC (the yardstick every "% of DP" compares, and DP's own objective): the OEC of the shift followed
+  by a standstill recharge to SoC_ref, ``OEC + shortfall_charge(SoC_end)`` (:func:`shortfall_charge_kJ`: the
+  fuel the guard's charge would burn to bring the pack back to 28 %, less the chemical energy it puts back;
+  zero at or above 28 %, no credit above), plus unmet demand priced as the fuel that would have delivered it
+  at the EGU's best efficiency. :func:`ems.dp.solve` minimizes exactly this (its terminal cost is the same
+  charge), so no controller over the same EGU levels can score below it.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from functools import lru_cache
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from ems.params import TractorParams
 from ems.physics import PowerFlow, Powertrain
 
 
@@ -27,6 +35,7 @@ class CycleMetrics:
     oec_MJ: Tensor
     oec_soc_corrected_MJ: Tensor  # the SoC gap to SoC_ref (28 %, DP's terminal constraint) priced at the EGU's best
     oec_soc0_corrected_MJ: Tensor  # the same correction to the run's own SoC0 (charge sustaining): never < 0 fuel
+    charged_oec_MJ: Tensor  # OEC + standstill recharge to SoC_ref + unmet demand as fuel (module docstring)
     fuel_L: Tensor
     fuel_MJ: Tensor
     batt_chem_MJ: Tensor
@@ -124,10 +133,13 @@ class MetricAccumulator:
         corrected = oec + self._correction_MJ(torch.full_like(self.soc_end, self.soc_reference))
         corrected_soc0 = oec + self._correction_MJ(self.soc0.to(self.soc_end.dtype))
         safe_oec = torch.where(oec > 0, oec, torch.full_like(oec, float("nan")))
+        charged = (oec + self.unmet_kJ * unmet_price_per_kJ(pt.params) / 1000.0
+                   + shortfall_charge_kJ(self.soc_end, pt.params) / 1000.0)
         return CycleMetrics(
             oec_MJ=oec,
             oec_soc_corrected_MJ=corrected,
             oec_soc0_corrected_MJ=corrected_soc0,
+            charged_oec_MJ=charged,
             fuel_L=self.fuel_kJ / 3600.0 / egu.kw_per_L_per_h,
             fuel_MJ=fuel_MJ,
             batt_chem_MJ=chem_MJ,
@@ -144,9 +156,51 @@ class MetricAccumulator:
 
 
 def shortfall_charged_oec(oec_MJ, oec_soc_corrected_MJ):
-    """OEC charged for any end SoC short of the correction's reference (the SoC correction where it adds) and given
-    no credit for ending above it: DP's terminal constraint ``SoC_T >= SoC_ref`` as a price. Tensors or arrays."""
+    """OEC charged for any end SoC short of the SoC correction's reference at the correction's price (the EGU's
+    best efficiency, no charge losses) and given no credit above it: the charge before :func:`shortfall_charge_kJ`,
+    kept for a target other than SoC_ref (``ems.ecms.tune(target_soc=...)``). Tensors or arrays."""
     return oec_MJ + (oec_soc_corrected_MJ - oec_MJ).clip(min=0.0)
+
+
+def unmet_price_per_kJ(params: TractorParams) -> float:
+    """kJ of fuel charged per kJ of unmet demand: what the EGU at its best efficiency would have burnt for it."""
+    return 1.0 / params.egu.best_efficiency
+
+
+SHORTFALL_TABLE_POINTS = 20001  # the recharge integral's SoC grid on [0, SoC_ref]
+
+
+@lru_cache(maxsize=8)
+def _shortfall_table(params: TractorParams) -> tuple[Tensor, float]:
+    """Cumulative standstill-recharge cost ``C(s)`` (kJ) on a uniform grid of ``[0, SoC_ref]``, float64.
+
+    At zero demand below SoC_ref the guard runs the EGU at its guard power, curtailed to what the pack accepts
+    (:meth:`~ems.physics.Powertrain.step`'s own limits). The SoC rises at ``-I / C_cell`` and the step's net cost
+    rate is fuel power less the chemical power stored, so ``dC/ds = (P_fuel - P_chem_in) C_cell / (-I)``,
+    integrated by the trapezoid rule (its error is below 1e-9 of the charge on this grid)."""
+    pt = Powertrain(params, dtype=torch.float64)
+    target = params.supervisor.soc_ref
+    soc = torch.linspace(0.0, target, SHORTFALL_TABLE_POINTS, dtype=torch.float64)
+    flow = pt.step(soc, torch.zeros_like(soc), torch.full_like(soc, params.supervisor.guard_power_kw))
+    rate = (-flow.batt_cell_current_a).clamp(min=1e-12) / pt.cell_capacity_As  # SoC per second
+    cost_per_soc = (flow.fuel_power_kw + flow.batt_chem_power_kw) / rate  # kJ per unit SoC (chem < 0: stored)
+    step = target / (SHORTFALL_TABLE_POINTS - 1)
+    cum = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(0.5 * (cost_per_soc[1:] + cost_per_soc[:-1])
+                                                                        * step, 0)))
+    return cum, step
+
+
+def shortfall_charge_kJ(soc_end: Tensor, params: TractorParams = TractorParams()) -> Tensor:
+    """Net energy (kJ) of recharging the pack at standstill from ``soc_end`` up to SoC_ref with the guard's charge
+    (fuel burnt less chemical energy stored); 0 at or above SoC_ref. Any shape; float64 out."""
+    cum, step = _shortfall_table(params)
+    cum = cum.to(soc_end.device)
+    s = soc_end.to(torch.float64).clamp(0.0, params.supervisor.soc_ref)
+    x = s / step
+    i = x.floor().clamp(max=cum.numel() - 2).long()
+    f = x - i
+    at = cum[i] + f * (cum[i + 1] - cum[i])
+    return cum[-1] - at
 
 
 def savings(baseline_MJ: Tensor | float, method_MJ: Tensor | float):

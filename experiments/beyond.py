@@ -1,10 +1,10 @@
 """E7, beyond the paper: the paper's reward against the equivalent-fuel (priced) reward, with ECMS beside.
 
 Every learner is trained on ``tow1`` from SoC0 50 % (one batch of seeds per configuration) and judged by its
-greedy (frozen) policy's OEC as a percentage of DP's: on ``tow1`` itself, and on the unseen cycles
-``tow2``..``tow4`` from SoC0 30 / 50 / 70 %. Since DP ends at SoC_ref (its terminal constraint) and a policy
-may end lower, the comparison also reports the OEC *charged* for any shortfall below SoC_ref (the SoC
-correction of SPEC 4 applied to the shortfall only, with no credit for ending higher). Paired tests compare
+greedy (frozen) policy's *charged* OEC (:mod:`ems.metrics`: the OEC of the shift followed by a standstill
+recharge to SoC_ref, no credit above it, unmet demand priced as fuel at the EGU's best efficiency) as a
+percentage of DP's, DP minimizing that same charged OEC on a converged SoC grid: on ``tow1`` itself, and on the
+unseen cycles ``tow2``..``tow4`` from SoC0 30 / 50 / 70 %. Paired tests compare
 configurations on common seeds. The tuned ECMS (hindsight: its factor fitted per cycle and SoC0) and the
 adaptive ECMS (no hindsight) stand beside them.
 """
@@ -18,7 +18,6 @@ import torch
 
 import ems.cycles
 from ems import ecms
-from ems.metrics import shortfall_charged_oec
 from ems.simulate import simulate
 from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
 from experiments.stats import paired, summarize
@@ -75,9 +74,8 @@ def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int, paper_
 
 
 def charged_oec(rows: list[dict]) -> np.ndarray:
-    """:func:`ems.metrics.shortfall_charged_oec` of metric rows."""
-    return shortfall_charged_oec(np.array([r["oec_MJ"] for r in rows]),
-                                 np.array([r["oec_soc_corrected_MJ"] for r in rows]))
+    """The charged OEC (``charged_oec_MJ``, :mod:`ems.metrics`: DP's own objective) of metric rows."""
+    return np.array([r["charged_oec_MJ"] for r in rows])
 
 
 def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[float, ...]) -> list[dict]:
@@ -99,6 +97,12 @@ def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[fl
 
 
 def _dp_table(dp_results: dict, cycle: str, soc: float) -> float:
+    """DP's charged OEC (the yardstick) of one cell."""
+    return dp_results[cycle][f"{soc:g}"]["charged_oec_MJ"]
+
+
+def _dp_raw(dp_results: dict, cycle: str, soc: float) -> float:
+    """DP's raw OEC (its replay's fuel and battery energy, before the charges) of one cell."""
     return dp_results[cycle][f"{soc:g}"]["oec_MJ"]
 
 
@@ -123,9 +127,10 @@ def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dq
             for i, s in enumerate(SOCS):
                 dp_oec = _dp_table(dp_results, cycle, s)
                 cells[f"{cycle}@{s:g}"] = {
-                    "pct_of_dp": summarize(100 * raw[i] / dp_oec).to_dict(),
+                    "pct_of_dp": summarize(100 * raw[i] / _dp_raw(dp_results, cycle, s)).to_dict(),
                     "charged_pct_of_dp": summarize(100 * charged[i] / dp_oec).to_dict(),
-                    "end_soc": summarize(end[i]).to_dict(), "charged_MJ": charged[i].tolist()}
+                    "end_soc": summarize(end[i]).to_dict(), "charged_MJ": charged[i].tolist(),
+                    "dp_charged_MJ": dp_oec}
         out["entries"][e.key] = {"label": e.label, "config": e.config.to_dict(), "seeds": e.seeds,
                                  "episodes": e.episodes, "cells": cells,
                                  "engine": tr.backend}
@@ -149,7 +154,8 @@ def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dq
             for i, soc in enumerate(SOCS):
                 dp_oec = _dp_table(dp_results, cycle, soc)
                 out["ecms"].setdefault(name, {})[f"{cycle}@{soc:g}"] = {
-                    "pct_of_dp": 100 * rows[i]["oec_MJ"] / dp_oec, "charged_pct_of_dp": 100 * charged[i] / dp_oec,
+                    "pct_of_dp": 100 * rows[i]["oec_MJ"] / _dp_raw(dp_results, cycle, soc),
+                    "charged_pct_of_dp": 100 * charged[i] / dp_oec, "unmet_demand_kWh": rows[i]["unmet_demand_kWh"],
                     "end_soc": rows[i]["end_soc"], **({"s": float(s[i])} if name == "tuned" else {})}
     return out
 
@@ -181,6 +187,25 @@ def _dqn_sentence(e7: dict) -> str:
             f"SoC (and, priced, the SoC's deviation from the target), {optimizer} with its learning rate {rate}.")
 
 
+def lowest(e7: dict, dp_cells: list[str]) -> tuple[float, str, str]:
+    """The lowest charged OEC % of DP of any single run (every seed of every entry) or ECMS row in any cell:
+    ``(pct, label, cell)``. Below 100 would mean a controller beat the yardstick."""
+    found = []
+    for e in e7["entries"].values():
+        for c in dp_cells:
+            d = e["cells"][c]
+            found.append((100 * min(d["charged_MJ"]) / d["dp_charged_MJ"], e["label"], c))
+    for name, d in e7["ecms"].items():
+        found += [(d[c]["charged_pct_of_dp"], f"ECMS {name}", c) for c in dp_cells]
+    return min(found)
+
+
+def lowest_line(e7: dict, dp_cells: list[str]) -> str:
+    pct, label, cell = lowest(e7, dp_cells)
+    return (f"Lowest charged OEC of any single run or rule in the table: {pct:.3f} % of DP ({label}, {cell}); "
+            + ("no controller is below DP." if pct >= 100.0 else "**below DP: the yardstick is not converged here.**"))
+
+
 def report_lines(e7: dict) -> list[str]:
     """The E7 section of report.md."""
     cells = [f"{c}@{s:g}" for c in (LEARN_CYCLE,) + UNSEEN_CYCLES for s in SOCS]
@@ -204,8 +229,10 @@ def report_lines(e7: dict) -> list[str]:
         "The paper's reward prices a kJ of battery energy at par with a kJ of fuel, so every learner ends at "
         "battery first, then the guard. The equivalent-fuel reward (`--reward equivalent-fuel`) prices it at "
         "`s(t) = s0 + k (SoC_target(t) - SoC)` kJ of fuel (s0 = 2.85, k = 5, SoC_target falling linearly from SoC0 "
-        "to 28 %). Trained on tow1 from SoC0 50 %, judged frozen (greedy) everywhere. Cells: OEC charged for any "
-        "shortfall below 28 % (no credit above), as % of DP, mean and 95 % CI over seeds. The tuned ECMS fits its "
+        "to 28 %). Trained on tow1 from SoC0 50 %, judged frozen (greedy) everywhere. Cells: the charged OEC (the "
+        "OEC of the shift followed by a standstill recharge to 28 % with the guard's charge, no credit above 28 %, "
+        "unmet demand priced as fuel at the EGU's best efficiency) as % of DP's, DP minimizing that same charged "
+        "OEC (section DP optimum), mean and 95 % CI over seeds. The tuned ECMS fits its "
         f"factor per cycle and SoC0 in hindsight ({e7.get('ecms_rounds', 2)} round(s) of a 41-factor grid, "
         "`ems.ecms.tune`); the adaptive one needs no hindsight." + _dqn_sentence(e7),
         "",
@@ -228,6 +255,8 @@ def report_lines(e7: dict) -> list[str]:
                  [[pair, cell, f"{d['mean_diff']:.3f}", f"{d['ci_low']:.3f} .. {d['ci_high']:.3f}",
                    f"{d['p_value']:.3g}", f"{d['p_wilcoxon']:.3g}"]
                   for pair, by_cell in e7["pairs"].items() for cell, d in by_cell.items()]),
+        "",
+        lowest_line(e7, dp_cells=cells),
         "",
         "Raw OEC % of DP and mean end SoC of each cell are in `results.json` (`e7`); where a policy ends below "
         "28 % (on the heavier tow3 and tow4 the guard cannot hold it), its raw OEC falls under DP's, which is why the charged "

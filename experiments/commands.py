@@ -21,7 +21,7 @@ from experiments.training.io import dumps as strict_dumps
 
 log = logging.getLogger("ems")
 
-SIMULATE_KEYS = ("oec_MJ", "oec_soc_corrected_MJ", "oec_soc0_corrected_MJ", "fuel_L", "end_soc", "energy_efficiency", "traction_MJ",
+SIMULATE_KEYS = ("oec_MJ", "charged_oec_MJ", "oec_soc_corrected_MJ", "oec_soc0_corrected_MJ", "fuel_L", "end_soc", "energy_efficiency", "traction_MJ",
                  "unmet_demand_kWh", "egu_surplus_kWh", "time_below_soc_ref_s", "engine_loss_MJ", "batt_loss_MJ",
                  "flagged_steps")
 
@@ -155,19 +155,20 @@ def cmd_compare(args) -> int:
     soc_t = torch.tensor(socs, dtype=torch.float64)
     rows = []
     for cycle in cycles:
-        dp_oec = {}
+        dp_oec, dp_charged = {}, {}
         for spec in specs:
             controller = resolve_controller(spec, cycle, soc_t)
             res = simulate(cycle, controller, soc_t, device=device, record_traces=False)
             info = equivalence_info(controller)
             for i, (soc0, m) in enumerate(zip(socs, res.metrics.rows())):
                 if spec.startswith("dp"):
-                    dp_oec[soc0] = m["oec_MJ"]
+                    dp_oec[soc0], dp_charged[soc0] = m["oec_MJ"], m["charged_oec_MJ"]
                 extra = {k: (v[i] if isinstance(v, list) and len(v) == len(socs) else v) for k, v in info.items()}
                 rows.append({"cycle": cycle.name, "soc0": soc0, "controller": controller.name, **m, **extra})
         for r in rows:
             if r["cycle"] == cycle.name and r["soc0"] in dp_oec:
                 r["oec_pct_of_dp"] = 100.0 * r["oec_MJ"] / dp_oec[r["soc0"]]
+                r["charged_pct_of_dp"] = 100.0 * r["charged_oec_MJ"] / dp_charged[r["soc0"]]
     if args.json:
         print(strict_dumps(rows))
     else:
@@ -178,14 +179,15 @@ def cmd_compare(args) -> int:
 def markdown_table(rows: list[dict]) -> str:
     with_dp = any("oec_pct_of_dp" in r for r in rows)
     head = ["cycle", "SoC0", "controller", "OEC (MJ)", "OEC SoC-corr. (MJ)", "fuel (L)", "efficiency (%)",
-            "end SoC (%)", "unmet (kWh)"] + (["OEC % of DP"] if with_dp else [])
+            "end SoC (%)", "unmet (kWh)", "charged OEC (MJ)"] + (["OEC % of DP", "charged % of DP"] if with_dp else [])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         line = (f"| {r['cycle']} | {100 * r['soc0']:.0f} % | {r['controller']} | {r['oec_MJ']:.1f} | "
                 f"{r['oec_soc_corrected_MJ']:.1f} | {r['fuel_L']:.2f} | {100 * r['energy_efficiency']:.2f} | "
-                f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} |")
+                f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} | {r['charged_oec_MJ']:.1f} |")
         if with_dp:
-            line += f" {r['oec_pct_of_dp']:.1f} |" if "oec_pct_of_dp" in r else " |"
+            line += (f" {r['oec_pct_of_dp']:.1f} | {r['charged_pct_of_dp']:.2f} |" if "oec_pct_of_dp" in r
+                     else " | |")
         lines.append(line)
     return "\n".join(lines)
 

@@ -305,10 +305,19 @@ def write_report(out: Path, data: dict, results) -> None:
         "",
         "### Table DP",
         "",
-        md_table(["cycle", "SoC0", "DP OEC (MJ)", "DP end SoC (%)"],
-                 [[c, f"{100 * float(s):.0f} %", f"{v['oec_MJ']:.2f}", pct(v["end_soc"])]
+        "DP minimizes the charged OEC (`ems.dp.solve`, terminal mode `charged`): the shift's fuel and battery "
+        "energy plus a standstill recharge to 28 % with the guard's charge (no credit above 28 %) and unmet demand "
+        "priced as fuel at the EGU's best efficiency, the same function every controller is charged by "
+        f"(`charged_oec_MJ`). SoC grid {100 * b['dp_soc_step']:g} %; the replay looks one step ahead on the "
+        "cost-to-go at the vehicle's own SoC.",
+        "",
+        md_table(["cycle", "SoC0", "DP charged OEC (MJ)", "DP OEC (MJ)", "DP end SoC (%)", "DP unmet (kWh)",
+                  "DP value (MJ)"],
+                 [[c, f"{100 * float(s):.0f} %", f"{v['charged_oec_MJ']:.3f}", f"{v['oec_MJ']:.2f}", pct(v["end_soc"]),
+                   f"{v['unmet_demand_kWh']:.3f}", f"{v['value_MJ']:.3f}"]
                   for c, d in data["dp"].items() for s, v in d.items()]),
         "",
+        *refinement_lines(data),
         "## Set-up",
         "",
         md_table(["item", "value"], [[k, v] for k, v in data["environment"].items()]),
@@ -323,6 +332,29 @@ def write_report(out: Path, data: dict, results) -> None:
                                  for n in ("exd", "sbd", "rbd")}
     atomic_write_json(out / "results.json", _plain(results_json))
     atomic_write_text(out / "report.md", "\n".join(lines))
+
+
+def refinement_lines(data: dict) -> list[str]:
+    """The DP grid refinement: the replayed charged OEC (MJ) of every cell at each SoC grid step, and the change
+    (%) from the previous, coarser step."""
+    ref = data.get("dp_refinement")
+    if not ref:
+        return []
+    steps = [r["soc_step"] for r in next(iter(next(iter(ref.values())).values()))]
+    rows, worst = [], 0.0
+    for cycle, by_soc in ref.items():
+        for soc, runs in by_soc.items():
+            cells = [f"{runs[0]['charged_oec_MJ']:.3f}"]
+            for prev, cur in zip(runs, runs[1:]):
+                change = 100 * (cur["charged_oec_MJ"] - prev["charged_oec_MJ"]) / prev["charged_oec_MJ"]
+                cells.append(f"{cur['charged_oec_MJ']:.3f} ({change:+.4f} %)")
+                if cur is runs[-1]:
+                    worst = max(worst, abs(change))
+            rows.append([cycle, f"{100 * float(soc):.0f} %", *cells])
+    head = ["cycle", "SoC0"] + [f"{100 * s:g} % SoC" for s in steps]
+    return ["### DP grid refinement", "",
+            "DP's replayed charged OEC (MJ) at each SoC grid step, with the change from the next coarser step. "
+            f"The last halving changes no cell by more than {worst:.4f} %.", "", md_table(head, rows), ""]
 
 
 def _plain(obj):

@@ -1,7 +1,8 @@
 """``ems reproduce``: the paper's experiments E1-E6 (SPEC 5), E7 beyond the paper, the DP optimum, and the report.
 
-Full size: 25 seeds x 125 episodes per configuration, DP at 0.01 % SoC. ``--quick``: 5 seeds x 30
-episodes, DP at 0.1 % SoC, the same report. Every number in the report is computed here and saved in
+Full size: 25 seeds x 125 episodes per configuration, DP (charged mode) at 0.0025 % SoC with 0.01 % and
+0.005 % beside it to show the grid's convergence. ``--quick``: 5 seeds x 30 episodes, DP at 0.1 % (and 0.2 %)
+SoC, the same report. Every number in the report is computed here and saved in
 ``results.json`` beside it.
 """
 
@@ -32,19 +33,21 @@ TEST_SOCS = (0.3, 0.5, 0.7)
 class Budget:
     episodes: int
     seeds: int
-    dp_step: float
+    dp_step: float  # the yardstick's SoC grid step, the finest of ``dp_refinement``
     # E7's DQN learners, trained in the fused DQN kernel: the priced one (notebook 03's set-up) and, with
     # ``paper_dqn``, the same network on the paper's reward; 0 seeds leaves them out
     dqn_episodes: int = 30
     dqn_seeds: int = 25
     paper_dqn: bool = True
     ecms_rounds: int = 2  # E7's ECMS tuning: rounds of the factor grid (each a whole-cycle simulation per cycle)
+    dp_refinement: tuple[float, ...] = ()  # coarser DP grids solved beside the yardstick's, to show convergence
 
     @classmethod
     def of(cls, quick: bool) -> "Budget":
         if quick:
-            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, dqn_seeds=2, ecms_rounds=1)
-        return cls(episodes=125, seeds=25, dp_step=1e-4)
+            return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, dqn_seeds=2, ecms_rounds=1,
+                       dp_refinement=(2e-3,))
+        return cls(episodes=125, seeds=25, dp_step=2.5e-5, dp_refinement=(1e-4, 5e-5))
 
 
 def paper_study(budget: Budget) -> Study:
@@ -98,17 +101,28 @@ def realtime_traces(result: ConfigResult, cycle: str = "tow1", soc0: float = 0.5
             "total_loss_MJ": (loss.sum(0) / 1000.0).numpy()}
 
 
-def dp_optimum(budget: Budget, progress: bool) -> dict:
-    """DP replayed OEC and end SoC for every cycle and initial SoC of the report."""
-    out = {}
-    socs = torch.tensor(TEST_SOCS, dtype=torch.float64)
+def dp_optimum(budget: Budget, progress: bool) -> tuple[dict, dict]:
+    """DP (charged mode) for every cycle and initial SoC of the report: the yardstick at ``budget.dp_step``
+    (replayed OEC, charged OEC, end SoC, value) and the refinement from the coarser grids down to it."""
+    out, refinement = {}, {}
+    steps = sorted(set(budget.dp_refinement) | {budget.dp_step}, reverse=True)
     for name in ("tow1",) + TEST_CYCLES:
         cycle = ems.cycles.load(name)
-        sol = dp.solve(cycle, soc_step=budget.dp_step, progress=progress)
-        res = simulate(cycle, sol.controller(), socs, record_traces=False)
-        out[name] = {f"{s:g}": {"oec_MJ": float(res.metrics.oec_MJ[i]), "end_soc": float(res.metrics.end_soc[i]),
-                                "value_MJ": sol.optimal_oec_MJ(s)} for i, s in enumerate(TEST_SOCS)}
-    return out
+        refinement[name] = {f"{s:g}": [] for s in TEST_SOCS}
+        for step in steps:
+            sol = dp.solve(cycle, soc_step=step, progress=progress)
+            rep = sol.replay(TEST_SOCS)
+            for i, s in enumerate(TEST_SOCS):
+                refinement[name][f"{s:g}"].append({"soc_step": step, "charged_oec_MJ": float(rep["charged_oec_MJ"][i]),
+                                                   "value_MJ": sol.optimal_oec_MJ(s)})
+            if step == budget.dp_step:
+                out[name] = {f"{s:g}": {"oec_MJ": float(rep["oec_MJ"][i]),
+                                        "charged_oec_MJ": float(rep["charged_oec_MJ"][i]),
+                                        "unmet_demand_kWh": float(rep["unmet_demand_kWh"][i]),
+                                        "end_soc": float(rep["end_soc"][i]), "value_MJ": sol.optimal_oec_MJ(s)}
+                             for i, s in enumerate(TEST_SOCS)}
+            del sol
+    return out, refinement
 
 
 def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engine: str = "auto",
@@ -124,7 +138,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
         results = run_study(study, out_dir / "study", engine=engine, progress=progress, resume=resume)
         t_train = time.perf_counter() - t0
         data = analyse(results, budget)
-        data["dp"] = dp_optimum(budget, progress)
+        data["dp"], data["dp_refinement"] = dp_optimum(budget, progress)
         best = _find(results, learners=("sbd", "exd"), lam="weighted", mu=data["e3"]["best_mu"])
         exd = _find(results, learners=("exd",))
         data["e5"] = {"exd": realtime_traces(exd), "wbd": realtime_traces(best)}
@@ -142,6 +156,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
         data["e7"]["wall_s"] = time.perf_counter() - t_e7
         data["timing_s"] = {"training": t_train, "total": time.perf_counter() - t0}
         data["budget"] = {"episodes": budget.episodes, "seeds": budget.seeds, "dp_soc_step": budget.dp_step,
+                          "dp_refinement": list(budget.dp_refinement),
                           "dqn_episodes": budget.dqn_episodes, "dqn_seeds": budget.dqn_seeds,
                           "ecms_rounds": budget.ecms_rounds, "quick": quick}
         data["environment"] = environment_info()

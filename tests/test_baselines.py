@@ -38,7 +38,7 @@ def test_dp_matches_brute_force_over_every_action_sequence(demand_cycle):
     assert 0 < int(feasible.sum()) < len(seqs)  # the terminal constraint binds
     oec = torch.where(feasible, m.oec_MJ, torch.full_like(m.oec_MJ, float("inf")))
     best = int(oec.argmin())
-    result = dp.solve(cycle, soc_step=1e-7, soc_min=0.275, soc_max=0.29)
+    result = dp.solve(cycle, soc_step=1e-7, soc_min=0.275, soc_max=0.29, terminal_mode="at_least")
     replay = simulate(cycle, result.controller(), soc0, record_traces=True)
     assert float(replay.metrics.oec_MJ[0]) == pytest.approx(float(oec[best]), rel=1e-9)
     assert torch.allclose(replay.traces["egu_power_kw"][:, 0], brute.traces["egu_power_kw"][:, best], atol=1e-9)
@@ -48,7 +48,8 @@ def test_dp_matches_brute_force_over_every_action_sequence(demand_cycle):
 @pytest.fixture(scope="module")
 def dp_tow1():
     c = cycles.load("tow1")
-    return c, {step: dp.solve(c, soc_step=step) for step in (2e-4, 1e-4)}
+    # the constrained DP of earlier releases (the charged yardstick's refinement is in the report)
+    return c, {step: dp.solve(c, soc_step=step, terminal_mode="at_least") for step in (2e-4, 1e-4)}
 
 
 def test_halving_the_dp_grid_step_changes_the_cost_by_less_than_0_1_percent(dp_tow1):
