@@ -8,6 +8,7 @@ import torch
 
 from ems.cycles import Cycle
 from ems.params import TractorParams
+from envs import checks
 from envs.core import CycleStepper
 from envs.gym_registration import GYM_ID
 
@@ -16,7 +17,7 @@ class SeriesHEVGymEnv(gym.Env):
     """One vehicle on one cycle. ``reset(options={"soc0": x, "cycle_offset": k})`` overrides the defaults.
 
     Observation ``[P_dem (kW), SoC]`` (float32); reward the SPEC merit function; ``truncated`` at the
-    cycle's end; ``info`` carries the step's power flows (kW).
+    cycle's end; ``info`` carries the step's power flows (kW). Inputs are checked by :mod:`envs.checks`.
     """
 
     metadata = {"render_modes": []}
@@ -27,8 +28,8 @@ class SeriesHEVGymEnv(gym.Env):
         self.cycle = self.stepper.cycle
         self.params = params
         self.demand_kw = self.stepper.demand_kw
-        self.default_soc0 = float(soc0)
-        self.default_offset = int(cycle_offset)
+        self.default_soc0 = float(checks.soc0_values(soc0)[0])
+        self.default_offset = int(checks.offset_values(cycle_offset)[0])
         high = np.array([params.supervisor.max_demand_kw, 1.0], dtype=np.float32)
         self.observation_space = gym.spaces.Box(low=np.zeros(2, dtype=np.float32), high=high, dtype=np.float32)
         self.action_space = gym.spaces.Discrete(n_levels)
@@ -45,17 +46,17 @@ class SeriesHEVGymEnv(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        options = options or {}
-        self._soc = torch.tensor([float(options.get("soc0", self.default_soc0))], dtype=torch.float64)
+        options = checks.reset_options(options)
+        soc0 = checks.soc0_values(options["soc0"])[0] if "soc0" in options else self.default_soc0
+        offset = checks.offset_values(options["cycle_offset"])[0] if "cycle_offset" in options else self.default_offset
+        self._soc = torch.tensor([float(soc0)], dtype=torch.float64)
         self._soc0 = self._soc.clone()  # the start of the priced reward's SoC reference
-        self._offset = int(options.get("cycle_offset", self.default_offset)) % len(self.cycle)
+        self._offset = int(offset) % len(self.cycle)
         self._k = 0
         return self._obs(), {}
 
     def step(self, action):
-        a = int(action)
-        if not self.action_space.contains(a):
-            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        a = checks.action_index(action, int(self.action_space.n))
         soc = self._soc
         p_dem = self.demand_kw[self._index()].reshape(1)
         ref = (self.stepper.soc_reference(self._soc0, self.stepper.progress_at(self._k, self._offset))

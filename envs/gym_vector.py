@@ -20,20 +20,20 @@ from gymnasium.vector.utils import batch_space
 
 from ems.cycles import Cycle
 from ems.params import TractorParams
+from envs import checks
 from envs.core import CycleStepper
 
 
 class SeriesHEVVectorEnv(VectorEnv):
     """``num_envs`` vehicles on one cycle. ``reset(options={"soc0": x, "cycle_offset": k})`` takes a number or
-    one value per vehicle; ``options["reset_mask"]`` (bool ``[num_envs]``) resets only those vehicles."""
+    one value per vehicle; ``options["reset_mask"]`` (bool ``[num_envs]``) resets only those vehicles. Inputs are
+    checked by :mod:`envs.checks`, as in the single env."""
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, cycle: Cycle | str = "tow1", soc0: float = 0.5, cycle_offset: int = 0,
                  n_levels: int = 11, params: TractorParams = TractorParams(), max_episode_steps: int | None = None):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.num_envs = n = int(num_envs)
+        self.num_envs = n = checks.num_envs(num_envs)
         self.stepper = CycleStepper(cycle, params, n_levels=n_levels, dtype=torch.float64)
         self.cycle = self.stepper.cycle
         self.params = params
@@ -45,11 +45,11 @@ class SeriesHEVVectorEnv(VectorEnv):
         self.single_action_space = gym.spaces.Discrete(n_levels)
         self.observation_space = batch_space(self.single_observation_space, n)
         self.action_space = batch_space(self.single_action_space, n)
-        self.default_soc0 = float(soc0)
-        self.default_offset = int(cycle_offset)
-        self._soc = torch.full((n,), self.default_soc0, dtype=torch.float64)
+        self.default_soc0 = torch.from_numpy(checks.soc0_values(soc0, n))
+        self.default_offset = torch.from_numpy(checks.offset_values(cycle_offset, n))
+        self._soc = self.default_soc0.clone()
         self._soc0 = self._soc.clone()
-        self._offset = torch.full((n,), self.default_offset % len(self.cycle), dtype=torch.long)
+        self._offset = self.default_offset % len(self.cycle)
         self._k = torch.zeros(n, dtype=torch.long)
         self._autoreset = np.zeros(n, dtype=bool)
         self._demand = self.stepper.demand(self._k, self._offset)
@@ -61,19 +61,15 @@ class SeriesHEVVectorEnv(VectorEnv):
         self._bool_keys = tuple(k for k in names if getattr(probe.flow, k).dtype == torch.bool)
         self._float_keys = tuple(k for k in names if k not in self._bool_keys)
 
-    def _per_env(self, value, dtype) -> torch.Tensor:
-        t = torch.as_tensor(np.asarray(value), dtype=dtype).reshape(-1)
-        if t.numel() not in (1, self.num_envs):
-            raise ValueError(f"expected one value or {self.num_envs}, got {t.numel()}")
-        return t.expand(self.num_envs).clone()
-
     def _obs(self) -> np.ndarray:
         self._demand = self.stepper.demand(self._k, self._offset)  # this step's demand, kept for step()
         return torch.stack((self._demand, self._soc), dim=-1).to(torch.float32).numpy()
 
     def _reset_where(self, mask: torch.Tensor, options: dict) -> None:
-        soc0 = self._per_env(options.get("soc0", self.default_soc0), torch.float64)
-        offset = self._per_env(options.get("cycle_offset", self.default_offset), torch.long) % len(self.cycle)
+        n = self.num_envs
+        soc0 = torch.from_numpy(checks.soc0_values(options["soc0"], n)) if "soc0" in options else self.default_soc0
+        offset = (torch.from_numpy(checks.offset_values(options["cycle_offset"], n)) if "cycle_offset" in options
+                  else self.default_offset) % len(self.cycle)
         self._soc = torch.where(mask, soc0, self._soc)
         self._soc0 = torch.where(mask, soc0, self._soc0)  # the start of the priced reward's SoC reference
         self._offset = torch.where(mask, offset, self._offset)
@@ -81,18 +77,16 @@ class SeriesHEVVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        options = dict(options or {})
+        options = checks.reset_options(options, (*checks.RESET_OPTIONS, "reset_mask"))
         mask = options.pop("reset_mask", None)
-        mask = torch.ones(self.num_envs, dtype=torch.bool) if mask is None else self._per_env(mask, torch.bool)
+        mask = (torch.ones(self.num_envs, dtype=torch.bool) if mask is None
+                else torch.from_numpy(checks.mask_values(mask, self.num_envs)))
         self._reset_where(mask, options)
         self._autoreset[mask.numpy()] = False
         return self._obs(), {}
 
     def step(self, actions):
-        a = np.asarray(actions)
-        if a.shape != (self.num_envs,) or a.dtype.kind not in "iu" or (a.size and (a.min() < 0 or a.max() >= self._n)):
-            raise ValueError(f"actions {actions!r} are not in {self.action_space}")
-        action = torch.from_numpy(a.astype(np.int64, copy=False))
+        action = torch.from_numpy(checks.action_indices(actions, self._n, self.num_envs))
         resetting = self._autoreset
         stepping = torch.from_numpy(~resetting)
         p_dem = self._demand

@@ -20,8 +20,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from ems.cycles import Cycle
-from ems.errors import InputError
 from ems.params import TractorParams
+from envs import checks
 from envs.core import CycleStepper
 
 FLOW_KEYS = ("egu_power_kw", "fuel_power_kw", "engine_loss_kw", "batt_power_kw", "batt_chem_power_kw",
@@ -41,6 +41,9 @@ class SeriesHEVEnv(EnvBase):
         params: the tractor's parameters.
         device: torch device of every tensor.
         dtype: float dtype of the physics state (the observation is always float32).
+
+    ``reset(options={"soc0": x, "cycle_offset": k})`` starts the vehicles being reset there instead, for that
+    episode, as in the Gymnasium envs; inputs are checked by :mod:`envs.checks`, with their messages.
     """
 
     batch_locked = True
@@ -48,8 +51,7 @@ class SeriesHEVEnv(EnvBase):
     def __init__(self, num_envs: int = 1, cycle: Cycle | str = "tow1", soc0=0.5, cycle_offset=0, *,
                  n_levels: int = 11, egu_levels=None, params: TractorParams = TractorParams(), device=None,
                  dtype=torch.float32):
-        if num_envs < 1:
-            raise InputError(f"num_envs must be >= 1, got {num_envs}", field="num_envs")
+        num_envs = checks.num_envs(num_envs)
         super().__init__(device=device or "cpu", batch_size=torch.Size([num_envs]))
         self.stepper = CycleStepper(cycle, params, n_levels=n_levels, egu_levels=egu_levels, device=self.device,
                                     dtype=dtype)
@@ -60,6 +62,7 @@ class SeriesHEVEnv(EnvBase):
         self.cycle_steps = self.stepper.cycle_steps
         self.egu_levels_kw = self.stepper.egu_levels_kw
         self.set_initial_conditions(soc0, cycle_offset)
+        self.episode_soc0 = self.soc0.clone()  # each vehicle's SoC at its episode's start: the reward's reference
         self._make_spec()
 
     @property
@@ -72,15 +75,17 @@ class SeriesHEVEnv(EnvBase):
 
     def set_initial_conditions(self, soc0=None, cycle_offset=None) -> None:
         """Initial SoC and cycle offset used by the next resets (per env or broadcast)."""
-        n = self.num_envs
         if soc0 is not None:
-            soc0 = torch.as_tensor(soc0, dtype=self.state_dtype, device=self.device).expand(n).clone()
-            if bool(((soc0 < 0) | (soc0 > 1) | ~torch.isfinite(soc0)).any()):
-                raise InputError("initial SoC must lie in [0, 1]", field="soc0")
-            self.soc0 = soc0
+            self.soc0 = self._soc0_tensor(soc0)
         if cycle_offset is not None:
-            off = torch.as_tensor(cycle_offset, dtype=torch.long, device=self.device).expand(n).clone()
-            self.cycle_offset = off % self.cycle_steps
+            self.cycle_offset = self._offset_tensor(cycle_offset)
+
+    def _soc0_tensor(self, soc0) -> torch.Tensor:
+        return torch.as_tensor(checks.soc0_values(soc0, self.num_envs), dtype=self.state_dtype, device=self.device)
+
+    def _offset_tensor(self, cycle_offset) -> torch.Tensor:
+        off = torch.as_tensor(checks.offset_values(cycle_offset, self.num_envs), device=self.device)
+        return off % self.cycle_steps
 
     def _make_spec(self) -> None:
         b = self.batch_size
@@ -119,12 +124,16 @@ class SeriesHEVEnv(EnvBase):
         p_dem = self.stepper.demand(cycle_step.squeeze(-1), cycle_offset.squeeze(-1))
         return torch.stack([p_dem.float(), soc.squeeze(-1).float()], dim=-1)
 
-    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None, options=None, **kwargs) -> TensorDictBase:
         b = self.batch_size
-        soc = self.soc0.unsqueeze(-1)
+        options = checks.reset_options(options)
+        start = self._soc0_tensor(options["soc0"]) if "soc0" in options else self.soc0
+        soc = start.unsqueeze(-1)
         cycle_step = torch.zeros((*b, 1), dtype=torch.long, device=self.device)
-        offset = self.cycle_offset.unsqueeze(-1)
+        offset = (self._offset_tensor(options["cycle_offset"]) if "cycle_offset" in options
+                  else self.cycle_offset).unsqueeze(-1)
         mask = tensordict.get("_reset", None) if tensordict is not None else None
+        self.episode_soc0 = start.clone() if mask is None else torch.where(mask.reshape(b), start, self.episode_soc0)
         if mask is not None and "soc" in tensordict.keys():
             mask = mask.reshape(*b, 1)
             soc = torch.where(mask, soc, tensordict["soc"])
@@ -155,12 +164,13 @@ class SeriesHEVEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         b = self.batch_size
-        action = tensordict["action"].reshape(b)
+        action = checks.action_tensor(tensordict["action"], self.n_actions).reshape(b)
         soc = tensordict["soc"].reshape(b)
         cycle_step = tensordict["cycle_step"]
         offset = tensordict["cycle_offset"]
         p_dem = self.stepper.demand(cycle_step.reshape(b), offset.reshape(b))
-        ref = (self.stepper.soc_reference(self.soc0, self.stepper.progress_at(cycle_step.reshape(b), offset.reshape(b)))
+        ref = (self.stepper.soc_reference(self.episode_soc0, self.stepper.progress_at(cycle_step.reshape(b),
+                                                                                     offset.reshape(b)))
                if self.stepper.priced else None)
         flow, reward, executed = self.stepper.transition(soc, p_dem, action, ref)
         next_count = cycle_step + 1
