@@ -133,3 +133,67 @@ def test_range_checks_catch_nan_in_derived_demand(monkeypatch):
     with pytest.raises(InputError) as err:
         cycles.parse_csv("time_s,speed_mps\n0,1\n1,2\n2,2\n", source="c.csv", name="c")
     assert err.value.line == 3 and err.value.column == "speed_mps"
+
+
+@pytest.mark.parametrize("cell", ["\uff11", "\u0663", "\u0967.5", "1\u00a0", "\uff10.\uff15", "1\u2007"])
+def test_only_ascii_digits_are_numbers(tmp_path, cell):
+    # Python's float() reads '１' (U+FF11) and other scripts' digits and spaces; a cycle file may not
+    path = tmp_path / "wide.csv"
+    path.write_text(f"time_s,power_demand_kw\n0,1\n1,{cell}\n2,3\n", encoding="utf-8")
+    with pytest.raises(InputError) as err:
+        cycles.load(path)
+    assert (err.value.source, err.value.line, err.value.column) == (str(path), 3, "power_demand_kw")
+    assert "plain decimal number" in str(err.value) and "ASCII" in str(err.value)
+    with pytest.raises(InputError, match="line 2, column 'time_s'"):
+        cycles.parse_csv(f"time_s,power_demand_kw\n{cell},1\n1,2\n", source="c.csv", name="c")
+
+
+def test_a_large_cycle_is_read_whole_and_exactly(tmp_path):
+    rng = np.random.default_rng(3)
+    n = 480_000  # about 8 MiB
+    demand = np.round(rng.uniform(0, 253, n), 6)
+    path = tmp_path / "big.csv"
+    with open(path, "w", newline="") as f:
+        f.write("time_s,power_demand_kw\r\n")
+        f.write("".join(f"{t},{repr(float(d))}\r\n" for t, d in enumerate(demand)))
+    assert path.stat().st_size > 8 * 2**20
+    c = cycles.load(path)
+    assert len(c) == n and np.array_equal(c.time_s, np.arange(n, dtype=np.float64))
+    assert np.array_equal(c.power_demand_kw, demand)  # float() of each cell, to the bit
+    text = path.read_text()  # with '\n' line ends
+    cut = text.rfind("\n", 0, -1) + 1  # the start of the last row
+    with pytest.raises(InputError) as err:  # an empty line before it: the physical lines still count
+        cycles.parse_csv(text[:cut] + f"\n{n},1\n", source="big.csv", name="big")
+    assert err.value.line == n + 2 and err.value.column == "time_s"
+    with pytest.raises(InputError) as err:  # an overflow, found by the fast reader
+        cycles.parse_csv(text[:cut] + f"{n - 1},1e999\n", source="big.csv", name="big")
+    assert err.value.line == n + 1 and "not a finite number" in str(err.value)
+    cut = text.index(f"\n{20_000},") + 1  # what the fast reader declines, the row reader finds (slower: 20 k rows)
+    for bad, words in (("x", "non-numeric"), ("1,2", "expected 2 fields")):
+        with pytest.raises(InputError) as err:
+            cycles.parse_csv(text[:cut] + f"20000,{bad}\n", source="big.csv", name="big")
+        assert err.value.line == 20_002 and words in str(err.value)
+
+CELLS = ["0", "1", "5.", ".5", "+.5e-3", "\f1\v", "1e5", "1E+05", "-0", " 7 ", "\t8", "1e999", "1e", "1.2.3", "+-1",
+         ".", "", " ", "e5", "1 2", "0x10", "1_0", "nan", "inf", "\uff11", "\"3\"", "1,", "250.75", "00012.50"]
+
+
+@pytest.mark.parametrize("cell", CELLS, ids=repr)
+@pytest.mark.parametrize("sep", ["\n", "\r\n", "\n\n"], ids=["lf", "crlf", "empty-lines"])
+def test_the_fast_reader_agrees_with_the_row_reader(cell, sep):
+    # the NumPy path must give the row reader's values, lines and first problem for every cell it takes
+    text = "time_s,power_demand_kw" + sep + sep.join(f"{t},{v}" for t, v in enumerate(["1", cell, "2.5"])) + sep
+
+    def outcome(fast: bool):
+        rows = cycles._rows(text)
+        line, header = next(rows)
+        try:
+            got = cycles._parse_plain(text, header, line, "c") if fast else cycles._parse_rows(rows, header, line, "c")
+        except InputError as exc:
+            return str(exc)
+        return None if got is None else (got[0]["power_demand_kw"].tolist(), got[1].tolist())
+
+    fast, slow = outcome(True), outcome(False)
+    assert fast is None or fast == slow
+    if cell in ("0", "5.", ".5", "+.5e-3", "\f1\v", "1E+05", "-0", " 7 ", "250.75", "1e999"):
+        assert fast is not None  # the fast reader took it

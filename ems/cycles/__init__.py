@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import math
 import re
 from dataclasses import dataclass
@@ -107,46 +108,29 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
     """Parse and validate the text of a cycle CSV file (see the module docstring for the formats)."""
     if text.startswith("\ufeff"):  # a UTF-8 byte-order mark (spreadsheet exports): not part of the header
         text = text[1:]
-    rows = list(csv.reader(io.StringIO(text)))
-    # keep physical line numbers: csv.reader yields one row per line for these simple files
-    numbered = [(i + 1, row) for i, row in enumerate(rows) if row and any(cell.strip() for cell in row)]
-    if not numbered:
+    rows = _rows(text)
+    first = next(rows, None)
+    if first is None:
         raise InputError("empty file: expected a header row", source=source, line=1)
-    header_line, header = numbered[0]
+    header_line, header = first
     header = [h.strip() for h in header]
     columns = _check_header(header, source, header_line)
-    data = numbered[1:]
-    if len(data) < 2:
-        raise InputError("a cycle needs at least two data rows", source=source, line=header_line + 1)
-
-    values = {c: np.empty(len(data), dtype=np.float64) for c in header}
-    for k, (line, row) in enumerate(data):
-        if len(row) != len(header):
-            raise InputError(f"expected {len(header)} fields ({','.join(header)}), found {len(row)}",
-                             source=source, line=line)
-        for col, cell in zip(header, row):
-            if not _PLAIN_NUMBER.fullmatch(cell):  # Python's float() also reads '1_0', 'nan', 'infinity'
-                if cell.strip().lower().lstrip("+-") in ("nan", "inf", "infinity"):
-                    raise InputError(f"value {cell.strip()!r} is not a finite number", source=source, line=line,
-                                     column=col)
-                raise InputError(f"non-numeric value {cell.strip()!r} (expected a plain decimal number)",
-                                 source=source, line=line, column=col)
-            v = float(cell)
-            if not math.isfinite(v):
-                raise InputError(f"value {cell.strip()!r} is not a finite number", source=source, line=line,
-                                 column=col)
-            values[col][k] = v
-    lines = [line for line, _ in data]
+    plain = _parse_plain(text, header, header_line, source)
+    if plain is not None:
+        values, lines = plain
+    else:
+        values, lines = _parse_rows(rows, header, header_line, source)
 
     time_s = values["time_s"]
     if abs(time_s[0]) > 1e-9:
-        raise InputError(f"time must start at 0, found {time_s[0]:g}", source=source, line=lines[0], column="time_s")
+        raise InputError(f"time must start at 0, found {time_s[0]:g}", source=source, line=int(lines[0]),
+                         column="time_s")
     steps = np.diff(time_s)
     bad = np.flatnonzero(np.abs(steps - dt_s) > 1e-6 * max(dt_s, 1.0))
     if bad.size:
         k = int(bad[0]) + 1
         raise InputError(f"time must rise by the step of {dt_s:g} s, found {time_s[k - 1]:g} -> {time_s[k]:g}",
-                         source=source, line=lines[k], column="time_s")
+                         source=source, line=int(lines[k]), column="time_s")
 
     max_kw = supervisor.max_demand_kw
     if columns == "demand":
@@ -170,16 +154,105 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
         raise InputError(
             f"speed {speed[k]:g} m/s (from {speed[k - 1] if k else speed[k]:g}) implies a DC-link demand of "
             f"{demand[k]:.1f} kW, outside [0, {max_kw:g}] kW",
-            source=source, line=lines[k], column="speed_mps",
+            source=source, line=int(lines[k]), column="speed_mps",
         )
     return Cycle(name=name, time_s=time_s, power_demand_kw=demand, dt_s=dt_s, speed_mps=speed, towed_mass_kg=towed,
                  grade_pct=grade, source=source)
 
 
-_PLAIN_NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*")
+# ASCII only: in a str pattern `\d` and `\s` also match other scripts' digits and spaces, which float() reads
+_PLAIN_NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*", re.ASCII)
+# the bytes of a file the fast path reads: numbers, commas, blanks and line ends, no quote, letter but e or '\r'
+_PLAIN_BYTES = b"0123456789.eE+-, \t\f\v\n"
 MAX_CYCLE_FILE_BYTES = 64 * MiB  # [decision] about 3 M rows of `time_s,power_demand_kw`: 5 weeks at 1 s
 MAX_SPEED_MPS = 50.0  # [decision] 180 km/h: far above any towing tractor, below any overflow of the physics
 MAX_TOWED_MASS_KG = 1.0e6  # [decision] 1000 t: above the heaviest aircraft (about 640 t)
+
+
+def _rows(text: str):
+    """``(line, cells)`` of each row with a non-blank cell, read lazily; the line is the physical one, as
+    ``csv.reader`` yields one row per line for these simple files."""
+    for i, row in enumerate(csv.reader(io.StringIO(text))):
+        if row and any(cell.strip() for cell in row):
+            yield i + 1, row
+
+
+def _parse_rows(rows, header: list[str], header_line: int, source: str) -> tuple[dict, np.ndarray]:
+    """The data rows read one by one in Python: every file the fast path declines, and the first problem of each."""
+    head = list(itertools.islice(rows, 2))
+    if len(head) < 2:
+        raise InputError("a cycle needs at least two data rows", source=source, line=header_line + 1)
+    columns: list[list[float]] = [[] for _ in header]
+    lines = []
+    for line, row in itertools.chain(head, rows):
+        for column, v in zip(columns, _row_values(row, header, line, source)):
+            column.append(v)
+        lines.append(line)
+    return ({c: np.array(v, dtype=np.float64) for c, v in zip(header, columns)}, np.array(lines, dtype=np.int64))
+
+
+def _row_values(row: list[str], header: list[str], line: int, source: str) -> list[float]:
+    if len(row) != len(header):
+        raise InputError(f"expected {len(header)} fields ({','.join(header)}), found {len(row)}", source=source,
+                         line=line)
+    out = []
+    for col, cell in zip(header, row):
+        if not _PLAIN_NUMBER.fullmatch(cell):  # Python's float() also reads '1_0', 'nan', 'infinity', '\uff11'
+            if cell.strip().lower().lstrip("+-") in ("nan", "inf", "infinity"):
+                raise InputError(f"value {cell.strip()!r} is not a finite number", source=source, line=line,
+                                 column=col)
+            if not cell.isascii():
+                raise InputError(f"non-ASCII value {cell.strip()!r} (expected a plain decimal number, digits 0-9)",
+                                 source=source, line=line, column=col)
+            raise InputError(f"non-numeric value {cell.strip()!r} (expected a plain decimal number)",
+                             source=source, line=line, column=col)
+        v = float(cell)
+        if not math.isfinite(v):
+            raise InputError(f"value {cell.strip()!r} is not a finite number", source=source, line=line, column=col)
+        out.append(v)
+    return out
+
+
+def _parse_plain(text: str, header: list[str], header_line: int, source: str) -> tuple[dict, np.ndarray] | None:
+    """The data rows parsed by NumPy (in C, ~0.05 s a MiB) when the text after the header holds only ASCII numbers,
+    commas, blanks and line ends; ``None`` where the row reader must decide (any other byte, a blank line that is
+    not empty, a malformed number): it gives the same values and reports the first problem."""
+    if not text.isascii() or '"' in text:
+        return None
+    end = -1
+    for _ in range(header_line):
+        end = text.find("\n", end + 1)
+        if end < 0:
+            return None
+    body = text[end + 1:]
+    if "\r" in body:
+        body = body.replace("\r\n", "\n")
+        if "\r" in body:
+            return None
+    if body.encode("ascii").translate(None, _PLAIN_BYTES):
+        return None
+    core = body.rstrip("\n")
+    n = core.count("\n") + 1 if core else 0
+    if n < 2:
+        return None
+    try:  # NumPy reads exactly the plain numbers among these bytes, as float() does (tested); it skips empty lines
+        table = np.loadtxt(io.StringIO(core), delimiter=",", comments=None, dtype=np.float64, ndmin=2)
+    except ValueError:
+        return None
+    if table.shape[0] < 2 or table.shape[1] != len(header):
+        return None
+    if table.shape[0] == n:
+        lines = np.arange(header_line + 1, header_line + 1 + n, dtype=np.int64)
+    else:
+        lines = np.array([i for i, s in enumerate(core.split("\n"), header_line + 1) if s], dtype=np.int64)
+        if len(lines) != table.shape[0]:
+            return None
+    finite = np.isfinite(table).all(axis=1)
+    if not finite.all():  # an overflow such as 1e999: the row reader names it
+        line = int(lines[int(np.argmin(finite))])
+        _row_values(core.split("\n")[line - header_line - 1].split(","), header, line, source)
+        return None
+    return {c: np.ascontiguousarray(table[:, j]) for j, c in enumerate(header)}, lines
 
 
 def _check_header(header: list[str], source: str, line: int) -> str:
@@ -202,13 +275,14 @@ def _check_header(header: list[str], source: str, line: int) -> str:
     return kind
 
 
-def _check_range(values: np.ndarray, low: float, high: float, column: str, unit: str, lines: list[int],
+def _check_range(values: np.ndarray, low: float, high: float, column: str, unit: str, lines: np.ndarray,
                  source: str) -> None:
     bad = np.flatnonzero(~((values >= low) & (values <= high)))  # NaN-safe
     if bad.size:
         k = int(bad[0])
         bound = f"[{low:g}, {high:g}]" if math.isfinite(high) else f">= {low:g}"
-        raise InputError(f"value {values[k]:g} {unit} outside {bound}", source=source, line=lines[k], column=column)
+        raise InputError(f"value {values[k]:g} {unit} outside {bound}", source=source, line=int(lines[k]),
+                         column=column)
 
 
 def _with_dt(vehicle: VehicleParams, dt_s: float) -> VehicleParams:
