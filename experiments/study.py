@@ -66,7 +66,7 @@ def read_document(path: str | Path, what: str = "study file") -> dict:
         if path.suffix.lower() == ".toml":
             data = tomllib.loads(text)
         elif path.suffix.lower() in (".yaml", ".yml"):
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_UniqueKeyLoader)
         else:
             raise InputError(f"expected a .toml, .yaml or .yml {what}", source=src)
     except RecursionError:
@@ -74,6 +74,9 @@ def read_document(path: str | Path, what: str = "study file") -> dict:
                          source=src) from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"not valid TOML ({exc})", source=src) from None
+    except _DuplicateKey as exc:
+        raise InputError("duplicate key: a table sets each key once", source=src, line=exc.line,
+                         field=exc.key) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         raise InputError(f"not valid YAML ({getattr(exc, 'problem', None) or exc.__class__.__name__})", source=src,
@@ -82,6 +85,31 @@ def read_document(path: str | Path, what: str = "study file") -> dict:
     if depth > MAX_STUDY_DEPTH:
         raise InputError(f"nested {depth} levels deep; a {what} needs {MAX_STUDY_DEPTH} at most", source=src)
     return data
+
+
+class _DuplicateKey(Exception):
+    def __init__(self, key, line: int):
+        self.key, self.line = str(key), line
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (``safe_load`` keeps the last silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *base` merges, and may be overridden
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    repeated = key in seen
+                except TypeError:  # an unhashable key: the base class names it
+                    break
+                if repeated:
+                    raise _DuplicateKey(key, key_node.start_mark.line + 1)
+                seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 def load_study(path: str | Path) -> Study:
@@ -96,6 +124,10 @@ def load_train_config(path: str | Path) -> dict:
     if not isinstance(data, dict):
         raise InputError("expected a table of configuration fields", source=str(path))
     if {"study", "base", "grid"} & set(data):
+        for key in data:
+            if key not in ("study", "base", "grid"):  # it would be ignored, or lose to base's value
+                raise InputError("a field beside the study tables (study, base, grid); put it in base",
+                                 source=str(path), field=str(key))
         if data.get("grid"):
             raise InputError("a grid trains many configurations: use ems sweep --config; ems train takes one",
                              source=str(path), field="grid")

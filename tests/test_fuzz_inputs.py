@@ -8,13 +8,14 @@ import math
 import tempfile
 from pathlib import Path
 
+import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ems.errors import InputError
 from experiments.cli import main
-from experiments.study import load_study
+from experiments.study import load_study, load_train_config
 
 TOKENS = st.sampled_from(["0", "1", "2", "-1", "3.5", "nan", "inf", "-inf", "abc", "", " ", "1e9", "250", "300",
                           "8.9", "0.0", "1,2", "\"x\"", "NaN", "1e-3"])
@@ -114,3 +115,50 @@ def test_broken_toml_and_yaml_name_the_file(tmp_path):
     grid.write_text('[base]\nlearners = ["sbd", "exd"]\n[grid]\nmu = [0.5, 1.5]\n')
     rc, _, err = _run(["sweep", "--config", str(grid)])
     assert rc == 2 and "field 'grid.mu'" in err
+
+
+DUPLICATES = {
+    "a table twice": ("study: {seeds: 2}\nbase: {lam: weighted}\nbase: {lam: maximum}\n", 3, "base"),
+    "a field twice": ("base:\n  learners: [sbd, exd]\n  mu: 0.2\n  mu: 0.8\n", 4, "mu"),
+    "a study key twice": ("study:\n  seeds: 2\n  seeds: 3\n", 3, "seeds"),
+}
+
+
+@pytest.mark.parametrize("case", DUPLICATES, ids=list(DUPLICATES))
+def test_a_key_given_twice_in_yaml_is_refused_naming_it(tmp_path, case):
+    # PyYAML's safe_load keeps the last of two equal keys without a word; TOML refuses them itself
+    text, line, key = DUPLICATES[case]
+    path = tmp_path / "dup.yaml"
+    path.write_text(text)
+    for load in (load_study, load_train_config):
+        with pytest.raises(InputError) as err:
+            load(path)
+        assert (err.value.source, err.value.line, err.value.field) == (str(path), line, key)
+        assert "duplicate key" in str(err.value)
+    rc, _, err = _run(["sweep", "--config", str(path), "--out", str(tmp_path / "o"), "--quiet"])
+    assert rc == 2 and err.count("\n") == 1 and f"field '{key}'" in err
+
+
+def test_a_flat_config_with_a_key_twice_and_yaml_merges(tmp_path):
+    path = tmp_path / "train.yml"
+    path.write_text("episodes: 3\nlearners: [exd]\nepisodes: 5\n")
+    with pytest.raises(InputError, match=r"line 3, field 'episodes': duplicate key"):
+        load_train_config(path)
+    path.write_text("base: {<<: {episodes: 3, mu: 0.2}, episodes: 4}\n")  # a merge key's values may be overridden
+    assert load_train_config(path) == {"episodes": 4, "mu": 0.2}
+
+
+@pytest.mark.parametrize("name, text", [
+    ("beside.yaml", "episodes: 3\nbase:\n  episodes: 5\n"),
+    ("beside.yaml", "base:\n  learners: [exd]\nepisodes: 3\n"),
+    ("beside.toml", "episodes = 3\n[base]\nepisodes = 5\n"),
+])
+def test_a_flat_field_beside_the_base_table_is_refused(tmp_path, name, text):
+    # ems train reads base alone from a study file: a field beside it was silently dropped
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_train_config(path)
+    assert err.value.field == "episodes" and "put it in base" in str(err.value)
+    rc, _, err = _run(["train", "--config", str(path), "--out", str(tmp_path / "o")])
+    assert rc == 2 and err.count("\n") == 1 and "field 'episodes'" in err
