@@ -13,7 +13,7 @@ Terminal modes:
   (:func:`ems.metrics.shortfall_charge_kJ`, zero above it) and unmet demand costs the fuel that would have
   delivered it at the EGU's best efficiency, so DP and every controller are scored by the same function and no
   controller over the same EGU levels can end cheaper by falling short. The cost-to-go of every stage is kept
-  (``[T + 1, N]``), and :class:`DPController` replays by one-step lookahead on it: at the vehicle's own SoC it
+  (``[T + 1, N]``), and :class:`~ems.dp_replay.DPController` replays by one-step lookahead on it: at the vehicle's own SoC it
   takes the action minimizing the stage cost plus the interpolated cost-to-go of the next SoC, which removes the
   nearest-grid-point error of a policy-table replay.
 * ``at_least`` / ``equal`` (the constrained DP of earlier releases): ``SoC_T >= target`` or
@@ -38,7 +38,6 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from ems.controllers import ControlInput
 from ems.cycles import Cycle
 from ems.errors import InputError
 from ems.resources import Need, require
@@ -70,7 +69,7 @@ class DPResult:
     cost_to_go_kJ: Tensor | None = None  # [T + 1, N] float64, the ``charged`` mode's cost-to-go of every stage
     unmet_kJ_per_kW: float = UNMET_PENALTY_KJ_PER_KW  # the stage cost of 1 kW unmet for one step
     guard_split: int = -1  # grid points below the guard's threshold, read apart from the rest (``_interp``)
-    demand_kw: Tensor | None = None  # [T] float64 on the CPU, the cycle's demand (for ``replay_charged_MJ``)
+    demand_kw: Tensor | None = None  # [T] float64 on the CPU, the cycle's demand (for :func:`ems.dp_replay.replay`)
 
     def optimal_oec_MJ(self, soc0: float) -> float:
         """Optimal objective (MJ) from ``soc0``, by interpolation of the stage-0 cost-to-go: the charged OEC in the
@@ -80,24 +79,17 @@ class DPResult:
         value = float(j[0])
         return math.inf if value >= INFEASIBLE / 10 else value / 1000.0
 
-    def controller(self) -> "DPController":
+    def controller(self):
+        """A :class:`~ems.dp_replay.DPController` replaying this solution."""
+        from ems.dp_replay import DPController
+
         return DPController(self)
 
     def replay(self, soc0) -> dict[str, np.ndarray]:
-        """The ``charged`` mode's replay from each ``soc0`` without the simulator: ``charged_oec_MJ``, ``oec_MJ``,
-        ``unmet_demand_kWh`` and ``end_soc`` per start, from the lookahead kernel's own transitions (what
-        ``simulate(cycle, self.controller(), soc0)`` reports, to summation rounding; tested)."""
-        if self.cost_to_go_kJ is None:
-            raise ValueError("DPResult.replay needs the charged mode's cost-to-go")
-        soc = np.array(soc0, dtype=np.float64).reshape(-1).copy()
-        stage_sum, unmet_sum = np.zeros_like(soc), np.zeros_like(soc)
-        with compile_notice("the DP replay kernel", _replay_kernel):
-            _replay_kernel(soc, stage_sum, unmet_sum, self.demand_kw.numpy(), *lookahead_args(self))
-        terminal = shortfall_charge_kJ(torch.from_numpy(soc), self.params).numpy()
-        dt = self.params.vehicle.dt_s
-        return {"charged_oec_MJ": (stage_sum + terminal) / 1000.0,
-                "oec_MJ": (stage_sum - self.unmet_kJ_per_kW * unmet_sum) / 1000.0,
-                "unmet_demand_kWh": unmet_sum * dt / 3600.0, "end_soc": soc}
+        """The ``charged`` mode's replay from each ``soc0`` without the simulator (:func:`ems.dp_replay.replay`)."""
+        from ems.dp_replay import replay
+
+        return replay(self, soc0)
 
 
 def _interp(values: Tensor, soc: Tensor, soc_min: float, step: float, split: int = -1,
@@ -358,136 +350,3 @@ def _backward_kernel(j, policy, hist, record, demand, start, stop, grid, ocv, re
         j[:] = j_new
         if record:
             hist[t, :] = j_new
-
-
-class DPController:
-    """Replays a DP solution: by one-step lookahead on the cost-to-go where the result keeps it (``charged``),
-    else the policy table's action at the grid point nearest to the vehicle's SoC."""
-
-    def __init__(self, result: DPResult):
-        self.result = result
-        self.name = f"dp:{result.soc_step:g}"
-        self._lookahead_args: tuple | None = None
-
-    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
-        pass
-
-    def __call__(self, obs: ControlInput) -> Tensor:
-        if self.result.cost_to_go_kJ is not None:
-            return self._lookahead(obs)
-        r = self.result
-        n = r.soc_grid.numel()
-        dev = r.policy.device
-        soc = obs.soc.to(device=dev, dtype=r.soc_grid.dtype)
-        idx = ((soc - r.soc_min) / r.soc_step).round().clamp(0, n - 1).long()
-        t = obs.step.to(dev).clamp(max=r.policy.shape[0] - 1)
-        action = r.policy[t, idx].long()
-        return r.levels_kw[action].to(device=obs.soc.device, dtype=obs.soc.dtype)
-
-    def _lookahead(self, obs: ControlInput) -> Tensor:
-        """The level minimizing the stage cost plus the interpolated cost-to-go of the next SoC, at the vehicle's own
-        SoC (:func:`_lookahead_kernel`, the recursion's own transition)."""
-        if self._lookahead_args is None:
-            self._lookahead_args = lookahead_args(self.result)
-        soc = obs.soc.detach().to(device="cpu", dtype=torch.float64).reshape(-1).numpy()
-        demand = obs.power_demand_kw.detach().to(device="cpu", dtype=torch.float64).reshape(-1).numpy()
-        t = obs.step.detach().to("cpu").reshape(-1).numpy().astype(np.int64)
-        actions = np.empty(soc.shape[0], dtype=np.int64)
-        with compile_notice("the DP replay kernel", _lookahead_kernel):
-            _lookahead_kernel(soc, demand, t, *self._lookahead_args, actions)
-        levels = self.result.levels_kw.to("cpu")[torch.from_numpy(actions)]
-        return levels.to(device=obs.soc.device, dtype=obs.soc.dtype)
-
-
-def lookahead_args(r: DPResult) -> tuple:
-    """The arrays :func:`_lookahead_kernel` reads after its per-step inputs: the cost-to-go, the levels, the cell
-    tables, the constants of :func:`_transition`."""
-    p = r.params
-    pt = Powertrain(p, dtype=torch.float64)
-    ocv_pts, res_pts = pt.cell_table_points()
-    n = r.soc_grid.numel()
-    consts = np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
-                       p.battery.n_cells / 1000.0, p.vehicle.dt_s, pt.cell_capacity_As, p.egu.fuel_b2_per_kw,
-                       p.egu.fuel_b1, p.egu.fuel_b0_kw, r.soc_min, r.soc_step, r.unmet_kJ_per_kW, INFEASIBLE, n,
-                       r.guard_split, p.supervisor.soc_ref], dtype=np.float64)
-    cell = np.array([p.battery.max_discharge_c_rate * p.battery.cell_capacity_Ah,
-                     p.battery.max_charge_c_rate * p.battery.cell_capacity_Ah], dtype=np.float64)
-    return (r.cost_to_go_kJ.detach().to("cpu").numpy(), r.levels_kw.detach().to("cpu").double().numpy(),
-            ocv_pts.numpy(), res_pts.numpy(), cell, consts)
-
-
-@nb.njit(cache=True, nogil=True)
-def _point_tables(soc, ocv_pts, res_pts, cell, c, out):
-    """Cell voltage and resistance, pack power limits and the guard at one SoC into ``out[0..5]`` (as
-    :meth:`ems.physics.Powertrain.cell_tables`, :meth:`~ems.physics.Powertrain.pack_power_limits_kw` and the guard
-    of :meth:`~ems.physics.Powertrain.step`, operation for operation in float64)."""
-    m = ocv_pts.shape[0] - 1
-    x = min(max(soc, 0.0), 1.0) * m
-    fi = min(np.floor(x), m - 1.0)
-    f = x - fi
-    i = np.int64(fi)
-    ocv = ocv_pts[i] + f * (ocv_pts[i + 1] - ocv_pts[i])
-    res = res_pts[i] + f * (res_pts[i + 1] - res_pts[i])
-    dt, cap, scale = c[4], c[5], c[3]
-    i_dis = min((max(soc, 0.0) * cap) / dt, cell[0])
-    i_dis = min(i_dis, ocv / (2.0 * res))
-    i_chg = min((max(1.0 - soc, 0.0) * cap) / dt, cell[1])
-    out[0], out[1] = soc, ocv
-    out[2] = res
-    out[3] = (ocv * i_dis - (res * i_dis) * i_dis) * scale
-    out[4] = (ocv * i_chg + (res * i_chg) * i_chg) * scale
-    out[5] = 1.0 if soc < c[15] else 0.0
-
-
-@nb.njit(cache=True, nogil=True)
-def _lookahead_kernel(soc, demand, step, history, levels, ocv_pts, res_pts, cell, c, actions):
-    """Per vehicle, the first action minimizing :func:`_transition`'s stage cost plus the cost-to-go of stage
-    ``step + 1`` read as the recursion reads it; twin of the recursion's inner loop at an off-grid SoC."""
-    infeasible = c[12]
-    strict = c[14] >= 0.0
-    last = history.shape[0] - 2
-    tab = np.empty(6)
-    for b in range(soc.shape[0]):
-        _point_tables(soc[b], ocv_pts, res_pts, cell, c, tab)
-        row = history[min(step[b], last) + 1]
-        best = np.inf
-        arg = 0
-        for a in range(levels.shape[0]):
-            stage, inside, k, f, _, _ = _transition(0, levels[a], demand[b], tab[0:1], tab[1:2], tab[2:3], tab[3:4],
-                                                 tab[4:5], tab[5:6], c)
-            v = _read(row, k, f, infeasible, strict) if inside else infeasible
-            total = stage + v
-            if total < best:
-                best = total
-                arg = a
-        actions[b] = arg
-
-
-@nb.njit(cache=True, nogil=True)
-def _replay_kernel(soc, stage_sum, unmet_sum, demand, history, levels, ocv_pts, res_pts, cell, c):
-    """:func:`_lookahead_kernel`'s choice at every step of the cycle for each vehicle, stepping its SoC and adding
-    the chosen transition's stage cost (kJ) into ``stage_sum`` and its unmet demand (kW) into ``unmet_sum``;
-    ``soc`` ends as the end SoC."""
-    infeasible = c[12]
-    strict = c[14] >= 0.0
-    tab = np.empty(6)
-    for b in range(soc.shape[0]):
-        for t in range(demand.shape[0]):
-            _point_tables(soc[b], ocv_pts, res_pts, cell, c, tab)
-            row = history[t + 1]
-            best = np.inf
-            best_stage = 0.0
-            best_soc = soc[b]
-            best_unmet = 0.0
-            for a in range(levels.shape[0]):
-                stage, inside, k, f, soc_next, unmet = _transition(0, levels[a], demand[t], tab[0:1], tab[1:2],
-                                                                   tab[2:3], tab[3:4], tab[4:5], tab[5:6], c)
-                v = _read(row, k, f, infeasible, strict) if inside else infeasible
-                if stage + v < best:
-                    best = stage + v
-                    best_stage = stage
-                    best_soc = soc_next
-                    best_unmet = unmet
-            stage_sum[b] += best_stage
-            unmet_sum[b] += best_unmet
-            soc[b] = best_soc

@@ -313,8 +313,8 @@ def write_report(out: Path, data: dict, results) -> None:
         "",
         md_table(["cycle", "SoC0", "DP charged OEC (MJ)", "DP OEC (MJ)", "DP end SoC (%)", "DP unmet (kWh)",
                   "DP value (MJ)"],
-                 [[c, f"{100 * float(s):.0f} %", f"{v['charged_oec_MJ']:.3f}", f"{v['oec_MJ']:.2f}", pct(v["end_soc"]),
-                   f"{v['unmet_demand_kWh']:.3f}", f"{v['value_MJ']:.3f}"]
+                 [[c, f"{100 * float(s):.0f} %", _opt(v, "charged_oec_MJ"), f"{v['oec_MJ']:.2f}", pct(v["end_soc"]),
+                   _opt(v, "unmet_demand_kWh"), _opt(v, "value_MJ")]
                   for c, d in data["dp"].items() for s, v in d.items()]),
         "",
         *refinement_lines(data),
@@ -332,6 +332,11 @@ def write_report(out: Path, data: dict, results) -> None:
                                  for n in ("exd", "sbd", "rbd")}
     atomic_write_json(out / "results.json", _plain(results_json))
     atomic_write_text(out / "report.md", "\n".join(lines))
+
+
+def _opt(row: dict, key: str) -> str:
+    """``row[key]`` to three decimals, or "-" where a caller's DP rows leave it out (notebook 02's)."""
+    return f"{row[key]:.3f}" if key in row else "-"
 
 
 def refinement_lines(data: dict) -> list[str]:

@@ -30,7 +30,7 @@ def main() -> int:
     # one run of one episode, and a DP on a 1 % SoC grid: well under a second each once compiled
     Trainer(RunBatch.build([TrainConfig(learners=("sbd", "exd"), episodes=1, cycle="tow1")], [0]),
             engine="fused").train_episode()
-    dp.solve(cycle, soc_step=1e-2, engine="fused")
+    dp.solve(cycle, soc_step=1e-2, engine="fused").replay([0.5])  # the recursion, then the replay's kernel
     # the DQN kernel, on a mixed ensemble (the same machine code serves every DQN set-up)
     Trainer(RunBatch.build([TrainConfig(learners=("sbd", "dqn"), episodes=1, cycle="tow1", dqn_hidden=(8,))], [0]),
             engine="fused").train_episode()
