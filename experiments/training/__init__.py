@@ -14,18 +14,24 @@ One module per job:
 * :mod:`~experiments.training.interrupt`: Ctrl-C at an episode boundary;
 * :mod:`~experiments.training.preflight`: the memory estimate checked before any work;
 * :mod:`~experiments.training.io`: atomic writes and strict JSON.
+
+The names below are imported on first use, so that reading :mod:`~experiments.training.config` (the command
+line's parser does, for ``ems train``'s flags) loads neither torch nor the learners.
 """
 
-from experiments.training.batch import RunBatch
-from experiments.training.checkpoint import CHECKPOINT_FORMAT, RNG_SCHEME, save_checkpoint
-from experiments.training.config import BATCH_KEYS, DTYPES, ENGINES, MAX_SEED, TrainConfig, config_labels, learner_kind
-from experiments.training.loop import train
-from experiments.training.policy_files import (learner_weights, load_policy_file, save_ensemble_policy, save_policy,
-                                               save_tabular_policy)
-from experiments.training.results import EPISODE_KEYS, TrainResult, dump_json, environment_info, summary_lines
-from experiments.training.run_folder import RUN_MARKER, RunLock
-from experiments.training.tensorboard_log import TensorBoardLog
-from experiments.training.trainer import Trainer, frozen_trainer, state_grid, tabular_policy, tractor_params
+_LAZY = {
+    "RunBatch": "batch",
+    **dict.fromkeys(("CHECKPOINT_FORMAT", "RNG_SCHEME", "save_checkpoint"), "checkpoint"),
+    **dict.fromkeys(("BATCH_KEYS", "DTYPES", "ENGINES", "MAX_SEED", "TrainConfig", "config_labels", "learner_kind"),
+                    "config"),
+    "train": "loop",
+    **dict.fromkeys(("learner_weights", "load_policy_file", "save_ensemble_policy", "save_policy",
+                     "save_tabular_policy"), "policy_files"),
+    **dict.fromkeys(("EPISODE_KEYS", "TrainResult", "dump_json", "environment_info", "summary_lines"), "results"),
+    **dict.fromkeys(("RUN_MARKER", "RunLock"), "run_folder"),
+    "TensorBoardLog": "tensorboard_log",
+    **dict.fromkeys(("Trainer", "frozen_trainer", "state_grid", "tabular_policy", "tractor_params"), "trainer"),
+}
 
 __all__ = ["BATCH_KEYS", "CHECKPOINT_FORMAT", "DTYPES", "ENGINES", "EPISODE_KEYS", "MAX_SEED", "RNG_SCHEME",
            "RUN_MARKER", "RunBatch", "RunLock", "TensorBoardLog", "TrainConfig", "TrainResult", "Trainer",
@@ -33,3 +39,17 @@ __all__ = ["BATCH_KEYS", "CHECKPOINT_FORMAT", "DTYPES", "ENGINES", "EPISODE_KEYS
            "load_policy_file", "save_ensemble_policy",
            "save_checkpoint", "save_policy", "save_tabular_policy", "state_grid", "summary_lines", "tabular_policy",
            "tractor_params", "train"]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -4,27 +4,30 @@ Every field is declared once, below: default, help, section, constraint, command
 batch must share it (:func:`experiments.training.fields.setting`). The validator, ``ems train``'s flags (and
 their ``--help``), ``BATCH_KEYS`` and the DQN's settings are all derived from these declarations. On disk
 (``config.json``, checkpoints, study files) a configuration stays one flat table of these names.
+
+The module loads no torch (the learners' modules are imported where they are used, ``DTYPES`` on first use):
+the command line's parser reads these declarations, and ``ems train --help`` must not wait for torch.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
-
-import torch
+from typing import TYPE_CHECKING
 
 from agents.dqn_settings import DQNSettings
-from agents.lam import LamMethod
-from agents.schedules import ScheduleSpec
 from ems.errors import InputError
 from experiments.training.fields import PROBABILITY, OneOf, Range, at_least, check_field, setting
+
+if TYPE_CHECKING:
+    from agents.schedules import ScheduleSpec
 
 # how a batch is trained: the fused Numba kernel, the general tensor pipeline (eager or under torch.compile),
 # or auto (the kernel when it can run the configuration)
 ENGINES = ("auto", "fused", "general", "compiled")
 
 MAX_SEED = 2**32
-DTYPES = {"float32": torch.float32, "float64": torch.float64}
+DTYPE_NAMES = ("float32", "float64")  # DTYPES maps them to torch dtypes (module __getattr__)
 DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # fields beyond the paper's set-up: left out of to_dict() at their defaults, so that the paper's configurations,
 # their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
@@ -110,7 +113,7 @@ class TrainConfig:
                            check=OneOf("linear", "distance", "constant"), batch=True)
     # --- numerics ---
     dtype: str = setting("float32", "float dtype of the physics and the Q-tables", section="numerics",
-                         check=OneOf(*DTYPES), batch=True)
+                         check=OneOf(*DTYPE_NAMES), batch=True)
     # --- DQN learners (the settings of agents.dqn.DQNSettings, whose defaults these are) ---
     dqn_hidden: tuple[int, ...] = setting(DQN.hidden, "hidden layer widths of the Q-network (none: linear)",
                                           section="dqn", dqn="hidden", batch=True)
@@ -176,6 +179,8 @@ class TrainConfig:
         return "dqn" in self.learner_kinds
 
     def schedule_specs(self) -> list[ScheduleSpec]:
+        from agents.schedules import ScheduleSpec
+
         extra = dict(alpha1=self.alpha1, step_factor=self.sbd_factor, step_episodes=self.sbd_episodes,
                      reciprocal_decay=self.rbd_decay)
         out = []
@@ -185,6 +190,8 @@ class TrainConfig:
         return out
 
     def lr_spec(self) -> ScheduleSpec:
+        from agents.schedules import ScheduleSpec
+
         if self.lr_schedule == "constant":
             return ScheduleSpec(kind="constant", value=self.lr)
         return replace(ScheduleSpec.parse(self.lr_schedule), alpha1=self.lr, step_factor=self.sbd_factor,
@@ -206,6 +213,9 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Each field's declared kind and constraint, then the rules between fields."""
+        from agents.lam import LamMethod
+        from agents.schedules import ScheduleSpec
+
         def bad(name, message):
             raise InputError(message, field=name)
 
@@ -269,8 +279,9 @@ class TrainConfig:
         return f"{names} {self.lam}"
 
 
-
 def _check_learners(names: tuple[str, ...]) -> str | None:
+    from agents.schedules import ScheduleSpec
+
     if not names:
         return "at least one learner is needed"
     for name in names:
@@ -300,3 +311,12 @@ def config_labels(configs: list[TrainConfig]) -> list[str]:
         for i, d in zip(same, dicts):
             out[i] = label + " " + " ".join(f"{k}={d.get(k)}" for k in differing)
     return out
+
+
+def __getattr__(name: str):
+    if name == "DTYPES":
+        import torch
+
+        globals()["DTYPES"] = {"float32": torch.float32, "float64": torch.float64}
+        return globals()["DTYPES"]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
