@@ -3,6 +3,9 @@
 
 Exit status 0 on success; 2 with one line ``error: ...`` on stderr for bad input or usage, never a
 traceback for a user mistake (SPEC 6).
+
+The parser is built from light modules only (no torch, TorchRL, Numba or NumPy): ``--help``, ``--version``
+and a usage error answer at once, and a command imports what it needs when it runs.
 """
 
 from __future__ import annotations
@@ -14,11 +17,31 @@ import sys
 from pathlib import Path
 
 from ems.errors import InputError, NumericalError
-from experiments.commands import (cmd_bench, cmd_compare, cmd_cycles, cmd_export, cmd_reproduce, cmd_schedules, cmd_simulate,
-                                  cmd_sweep, cmd_train, resolve_controller, train_config)
-from experiments.training import ENGINES
+from experiments.training.config import ENGINES
 
+COMMANDS = ("cmd_bench", "cmd_compare", "cmd_cycles", "cmd_export", "cmd_reproduce", "cmd_schedules", "cmd_simulate",
+            "cmd_sweep", "cmd_train")
 __all__ = ["build_parser", "main", "resolve_controller", "train_config"]
+
+
+def __getattr__(name: str):
+    # experiments.commands imports torch: its names are read from it on first use
+    if name in COMMANDS or name in ("resolve_controller", "train_config"):
+        import experiments.commands
+
+        return getattr(experiments.commands, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _command(name: str):
+    """``args.func``: the command ``name`` of :mod:`experiments.commands`, imported when it runs."""
+    def run(args):
+        import experiments.commands
+
+        return getattr(experiments.commands, name)(args)
+
+    run.__name__ = run.__qualname__ = name
+    return run
 
 
 class _Parser(argparse.ArgumentParser):
@@ -81,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", type=Path, help="write every step (time, demand, SoC, EGU and battery power and "
                    "current, fuel rate, losses, flags) to this CSV (or .parquet, with pyarrow)")
     p.add_argument("--device", help="torch device (default cpu)")
-    p.set_defaults(func=cmd_simulate)
+    p.set_defaults(func=_command("cmd_simulate"))
 
     p = sub.add_parser("compare", help="table of controllers x cycles x initial SoCs")
     p.add_argument("--cycle", action="append", help="repeatable; default all built-in cycles")
@@ -89,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", action="append", help="repeatable; default thermostat")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.add_argument("--device", help="torch device (default cpu)")
-    p.set_defaults(func=cmd_compare)
+    p.set_defaults(func=_command("cmd_compare"))
 
     p = sub.add_parser("train", help="train tabular or DQN learners (optionally a LAM ensemble), many runs at once",
                        description="Train tabular Q-learners, DQN learners or a LAM ensemble of them, many runs "
@@ -116,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     from experiments.training.fields import add_arguments
 
     add_arguments(p, DECLARED)
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=_command("cmd_train"))
 
     p = sub.add_parser("sweep", help="a study file's grid x seeds, trained as batches, with a summary table")
     p.add_argument("--config", required=True, type=Path, help="study file (.toml, .yaml)")
@@ -137,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the memory preflight (the estimate of the arrays against the available memory)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_sweep)
+    p.set_defaults(func=_command("cmd_sweep"))
 
     p = sub.add_parser("reproduce", help="the paper's experiments E1-E6, DP, and report.md "
                                          "(re-running into the same --out continues from its checkpoints)")
@@ -145,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="report folder (default runs/reproduce or runs/reproduce_quick)")
     p.add_argument("--engine", choices=ENGINES, default="auto")
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_reproduce)
+    p.set_defaults(func=_command("cmd_reproduce"))
 
     p = sub.add_parser("bench", help="throughput of every path, weight-study time, decision latency")
     p.add_argument("--runs", type=positive_int, nargs="+", help="batch sizes (default 1 64 1024 16384)")
@@ -155,20 +178,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-dqn", action="store_true", help="skip the DQN batch timing")
     p.add_argument("--device", help="torch device for the general pipeline (default cpu)")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_bench)
+    p.set_defaults(func=_command("cmd_bench"))
 
     p = sub.add_parser("schedules", help="E2E schedule values (and the paper's Fig. 7 as a PNG)")
     p.add_argument("--learner", action="append", help="repeatable; default exd, sbd, rbd")
     p.add_argument("--episodes", type=positive_int, default=125)
     p.add_argument("--plot", type=Path, help="save the trajectories to this PNG")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_schedules)
+    p.set_defaults(func=_command("cmd_schedules"))
 
     p = sub.add_parser("cycles", help="summary (and plot) of drive cycles")
     p.add_argument("--cycle", action="append", help="repeatable; default all built-in cycles")
     p.add_argument("--plot", type=Path, help="save demand and speed of each cycle to this PNG")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_cycles)
+    p.set_defaults(func=_command("cmd_cycles"))
 
     p = sub.add_parser("export", help="one run of a trained policy for use outside Python: CSV or C lookup table "
                                       "(tabular), ONNX (DQN)")
@@ -178,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="file to write (in a folder: policy.csv, policy.h or policy.onnx); c also writes "
                         "NAME_example.c beside NAME.h")
     p.add_argument("--json", action="store_true", help="print the files written as JSON")
-    p.set_defaults(func=cmd_export)
+    p.set_defaults(func=_command("cmd_export"))
     return parser
 
 
