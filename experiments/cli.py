@@ -11,9 +11,11 @@ and a usage error answer at once, and a command imports what it needs when it ru
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import os
 import sys
+import warnings
 from pathlib import Path
 
 from ems.errors import InputError, NumericalError
@@ -206,18 +208,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    held: list[warnings.WarningMessage] = []  # warnings of the command, shown after it
+    show_held = True
+    verbose = False
     try:
         args = build_parser().parse_args(argv)
+        verbose = args.verbose
         logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
+        if sys.stdout is None or getattr(sys.stdout, "closed", False):  # `ems ... >&-`
+            raise InputError("stdout is closed; redirect it to a file or to /dev/null instead")
         stdout, sys.stdout = sys.stdout, _NamedStdout(sys.stdout)
         try:
-            rc = int(args.func(args) or 0)
+            with warnings.catch_warnings(record=True) as held:
+                rc = int(args.func(args) or 0)
             sys.stdout.flush()  # a full disk or a closed pipe on stdout shows here, not at the interpreter's exit
         finally:
             sys.stdout = stdout
         return rc
     except (InputError, NumericalError) as exc:
+        # one line for a user's mistake: the warnings its handling raised on the way (NumPy's, torch's) are
+        # dropped, or shown after it with --verbose
         print(f"error: {exc}", file=sys.stderr)
+        show_held = verbose
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
@@ -232,6 +244,10 @@ def main(argv: list[str] | None = None) -> int:
         if exc.filename == "stdout":
             _silence_stdout()
         return 2
+    finally:
+        if show_held:
+            for w in held:
+                warnings.showwarning(w.message, w.category, w.filename, w.lineno, w.file, w.line)
 
 
 class _NamedStdout:
@@ -248,6 +264,10 @@ class _NamedStdout:
             raise
         except OSError as exc:
             raise OSError(exc.errno, exc.strerror, "stdout") from None
+        except ValueError:  # closed under the command (``sys.stdout.close()``)
+            if getattr(self._stream, "closed", False):
+                raise OSError(errno.EBADF, os.strerror(errno.EBADF), "stdout") from None
+            raise
 
     def write(self, text):
         return self._call("write", text)

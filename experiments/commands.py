@@ -112,6 +112,7 @@ def _device(text: str | None) -> torch.device:
 
 
 def cmd_simulate(args) -> int:
+    device = _device(args.device)  # before a DP solve or a kernel compile: a bad flag answers at once
     cycle = ems.cycles.load(args.cycle)
     controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64))
     params = TractorParams()
@@ -120,7 +121,7 @@ def cmd_simulate(args) -> int:
         from experiments.training import tractor_params
 
         params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller))
-    result = simulate(cycle, controller, args.soc0, params=params, device=_device(args.device),
+    result = simulate(cycle, controller, args.soc0, params=params, device=device,
                       record_traces=bool(args.plot or args.trace))
     row = result.metrics.row(0)
     out = {"cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
@@ -245,6 +246,7 @@ def cmd_train(args) -> int:
     from experiments.training import dump_json, summary_lines, train
 
     config = train_config(args)
+    device = _device(args.device)
     import ems.cycles
 
     ems.cycles.load(config.cycle)  # fail early on a bad cycle
@@ -258,7 +260,7 @@ def cmd_train(args) -> int:
 
     check_training([(config, args.runs)], force=args.force)
     seeds = [args.seed + i for i in range(args.runs)]
-    result = train([config] * args.runs, seeds, out, resume=args.resume, device=_device(args.device),
+    result = train([config] * args.runs, seeds, out, resume=args.resume, device=device,
                    progress=not args.quiet and not args.json, checkpoint_every=args.checkpoint_every,
                    tensorboard=not args.no_tensorboard, engine=args.engine, tb_per_run=args.tb_per_run)
     if args.json:

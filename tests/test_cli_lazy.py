@@ -1,14 +1,16 @@
-"""The command line answers ``--help``, ``--version`` and usage errors without loading the heavy libraries."""
+"""The command line answers ``--help``, ``--version`` and usage errors without loading the heavy libraries, and a
+user's mistake stays one ``error:`` line: with stdout closed, and with NumPy warnings raised on the way."""
 
 import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
 
-from experiments.cli import COMMANDS
+from experiments.cli import COMMANDS, main
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("torch", "torchrl", "tensordict", "numba", "numpy", "matplotlib", "gymnasium")
@@ -59,3 +61,93 @@ def test_the_lazy_names_still_resolve():
     assert all(getattr(cli, name) is getattr(experiments.commands, name) for name in COMMANDS)
     with pytest.raises(AttributeError):
         cli.no_such_name  # noqa: B018
+
+
+def test_closed_stdout_is_one_error_line():
+    done = _python(["-m", "experiments.cli", "schedules", "--json"], preexec_fn=lambda: os.close(1))
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "stdout is closed" in lines[0], done.stderr
+
+
+def test_stdout_none_or_closed_in_process(monkeypatch, capsys):
+    import io
+
+    for stream in (None, io.StringIO()):
+        if stream is not None:
+            stream.close()
+        monkeypatch.setattr(sys, "stdout", stream)
+        assert main(["schedules", "--json"]) == 2
+        monkeypatch.undo()
+        err = capsys.readouterr().err
+        assert err.startswith("error: stdout is closed") and err.count("\n") == 1, err
+
+
+def test_stdout_closed_under_the_command(monkeypatch, capsys):
+    import io
+
+    import experiments.commands
+
+    monkeypatch.setattr(sys, "stdout", io.StringIO())
+
+    def closes_then_prints(args):
+        sys.stdout.close()
+        print("lost")
+        return 0
+
+    monkeypatch.setattr(experiments.commands, "cmd_schedules", closes_then_prints)
+    assert main(["schedules"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: stdout: ") and err.count("\n") == 1, err
+
+
+@pytest.fixture
+def overflowing_cycle(tmp_path):
+    # np.diff of these times overflows (a RuntimeWarning) before the loader refuses the time step
+    path = tmp_path / "overflow.csv"
+    path.write_text("time_s,power_demand_kw\n0,10\n1.7e308,10\n-1.7e308,10\n")
+    return str(path)
+
+
+def test_a_warning_raised_on_bad_input_does_not_add_lines(overflowing_cycle):
+    done = _python(["-m", "experiments.cli", "cycles", "--cycle", overflowing_cycle])
+    assert done.returncode == 2
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "time must rise" in lines[0], done.stderr
+
+
+def test_verbose_shows_that_warning_after_the_error_line(overflowing_cycle):
+    done = _python(["-m", "experiments.cli", "-v", "cycles", "--cycle", overflowing_cycle])
+    assert done.returncode == 2
+    lines = done.stderr.splitlines()
+    assert lines[0].startswith("error: ") and any("RuntimeWarning" in ln for ln in lines[1:]), done.stderr
+
+
+def test_a_successful_command_still_shows_its_warnings(monkeypatch, capsys):
+    import experiments.commands
+
+    def warns(args):
+        warnings.warn("a warning of the command", UserWarning)
+        print("done")
+        return 0
+
+    monkeypatch.setattr(experiments.commands, "cmd_schedules", warns)
+    with pytest.warns(UserWarning, match="a warning of the command"):
+        assert main(["schedules"]) == 0
+    assert capsys.readouterr().out == "done\n"
+
+
+def test_a_command_ending_on_a_user_mistake_drops_its_warnings(monkeypatch, capsys):
+    import experiments.commands
+    from ems.errors import InputError
+
+    def warns_then_fails(args):
+        warnings.warn("noise on the way", RuntimeWarning)
+        raise InputError("bad value", field="--episodes")
+
+    monkeypatch.setattr(experiments.commands, "cmd_schedules", warns_then_fails)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert main(["schedules"]) == 2
+    assert not [w for w in seen if "noise on the way" in str(w.message)]
+    assert capsys.readouterr().err == "error: field '--episodes': bad value\n"
