@@ -33,6 +33,7 @@ class Purpose(enum.IntEnum):
     LAM = 3  # the LAM's random comparing variable Y
     REPLAY = 4  # replay-buffer sampling (neural learners)
     INIT = 5  # parameter initialization (neural learners)
+    START = 6  # the episode's initial SoC, when training draws it (``--soc0 A,B,C`` or ``A:B``)
 
 
 def _signed(c: int) -> int:

@@ -25,6 +25,7 @@ class RunBatch:
     lam_method: torch.Tensor  # [R]
     weights: torch.Tensor  # [R, L]
     threshold: torch.Tensor  # [R]
+    soc0_draws: tuple[str, ...] = ()  # [R] each run's soc0_draw ("" draws nothing)
 
     @property
     def n_runs(self) -> int:
@@ -63,4 +64,26 @@ class RunBatch:
             lam_method=torch.tensor([int(LamMethod.parse(c.lam)) for c in configs], device=device),
             weights=torch.tensor([c.lam_weights() for c in configs], dtype=dtype, device=device),
             threshold=torch.tensor([c.lam_threshold for c in configs], dtype=torch.float64, device=device),
+            soc0_draws=tuple(c.soc0_draw for c in configs),
         )
+
+    def start_soc(self, episode: int) -> torch.Tensor:
+        """Each run's initial SoC of training episode ``episode`` (1-based): its ``soc0``, or a draw from its
+        ``soc0_draw`` that is a pure function of (seed, episode) (:class:`agents.rng.Purpose` ``START``), so a
+        run starts where it would alone or in any batch, and a resumed run where it would have."""
+        if not any(self.soc0_draws):
+            return self.soc0
+        from agents import rng
+        from experiments.training.fields import soc0_values
+
+        u = rng.uniform(self.seeds, episode, 0, rng.Purpose.START, dtype=torch.float64).to(self.soc0.device)
+        out = self.soc0.clone()
+        for r, draw in enumerate(self.soc0_draws):
+            if draw:
+                kind, values = soc0_values(draw)
+                if kind == "range":
+                    x = values[0] + float(u[r]) * (values[1] - values[0])
+                else:
+                    x = values[min(int(float(u[r]) * len(values)), len(values) - 1)]
+                out[r] = x
+        return out

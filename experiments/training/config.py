@@ -17,7 +17,8 @@ from typing import TYPE_CHECKING
 
 from agents.dqn_settings import DQNSettings
 from ems.errors import InputError
-from experiments.training.fields import PROBABILITY, OneOf, Range, at_least, check_field, setting
+from experiments.training.fields import (PROBABILITY, SOC0_DRAW, OneOf, Range, at_least, check_field, setting,
+                                         split_soc0)
 
 if TYPE_CHECKING:
     from agents.schedules import ScheduleSpec
@@ -33,7 +34,7 @@ DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
 # schedule existed)
 REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
-LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end")
+LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw")
 LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
                 "(a DQN exploring by that schedule; dqn explores by exd)")
 
@@ -69,7 +70,12 @@ class TrainConfig:
     episodes: int = setting(125, "learning episodes, one pass through the cycle each [paper: 125]",
                             section="learning", check=at_least(1), batch=True)
     cycle: str = setting("tow1", "training cycle: a built-in name or a CSV path", section="learning", batch=True)
-    soc0: float = setting(0.5, "initial SoC of every episode [paper: 0.5]", section="learning", check=PROBABILITY)
+    soc0: float = setting(0.5, "initial SoC of every episode [paper: 0.5]; A,B,C: each training episode of each run "
+                          "draws one of them, A:B: uniform in [A, B] (soc0_draw; the greedy evaluation then starts "
+                          "at the middle of the list or range)", section="learning", check=PROBABILITY)
+    soc0_draw: str = setting("", "the training episodes' initial SoC distribution, A,B,C or A:B (empty: soc0 every "
+                             "episode); `--soc0` with a list or range sets it", section="learning", check=SOC0_DRAW,
+                             cli=False)
     lr: float = setting(0.5, "initial learning rate [paper: 0.5]", section="learning",
                         check=Range(0.0, 1.0, low_open=True, what="a learning rate"))
     lr_schedule: str = setting("constant", "schedule of the learning rate: constant, or an E2E family (exd, sbd, "
@@ -256,6 +262,12 @@ class TrainConfig:
             raise InputError(f"unknown key; expected one of {', '.join(sorted(known))}", source=source,
                              field=unknown[0])
         data = dict(data)
+        if isinstance(data.get("soc0"), (str, list)):  # a study file's soc0 = "0.3,0.5,0.7", "0.3:0.7" or a list
+            text = ",".join(map(str, data["soc0"])) if isinstance(data["soc0"], list) else data["soc0"]
+            try:
+                data["soc0"], data["soc0_draw"] = split_soc0(text)
+            except ValueError as exc:
+                raise InputError(str(exc), source=source, field="soc0") from None
         for key in ("learners", "weights", "dqn_hidden"):
             value = data.get(key)
             if isinstance(value, str) and key == "learners":

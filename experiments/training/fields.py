@@ -72,6 +72,48 @@ def at_least(n: int):
 PROBABILITY = Range(0.0, 1.0)
 
 
+def soc0_values(text: str) -> tuple[str, tuple[float, ...]]:
+    """The kind (``"one"``, ``"choice"`` or ``"range"``) and values of an initial-SoC spelling: ``0.5``,
+    ``0.3,0.5,0.7`` (each episode draws one) or ``0.3:0.7`` (uniform); ValueError with the reason."""
+    kind = "range" if ":" in text else "choice" if "," in text else "one"
+    parts = text.split(":" if kind == "range" else ",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"expected an initial SoC as 0.5, 0.3,0.5,0.7 or 0.3:0.7, got {text!r}") from None
+    if not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in values):
+        raise ValueError(f"every initial SoC must lie in [0, 1], got {text!r}")
+    if kind == "range" and (len(values) != 2 or not values[0] < values[1]):
+        raise ValueError(f"a range of initial SoCs is LOW:HIGH with LOW < HIGH, got {text!r}")
+    return kind, values
+
+
+def split_soc0(text: str) -> tuple[float, str]:
+    """``(soc0, soc0_draw)`` of an initial-SoC spelling: a single value has no draw; a list or range draws per
+    episode, and its greedy evaluation starts at the middle (the mean of the list, the range's midpoint)."""
+    kind, values = soc0_values(text.strip())
+    if kind == "one":
+        return values[0], ""
+    middle = 0.5 * (values[0] + values[1]) if kind == "range" else sum(values) / len(values)
+    return middle, text.strip()
+
+
+class Soc0Draw:
+    def __call__(self, v) -> str | None:
+        if v == "":
+            return None
+        if not isinstance(v, str):
+            return f"expected A,B,C or A:B, got {v!r}"
+        try:
+            kind, _ = soc0_values(v)
+        except ValueError as exc:
+            return str(exc)
+        return None if kind != "one" else f"expected a list A,B,C or a range A:B, got {v!r}"
+
+
+SOC0_DRAW = Soc0Draw()
+
+
 # --- kinds, from the annotation ------------------------------------------------------------------------------
 def kind_of(f: Field) -> str:
     t = str(f.type).replace(" ", "")
@@ -147,6 +189,8 @@ def add_arguments(parser: argparse.ArgumentParser, declared: tuple[Field, ...], 
             kwargs.update(action=argparse.BooleanOptionalAction)
         elif kind == "int":
             kwargs.update(type=_number(int, "a whole number"))
+        elif kind == "float" and f.name == "soc0":  # 0.5, a list 0.3,0.5,0.7 or a range 0.3:0.7
+            kwargs.update(type=_soc0_flag)
         elif kind == "float":
             kwargs.update(type=_number(float, "a number"))
         elif kind == "ints":
@@ -158,6 +202,15 @@ def add_arguments(parser: argparse.ArgumentParser, declared: tuple[Field, ...], 
         group.add_argument(flag_of(f), **kwargs)
 
 
+def _soc0_flag(text: str):
+    """``--soc0``: a float, or the text of a list or range (split by :func:`split_soc0` into ``soc0_draw``)."""
+    try:
+        kind, values = soc0_values(text.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return values[0] if kind == "one" else text.strip()
+
+
 def given(args: argparse.Namespace, declared: tuple[Field, ...]) -> dict:
     """The declared fields the user gave on the command line (lists as tuples)."""
     out = {}
@@ -165,4 +218,6 @@ def given(args: argparse.Namespace, declared: tuple[Field, ...]) -> dict:
         v = getattr(args, f.name, None)
         if v is not None:
             out[f.name] = tuple(v) if isinstance(v, list) else v
+    if isinstance(out.get("soc0"), str):  # --soc0 A,B,C or A:B
+        out["soc0"], out["soc0_draw"] = split_soc0(out["soc0"])
     return out

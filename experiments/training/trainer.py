@@ -208,6 +208,15 @@ class Trainer:
 
     def train_episode(self) -> dict[str, torch.Tensor]:
         episode = self.episodes_done + 1
+        evaluation_soc0 = self.batch.soc0
+        # every engine reads the runs' initial SoC from the batch: the episode's draw while it trains
+        self.batch.soc0 = self.batch.start_soc(episode)
+        try:
+            return self._train_episode(episode)
+        finally:
+            self.batch.soc0 = evaluation_soc0
+
+    def _train_episode(self, episode: int) -> dict[str, torch.Tensor]:
         if self.engine == "fused":
             from agents import fused
 
