@@ -1,4 +1,5 @@
-"""Replaying a DP solution: the controller and the simulator-free replay of :mod:`ems.dp`'s charged mode.
+"""Replaying a DP solution (an :class:`ems.dp.DPResult`): the controller and the simulator-free replay of
+:mod:`ems.dp`'s charged mode.
 
 Both look one step ahead on the kept cost-to-go at the vehicle's own SoC (:func:`_lookahead_kernel`): the
 recursion's own transition (:func:`ems.dp._transition`) with the cell tables and pack limits evaluated at that
@@ -13,14 +14,14 @@ import torch
 from torch import Tensor
 
 from ems.controllers import ControlInput
-from ems.dp import INFEASIBLE, DPResult, _read, _transition
+from ems.dp_kernels import INFEASIBLE, _read, _transition
 from ems.jit import compile_notice
 from ems.jit import numba as nb
 from ems.metrics import shortfall_charge_kJ
 from ems.physics import Powertrain
 
 
-def replay(result: DPResult, soc0) -> dict[str, np.ndarray]:
+def replay(result, soc0) -> dict[str, np.ndarray]:
     """The ``charged`` mode's replay from each ``soc0`` without the simulator: ``charged_oec_MJ``, ``oec_MJ``,
     ``unmet_demand_kWh`` and ``end_soc`` per start, from the lookahead kernel's own transitions (what
     ``simulate(cycle, result.controller(), soc0)`` reports, to summation rounding; tested)."""
@@ -41,7 +42,7 @@ class DPController:
     """Replays a DP solution: by one-step lookahead on the cost-to-go where the result keeps it (``charged``),
     else the policy table's action at the grid point nearest to the vehicle's SoC."""
 
-    def __init__(self, result: DPResult):
+    def __init__(self, result):
         self.result = result
         self.name = f"dp:{result.soc_step:g}"
         self._lookahead_args: tuple | None = None
@@ -76,7 +77,7 @@ class DPController:
         return levels.to(device=obs.soc.device, dtype=obs.soc.dtype)
 
 
-def lookahead_args(r: DPResult) -> tuple:
+def lookahead_args(r) -> tuple:
     """The arrays :func:`_lookahead_kernel` reads after its per-step inputs: the cost-to-go, the levels, the cell
     tables, the constants of :func:`_transition`."""
     p = r.params

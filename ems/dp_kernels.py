@@ -1,0 +1,110 @@
+"""The fused DP engine's Numba kernels (:mod:`ems.dp` solves with them, :mod:`ems.dp_replay` replays with their
+transition): one grid point's step and stage cost, the cost-to-go read, and the backward recursion."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ems.jit import numba as nb
+
+INFEASIBLE = 1e15  # cost-to-go of an infeasible state (finite, so interpolation never makes NaN)
+UNMET_PENALTY_KJ_PER_KW = 1e6  # the constrained modes: unmet demand only where every action leaves some unmet
+
+
+@nb.njit(inline="always")
+def _transition(i, level, d, grid, ocv, res, p_dis, p_chg, guard, c):
+    """Stage cost (kJ), next-SoC interpolation point ``(inside, k, f)`` and the next SoC of one grid point and
+    action: the operations of :meth:`ems.physics.Powertrain.step` and :func:`_interp` in the same order, in
+    float64."""
+    guard_kw, egu_max, inv_scale, scale, dt, cap = c[0], c[1], c[2], c[3], c[4], c[5]
+    b2, b1, b0, s_min, s_step, unmet_pen, n = c[6], c[7], c[8], c[9], c[10], c[11], c[13]
+    g = guard[i]
+    egu_req = level * (1.0 - g) + g * guard_kw
+    egu_req = min(max(egu_req, 0.0), egu_max)
+    batt_req = d - egu_req
+    batt = min(max(batt_req, -p_chg[i]), p_dis[i])
+    unmet = max(batt_req - p_dis[i], 0.0)
+    surplus = max(-p_chg[i] - batt_req, 0.0)
+    egu = egu_req - surplus
+    p_cell = batt * inv_scale
+    disc = max(ocv[i] * ocv[i] - (4.0 * res[i]) * p_cell, 0.0)
+    current = (2.0 * p_cell) / (ocv[i] + np.sqrt(disc))
+    soc_next = min(max(grid[i] - (current * dt) / cap, 0.0), 1.0)
+    chem = (ocv[i] * current) * scale
+    fuel = ((b2 * egu + b1) * egu + b0) if egu > 0.0 else 0.0
+    stage = (fuel + chem) * dt + unmet_pen * unmet
+    x = (soc_next - s_min) / s_step
+    inside = x >= -1e-9 and x <= n - 1.0 + 1e-9
+    x = min(max(x, 0.0), n - 1.0)
+    k = min(np.floor(x), n - 2.0)
+    split = c[14]
+    if split >= 0.0:  # each side of the guard's threshold from its own points (_interp)
+        k = min(k, split - 2.0) if soc_next < c[15] else min(max(k, split), n - 2.0)
+    return stage, inside, np.int64(k), x - k, soc_next, unmet
+
+
+@nb.njit(inline="always")
+def _read(j, k, f, infeasible, strict):
+    """``j`` at the interpolation point ``(k, f)``, as :func:`_interp`; ``strict`` (the split grid of the charged
+    mode): a point next to an infeasible one is infeasible."""
+    lo = j[k]
+    hi = j[k + 1]
+    v = lo + f * (hi - lo)
+    if strict and max(lo, hi) >= infeasible:
+        v = infeasible
+    return v
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _tabulate(d, grid, ocv, res, p_dis, p_chg, guard, levels, c, stage, inside, k, f):
+    """:func:`_transition` of every grid point and action at demand ``d``, for the steps that share it."""
+    for i in nb.prange(grid.shape[0]):
+        for a in range(levels.shape[0]):
+            stage[i, a], inside[i, a], k[i, a], f[i, a], _, _ = _transition(i, levels[a], d, grid, ocv, res, p_dis,
+                                                                         p_chg, guard, c)
+
+
+@nb.njit(parallel=True, cache=True, nogil=True)
+def _backward_kernel(j, policy, hist, record, demand, start, stop, grid, ocv, res, p_dis, p_chg, guard, levels, c, d_tab,
+                     stage_tab, inside_tab, k_tab, f_tab):
+    """Stages ``stop - 1`` down to ``start`` of the recursion, in place on the cost-to-go ``j`` [N] (and, when
+    ``record``, into ``hist[t]``).
+
+    Twin of the torch engine's loop in :func:`solve` (which steps with :meth:`ems.physics.Powertrain.step`
+    and interpolates with :func:`_interp`): the same float64 operations in the same order. Steps whose
+    demand is ``d_tab`` (zero, about half of a towing cycle's steps) read their transitions from the
+    ``*_tab`` tables made by :func:`_tabulate` instead of recomputing them."""
+    infeasible = c[12]
+    strict = c[14] >= 0.0
+    n = grid.shape[0]
+    n_act = levels.shape[0]
+    j_new = np.empty_like(j)
+    for t in range(stop - 1, start - 1, -1):
+        d = demand[t]
+        tabulated = d == d_tab
+        for i in nb.prange(n):
+            best = np.inf
+            arg = 0
+            # under the SoC guard every action runs the guard's power: all totals are equal and the first wins
+            n_a = 1 if guard[i] == 1.0 else n_act
+            if tabulated:
+                for a in range(n_a):
+                    k = k_tab[i, a]
+                    v = _read(j, k, f_tab[i, a], infeasible, strict) if inside_tab[i, a] else infeasible
+                    total = stage_tab[i, a] + v
+                    if total < best:  # the first minimum, as torch's min(dim)
+                        best = total
+                        arg = a
+            else:
+                for a in range(n_a):
+                    stage, inside, k, f, _, _ = _transition(i, levels[a], d, grid, ocv, res, p_dis, p_chg, guard, c)
+                    v = _read(j, k, f, infeasible, strict) if inside else infeasible
+                    total = stage + v
+                    if total < best:
+                        best = total
+                        arg = a
+            j_new[i] = min(best, infeasible)
+            policy[t, i] = arg
+        j[:] = j_new
+        if record:
+            hist[t, :] = j_new
