@@ -89,13 +89,19 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+_WRITES = (": atomically, through a symlink to its regular file, never over a device, a folder, an input of the "
+           "command or another of its outputs, and over an existing file only with --overwrite.")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ems", description="Ensemble RL energy management of a series-hybrid towing tractor.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress messages")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    p = sub.add_parser("simulate", help="run one controller over one cycle")
+    p = sub.add_parser("simulate", help="run one controller over one cycle",
+                       description="Run one controller over one cycle and print its metrics. Writes only the "
+                                   "files named by --plot (PNG) and --trace (CSV or Parquet)" + _WRITES)
     p.add_argument("--cycle", default="tow1", help="built-in cycle name (tow1..tow4) or CSV path")
     p.add_argument("--soc0", type=probability, default=0.5, help="initial SoC in [0, 1]")
     p.add_argument("--controller", default="thermostat",
@@ -106,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", type=Path, help="write every step (time, demand, SoC, EGU and battery power and "
                    "current, fuel rate, losses, flags) to this CSV (or .parquet, with pyarrow)")
     p.add_argument("--device", help="torch device (default cpu)")
+    p.add_argument("--overwrite", action="store_true", help="replace files named by --plot and --trace that already exist "
+                   "(never an input of the command, a device or a folder)")
     p.set_defaults(func=_command("cmd_simulate"))
 
     p = sub.add_parser("compare", help="table of controllers x cycles x initial SoCs")
@@ -182,27 +190,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_command("cmd_bench"))
 
-    p = sub.add_parser("schedules", help="E2E schedule values (and the paper's Fig. 7 as a PNG)")
+    p = sub.add_parser("schedules", help="E2E schedule values (and the paper's Fig. 7 as a PNG)",
+                       description="Print E2E schedule values. Writes only the PNG named by --plot" + _WRITES)
     p.add_argument("--learner", action="append", help="repeatable; default exd, sbd, rbd")
     p.add_argument("--episodes", type=positive_int, default=125)
     p.add_argument("--plot", type=Path, help="save the trajectories to this PNG")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace files named by --plot that already exist "
+                   "(never an input of the command, a device or a folder)")
     p.set_defaults(func=_command("cmd_schedules"))
 
-    p = sub.add_parser("cycles", help="summary (and plot) of drive cycles")
+    p = sub.add_parser("cycles", help="summary (and plot) of drive cycles",
+                       description="Print a summary of drive cycles. Writes only the PNG named by --plot" + _WRITES)
     p.add_argument("--cycle", action="append", help="repeatable; default all built-in cycles")
     p.add_argument("--plot", type=Path, help="save demand and speed of each cycle to this PNG")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace files named by --plot that already exist "
+                   "(never an input of the command, a device or a folder)")
     p.set_defaults(func=_command("cmd_cycles"))
 
     p = sub.add_parser("export", help="one run of a trained policy for use outside Python: CSV or C lookup table "
-                                      "(tabular), ONNX (DQN)")
+                                      "(tabular), ONNX (DQN)",
+                       description="Export one run of a trained policy. Writes only --out (and, for C, "
+                                   "NAME_example.c beside NAME.h)" + _WRITES)
     p.add_argument("policy", help="PATH[@RUN]: a policy.pt or its training folder, as in --controller policy:")
     p.add_argument("--format", choices=["csv", "c", "onnx"], help="default: from --out's suffix (.csv, .h, .onnx)")
     p.add_argument("--out", type=Path, required=True,
                    help="file to write (in a folder: policy.csv, policy.h or policy.onnx); c also writes "
                         "NAME_example.c beside NAME.h")
     p.add_argument("--json", action="store_true", help="print the files written as JSON")
+    p.add_argument("--overwrite", action="store_true", help="replace files named by --out that already exist "
+                   "(never an input of the command, a device or a folder)")
     p.set_defaults(func=_command("cmd_export"))
     return parser
 

@@ -111,8 +111,23 @@ def _device(text: str | None) -> torch.device:
     return dev
 
 
+def _outputs(args, flags: dict[str, Path | None], inputs=()):
+    """The command's user-named outputs, claimed before any work (:mod:`experiments.outputs`)."""
+    from experiments.outputs import Outputs
+
+    outputs = Outputs(overwrite=getattr(args, "overwrite", False), inputs=inputs)
+    for flag, path in flags.items():
+        if path is not None:
+            outputs.claim(path, flag)
+    return outputs
+
+
 def cmd_simulate(args) -> int:
+    from experiments.outputs import input_file, policy_input
+
     device = _device(args.device)  # before a DP solve or a kernel compile: a bad flag answers at once
+    outputs = _outputs(args, {"--plot": args.plot, "--trace": args.trace},
+                       [("--cycle", input_file(args.cycle)), ("--controller", policy_input(args.controller))])
     cycle = ems.cycles.load(args.cycle)
     controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64))
     params = TractorParams()
@@ -129,13 +144,14 @@ def cmd_simulate(args) -> int:
     if args.plot:
         from experiments.plots import plot_simulation
 
-        plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}")
+        plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}",
+                        write=outputs.write)
         out["plot"] = str(args.plot)
     if args.trace:
         from experiments.training.io import trace_columns, write_trace
 
         try:
-            write_trace(args.trace, trace_columns(result, params.egu.kw_per_L_per_h))
+            write_trace(args.trace, trace_columns(result, params.egu.kw_per_L_per_h), write=outputs.write)
         except OSError as exc:
             raise InputError(f"{args.trace}: cannot write the trace ({exc.strerror or exc})", field="--trace") from exc
         out["trace"] = str(args.trace)
@@ -194,6 +210,9 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def cmd_cycles(args) -> int:
+    from experiments.outputs import input_file
+
+    outputs = _outputs(args, {"--plot": args.plot}, [("--cycle", input_file(c)) for c in args.cycle or ()])
     cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
     rows = [{"cycle": c.name, "duration_s": c.duration_s, "demand_MJ": round(c.demand_energy_MJ, 2),
              "peak_kw": round(float(c.power_demand_kw.max()), 1), "distance_km": round(c.distance_km, 2)}
@@ -201,7 +220,7 @@ def cmd_cycles(args) -> int:
     if args.plot:
         from experiments.plots import plot_cycles
 
-        plot_cycles(cycles, args.plot)
+        plot_cycles(cycles, args.plot, write=outputs.write)
     if args.json:
         print(strict_dumps(rows))
     else:
@@ -258,13 +277,18 @@ def cmd_train(args) -> int:
 
         out = Path("runs") / f"{Path(config.cycle).stem}__{'+'.join(config.learners).replace(':', '')}__" \
                              f"{args.seed}__{int(_time.time())}"
+    if args.resume:
+        from experiments.training.run_folder import require_run_folder
+
+        require_run_folder(args.out)
     from experiments.training.preflight import check_training
 
     check_training([(config, args.runs)], force=args.force)
     seeds = [args.seed + i for i in range(args.runs)]
     result = train([config] * args.runs, seeds, out, resume=args.resume, device=device,
                    progress=not args.quiet and not args.json, checkpoint_every=args.checkpoint_every,
-                   tensorboard=not args.no_tensorboard, engine=args.engine, tb_per_run=args.tb_per_run)
+                   tensorboard=not args.no_tensorboard, engine=args.engine, tb_per_run=args.tb_per_run,
+                   input_files=[("config file", args.config)] if args.config is not None else ())
     if args.json:
         print(dump_json(result))
     else:
@@ -323,6 +347,7 @@ def cmd_reproduce(args) -> int:
 def cmd_schedules(args) -> int:
     from agents.schedules import ScheduleSpec
 
+    outputs = _outputs(args, {"--plot": args.plot})
     names = args.learner or ["exd", "sbd", "rbd"]
     specs = [ScheduleSpec.parse(n) for n in names]
     from ems.resources import Need, require
@@ -335,7 +360,7 @@ def cmd_schedules(args) -> int:
     if args.plot:
         from experiments.plots import plot_schedules
 
-        plot_schedules(episodes, table, args.plot)
+        plot_schedules(episodes, table, args.plot, write=outputs.write)
     if args.json:
         print(strict_dumps({"episodes": episodes, "theta": table}))
     else:
@@ -349,7 +374,7 @@ def cmd_schedules(args) -> int:
 def cmd_export(args) -> int:
     from experiments.export import export_policy
 
-    files = [str(f) for f in export_policy(args.policy, args.out, args.format)]
+    files = [str(f) for f in export_policy(args.policy, args.out, args.format, overwrite=args.overwrite)]
     print(strict_dumps({"policy": args.policy, "files": files}) if args.json else "\n".join(files))
     return 0
 

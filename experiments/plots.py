@@ -15,8 +15,9 @@ from experiments.training.io import atomic_savefig  # noqa: E402
 
 
 def plot_simulation(result: SimulationResult, cycle: Cycle, path: str | Path, title: str = "", vehicle: int = 0,
-                    soc_ref: float = 0.28) -> Path:
-    """Power flows, losses and SoC of one simulated vehicle, as a PNG."""
+                    soc_ref: float = 0.28, write=None) -> Path:
+    """Power flows, losses and SoC of one simulated vehicle, as a PNG (``write(path, bytes)`` writes it; default
+    atomically)."""
     tr = {k: v[:, vehicle].cpu().numpy() for k, v in result.traces.items()}
     t_min = cycle.time_s / 60.0
     fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
@@ -42,12 +43,12 @@ def plot_simulation(result: SimulationResult, cycle: Cycle, path: str | Path, ti
     fig.suptitle(f"{title}  OEC {m['oec_MJ']:.1f} MJ, fuel {m['fuel_L']:.2f} L, "
                  f"efficiency {100 * m['energy_efficiency']:.2f} %, end SoC {100 * m['end_soc']:.2f} %")
     fig.tight_layout()
-    out = atomic_savefig(fig, path)
+    out = atomic_savefig(fig, path, write=write)
     plt.close(fig)
     return out
 
 
-def plot_cycles(cycles: list[Cycle], path: str | Path) -> Path:
+def plot_cycles(cycles: list[Cycle], path: str | Path, write=None) -> Path:
     """Demand and speed of each cycle, one row each, as a PNG."""
     fig, axes = plt.subplots(len(cycles), 1, figsize=(11, 2.3 * len(cycles)), sharex=True, squeeze=False)
     for ax, cyc in zip(axes[:, 0], cycles):
@@ -64,12 +65,12 @@ def plot_cycles(cycles: list[Cycle], path: str | Path) -> Path:
             ax2.set_ylim(0, 35)
     axes[-1, 0].set_xlabel("time (min)")
     fig.tight_layout()
-    out = atomic_savefig(fig, path)
+    out = atomic_savefig(fig, path, write=write)
     plt.close(fig)
     return out
 
 
-def plot_schedules(episodes: list[int], theta: dict[str, list[float]], path: str | Path) -> Path:
+def plot_schedules(episodes: list[int], theta: dict[str, list[float]], path: str | Path, write=None) -> Path:
     """E2E trajectories theta(K), the paper's Fig. 7."""
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, values in theta.items():
@@ -81,6 +82,6 @@ def plot_schedules(episodes: list[int], theta: dict[str, list[float]], path: str
     ax.legend()
     ax.set_title("E2E schedules")
     fig.tight_layout()
-    out = atomic_savefig(fig, path)
+    out = atomic_savefig(fig, path, write=write)
     plt.close(fig)
     return out

@@ -259,7 +259,8 @@ def run_study(study: Study, out_dir: Path, *, engine: str = "auto", progress: bo
         configs = [study.configs[i] for i in idx for _ in study.seeds]
         seeds = [s for _ in idx for s in study.seeds]
         res = train(configs, seeds, out_dir / "batches" / f"batch{k}", resume=resume, device=device,
-                    progress=progress, engine=engine, tb_dir=out_dir / "tb", compare_thermostat=False)
+                    progress=progress, engine=engine, tb_dir=out_dir / "tb", compare_thermostat=False,
+                    input_files=[("study file", study.source)] if study.source else ())
         q = torch.load(out_dir / "batches" / f"batch{k}" / "policy.pt", weights_only=True).get("q")
         for j, i in enumerate(idx):
             sel = slice(j * n_seeds, (j + 1) * n_seeds)

@@ -6,6 +6,8 @@ never stopped (tested after SIGKILL, SIGINT, SIGTERM and a full disk).
 
 from __future__ import annotations
 
+import hashlib
+import logging
 from pathlib import Path
 
 import torch
@@ -16,6 +18,41 @@ from experiments.training.results import EPISODE_KEYS
 
 CHECKPOINT_FORMAT = "ems-train-checkpoint-v1"
 RNG_SCHEME = "lowbias32-chain-v1"
+log = logging.getLogger("ems.train")
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def input_digests(configs, files=()) -> dict[str, dict]:
+    """``{path: {"what", "sha256"}}`` of a training's input files: each configuration's cycle when it is a
+    file, and ``files`` (``(what, path)`` pairs: the ``--config`` or study file). A resume compares them."""
+    from ems.cycles import BUILTIN_CYCLES
+
+    named = [("cycle file", c.cycle) for c in configs if c.cycle not in BUILTIN_CYCLES] + list(files)
+    return {str(p): {"what": what, "sha256": file_sha256(p)} for what, p in dict.fromkeys(named)
+            if p and Path(p).is_file()}
+
+
+def _check_inputs(trainer, stored, source: str) -> None:
+    """Refuse a resume whose input files changed since the checkpoint (older checkpoints: not checked)."""
+    if stored is None:
+        log.warning("%s: made before input hashes were kept; its input files are not checked", source)
+        return
+    if not isinstance(stored, dict) or not all(isinstance(v, dict) and isinstance(v.get("sha256"), str)
+                                               for v in stored.values()):
+        raise InputError("checkpoint's input hashes are not readable", source=source)
+    now = getattr(trainer, "inputs", {})
+    for path, then in stored.items():
+        if path in now and now[path]["sha256"] != then["sha256"]:
+            raise InputError(f"the {then.get('what', 'input file')} changed since {source} was made (sha256 "
+                             f"{then['sha256'][:12]}... then, {now[path]['sha256'][:12]}... now); resume with "
+                             "the file as it was or train into another --out", source=path)
 
 
 def checkpoint_state(trainer) -> dict:
@@ -23,6 +60,7 @@ def checkpoint_state(trainer) -> dict:
     return {
         "format": CHECKPOINT_FORMAT,
         "configs": [c.to_dict() for c in trainer.batch.configs],
+        "inputs": getattr(trainer, "inputs", {}),
         "seeds": trainer.batch.seeds.cpu(),
         "episodes_done": trainer.episodes_done,
         "rng": {"scheme": RNG_SCHEME, "next_episode": trainer.episodes_done + 1},
@@ -42,6 +80,7 @@ def restore_checkpoint(trainer, state: dict, source: str) -> None:
     if state["configs"] != mine or not torch.equal(state["seeds"], trainer.batch.seeds.cpu()):
         raise InputError("checkpoint was made with another configuration or other seeds; "
                          "resume with the same arguments or use another --out", source=source)
+    _check_inputs(trainer, state.get("inputs"), source)
     try:
         trainer.agent.load_state_dict({k: {kk: vv.to(trainer.device) for kk, vv in v.items()}
                                     for k, v in state["agent"].items()})

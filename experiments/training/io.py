@@ -21,36 +21,62 @@ def _umask() -> int:
 _FILE_MODE = 0o666 & ~_umask()
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+def atomic_write_bytes(path: str | Path, data: bytes, *, exclusive: bool = False) -> Path:
     """Write ``data`` to a temporary file beside ``path``, then rename it over ``path``.
 
-    A target that exists and is not a regular file (a device such as ``/dev/null``, a FIFO, a folder) is
-    refused: the rename would replace the device node itself, as root.
+    A symlink to a regular file is written through (the file it resolves to is replaced, the link stays);
+    a dangling symlink and a target that is not a regular file (a device such as ``/dev/null``, a FIFO, a
+    folder) are refused: the rename would replace the link or the device node itself, as root. With
+    ``exclusive`` the new file is linked into place only if ``path`` still does not exist.
     """
     path = Path(path)
     try:
+        is_link = stat.S_ISLNK(os.lstat(path).st_mode)
+    except OSError:
+        is_link = False
+    try:
         mode = os.stat(path).st_mode
     except OSError:
-        mode = None  # absent (or a dangling link): a new file
+        mode = None  # absent: a new file
+    if is_link and mode is None:
+        raise OSError(errno.EEXIST, "is a symbolic link to a missing file: not followed, not replaced", str(path))
     if mode is not None and not stat.S_ISREG(mode):
         raise OSError(errno.EEXIST, "exists and is not a regular file (a device, FIFO or folder): not replaced",
                       str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    target = Path(os.path.realpath(path)) if is_link else path
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
         os.fchmod(fd, _FILE_MODE)  # mkstemp makes 0600 files; give the usual permissions
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        if exclusive:
+            _link_new(tmp, target)
+        else:
+            os.replace(tmp, target)
     except BaseException as exc:
-        if os.path.exists(tmp):
+        if os.path.lexists(tmp):
             os.unlink(tmp)
         if isinstance(exc, OSError) and not isinstance(exc, BrokenPipeError) and exc.filename is None:
             raise OSError(exc.errno, exc.strerror, str(path)) from None  # say which file could not be written
         raise
     return path
+
+
+def _link_new(tmp: str, target: Path) -> None:
+    """Put ``tmp`` at ``target`` only if nothing is there (a hard link fails on any existing entry)."""
+    try:
+        os.link(tmp, target)
+    except OSError as exc:
+        if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EXDEV):
+            raise OSError(exc.errno, exc.strerror, str(target)) from None
+        if os.path.lexists(target):  # a file system without hard links: check, then rename
+            raise OSError(errno.EEXIST, os.strerror(errno.EEXIST), str(target)) from None
+        os.replace(tmp, target)
+        return
+    os.unlink(tmp)
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
@@ -87,10 +113,10 @@ def atomic_write_torch(path: str | Path, obj) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def atomic_savefig(fig, path: str | Path, dpi: int = 120) -> Path:
+def atomic_savefig(fig, path: str | Path, dpi: int = 120, write=None) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    return atomic_write_bytes(path, buf.getvalue())
+    return (write or atomic_write_bytes)(path, buf.getvalue())
 
 
 # ``ems simulate --trace``: one row per step of vehicle 0, in this column order
@@ -117,8 +143,9 @@ def trace_columns(result, kw_per_L_per_h: float, vehicle: int = 0) -> dict[str, 
     return cols
 
 
-def write_trace(path: str | Path, columns: dict[str, list]) -> Path:
-    """Write a trace atomically as CSV, or as Parquet for a ``.parquet`` path (needs pyarrow)."""
+def write_trace(path: str | Path, columns: dict[str, list], write=atomic_write_bytes) -> Path:
+    """Write a trace with ``write(path, bytes)`` (atomically) as CSV, or as Parquet for a ``.parquet`` path
+    (needs pyarrow)."""
     path = Path(path)
     if path.suffix.lower() == ".parquet":
         try:
@@ -131,9 +158,9 @@ def write_trace(path: str | Path, columns: dict[str, list]) -> Path:
                              field="--trace") from exc
         buf = pa.BufferOutputStream()
         pq.write_table(pa.table(columns), buf)
-        return atomic_write_bytes(path, buf.getvalue().to_pybytes())
+        return write(path, buf.getvalue().to_pybytes())
     out = io.StringIO()
     out.write(",".join(columns) + "\n")
     for row in zip(*columns.values()):
         out.write(",".join(repr(v) if isinstance(v, float) else str(v) for v in row) + "\n")
-    return atomic_write_text(path, out.getvalue())
+    return write(path, out.getvalue().encode("utf-8"))

@@ -15,7 +15,7 @@ from ems.controllers import ThermostatController
 from ems.errors import InputError
 from ems.simulate import simulate
 from experiments.training.batch import RunBatch
-from experiments.training.checkpoint import save_checkpoint
+from experiments.training.checkpoint import input_digests, save_checkpoint
 from experiments.training.config import TrainConfig
 from experiments.training.interrupt import DeferredInterrupt
 from experiments.training.io import atomic_write_json
@@ -31,12 +31,15 @@ log = logging.getLogger("ems.train")
 def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = None, *, resume: bool = False,
           device=None, progress: bool = True, checkpoint_every: int = 1, tensorboard: bool = True,
           evaluate: bool = True, compare_thermostat: bool = True, engine: str = "auto",
-          tb_dir: Path | None = None, backend: str | None = None, tb_per_run: bool = False) -> TrainResult:
+          tb_dir: Path | None = None, backend: str | None = None, tb_per_run: bool = False,
+          input_files=()) -> TrainResult:
     """Train a batch of runs; with ``out_dir``, log to TensorBoard and checkpoint every ``checkpoint_every`` episodes.
 
     ``engine``: ``fused`` (the Numba kernel), ``general`` (the tensor pipeline), ``compiled`` (it under
     ``torch.compile``) or ``auto`` (fused when the configuration allows); ``backend`` is its old name. ``tb_dir`` puts the TensorBoard runs (one per configuration, named after it) elsewhere
-    than ``out_dir/tb``; ``tb_per_run`` adds one TensorBoard curve per run.
+    than ``out_dir/tb``; ``tb_per_run`` adds one TensorBoard curve per run. The sha256 of the input files
+    (the cycle when a path, ``input_files``: ``(what, path)`` pairs) is kept in the checkpoint and
+    ``config.json``; a resume after one changed is refused.
     """
     engine = backend if backend is not None else engine
     batch = RunBatch.build(configs, seeds, device=device)
@@ -45,6 +48,7 @@ def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = N
     if out_dir is None:
         return _loop(trainer, episodes, None, None, progress, checkpoint_every, evaluate, compare_thermostat)
     out_dir = Path(out_dir)
+    trainer.inputs = input_digests(configs, input_files)
     with RunLock(out_dir):
         ckpt = out_dir / "checkpoint.pt"
         if ckpt.exists():
@@ -54,7 +58,7 @@ def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = N
             trainer.load_checkpoint_state(safe_load(ckpt), str(ckpt))
             log.info("resuming %s at episode %d", out_dir, trainer.episodes_done + 1)
         atomic_write_json(out_dir / "config.json", {"configs": [c.to_dict() for c in configs], "seeds": list(seeds),
-                                                    "environment": environment_info()})
+                                                    "environment": environment_info(), "inputs": trainer.inputs})
         tb = TensorBoardLog(Path(tb_dir) if tb_dir else out_dir / "tb", batch,
                             purge_step=trainer.episodes_done + 1 if trainer.episodes_done else None,
                             name_runs=tb_dir is not None, cycle_steps=trainer.stepper.cycle_steps,

@@ -71,3 +71,17 @@ class RunLock:
             os.close(self._fd)  # releases the flock; the file stays (unlinking it would race a new holder)
             self._fd = None
         return False
+
+
+def require_run_folder(folder: Path | None) -> None:
+    """``--resume`` continues a run: refuse it where ``folder`` is not given, missing, or holds no run of ours."""
+    if folder is None:
+        raise InputError("continues the run in --out; give --out, the run folder to continue", field="--resume")
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("--resume continues a run, and there is no run folder here; drop --resume to start a "
+                         "new run", source=str(folder))
+    names = {p.name for p in folder.iterdir()}
+    if not names & {RUN_MARKER, "checkpoint.pt"}:
+        raise InputError("--resume continues a run, and this folder holds none of ours (no .ems-run marker or "
+                         "checkpoint); drop --resume to start a new run", source=str(folder))
