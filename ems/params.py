@@ -157,7 +157,7 @@ class SupervisorParams:
 
 
 REWARD_MODES = ("paper", "equivalent-fuel")
-SOC_REFERENCES = ("linear", "distance", "constant")
+SOC_REFERENCES = ("linear", "distance", "constant", "energy")
 
 
 @dataclass(frozen=True)
@@ -174,8 +174,10 @@ class RewardParams:
     - mu_soc*|SoC_ref - SoC| (below SoC_ref)``, with an adaptive equivalence factor
     ``s(t) = equivalence_s0 + equivalence_k * (SoC_target(t) - SoC)`` around a reference trajectory
     ``SoC_target(t)`` (``soc_reference``): ``linear`` falls from SoC0 to SoC_ref with the time fraction of the
-    cycle, ``distance`` with the distance fraction (time where the cycle has no speed trace), ``constant``
-    stays at SoC_ref.
+    cycle, ``distance`` with the distance fraction (time where the cycle has no speed trace), ``energy`` with the
+    demand energy delivered so far over the shift's expected demand (``expected_demand_kw`` times the shift's
+    duration: causal, it assumes the duration and the vehicle's typical demand known, and stops at SoC_ref once
+    that much is delivered), ``constant`` stays at SoC_ref.
 
     ``unmet_penalty`` (kW of reward per kW of unmet demand) is an addition of ours in both modes [decision]:
     without it the reward would prefer leaving demand unmet.
@@ -188,6 +190,9 @@ class RewardParams:
     equivalence_s0: float = 2.85  # [decision] about 1 / eta_EGU at full power, less the pack's own losses
     equivalence_k: float = 5.0  # [decision] SoC feedback gain (per unit of SoC)
     soc_reference: str = "linear"
+    # [decision] the ``energy`` reference's expected DC-link demand rate: 0.8 x tow1's mean demand (30.5 kW), the
+    # factor chosen on tow1..tow4 from SoC0 30/50/70 % with the adaptive ECMS (README, "A causal rule at every start")
+    expected_demand_kw: float = 24.4
 
     def __post_init__(self):
         if self.mode not in REWARD_MODES:
@@ -197,8 +202,9 @@ class RewardParams:
 
     @property
     def progress_axis(self) -> str:
-        """The clock of the SoC reference, for :meth:`ems.cycles.Cycle.progress`: ``distance`` or ``time``."""
-        return "distance" if self.soc_reference == "distance" else "time"
+        """The clock of the SoC reference, for :meth:`ems.cycles.Cycle.progress`: ``distance``, ``energy`` or
+        ``time``."""
+        return self.soc_reference if self.soc_reference in ("distance", "energy") else "time"
 
     @property
     def priced(self) -> bool:

@@ -39,7 +39,7 @@ def simulate(cycle: Cycle, controller: Controller, soc0: float | Tensor, *,
     traces: dict[str, list[Tensor]] = {k: [] for k in TRACE_FIELDS} if record_traces else {}
     watch = FiniteWatch(("the controller's EGU command", "soc", "fuel power"), batch, powertrain.device)
     soc0_t = soc.clone()
-    progress = torch.as_tensor(cycle.progress(params.reward.progress_axis), dtype=dtype, device=powertrain.device)
+    progress = torch.as_tensor(cycle.reference_progress(params.reward), dtype=dtype, device=powertrain.device)
     for t in range(len(cycle)):
         p_dem = demand[t].expand(batch)
         step = torch.full((batch,), t, dtype=torch.long, device=powertrain.device)

@@ -39,7 +39,7 @@ class CycleStepper:
         self.demand_kw = self.cycle.demand_tensor(device=self.device, dtype=dtype)
         self.cycle_steps = len(self.cycle)
         # fraction of the cycle done at the start of each step (the SoC reference's clock), [T]
-        self.progress = torch.as_tensor(self.cycle.progress(params.reward.progress_axis), device=self.device,
+        self.progress = torch.as_tensor(self.cycle.reference_progress(params.reward), device=self.device,
                                         dtype=dtype)
         if egu_levels is None:
             levels = egu_levels_kw(n_levels, params.egu.max_power_kw, device=self.device, dtype=dtype)

@@ -70,7 +70,7 @@ def tow2(tabular_pt, folder):
     assert main(["simulate", "--cycle", "tow2", "--controller", f"policy:{tabular_pt}@{RUN}", "--trace", str(trace),
                  "--json"]) == 0
     params = TractorParams()
-    progress = torch.as_tensor(ems.cycles.load("tow2").progress(params.reward.progress_axis), dtype=torch.float64)
+    progress = torch.as_tensor(ems.cycles.load("tow2").reference_progress(params.reward), dtype=torch.float64)
     ref = Powertrain(params, dtype=torch.float64).soc_reference(torch.tensor([0.5], dtype=torch.float64), progress)
     return {**read_trace(trace), "progress": progress.numpy(), "soc_reference": ref.reshape(-1).numpy()}
 

@@ -62,17 +62,28 @@ class Cycle:
     def distance_km(self) -> float:
         return float(self.speed_mps.sum() * self.dt_s / 1000.0) if self.speed_mps is not None else float("nan")
 
-    def progress(self, axis: str = "time") -> np.ndarray:
-        """Fraction of the cycle done at the start of each step, ``[T]`` in ``[0, 1)``: by time (``t / T``), or
-        by distance (``axis="distance"``: the distance covered before the step over the whole, where the cycle
-        has a speed trace that moves; by time otherwise)."""
+    def progress(self, axis: str = "time", expected_demand_kw: float | None = None) -> np.ndarray:
+        """Fraction of the cycle done at the start of each step, ``[T]`` in ``[0, 1)``: by time (``t / T``), by
+        distance (``axis="distance"``: the distance covered before the step over the whole, where the cycle
+        has a speed trace that moves; by time otherwise), or by energy (``axis="energy"``: the demand energy
+        delivered before the step over ``expected_demand_kw`` times the duration, capped at 1, so it needs no
+        knowledge of the demand ahead)."""
         n = len(self)
+        if axis == "energy":
+            if expected_demand_kw is None or not expected_demand_kw > 0.0:
+                raise ValueError("the energy axis needs a positive expected demand (kW)")
+            done = np.concatenate([[0.0], np.cumsum(np.asarray(self.power_demand_kw, dtype=np.float64))[:-1]])
+            return np.minimum(done / (expected_demand_kw * n), 1.0)
         if axis == "distance" and self.speed_mps is not None and float(self.speed_mps.sum()) > 0.0:
             prev = np.concatenate([self.speed_mps[:1], self.speed_mps[:-1]])
             step_m = 0.5 * (self.speed_mps + prev)  # the interval mean, as the traction demand uses it
             done = np.concatenate([[0.0], np.cumsum(step_m)[:-1]])
             return done / float(step_m.sum())
         return np.arange(n, dtype=np.float64) / n
+
+    def reference_progress(self, reward) -> np.ndarray:
+        """:meth:`progress` on the clock of a :class:`~ems.params.RewardParams`' SoC reference."""
+        return self.progress(reward.progress_axis, reward.expected_demand_kw)
 
     def demand_tensor(self, device=None, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(self.power_demand_kw, dtype=dtype, device=device)

@@ -115,8 +115,9 @@ class TrainConfig:
     equivalence_k: float = setting(5.0, "equivalent-fuel: SoC feedback gain k (per unit of SoC)", section="reward",
                                    flag="--k", batch=True)
     soc_ref: str = setting("linear", "SoC_target(t): linear (SoC0 to SoC_ref with time), distance (with distance "
-                           "where the cycle has speed) or constant (SoC_ref)", section="reward",
-                           check=OneOf("linear", "distance", "constant"), batch=True)
+                           "where the cycle has speed), energy (with the demand energy delivered over the shift's "
+                           "expected demand) or constant (SoC_ref)", section="reward",
+                           check=OneOf("linear", "distance", "constant", "energy"), batch=True)
     # --- numerics ---
     dtype: str = setting("float32", "float dtype of the physics and the Q-tables", section="numerics",
                          check=OneOf(*DTYPE_NAMES), batch=True)
