@@ -41,11 +41,13 @@ from tqdm.auto import tqdm
 from ems.cycles import Cycle
 from ems.errors import InputError
 from ems.resources import Need, require
-from ems.jit import compile_notice
+from ems import physics_scalar64
+from ems.jit import compile_notice, stamp_dependencies
 from ems.jit import numba as nb
 from ems.metrics import shortfall_charge_kJ, unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.physics import Powertrain
+from ems.physics_scalar64 import constants64
 
 DP_ENGINES = ("auto", "fused", "torch")
 TERMINAL_MODES = ("charged", "at_least", "equal")
@@ -223,11 +225,7 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
     n_steps, n = demand.numel(), grid.numel()
     policy = np.empty((n_steps, n), dtype=np.int16)
     j = j_end.numpy().copy()
-    consts = np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
-                       p.battery.n_cells / 1000.0, p.vehicle.dt_s, pt.cell_capacity_As, p.egu.fuel_b2_per_kw,
-                       p.egu.fuel_b1, p.egu.fuel_b0_kw, soc_min, soc_step, unmet_cost, INFEASIBLE, n, split,
-                       p.supervisor.soc_ref],
-                      dtype=np.float64)
+    consts = constants64(pt, soc_min, soc_step, unmet_cost, INFEASIBLE, n, split)
     args = (grid.numpy(), ocv.numpy(), res.numpy(), p_dis.numpy(), p_chg.numpy(), guard.numpy(), levels_kw.numpy())
     d_np = demand.numpy()
     values, counts = np.unique(d_np, return_counts=True)
@@ -253,27 +251,17 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
     return torch.from_numpy(j), torch.from_numpy(policy)
 
 
+_flow64 = nb.njit(inline="always")(physics_scalar64.flow64)
+
+
 @nb.njit(inline="always")
 def _transition(i, level, d, grid, ocv, res, p_dis, p_chg, guard, c):
     """Stage cost (kJ), next-SoC interpolation point ``(inside, k, f)`` and the next SoC of one grid point and
-    action: the operations of :meth:`ems.physics.Powertrain.step` and :func:`_interp` in the same order, in
-    float64."""
-    guard_kw, egu_max, inv_scale, scale, dt, cap = c[0], c[1], c[2], c[3], c[4], c[5]
-    b2, b1, b0, s_min, s_step, unmet_pen, n = c[6], c[7], c[8], c[9], c[10], c[11], c[13]
-    g = guard[i]
-    egu_req = level * (1.0 - g) + g * guard_kw
-    egu_req = min(max(egu_req, 0.0), egu_max)
-    batt_req = d - egu_req
-    batt = min(max(batt_req, -p_chg[i]), p_dis[i])
-    unmet = max(batt_req - p_dis[i], 0.0)
-    surplus = max(-p_chg[i] - batt_req, 0.0)
-    egu = egu_req - surplus
-    p_cell = batt * inv_scale
-    disc = max(ocv[i] * ocv[i] - (4.0 * res[i]) * p_cell, 0.0)
-    current = (2.0 * p_cell) / (ocv[i] + np.sqrt(disc))
-    soc_next = min(max(grid[i] - (current * dt) / cap, 0.0), 1.0)
-    chem = (ocv[i] * current) * scale
-    fuel = ((b2 * egu + b1) * egu + b0) if egu > 0.0 else 0.0
+    action: the step of :func:`ems.physics_scalar64.flow64` (:meth:`ems.physics.Powertrain.step` in float64) and
+    :func:`_interp` in the same order."""
+    dt, s_min, s_step, unmet_pen, n = c[4], c[9], c[10], c[11], c[13]
+    soc_next, _, _, fuel, chem, _, _, unmet, _ = _flow64(guard[i], level, d, grid[i], ocv[i], res[i], p_dis[i],
+                                                         p_chg[i], c)
     stage = (fuel + chem) * dt + unmet_pen * unmet
     x = (soc_next - s_min) / s_step
     inside = x >= -1e-9 and x <= n - 1.0 + 1e-9
@@ -350,3 +338,6 @@ def _backward_kernel(j, policy, hist, record, demand, start, stop, grid, ocv, re
         j[:] = j_new
         if record:
             hist[t, :] = j_new
+
+
+stamp_dependencies((_tabulate, _backward_kernel), (physics_scalar64,))

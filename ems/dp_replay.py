@@ -2,8 +2,8 @@
 
 Both look one step ahead on the kept cost-to-go at the vehicle's own SoC (:func:`_lookahead_kernel`): the
 recursion's own transition (:func:`ems.dp._transition`) with the cell tables and pack limits evaluated at that
-SoC (:func:`_point_tables`) instead of a grid point's. A result without the cost-to-go (the constrained modes)
-is replayed from its policy table at the nearest grid point.
+SoC (:func:`ems.physics_scalar64.point_tables64`) instead of a grid point's. A result without the cost-to-go (the
+constrained modes) is replayed from its policy table at the nearest grid point.
 """
 
 from __future__ import annotations
@@ -13,11 +13,13 @@ import torch
 from torch import Tensor
 
 from ems.controllers import ControlInput
+from ems import dp, physics_scalar64
 from ems.dp import INFEASIBLE, DPResult, _read, _transition
-from ems.jit import compile_notice
+from ems.jit import compile_notice, stamp_dependencies
 from ems.jit import numba as nb
 from ems.metrics import shortfall_charge_kJ
 from ems.physics import Powertrain
+from ems.physics_scalar64 import cell_limits64, constants64
 
 
 def replay(result: DPResult, soc0) -> dict[str, np.ndarray]:
@@ -78,93 +80,67 @@ class DPController:
 
 def lookahead_args(r: DPResult) -> tuple:
     """The arrays :func:`_lookahead_kernel` reads after its per-step inputs: the cost-to-go, the levels, the cell
-    tables, the constants of :func:`_transition`."""
-    p = r.params
-    pt = Powertrain(p, dtype=torch.float64)
+    tables, the cell's current limits, the constants of :func:`_transition`."""
+    pt = Powertrain(r.params, dtype=torch.float64)
     ocv_pts, res_pts = pt.cell_table_points()
-    n = r.soc_grid.numel()
-    consts = np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
-                       p.battery.n_cells / 1000.0, p.vehicle.dt_s, pt.cell_capacity_As, p.egu.fuel_b2_per_kw,
-                       p.egu.fuel_b1, p.egu.fuel_b0_kw, r.soc_min, r.soc_step, r.unmet_kJ_per_kW, INFEASIBLE, n,
-                       r.guard_split, p.supervisor.soc_ref], dtype=np.float64)
-    cell = np.array([p.battery.max_discharge_c_rate * p.battery.cell_capacity_Ah,
-                     p.battery.max_charge_c_rate * p.battery.cell_capacity_Ah], dtype=np.float64)
+    consts = constants64(pt, r.soc_min, r.soc_step, r.unmet_kJ_per_kW, INFEASIBLE, r.soc_grid.numel(), r.guard_split)
     return (r.cost_to_go_kJ.detach().to("cpu").numpy(), r.levels_kw.detach().to("cpu").double().numpy(),
-            ocv_pts.numpy(), res_pts.numpy(), cell, consts)
+            ocv_pts.numpy(), res_pts.numpy(), cell_limits64(r.params), consts)
 
 
-@nb.njit(cache=True, nogil=True)
-def _point_tables(soc, ocv_pts, res_pts, cell, c, out):
-    """Cell voltage and resistance, pack power limits and the guard at one SoC into ``out[0..5]`` (as
-    :meth:`ems.physics.Powertrain.cell_tables`, :meth:`~ems.physics.Powertrain.pack_power_limits_kw` and the guard
-    of :meth:`~ems.physics.Powertrain.step`, operation for operation in float64)."""
-    m = ocv_pts.shape[0] - 1
-    x = min(max(soc, 0.0), 1.0) * m
-    fi = min(np.floor(x), m - 1.0)
-    f = x - fi
-    i = np.int64(fi)
-    ocv = ocv_pts[i] + f * (ocv_pts[i + 1] - ocv_pts[i])
-    res = res_pts[i] + f * (res_pts[i + 1] - res_pts[i])
-    dt, cap, scale = c[4], c[5], c[3]
-    i_dis = min((max(soc, 0.0) * cap) / dt, cell[0])
-    i_dis = min(i_dis, ocv / (2.0 * res))
-    i_chg = min((max(1.0 - soc, 0.0) * cap) / dt, cell[1])
-    out[0], out[1] = soc, ocv
-    out[2] = res
-    out[3] = (ocv * i_dis - (res * i_dis) * i_dis) * scale
-    out[4] = (ocv * i_chg + (res * i_chg) * i_chg) * scale
-    out[5] = 1.0 if soc < c[15] else 0.0
+_point_tables = nb.njit(inline="always")(physics_scalar64.point_tables64)
+
+
+@nb.njit(inline="always")
+def lookahead_choice(soc, d, row, levels, ocv_pts, res_pts, cell, c, tab):
+    """The first level index minimizing :func:`_transition`'s stage cost plus the cost-to-go ``row`` of the next
+    stage read as the recursion reads it, at SoC ``soc`` and demand ``d`` (kW), with that transition's stage cost
+    (kJ), next SoC and unmet demand (kW); ``tab`` is a scratch array of 6."""
+    infeasible = c[12]
+    strict = c[14] >= 0.0
+    _point_tables(soc, ocv_pts, res_pts, cell, c, tab)
+    best = np.inf
+    arg = 0
+    best_stage = 0.0
+    best_soc = soc
+    best_unmet = 0.0
+    for a in range(levels.shape[0]):
+        stage, inside, k, f, soc_next, unmet = _transition(0, levels[a], d, tab[0:1], tab[1:2], tab[2:3], tab[3:4],
+                                                           tab[4:5], tab[5:6], c)
+        v = _read(row, k, f, infeasible, strict) if inside else infeasible
+        if stage + v < best:
+            best = stage + v
+            arg = a
+            best_stage = stage
+            best_soc = soc_next
+            best_unmet = unmet
+    return arg, best_stage, best_soc, best_unmet
 
 
 @nb.njit(cache=True, nogil=True)
 def _lookahead_kernel(soc, demand, step, history, levels, ocv_pts, res_pts, cell, c, actions):
-    """Per vehicle, the first action minimizing :func:`_transition`'s stage cost plus the cost-to-go of stage
-    ``step + 1`` read as the recursion reads it; twin of the recursion's inner loop at an off-grid SoC."""
-    infeasible = c[12]
-    strict = c[14] >= 0.0
+    """Per vehicle, :func:`lookahead_choice` on the cost-to-go of stage ``step + 1``; twin of the recursion's inner
+    loop at an off-grid SoC."""
     last = history.shape[0] - 2
     tab = np.empty(6)
     for b in range(soc.shape[0]):
-        _point_tables(soc[b], ocv_pts, res_pts, cell, c, tab)
-        row = history[min(step[b], last) + 1]
-        best = np.inf
-        arg = 0
-        for a in range(levels.shape[0]):
-            stage, inside, k, f, _, _ = _transition(0, levels[a], demand[b], tab[0:1], tab[1:2], tab[2:3], tab[3:4],
-                                                 tab[4:5], tab[5:6], c)
-            v = _read(row, k, f, infeasible, strict) if inside else infeasible
-            total = stage + v
-            if total < best:
-                best = total
-                arg = a
-        actions[b] = arg
+        actions[b] = lookahead_choice(soc[b], demand[b], history[min(step[b], last) + 1], levels, ocv_pts, res_pts,
+                                      cell, c, tab)[0]
 
 
 @nb.njit(cache=True, nogil=True)
 def _replay_kernel(soc, stage_sum, unmet_sum, demand, history, levels, ocv_pts, res_pts, cell, c):
-    """:func:`_lookahead_kernel`'s choice at every step of the cycle for each vehicle, stepping its SoC and adding
-    the chosen transition's stage cost (kJ) into ``stage_sum`` and its unmet demand (kW) into ``unmet_sum``;
-    ``soc`` ends as the end SoC."""
-    infeasible = c[12]
-    strict = c[14] >= 0.0
+    """:func:`lookahead_choice` at every step of the cycle for each vehicle, stepping its SoC and adding the chosen
+    transition's stage cost (kJ) into ``stage_sum`` and its unmet demand (kW) into ``unmet_sum``; ``soc`` ends as
+    the end SoC."""
     tab = np.empty(6)
     for b in range(soc.shape[0]):
         for t in range(demand.shape[0]):
-            _point_tables(soc[b], ocv_pts, res_pts, cell, c, tab)
-            row = history[t + 1]
-            best = np.inf
-            best_stage = 0.0
-            best_soc = soc[b]
-            best_unmet = 0.0
-            for a in range(levels.shape[0]):
-                stage, inside, k, f, soc_next, unmet = _transition(0, levels[a], demand[t], tab[0:1], tab[1:2],
-                                                                   tab[2:3], tab[3:4], tab[4:5], tab[5:6], c)
-                v = _read(row, k, f, infeasible, strict) if inside else infeasible
-                if stage + v < best:
-                    best = stage + v
-                    best_stage = stage
-                    best_soc = soc_next
-                    best_unmet = unmet
-            stage_sum[b] += best_stage
-            unmet_sum[b] += best_unmet
-            soc[b] = best_soc
+            _, stage, soc_next, unmet = lookahead_choice(soc[b], demand[t], history[t + 1], levels, ocv_pts, res_pts,
+                                                         cell, c, tab)
+            stage_sum[b] += stage
+            unmet_sum[b] += unmet
+            soc[b] = soc_next
+
+
+stamp_dependencies((_lookahead_kernel, _replay_kernel), (dp, physics_scalar64))

@@ -9,13 +9,16 @@ module with a Numba kernel (``ems.dp``, ``agents.fused``) imports numba from her
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
+import types
+from pathlib import Path
 
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
 import numba  # noqa: E402
 
-__all__ = ["compile_notice", "is_compiled", "numba"]
+__all__ = ["compile_notice", "is_compiled", "numba", "stamp_dependencies", "with_globals"]
 
 
 def is_compiled(*kernels) -> bool:
@@ -64,3 +67,28 @@ def compile_notice(what: str, *kernels):
             ticker.join()
             print("\r", end="", file=stream)
         print(f"ems: compiled {what} in {time.perf_counter() - t0:.0f} s", file=stream, flush=True)
+
+
+def stamp_dependencies(kernels, modules) -> None:
+    """Make each cached kernel's on-disk cache depend on the source files of ``modules`` too (the twins it
+    inlines from them): Numba checks only the kernel's own file before reusing its machine code. Without Numba's
+    cache internals, caching stays as Numba made it. (``agents.fused`` keeps its own copy of this.)"""
+    digest = hashlib.sha256()
+    for m in modules:
+        digest.update(Path(m.__file__).read_bytes())
+    for kernel in kernels:
+        try:
+            cache_file = kernel._cache._cache_file  # noqa: SLF001 - Numba has no public hook for this
+            cache_file._source_stamp = (cache_file._source_stamp, digest.hexdigest())
+        except AttributeError:
+            pass
+
+
+def with_globals(fn, **names):
+    """A copy of the plain function ``fn`` whose global ``names`` are replaced (by their compiled versions, so
+    that Numba compiles ``fn`` calling them: the plain originals cannot be called from compiled code)."""
+    scope = dict(fn.__globals__)
+    scope.update(names)
+    clone = types.FunctionType(fn.__code__, scope, fn.__name__, fn.__defaults__, fn.__closure__)
+    clone.__qualname__, clone.__doc__, clone.__module__ = fn.__qualname__, fn.__doc__, fn.__module__
+    return clone
