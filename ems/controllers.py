@@ -8,7 +8,7 @@ The SoC guard is not the controller's business: the powertrain applies it to wha
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -41,6 +41,24 @@ class Controller(Protocol):
         """EGU power command (kW) per vehicle, shape ``[B]``."""
 
 
+class ScalarTwin(NamedTuple):
+    """A controller's decision as the scalar simulator (:mod:`ems.simulate_scalar`) compiles it: its ``kind``, its
+    parameters (one row for every vehicle, or a ``[B, P]`` tensor, one row each), the EGU levels (kW) it picks
+    from (ECMS, DP), the tractor parameters its own evaluations assume (ECMS, DP: the twin runs only when they
+    are the simulation's) and the object a replay reads (the DP result)."""
+
+    kind: str
+    params: tuple[float, ...] | Tensor = ()
+    levels_kw: Tensor | None = None
+    tractor: Any = None
+    source: Any = None
+
+
+def plain(controller, cls) -> bool:
+    """Whether ``controller`` decides as ``cls`` does (a subclass that overrides ``__call__`` has no twin)."""
+    return type(controller).__call__ is cls.__call__
+
+
 class ConstantController:
     """The EGU held at a fixed power (kW); 0 means engine off."""
 
@@ -53,6 +71,9 @@ class ConstantController:
 
     def __call__(self, obs: ControlInput) -> Tensor:
         return torch.full_like(obs.soc, self.egu_power_kw)
+
+    def scalar_twin(self) -> ScalarTwin | None:
+        return ScalarTwin("constant", (self.egu_power_kw,)) if plain(self, ConstantController) else None
 
 
 class ThermostatController:
@@ -75,6 +96,11 @@ class ThermostatController:
         on = torch.where(obs.soc > self.soc_high, torch.zeros_like(on), on)
         self._engine_on = on
         return torch.where(on, torch.full_like(obs.soc, self.on_power_kw), torch.zeros_like(obs.soc))
+
+    def scalar_twin(self) -> ScalarTwin | None:
+        if not plain(self, ThermostatController):
+            return None
+        return ScalarTwin("thermostat", (self.soc_low, self.soc_high, self.on_power_kw))
 
 
 class PowerFollowerController:
@@ -105,6 +131,12 @@ class PowerFollowerController:
         self._engine_on = on
         follow = (obs.power_demand_kw + self.charge_kw).clamp(self.min_kw, self.max_kw)
         return torch.where(on, follow, torch.zeros_like(follow))
+
+    def scalar_twin(self) -> ScalarTwin | None:
+        if not plain(self, PowerFollowerController):
+            return None
+        return ScalarTwin("follower", (self.soc_low, self.soc_high, self.min_kw, self.charge_kw, self.demand_on_kw,
+                                       self.max_kw))
 
 
 def parse_rule_controller(spec: str, egu: EGUParams = EGUParams()) -> Controller:

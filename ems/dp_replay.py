@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ems.controllers import ControlInput
+from ems.controllers import ControlInput, ScalarTwin, plain
 from ems import dp, physics_scalar64
 from ems.dp import INFEASIBLE, DPResult, _read, _transition
 from ems.jit import compile_notice, stamp_dependencies
@@ -62,6 +62,12 @@ class DPController:
         t = obs.step.to(dev).clamp(max=r.policy.shape[0] - 1)
         action = r.policy[t, idx].long()
         return r.levels_kw[action].to(device=obs.soc.device, dtype=obs.soc.dtype)
+
+    def scalar_twin(self) -> ScalarTwin | None:
+        """The lookahead replay for :mod:`ems.simulate_scalar` (the policy-table replay has none)."""
+        if not plain(self, DPController) or self.result.cost_to_go_kJ is None:
+            return None
+        return ScalarTwin("dp", (), self.result.levels_kw, self.result.params, self.result)
 
     def _lookahead(self, obs: ControlInput) -> Tensor:
         """The level minimizing the stage cost plus the interpolated cost-to-go of the next SoC, at the vehicle's own

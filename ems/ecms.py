@@ -20,7 +20,7 @@ import logging
 import torch
 from torch import Tensor
 
-from ems.controllers import ControlInput
+from ems.controllers import ControlInput, ScalarTwin, plain
 from ems.cycles import Cycle
 from ems.metrics import CycleMetrics, shortfall_charged_oec
 from ems.params import TractorParams
@@ -59,6 +59,14 @@ class ECMSController:
         cost = flow.fuel_power_kw + s * flow.batt_chem_power_kw + UNMET_PENALTY * flow.unmet_demand_kw
         return levels[cost.argmin(-1)]
 
+    def scalar_twin(self) -> ScalarTwin | None:
+        """Its decision for :mod:`ems.simulate_scalar`: each vehicle's factor and the unmet penalty (``[B, 2]``)."""
+        if not plain(self, ECMSController):
+            return None
+        s = self.equivalence.reshape(-1)
+        return ScalarTwin("ecms", torch.stack((s, torch.full_like(s, UNMET_PENALTY)), -1), self.levels_kw,
+                          self.params)
+
 
 class AdaptiveECMSController(ECMSController):
     """ECMS with the equivalence factor fed back from the SoC reference: ``s = s0 + k * (SoC_target(t) - SoC)``.
@@ -80,6 +88,11 @@ class AdaptiveECMSController(ECMSController):
             raise ValueError("the adaptive ECMS needs the step's SoC reference (run it through ems.simulate)")
         self.equivalence = (self.s0 + self.k * (obs.soc_reference - obs.soc)).reshape(-1)
         return super().__call__(obs)
+
+    def scalar_twin(self) -> ScalarTwin | None:
+        if not plain(self, AdaptiveECMSController):
+            return None
+        return ScalarTwin("ecms-adaptive", (self.s0, self.k, UNMET_PENALTY), self.levels_kw, self.params)
 
 
 def tune(cycle: Cycle, soc0: Tensor | float, **kwargs) -> tuple[Tensor, Tensor]:

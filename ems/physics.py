@@ -9,7 +9,8 @@ One time step is an ordered chain of named sub-steps (FASTSim style):
    fuel for, only what the link takes). Both are recorded and flag the step, never hidden.
 
 Every function works on torch tensors of any batch shape, dtype and device. Their one-vehicle float32 twins,
-which the fused training kernel compiles, are in :mod:`ems.physics_scalar` (tested step by step against these).
+which the fused training kernel compiles, are in :mod:`ems.physics_scalar` (tested step by step against these);
+the float64 step of the DP kernels and the scalar simulator is in :mod:`ems.physics_scalar64`.
 """
 
 from __future__ import annotations
