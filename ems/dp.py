@@ -47,6 +47,7 @@ from ems.jit import compile_notice
 from ems.metrics import shortfall_charge_kJ, unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.physics import Powertrain
+from ems.physics_scalar64 import constants64
 
 DP_ENGINES = ("auto", "fused", "torch")
 TERMINAL_MODES = ("charged", "at_least", "equal")
@@ -218,11 +219,7 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
     n_steps, n = demand.numel(), grid.numel()
     policy = np.empty((n_steps, n), dtype=np.int16)
     j = j_end.numpy().copy()
-    consts = np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
-                       p.battery.n_cells / 1000.0, p.vehicle.dt_s, pt.cell_capacity_As, p.egu.fuel_b2_per_kw,
-                       p.egu.fuel_b1, p.egu.fuel_b0_kw, soc_min, soc_step, unmet_cost, INFEASIBLE, n, split,
-                       p.supervisor.soc_ref],
-                      dtype=np.float64)
+    consts = constants64(pt, soc_min, soc_step, unmet_cost, INFEASIBLE, n, split)
     args = (grid.numpy(), ocv.numpy(), res.numpy(), p_dis.numpy(), p_chg.numpy(), guard.numpy(), levels_kw.numpy())
     d_np = demand.numpy()
     values, counts = np.unique(d_np, return_counts=True)

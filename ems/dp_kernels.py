@@ -5,33 +5,25 @@ from __future__ import annotations
 
 import numpy as np
 
+from ems import physics_scalar64
 from ems.jit import numba as nb
+from ems.jit import stamp_dependencies
 
 INFEASIBLE = 1e15  # cost-to-go of an infeasible state (finite, so interpolation never makes NaN)
 UNMET_PENALTY_KJ_PER_KW = 1e6  # the constrained modes: unmet demand only where every action leaves some unmet
 
 
+_flow64 = nb.njit(inline="always")(physics_scalar64.flow64)
+
+
 @nb.njit(inline="always")
 def _transition(i, level, d, grid, ocv, res, p_dis, p_chg, guard, c):
-    """Stage cost (kJ), next-SoC interpolation point ``(inside, k, f)`` and the next SoC of one grid point and
-    action: the operations of :meth:`ems.physics.Powertrain.step` and :func:`_interp` in the same order, in
-    float64."""
-    guard_kw, egu_max, inv_scale, scale, dt, cap = c[0], c[1], c[2], c[3], c[4], c[5]
-    b2, b1, b0, s_min, s_step, unmet_pen, n = c[6], c[7], c[8], c[9], c[10], c[11], c[13]
-    g = guard[i]
-    egu_req = level * (1.0 - g) + g * guard_kw
-    egu_req = min(max(egu_req, 0.0), egu_max)
-    batt_req = d - egu_req
-    batt = min(max(batt_req, -p_chg[i]), p_dis[i])
-    unmet = max(batt_req - p_dis[i], 0.0)
-    surplus = max(-p_chg[i] - batt_req, 0.0)
-    egu = egu_req - surplus
-    p_cell = batt * inv_scale
-    disc = max(ocv[i] * ocv[i] - (4.0 * res[i]) * p_cell, 0.0)
-    current = (2.0 * p_cell) / (ocv[i] + np.sqrt(disc))
-    soc_next = min(max(grid[i] - (current * dt) / cap, 0.0), 1.0)
-    chem = (ocv[i] * current) * scale
-    fuel = ((b2 * egu + b1) * egu + b0) if egu > 0.0 else 0.0
+    """Stage cost (kJ), next-SoC interpolation point ``(inside, k, f)``, the next SoC and the unmet demand of one
+    grid point and action: the step of :func:`ems.physics_scalar64.flow64` (:meth:`ems.physics.Powertrain.step`
+    in float64) and :func:`ems.dp._interp` in the same order."""
+    dt, s_min, s_step, unmet_pen, n = c[4], c[9], c[10], c[11], c[13]
+    soc_next, _, _, fuel, chem, _, _, unmet, _ = _flow64(guard[i], level, d, grid[i], ocv[i], res[i], p_dis[i],
+                                                         p_chg[i], c)
     stage = (fuel + chem) * dt + unmet_pen * unmet
     x = (soc_next - s_min) / s_step
     inside = x >= -1e-9 and x <= n - 1.0 + 1e-9
@@ -108,3 +100,6 @@ def _backward_kernel(j, policy, hist, record, demand, start, stop, grid, ocv, re
         j[:] = j_new
         if record:
             hist[t, :] = j_new
+
+
+stamp_dependencies((_tabulate, _backward_kernel), (physics_scalar64,))
