@@ -90,7 +90,7 @@ def _simulate_scalar(cycle: Cycle, controller: Controller, soc: Tensor, demand: 
     if twin is None:
         return None
     params = powertrain.params
-    progress = torch.as_tensor(cycle.progress(params.reward.progress_axis), dtype=torch.float64).numpy()
+    progress = torch.as_tensor(cycle.reference_progress(params.reward), dtype=torch.float64).numpy()
     out = simulate_scalar.run(twin, powertrain, demand.numpy(), progress, soc.numpy(), record_traces)
     bad = np.nonzero(out.bad[:, 0] >= 0)[0]
     if bad.size:

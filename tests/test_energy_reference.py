@@ -36,3 +36,17 @@ def test_fused_and_general_engines_agree_under_the_energy_reference(tmp_path):
             tr.train_episode()
         out[engine] = tr.learners.q.clone()
     assert torch.equal(out["fused"], out["general"])
+
+
+def test_the_scalar_simulator_follows_the_energy_reference_as_the_torch_path():
+    from ems import ecms
+    from ems.params import TractorParams
+    from ems.simulate import simulate
+
+    c = cycles.load("tow2")
+    params = TractorParams(reward=RewardParams(soc_reference="energy"))
+    socs = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    rows = {engine: simulate(c, ecms.AdaptiveECMSController(params=params), socs, params=params, engine=engine,
+                             record_traces=False).metrics.rows() for engine in ("scalar", "torch")}
+    for a, b in zip(rows["scalar"], rows["torch"]):
+        assert a == pytest.approx(b, rel=1e-12)
