@@ -187,20 +187,23 @@ def _dqn_sentence(e7: dict) -> str:
             f"SoC (and, priced, the SoC's deviation from the target), {optimizer} with its learning rate {rate}.")
 
 
-def lowest(e7: dict, dp_cells: list[str]) -> tuple[float, str, str]:
+def lowest(e7: dict, dp_cells: list[str]) -> tuple[float, str, str] | None:
     """The lowest charged OEC % of DP of any single run (every seed of every entry) or ECMS row in any cell:
     ``(pct, label, cell)``. Below 100 would mean a controller beat the yardstick."""
     found = []
     for e in e7["entries"].values():
         for c in dp_cells:
             d = e["cells"][c]
-            found.append((100 * min(d["charged_MJ"]) / d["dp_charged_MJ"], e["label"], c))
+            if d.get("charged_MJ") and "dp_charged_MJ" in d:  # the per-seed figures (older results lack them)
+                found.append((100 * min(d["charged_MJ"]) / d["dp_charged_MJ"], e["label"], c))
     for name, d in e7["ecms"].items():
-        found += [(d[c]["charged_pct_of_dp"], f"ECMS {name}", c) for c in dp_cells]
-    return min(found)
+        found += [(d[c]["charged_pct_of_dp"], f"ECMS {name}", c) for c in dp_cells if c in d]
+    return min(found) if found else None
 
 
 def lowest_line(e7: dict, dp_cells: list[str]) -> str:
+    if lowest(e7, dp_cells) is None:
+        return ""
     pct, label, cell = lowest(e7, dp_cells)
     return (f"Lowest charged OEC of any single run or rule in the table: {pct:.3f} % of DP ({label}, {cell}); "
             + ("no controller is below DP." if pct >= 100.0 else "**below DP: the yardstick is not converged here.**"))

@@ -82,7 +82,7 @@ def test_a_deeply_nested_yaml_study_is_refused(tmp_path, capsys):
 
 def test_a_dp_grid_that_cannot_fit_is_refused(capsys):
     assert main(["simulate", "--controller", "dp:1e-9"]) == 2
-    _one_line(capsys, "dp:1e-09", "DP policy table", "available")
+    _one_line(capsys, "dp:1e-09", "DP cost-to-go of every stage", "available")
 
 
 def _special_files(tmp_path):

@@ -145,3 +145,17 @@ def test_simulate_and_compare_report_the_charged_oec_and_unmet_demand(tmp_path, 
     dp_row = next(r for r in rows if r["controller"].startswith("dp"))
     assert dp_row["charged_pct_of_dp"] == pytest.approx(100.0)
     assert all(r["charged_pct_of_dp"] >= 100.0 - 1e-9 and "unmet_demand_kWh" in r for r in rows)
+
+
+def test_the_report_names_the_lowest_run_and_flags_one_below_dp():
+    from experiments.beyond import lowest, lowest_line
+
+    def cells(charged, dp_charged):
+        return {"tow1@0.5": {"charged_MJ": charged, "dp_charged_MJ": dp_charged}}
+
+    e7 = {"entries": {"a": {"label": "A", "cells": cells([101.0, 100.5], 100.0)}},
+          "ecms": {"tuned": {"tow1@0.5": {"charged_pct_of_dp": 100.2}}}}
+    assert lowest(e7, ["tow1@0.5"]) == (pytest.approx(100.2), "ECMS tuned", "tow1@0.5")
+    assert "no controller is below DP" in lowest_line(e7, ["tow1@0.5"])
+    e7["entries"]["a"]["cells"] = cells([101.0, 99.9], 100.0)
+    assert lowest(e7, ["tow1@0.5"])[1] == "A" and "below DP" in lowest_line(e7, ["tow1@0.5"])
