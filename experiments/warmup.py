@@ -11,8 +11,10 @@ from __future__ import annotations
 import sys
 import time
 
+import torch
+
 import ems.cycles
-from ems import dp, simulate_scalar
+from ems import dp, scalar_kernel
 from ems.controllers import ThermostatController
 from ems.jit import is_compiled
 from ems.simulate import simulate
@@ -28,12 +30,14 @@ def main() -> int:
     from agents import dqn_kernel
 
     was = (is_compiled(fused._episodes), is_compiled(dp._tabulate, dp._backward_kernel),
-           is_compiled(dqn_kernel.episodes), is_compiled(simulate_scalar._run_kernel))
+           is_compiled(dqn_kernel.episodes), is_compiled(scalar_kernel.run_cycles))
     # one run of one episode, and a DP on a 1 % SoC grid: well under a second each once compiled
     Trainer(RunBatch.build([TrainConfig(learners=("sbd", "exd"), episodes=1, cycle="tow1")], [0]),
             engine="fused").train_episode()
     dp.solve(cycle, soc_step=1e-2, engine="fused").replay([0.5])  # the recursion, then the replay's kernel
-    simulate(cycle, ThermostatController(), 0.5, record_traces=False, engine="scalar")  # ems simulate's kernel
+    # ems simulate's compiled loop (ten vehicles: past the work a run does interpreted)
+    simulate(cycle, ThermostatController(), torch.full((10,), 0.5, dtype=torch.float64), record_traces=False,
+             engine="scalar")
     # the DQN kernel, on a mixed ensemble (the same machine code serves every DQN set-up)
     Trainer(RunBatch.build([TrainConfig(learners=("sbd", "dqn"), episodes=1, cycle="tow1", dqn_hidden=(8,))], [0]),
             engine="fused").train_episode()
