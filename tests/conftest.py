@@ -7,6 +7,21 @@ import torch
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+class SequenceController:
+    """Replays fixed EGU commands: row ``b`` of ``commands_kw`` for vehicle ``b``."""
+
+    name = "sequence"
+
+    def __init__(self, commands_kw):
+        self.commands_kw = commands_kw
+
+    def reset(self, batch_size, device=None, dtype=torch.float32):
+        pass
+
+    def __call__(self, obs):
+        return self.commands_kw[torch.arange(obs.soc.numel()), obs.step]
+
+
 @pytest.fixture
 def demand_cycle():
     """A demand-based cycle made in memory: ``make(demand_kw_list)``."""

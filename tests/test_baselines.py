@@ -3,27 +3,13 @@ import json
 
 import pytest
 import torch
+from conftest import SequenceController
 
 import ems.cycles as cycles
 from ems import dp, ecms
 from ems.controllers import ConstantController, ControlInput, PowerFollowerController, ThermostatController
 from ems.simulate import simulate
 from experiments.cli import main
-
-
-class SequenceController:
-    """Replays fixed EGU commands: row ``b`` of ``commands_kw`` for vehicle ``b``."""
-
-    name = "sequence"
-
-    def __init__(self, commands_kw):
-        self.commands_kw = commands_kw
-
-    def reset(self, batch_size, device=None, dtype=torch.float32):
-        pass
-
-    def __call__(self, obs: ControlInput):
-        return self.commands_kw[torch.arange(obs.soc.numel()), obs.step]
 
 
 def test_dp_matches_brute_force_over_every_action_sequence(demand_cycle):

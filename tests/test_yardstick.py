@@ -7,28 +7,16 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import SequenceController
 
 import ems.cycles as cycles
 from ems import dp, ecms
-from ems.controllers import ConstantController, ControlInput, ThermostatController
+from ems.controllers import ConstantController, ThermostatController
 from ems.metrics import shortfall_charge_kJ, unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.physics import Powertrain
 from ems.simulate import simulate
 from experiments.cli import main
-
-
-class SequenceController:
-    name = "sequence"
-
-    def __init__(self, commands_kw):
-        self.commands_kw = commands_kw
-
-    def reset(self, batch_size, device=None, dtype=torch.float32):
-        pass
-
-    def __call__(self, obs: ControlInput):
-        return self.commands_kw[torch.arange(obs.soc.numel()), obs.step]
 
 
 def test_the_shortfall_charge_is_a_standstill_recharge_under_the_guard():
