@@ -202,9 +202,10 @@ def lowest(e7: dict, dp_cells: list[str]) -> tuple[float, str, str] | None:
 
 
 def lowest_line(e7: dict, dp_cells: list[str]) -> str:
-    if lowest(e7, dp_cells) is None:
+    found = lowest(e7, dp_cells)
+    if found is None:
         return ""
-    pct, label, cell = lowest(e7, dp_cells)
+    pct, label, cell = found
     return (f"Lowest charged OEC of any single run or rule in the table: {pct:.3f} % of DP ({label}, {cell}); "
             + ("no controller is below DP." if pct >= 100.0 else "**below DP: the yardstick is not converged here.**"))
 

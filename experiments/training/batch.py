@@ -10,6 +10,7 @@ from agents.lam import LamMethod
 from agents.schedules import BatchedSchedule
 from ems.errors import InputError
 from experiments.training.config import BATCH_KEYS, DTYPES, MAX_SEED, TrainConfig
+from experiments.training.fields import soc0_values
 
 
 @dataclass
@@ -25,7 +26,8 @@ class RunBatch:
     lam_method: torch.Tensor  # [R]
     weights: torch.Tensor  # [R, L]
     threshold: torch.Tensor  # [R]
-    soc0_draws: tuple[str, ...] = ()  # [R] each run's soc0_draw ("" draws nothing)
+    # [R] each run's soc0_draw parsed once (:func:`~experiments.training.fields.soc0_values`), None: no draw
+    soc0_draws: tuple[tuple[str, tuple[float, ...]] | None, ...] = ()
 
     @property
     def n_runs(self) -> int:
@@ -64,7 +66,7 @@ class RunBatch:
             lam_method=torch.tensor([int(LamMethod.parse(c.lam)) for c in configs], device=device),
             weights=torch.tensor([c.lam_weights() for c in configs], dtype=dtype, device=device),
             threshold=torch.tensor([c.lam_threshold for c in configs], dtype=torch.float64, device=device),
-            soc0_draws=tuple(c.soc0_draw for c in configs),
+            soc0_draws=tuple(soc0_values(c.soc0_draw) if c.soc0_draw else None for c in configs),
         )
 
     def start_soc(self, episode: int) -> torch.Tensor:
@@ -74,13 +76,12 @@ class RunBatch:
         if not any(self.soc0_draws):
             return self.soc0
         from agents import rng
-        from experiments.training.fields import soc0_values
 
         u = rng.uniform(self.seeds, episode, 0, rng.Purpose.START, dtype=torch.float64).to(self.soc0.device)
         out = self.soc0.clone()
         for r, draw in enumerate(self.soc0_draws):
-            if draw:
-                kind, values = soc0_values(draw)
+            if draw is not None:
+                kind, values = draw
                 if kind == "range":
                     x = values[0] + float(u[r]) * (values[1] - values[0])
                 else:
