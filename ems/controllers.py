@@ -144,19 +144,22 @@ def parse_rule_controller(spec: str, egu: EGUParams = EGUParams()) -> Controller
     name, _, arg = spec.partition(":")
     try:
         if name == "follower":
+            # the vehicle's EGU: full power at the top, 20 % of it at the bottom (the tractor's 17.24 kW)
+            sized = dict(min_kw=round(0.2 * egu.max_power_kw, 6), max_kw=egu.max_power_kw)
             if not arg:
-                return PowerFollowerController()
+                return PowerFollowerController(**sized)
             parts = [float(x) for x in arg.split(",")]
             if len(parts) != 2:
                 raise ValueError
-            return PowerFollowerController(*parts)
+            return PowerFollowerController(*parts, **sized)
         if name == "thermostat":
             if not arg:
-                return ThermostatController()
+                return ThermostatController(on_power_kw=egu.max_power_kw)
             parts = [float(x) for x in arg.split(",")]
             if len(parts) not in (2, 3):
                 raise ValueError
-            return ThermostatController(*parts)
+            return ThermostatController(*parts) if len(parts) == 3 else \
+                ThermostatController(*parts, on_power_kw=egu.max_power_kw)
         if name == "constant":
             kw = float(arg)
             if not 0.0 <= kw <= egu.max_power_kw:

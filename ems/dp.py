@@ -194,7 +194,7 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
     if engine != "torch" and dev.type == "cpu":
         j0, pol = _solve_fused(pt, grid, levels_kw, demand, j_next, soc_min, soc_step, progress, unmet_cost, history,
                                split)
-        return DPResult(cost_to_go_start_kJ=j0, policy=pol, **common)
+        return DPResult(cost_to_go_start_kJ=_check_bounded(j0, soc_step), policy=pol, **common)
     for t in tqdm(range(n_steps - 1, -1, -1), desc="dp", disable=not progress, leave=False):
         flow = pt.step(soc_mat, demand[t].expand(n, n_act), cmd_mat)
         stage = (flow.fuel_power_kw + flow.batt_chem_power_kw) * dt + unmet_cost * flow.unmet_demand_kw
@@ -204,7 +204,16 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
         j_next = best.clamp(max=INFEASIBLE)
         if history is not None:
             history[t] = j_next
-    return DPResult(cost_to_go_start_kJ=j_next, policy=policy, **common)
+    return DPResult(cost_to_go_start_kJ=_check_bounded(j_next, soc_step), policy=policy, **common)
+
+
+def _check_bounded(j0: Tensor, soc_step: float) -> Tensor:
+    """Refuse a cost-to-go below any real cycle's (-1 PJ): the guard's one-sided extrapolation (:func:`_interp`) can
+    amplify itself stage after stage on some vehicles and grids, and its policy would be silently poor."""
+    if bool((j0 < -1e12).any()):
+        raise InputError(f"the DP's cost-to-go diverged on this vehicle and cycle at the SoC grid step {soc_step:g} "
+                         "(the guard's extrapolation across SoC_ref); try a coarser step, e.g. dp:0.0002", field="dp")
+    return j0
 
 
 def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor, j_end: Tensor, soc_min: float,

@@ -20,6 +20,18 @@ from ems.physics import PowerFlow, Powertrain, lookup
 from envs.spaces import egu_levels_kw
 
 
+def env_params(params: TractorParams | None = None, vehicle=None) -> TractorParams:
+    """An env's parameters: ``params``, or the vehicle ``vehicle`` (a shipped name or a vehicle file's path,
+    :func:`ems.vehicles.load`), or the default tractor; giving both is refused."""
+    if vehicle is None:
+        return TractorParams() if params is None else params
+    if params is not None:
+        raise InputError("give params or vehicle, not both (a vehicle file holds every parameter)", field="vehicle")
+    import ems.vehicles
+
+    return ems.vehicles.load(vehicle)[0]
+
+
 class Transition(NamedTuple):
     flow: PowerFlow
     reward: Tensor  # [B], dtype of the physics
@@ -31,7 +43,8 @@ class CycleStepper:
 
     def __init__(self, cycle: Cycle | str = "tow1", params: TractorParams = TractorParams(), *, n_levels: int = 11,
                  egu_levels=None, device=None, dtype=torch.float32):
-        self.cycle = cycle if isinstance(cycle, Cycle) else ems.cycles.load(cycle)
+        # a named cycle's demand comes from this run's vehicle (its chassis, motor and demand cap)
+        self.cycle = cycle if isinstance(cycle, Cycle) else ems.cycles.load(cycle, vehicle=params)
         self.params = params
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype

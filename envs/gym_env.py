@@ -9,7 +9,7 @@ import torch
 from ems.cycles import Cycle
 from ems.params import TractorParams
 from envs import checks
-from envs.core import CycleStepper
+from envs.core import CycleStepper, env_params
 from envs.gym_registration import GYM_ID
 
 
@@ -23,7 +23,8 @@ class SeriesHEVGymEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, cycle: Cycle | str = "tow1", soc0: float = 0.5, cycle_offset: int = 0, n_levels: int = 11,
-                 params: TractorParams = TractorParams()):
+                 params: TractorParams | None = None, *, vehicle=None):
+        params = env_params(params, vehicle)
         self.stepper = CycleStepper(cycle, params, n_levels=n_levels, dtype=torch.float64)
         self.cycle = self.stepper.cycle
         self.params = params

@@ -21,7 +21,7 @@ from gymnasium.vector.utils import batch_space
 from ems.cycles import Cycle
 from ems.params import TractorParams
 from envs import checks
-from envs.core import CycleStepper
+from envs.core import CycleStepper, env_params
 
 
 class SeriesHEVVectorEnv(VectorEnv):
@@ -32,7 +32,9 @@ class SeriesHEVVectorEnv(VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, cycle: Cycle | str = "tow1", soc0: float = 0.5, cycle_offset: int = 0,
-                 n_levels: int = 11, params: TractorParams = TractorParams(), max_episode_steps: int | None = None):
+                 n_levels: int = 11, params: TractorParams | None = None, max_episode_steps: int | None = None, *,
+                 vehicle=None):
+        params = env_params(params, vehicle)
         self.num_envs = n = checks.num_envs(num_envs)
         self.stepper = CycleStepper(cycle, params, n_levels=n_levels, dtype=torch.float64)
         self.cycle = self.stepper.cycle

@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase
 from ems.cycles import Cycle
 from ems.params import TractorParams
 from envs import checks
-from envs.core import CycleStepper
+from envs.core import CycleStepper, env_params
 
 FLOW_KEYS = ("egu_power_kw", "fuel_power_kw", "engine_loss_kw", "batt_power_kw", "batt_chem_power_kw",
              "batt_loss_kw", "demand_met_kw", "unmet_demand_kw", "egu_surplus_kw")
@@ -38,7 +38,8 @@ class SeriesHEVEnv(EnvBase):
         cycle_offset: step at which each vehicle starts the cycle, an int or a ``[num_envs]`` tensor.
         n_levels: number of EGU levels from 0 to full power (ignored when ``egu_levels`` is given).
         egu_levels: explicit EGU powers (kW) of the actions.
-        params: the tractor's parameters.
+        params: the vehicle's parameters (default: the tractor's).
+        vehicle: instead of ``params``, a shipped vehicle's name or a vehicle file's path (:mod:`ems.vehicles`).
         device: torch device of every tensor.
         dtype: float dtype of the physics state (the observation is always float32).
 
@@ -49,8 +50,9 @@ class SeriesHEVEnv(EnvBase):
     batch_locked = True
 
     def __init__(self, num_envs: int = 1, cycle: Cycle | str = "tow1", soc0=0.5, cycle_offset=0, *,
-                 n_levels: int = 11, egu_levels=None, params: TractorParams = TractorParams(), device=None,
-                 dtype=torch.float32):
+                 n_levels: int = 11, egu_levels=None, params: TractorParams | None = None, device=None,
+                 dtype=torch.float32, vehicle=None):
+        params = env_params(params, vehicle)
         num_envs = checks.num_envs(num_envs)
         super().__init__(device=device or "cpu", batch_size=torch.Size([num_envs]))
         self.stepper = CycleStepper(cycle, params, n_levels=n_levels, egu_levels=egu_levels, device=self.device,

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ems.errors import InputError, NumericalError
 from experiments.training.config import ENGINES
+from experiments.vehicle_args import add_vehicle_flags
 
 COMMANDS = ("cmd_bench", "cmd_compare", "cmd_cycles", "cmd_export", "cmd_reproduce", "cmd_schedules", "cmd_simulate",
             "cmd_sweep", "cmd_train")
@@ -114,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", help="torch device (default cpu)")
     p.add_argument("--overwrite", action="store_true", help="replace files named by --plot and --trace that already exist "
                    "(never an input of the command, a device or a folder)")
+    add_vehicle_flags(p)
     p.set_defaults(func=_command("cmd_simulate"))
 
     p = sub.add_parser("compare", help="table of controllers x cycles x initial SoCs")
@@ -122,6 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", action="append", help="repeatable; default thermostat")
     p.add_argument("--json", action="store_true", help="print a JSON list of rows")
     p.add_argument("--device", help="torch device (default cpu)")
+    add_vehicle_flags(p)
     p.set_defaults(func=_command("cmd_compare"))
 
     p = sub.add_parser("train", help="train tabular or DQN learners (optionally a LAM ensemble), many runs at once",
@@ -207,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--overwrite", action="store_true", help="replace files named by --plot that already exist "
                    "(never an input of the command, a device or a folder)")
+    add_vehicle_flags(p, policies=False)
     p.set_defaults(func=_command("cmd_cycles"))
 
     p = sub.add_parser("export", help="one run of a trained policy for use outside Python: CSV or C lookup table "

@@ -18,6 +18,7 @@ from ems.errors import InputError
 from ems.params import TractorParams
 from ems.simulate import simulate
 from experiments.training.io import dumps as strict_dumps
+from experiments.vehicle_args import check_policy_vehicle, run_vehicle
 
 log = logging.getLogger("ems")
 
@@ -61,7 +62,7 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     if name == "ecms-adaptive":
         from ems import ecms
 
-        parts = arg.split(",") if arg else ["2.85", "5"]
+        parts = arg.split(",") if arg else [params.reward.equivalence_s0, params.reward.equivalence_k]
         try:
             s0, k = (float(x) for x in parts)
         except ValueError:
@@ -128,18 +129,18 @@ def cmd_simulate(args) -> int:
     device = _device(args.device)  # before a DP solve or a kernel compile: a bad flag answers at once
     outputs = _outputs(args, {"--plot": args.plot, "--trace": args.trace},
                        [("--cycle", input_file(args.cycle)), ("--controller", policy_input(args.controller))])
-    cycle = ems.cycles.load(args.cycle)
-    controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64))
-    params = TractorParams()
+    params, vehicle = run_vehicle(args)
+    cycle = ems.cycles.load(args.cycle, vehicle=params)
+    controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64), params)
+    check_policy_vehicle(controller, vehicle, args.allow_other_vehicle)
     if getattr(controller, "config", None):  # a trained policy: its reward's SoC reference, as in training
-        from experiments.training import TrainConfig
-        from experiments.training import tractor_params
+        from experiments.training import TrainConfig, tractor_params
 
-        params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller))
+        params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller), params)
     result = simulate(cycle, controller, args.soc0, params=params, device=device,
                       record_traces=bool(args.plot or args.trace))
     row = result.metrics.row(0)
-    out = {"cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
+    out = {"vehicle": vehicle.name, "cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
            **{k: row[k] for k in SIMULATE_KEYS}, **equivalence_info(controller)}
     if args.plot:
         from experiments.plots import plot_simulation
@@ -165,7 +166,8 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
+    params, vehicle = run_vehicle(args)
+    cycles = [ems.cycles.load(c, vehicle=params) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
     socs = args.soc0 or [0.3, 0.5, 0.7]
     specs = args.controller or ["thermostat"]
     device = _device(args.device)
@@ -174,8 +176,9 @@ def cmd_compare(args) -> int:
     for cycle in cycles:
         dp_oec, dp_charged = {}, {}
         for spec in specs:
-            controller = resolve_controller(spec, cycle, soc_t)
-            res = simulate(cycle, controller, soc_t, device=device, record_traces=False)
+            controller = resolve_controller(spec, cycle, soc_t, params)
+            check_policy_vehicle(controller, vehicle, args.allow_other_vehicle)
+            res = simulate(cycle, controller, soc_t, params=params, device=device, record_traces=False)
             info = equivalence_info(controller)
             for i, (soc0, m) in enumerate(zip(socs, res.metrics.rows())):
                 if spec.startswith("dp"):
@@ -213,8 +216,9 @@ def cmd_cycles(args) -> int:
     from experiments.outputs import input_file
 
     outputs = _outputs(args, {"--plot": args.plot}, [("--cycle", input_file(c)) for c in args.cycle or ()])
-    cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
-    rows = [{"cycle": c.name, "duration_s": c.duration_s, "demand_MJ": round(c.demand_energy_MJ, 2),
+    params, vehicle = run_vehicle(args)
+    cycles = [ems.cycles.load(c, vehicle=params) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
+    rows = [{"vehicle": vehicle.name, "cycle": c.name, "duration_s": c.duration_s, "demand_MJ": round(c.demand_energy_MJ, 2),
              "peak_kw": round(float(c.power_demand_kw.max()), 1), "distance_km": round(c.distance_km, 2)}
             for c in cycles]
     if args.plot:
@@ -268,9 +272,9 @@ def cmd_train(args) -> int:
 
     config = train_config(args)
     device = _device(args.device)
-    import ems.cycles
+    import ems.vehicles
 
-    ems.cycles.load(config.cycle)  # fail early on a bad cycle
+    ems.cycles.load(config.cycle, vehicle=ems.vehicles.load(config.vehicle)[0])  # fail early: bad vehicle or cycle
     out = args.out
     if out is None:
         import time as _time

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from ems.errors import MiB, InputError, check_input_file
-from ems.params import MotorParams, SupervisorParams, VehicleParams
+from ems.params import MotorParams, SupervisorParams, TractorParams, VehicleParams
 from ems.physics import traction_demand
 
 BUILTIN_CYCLES = ("tow1", "tow2", "tow3", "tow4")
@@ -93,9 +93,13 @@ def available() -> tuple[str, ...]:
     return BUILTIN_CYCLES
 
 
-def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams = VehicleParams(),
+def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams | TractorParams = VehicleParams(),
          motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams()) -> Cycle:
-    """A built-in cycle by name (``tow1``..``tow4``) or a CSV file by path."""
+    """A built-in cycle by name (``tow1``..``tow4``) or a CSV file by path, for one vehicle: a speed trace's demand
+    comes from its chassis and motor, and is checked against its demand cap. ``vehicle`` is a run's whole
+    :class:`~ems.params.TractorParams` (then ``motor`` and ``supervisor`` come from it) or a chassis alone."""
+    if isinstance(vehicle, TractorParams):
+        vehicle, motor, supervisor = vehicle.vehicle, vehicle.motor, vehicle.supervisor
     name = str(name_or_path)
     if name in BUILTIN_CYCLES:
         text = resources.files("ems.cycles").joinpath("data", f"{name}.csv").read_text()

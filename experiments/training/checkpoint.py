@@ -55,12 +55,23 @@ def _check_inputs(trainer, stored, source: str) -> None:
                              "the file as it was or train into another --out", source=path)
 
 
+def _check_vehicle(trainer, stored, source: str) -> None:
+    """Refuse a resume on a vehicle file whose content changed (checkpoints made before vehicle files: none kept)."""
+    now = getattr(trainer, "vehicle", None)
+    if not isinstance(stored, dict) or now is None or stored.get("sha256") == now.sha256:
+        return
+    raise InputError(f"checkpoint was made on vehicle {stored.get('name')!r} (sha256 {str(stored.get('sha256'))[:12]}"
+                     f"...), this run's vehicle {now.name!r} is {now.sha256[:12]}...; resume with the vehicle file "
+                     "as it was or train into another --out", source=source)
+
+
 def checkpoint_state(trainer) -> dict:
     """Everything a resume needs: configurations, seeds, learners, history, the random scheme."""
     return {
         "format": CHECKPOINT_FORMAT,
         "configs": [c.to_dict() for c in trainer.batch.configs],
         "inputs": getattr(trainer, "inputs", {}),
+        "vehicle": trainer.vehicle.record() if getattr(trainer, "vehicle", None) else None,
         "seeds": trainer.batch.seeds.cpu(),
         "episodes_done": trainer.episodes_done,
         "rng": {"scheme": RNG_SCHEME, "next_episode": trainer.episodes_done + 1},
@@ -81,6 +92,7 @@ def restore_checkpoint(trainer, state: dict, source: str) -> None:
         raise InputError("checkpoint was made with another configuration or other seeds; "
                          "resume with the same arguments or use another --out", source=source)
     _check_inputs(trainer, state.get("inputs"), source)
+    _check_vehicle(trainer, state.get("vehicle"), source)
     try:
         trainer.agent.load_state_dict({k: {kk: vv.to(trainer.device) for kk, vv in v.items()}
                                     for k, v in state["agent"].items()})

@@ -34,7 +34,7 @@ DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
 # schedule existed)
 REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
-LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw")
+LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw", "vehicle")
 LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
                 "(a DQN exploring by that schedule; dqn explores by exd)")
 
@@ -70,6 +70,9 @@ class TrainConfig:
     episodes: int = setting(125, "learning episodes, one pass through the cycle each [paper: 125]",
                             section="learning", check=at_least(1), batch=True)
     cycle: str = setting("tow1", "training cycle: a built-in name or a CSV path", section="learning", batch=True)
+    vehicle: str = setting("tractor", "vehicle: a shipped name (tractor, car) or a vehicle file's path "
+                           "(docs/vehicles.md); the cycle's demand comes from its chassis", section="learning",
+                           batch=True)
     soc0: float = setting(0.5, "initial SoC of every episode [paper: 0.5]; A,B,C: each training episode of each run "
                           "draws one of them, A:B: uniform in [A, B] (soc0_draw; the greedy evaluation then starts "
                           "at the middle of the list or range)", section="learning", check=PROBABILITY)
@@ -91,9 +94,9 @@ class TrainConfig:
                                   check=Range(0.0, low_open=True))
     rbd_decay: float = setting(1.0, "RBD decay rate R_decay [decision]", section="learning", check=Range(0.0))
     # --- tabular state and actions ---
-    n_levels: int = setting(11, "EGU power levels from 0 to 86.2 kW (the actions)", section="state",
+    n_levels: int = setting(11, "EGU power levels from 0 to the EGU's full power (the actions)", section="state",
                             check=at_least(2), batch=True)
-    power_bins: int = setting(20, "tabular bins over the demand range [0, 253] kW", section="state",
+    power_bins: int = setting(20, "tabular bins over the vehicle's demand range (tractor: [0, 253] kW)", section="state",
                               check=at_least(1), batch=True)
     soc_bins: int = setting(12, "tabular bins over the SoC range [20 %, 80 %] (or over the deviation)",
                             section="state", check=at_least(1), batch=True)

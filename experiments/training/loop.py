@@ -123,7 +123,7 @@ def _loop(trainer: Trainer, episodes: int, ckpt: Path | None, tb: TensorBoardLog
         result.greedy = trainer.evaluate_greedy()
     if compare_thermostat:
         cfg = trainer.batch.base
-        res = simulate(trainer.stepper.cycle, ThermostatController(), cfg.soc0, params=trainer.params,
-                       record_traces=False)
+        thermostat = ThermostatController(on_power_kw=trainer.params.egu.max_power_kw)
+        res = simulate(trainer.stepper.cycle, thermostat, cfg.soc0, params=trainer.params, record_traces=False)
         result.thermostat = res.metrics.row(0)
     return result

@@ -36,7 +36,25 @@ def ensemble_policy_state(batch: RunBatch, weights: dict) -> dict:
     from agents.policy import ENSEMBLE_POLICY_FORMAT
 
     return {"format": ENSEMBLE_POLICY_FORMAT, "configs": [c.to_dict() for c in batch.configs],
-            "seeds": batch.seeds.cpu(), "agent": weights}
+            "seeds": batch.seeds.cpu(), "agent": weights, "vehicle": vehicle_record(batch)}
+
+
+def vehicle_record(batch: RunBatch) -> dict:
+    """The training vehicle's name and file content hash, kept in a policy file (:mod:`ems.vehicles`)."""
+    import ems.vehicles
+
+    return ems.vehicles.load(batch.base.vehicle)[1].record()
+
+
+def policy_vehicle(state: dict) -> dict:
+    """The vehicle a policy file was trained on; the shipped tractor for files made before vehicles were files
+    (it was the only vehicle)."""
+    record = state.get("vehicle")
+    if isinstance(record, dict) and isinstance(record.get("sha256"), str):
+        return record
+    import ems.vehicles
+
+    return ems.vehicles.load(ems.vehicles.DEFAULT_VEHICLE)[1].record()
 
 
 def save_ensemble_policy(batch: RunBatch, weights: dict, path: Path) -> None:
@@ -53,7 +71,9 @@ def load_policy_file(spec: str, device=None):
     path, run, explicit = policy_path(spec)
     state = safe_load(path)
     if state.get("format") != ENSEMBLE_POLICY_FORMAT:
-        return load_policy(spec, device=device)
+        pol = load_policy(spec, device=device)
+        pol.vehicle = policy_vehicle(state)
+        return pol
     source = str(path)
     try:
         configs = [TrainConfig.from_dict(c, source=source) for c in state["configs"]]
@@ -78,10 +98,12 @@ def load_policy_file(spec: str, device=None):
     ctl = EnsembleController(trainer.agent, trainer.grid, trainer.batch.seeds, run=run,
                              name=f"policy:{source}@{run}")
     ctl.config = configs[run].to_dict()
+    ctl.vehicle = policy_vehicle(state)
     return ctl
 
 
 def save_tabular_policy(batch: RunBatch, q: torch.Tensor, path: Path) -> None:
     """``policy.pt`` of trained tables ``q`` ``[R, L, S, A]`` of ``batch`` (a trained batch or a merged study
     shard's): no trainer needed."""
-    atomic_write_torch(path, tabular_policy(batch, q).to_state([c.to_dict() for c in batch.configs]))
+    state = tabular_policy(batch, q).to_state([c.to_dict() for c in batch.configs])
+    atomic_write_torch(path, {**state, "vehicle": vehicle_record(batch)})

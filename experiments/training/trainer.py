@@ -22,7 +22,7 @@ from agents.policy import EnsembleController, TabularEnsemblePolicy
 from agents.tabular import TabularLearners
 from ems.errors import InputError, NumericalError
 from ems.metrics import MetricAccumulator
-from ems.params import RewardParams, TractorParams
+from ems.params import TractorParams
 from ems.physics import FiniteWatch
 from ems.simulate import simulate
 from envs.core import CycleStepper
@@ -34,15 +34,23 @@ from experiments.training.results import EPISODE_KEYS
 log = logging.getLogger("ems.train")
 
 
-def tractor_params(config: TrainConfig) -> TractorParams:
-    return replace(TractorParams(), reward=replace(RewardParams(), r_ini_kw=config.r_ini_kw, mu_soc_kw=config.mu_soc_kw,
-                                                   mode=config.reward, equivalence_s0=config.equivalence_s0,
-                                                   equivalence_k=config.equivalence_k, soc_reference=config.soc_ref))
+def tractor_params(config: TrainConfig, vehicle: TractorParams | None = None) -> TractorParams:
+    """The parameters of a configuration: its vehicle's (``vehicle``, else the file ``config.vehicle`` loaded)
+    with the configuration's reward."""
+    if vehicle is None:
+        import ems.vehicles
+
+        vehicle = ems.vehicles.load(config.vehicle)[0]
+    return replace(vehicle, reward=replace(vehicle.reward, r_ini_kw=config.r_ini_kw, mu_soc_kw=config.mu_soc_kw,
+                                           mode=config.reward, equivalence_s0=config.equivalence_s0,
+                                           equivalence_k=config.equivalence_k, soc_reference=config.soc_ref))
 
 
-def state_grid(config: TrainConfig) -> StateGrid:
+def state_grid(config: TrainConfig, params: TractorParams | None = None) -> StateGrid:
+    """The tabular grid of a configuration; its demand axis spans the vehicle's demand range."""
+    max_kw = (params or tractor_params(config)).supervisor.max_demand_kw
     return StateGrid(power_bins=config.power_bins, soc_bins=config.soc_bins, soc_feature=config.soc_feature,
-                     deviation_range=config.deviation_range, time_bins=config.time_bins)
+                     deviation_range=config.deviation_range, time_bins=config.time_bins, power_max_kw=max_kw)
 
 
 class Trainer:
@@ -55,10 +63,13 @@ class Trainer:
         self.batch = batch
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = DTYPES[cfg.dtype]
-        self.params = tractor_params(cfg)
+        import ems.vehicles
+
+        vehicle, self.vehicle = ems.vehicles.load(cfg.vehicle)
+        self.params = tractor_params(cfg, vehicle)
         self.stepper = CycleStepper(cfg.cycle, self.params, n_levels=cfg.n_levels, device=self.device,
                                     dtype=self.dtype)
-        self.grid = state_grid(cfg)
+        self.grid = state_grid(cfg, self.params)
         self.engine = self._choose_engine(engine)
         groups = self._learner_groups(batch)
         # the one stacked table of an all-tabular ensemble (the fused kernel and policy files use it)
@@ -297,8 +308,9 @@ def tabular_policy(batch: RunBatch, q: torch.Tensor, run: int | None = None) -> 
     """The greedy policy of trained tables ``q`` ``[R, L, S, A]`` of ``batch``: no :class:`Trainer` needed."""
     cfg = batch.base
     dtype = DTYPES[cfg.dtype]
-    levels = egu_levels_kw(cfg.n_levels, tractor_params(cfg).egu.max_power_kw, device=q.device, dtype=dtype)
-    return TabularEnsemblePolicy(q, levels, state_grid(cfg), batch.lam_method.to(q.device),
+    params = tractor_params(cfg)
+    levels = egu_levels_kw(cfg.n_levels, params.egu.max_power_kw, device=q.device, dtype=dtype)
+    return TabularEnsemblePolicy(q, levels, state_grid(cfg, params), batch.lam_method.to(q.device),
                                  batch.weights.to(device=q.device, dtype=dtype), batch.threshold.to(q.device),
                                  batch.seeds.to(q.device), run=run)
 
