@@ -3,6 +3,7 @@
 import contextlib
 import io
 import json
+import math
 from importlib import resources
 
 import numpy as np
@@ -119,3 +120,16 @@ def test_a_policy_runs_only_on_its_vehicle(speed_csv, tmp_path):
     rc, text, err = _run(["simulate", *spec, "--allow-other-vehicle"])
     assert rc == 0, err
     assert json.loads(text)["vehicle"] == "tractor"
+
+
+def test_dp_ecms_and_thermostat_run_on_the_car(speed_csv):
+    rows = {}
+    for controller in ("dp", "ecms-adaptive", "thermostat"):
+        rc, out, err = _run(["simulate", "--vehicle", "car", "--cycle", str(speed_csv), "--soc0", "0.3",
+                             "--controller", controller, "--json"])
+        assert rc == 0, err
+        rows[controller] = json.loads(out)
+    assert rows["ecms-adaptive"]["controller"] == "ecms-adaptive:s0=3.4,k=5"  # the car's own default factor
+    for row in rows.values():
+        assert row["unmet_demand_kWh"] == 0.0 and row["fuel_L"] < 1.0 and math.isfinite(row["charged_oec_MJ"])
+    assert rows["dp"]["charged_oec_MJ"] <= min(r["charged_oec_MJ"] for r in rows.values()) + 1e-6
