@@ -32,7 +32,9 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
 
     ``thermostat[:LOW,HIGH[,KW]]``, ``follower[:LOW,HIGH]``, ``constant:KW``, ``policy:PATH[@RUN]``,
     ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
-    ``soc0``), ``ecms-fixed:S`` (a given factor) and ``ecms-adaptive[:S0,K]`` (SoC feedback, no hindsight).
+    ``soc0``), ``ecms-fixed:S`` (a given factor), ``ecms-adaptive[:S0,K]`` (SoC feedback, no hindsight) and
+    ``ecms-budget[:PRIOR_KW,SAFETY]`` (the pack's share of the shift left, no hindsight: it knows the shift's
+    duration, here ``cycle``'s, and a prior demand rate).
     """
     name, _, arg = spec.partition(":")
     if name == "policy":
@@ -70,6 +72,18 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         if not (0.0 <= s0 <= 100.0 and abs(k) <= 1000.0):
             raise InputError(f"expected S0 in [0, 100] and |K| <= 1000, got {arg!r}", field="--controller")
         return ecms.AdaptiveECMSController(s0, k, params=params)
+    if name == "ecms-budget":
+        from ems import ecms_budget
+
+        parts = arg.split(",") if arg else [params.reward.expected_demand_kw, 1.5]
+        try:
+            prior, safety = (float(x) for x in parts)
+        except ValueError:
+            raise InputError(f"cannot read {arg!r}; expected ecms-budget[:PRIOR_KW,SAFETY]", field="--controller") from None
+        if not (0.0 < prior <= 1e4 and 0.0 < safety <= 100.0):
+            raise InputError(f"expected PRIOR_KW in (0, 1e4] and SAFETY in (0, 100], got {arg!r}", field="--controller")
+        return ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, prior_kw=prior, safety=safety,
+                                                params=params)
     return parse_rule_controller(spec, params.egu)
 
 
@@ -77,6 +91,10 @@ def equivalence_info(controller) -> dict:
     """The ECMS factor a controller used, for the JSON output (empty for other controllers)."""
     from ems import ecms
 
+    from ems import ecms_budget
+
+    if isinstance(controller, ecms_budget.BudgetECMSController):
+        return {"ecms_prior_kw": controller.prior_kw, "ecms_safety": controller.safety}
     if isinstance(controller, ecms.AdaptiveECMSController):
         return {"ecms_s0": controller.s0, "ecms_k": controller.k}
     if isinstance(controller, ecms.ECMSController):

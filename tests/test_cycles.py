@@ -13,7 +13,7 @@ from ems.simulate import simulate
 from experiments.cli import main
 
 
-@pytest.mark.parametrize("name", cycles.BUILTIN_CYCLES)
+@pytest.mark.parametrize("name", cycles.NAMED_CYCLES)
 def test_builtin_cycle_is_a_towing_duty_cycle(name):
     c = cycles.load(name)
     assert len(c) >= 1800
@@ -24,10 +24,12 @@ def test_builtin_cycle_is_a_towing_duty_cycle(name):
     # the paper's energy scale: OEC roughly 100-400 MJ for SoC0 30-70 % (engine only when guarded)
     res = simulate(c, ConstantController(0.0), torch.tensor([0.3, 0.7], dtype=torch.float64), record_traces=False)
     oec = res.metrics.oec_MJ
-    assert 100 <= float(oec[1]) < float(oec[0]) <= 420
+    # the held-out cycles draw the same recipes with other seeds; some are heavier shifts (held7: 77 kW mean)
+    low, high = (100, 420) if name in cycles.BUILTIN_CYCLES else (50, 1000)
+    assert low <= float(oec[1]) < float(oec[0]) <= high
 
 
-@pytest.mark.parametrize("recipe", generate.RECIPES, ids=lambda r: r.name)
+@pytest.mark.parametrize("recipe", generate.RECIPES + generate.HELDOUT_RECIPES, ids=lambda r: r.name)
 def test_shipped_cycles_are_what_the_seeded_generator_makes(recipe):
     shipped = (generate.DATA_DIR / f"{recipe.name}.csv").read_text()
     assert generate.to_csv(generate.generate(recipe)) == shipped

@@ -28,7 +28,9 @@ from ems.errors import MiB, InputError, check_input_file
 from ems.params import MotorParams, SupervisorParams, TractorParams, VehicleParams
 from ems.physics import traction_demand
 
-BUILTIN_CYCLES = ("tow1", "tow2", "tow3", "tow4")
+BUILTIN_CYCLES = ("tow1", "tow2", "tow3", "tow4")  # the tractor's shifts, the defaults of compare and the studies
+HELDOUT_CYCLES = tuple(f"held{i}" for i in range(10))  # generated like tow1..4 with unused seeds: never train on them
+NAMED_CYCLES = BUILTIN_CYCLES + HELDOUT_CYCLES
 SPEED_COLUMNS = ("time_s", "speed_mps", "towed_mass_kg", "grade_pct")
 DEMAND_COLUMNS = ("time_s", "power_demand_kw")
 
@@ -90,24 +92,24 @@ class Cycle:
 
 
 def available() -> tuple[str, ...]:
-    return BUILTIN_CYCLES
+    return NAMED_CYCLES
 
 
 def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams | TractorParams = VehicleParams(),
          motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams()) -> Cycle:
-    """A built-in cycle by name (``tow1``..``tow4``) or a CSV file by path, for one vehicle: a speed trace's demand
+    """A built-in cycle by name (``tow1``..``tow4``, the held-out ``held0``..``held9``) or a CSV file by path, for one vehicle: a speed trace's demand
     comes from its chassis and motor, and is checked against its demand cap. ``vehicle`` is a run's whole
     :class:`~ems.params.TractorParams` (then ``motor`` and ``supervisor`` come from it) or a chassis alone."""
     if isinstance(vehicle, TractorParams):
         vehicle, motor, supervisor = vehicle.vehicle, vehicle.motor, vehicle.supervisor
     name = str(name_or_path)
-    if name in BUILTIN_CYCLES:
+    if name in NAMED_CYCLES:
         text = resources.files("ems.cycles").joinpath("data", f"{name}.csv").read_text()
         return parse_csv(text, source=name, name=name, dt_s=dt_s, vehicle=vehicle, motor=motor, supervisor=supervisor)
     path = Path(name_or_path)
     if not path.exists():
         raise InputError(
-            f"no such cycle file (built-in cycles: {', '.join(BUILTIN_CYCLES)})", source=str(path)
+            f"no such cycle file (built-in cycles: {', '.join(NAMED_CYCLES)})", source=str(path)
         )
     check_input_file(path, max_bytes=MAX_CYCLE_FILE_BYTES, what="cycle file")
     try:

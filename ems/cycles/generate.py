@@ -1,4 +1,4 @@
-"""Seeded generator of the four synthetic aircraft-towing duty cycles ``tow1``..``tow4``.
+"""Seeded generator of the four synthetic aircraft-towing duty cycles ``tow1``..``tow4`` and ten held-out ones.
 
 The paper's manufacturer cycles (PRDC-1..4) are not public, so these stand in for them (SPEC 3). A cycle
 is a shift of *sorties*: a solo drive to the stand, a coupling idle, a pushback or a maintenance tow with
@@ -47,6 +47,14 @@ RECIPES = (
     CycleRecipe("tow2", 202, 4800, 0.40, 0.15, 0.0, "pushback-heavy shift, flat apron"),
     CycleRecipe("tow3", 303, 3600, 0.50, 0.00, 0.10, "narrow-body aircraft only, a few ramps"),
     CycleRecipe("tow4", 404, 3600, 0.50, 0.30, 0.15, "wide-body aircraft and hangar ramps"),
+)
+
+# Ten held-out cycles [decision]: the four recipes in turn with seeds no training run uses (9000 + 17 i), for the
+# frozen evaluations of learners and rules on cycles never seen (issue 25); never train on them.
+HELDOUT_RECIPES = tuple(
+    CycleRecipe(f"held{i}", 9000 + 17 * i, r.duration_s, r.tow_share, r.heavy_share, r.grade_share,
+                f"held-out cycle {i}: {r.name}'s recipe, seed {9000 + 17 * i}")
+    for i, r in ((i, RECIPES[i % 4]) for i in range(10))
 )
 
 
@@ -159,10 +167,10 @@ def to_csv(rows: np.ndarray) -> str:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description="Rewrite the built-in synthetic towing cycles.")
+    parser = argparse.ArgumentParser(description="Rewrite the built-in synthetic towing cycles (tow1..4, held0..9).")
     parser.add_argument("--out", type=Path, default=DATA_DIR, help="folder for the CSV files")
     args = parser.parse_args(argv)
-    for recipe in RECIPES:
+    for recipe in RECIPES + HELDOUT_RECIPES:
         path = write(recipe, args.out)
         print(f"{recipe.name}: {path} ({recipe.description})")
 

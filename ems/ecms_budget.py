@@ -1,0 +1,122 @@
+"""The energy-budget ECMS: a causal rule whose equivalence factor follows the battery's share of the shift left.
+
+At every step the rule compares the pack's usable chemical energy (down to SoC_ref, the guard's threshold) with
+the demand it expects over the rest of the shift, ``r = E_usable / (d_hat * t_left)``, and takes the factor ``s``
+at which an ECMS supplies that share of the demand from the pack on a calibration cycle (``s = g^-1(r)``, with
+``g(s)`` the pack's chemical energy over the cycle's demand energy, measured once per vehicle at a SoC high enough
+that the guard never acts). When the pack can cover what is left, ``s`` falls to the table's bottom and the EGU
+stays off; near SoC_ref ``s`` rises to the charge-sustaining factor.
+
+What it assumes known, and nothing else about the future: the shift's duration (``duration_s``) and a prior
+demand rate (``prior_kw``, the vehicle's typical DC-link demand), blended with the mean demand seen so far,
+``d_hat = (prior_kw * tau_s + sum of demand so far) / (tau_s + t)``. ``safety`` (> 1) scales ``r`` up: ending
+with energy left in the pack wastes the fuel burnt to save it, while reaching SoC_ref early costs only the
+guard's round trip through the pack, so the rule errs towards using the pack [decision; the values were chosen
+on tow1..tow4 and ten generated cycles from SoC0 30/50/70 %, see docs/causal_rule.md].
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import torch
+from torch import Tensor
+
+from ems.controllers import ControlInput
+from ems.cycles import Cycle
+from ems.ecms import ECMSController
+from ems.params import TractorParams
+
+CALIBRATION_FACTORS = 101  # factors on the calibration grid
+CALIBRATION_SOC = 0.97  # the calibration runs start here: the guard never acts on a one-hour tow
+
+
+class BudgetECMSController(ECMSController):
+    """ECMS whose factor each step is ``g^-1(safety * E_usable / expected remaining demand)`` (module docstring)."""
+
+    def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = 1200.0,
+                 safety: float = 1.5, calibration: Cycle | str = "tow1", params: TractorParams = TractorParams(),
+                 n_levels: int = 11):
+        if not duration_s > 0:
+            raise ValueError(f"the budget ECMS needs the shift's duration (s) > 0, got {duration_s!r}")
+        if not (tau_s > 0 and safety > 0):
+            raise ValueError(f"the budget ECMS needs tau_s > 0 and safety > 0, got {tau_s!r} and {safety!r}")
+        prior = params.reward.expected_demand_kw if prior_kw is None else float(prior_kw)
+        if not prior > 0:
+            raise ValueError(f"the budget ECMS needs a prior demand rate > 0 kW, got {prior!r}")
+        super().__init__(params.reward.equivalence_s0, params=params, n_levels=n_levels,
+                         name=f"ecms-budget:prior={prior:g},safety={safety:g}")
+        self.duration_s, self.prior_kw, self.tau_s, self.safety = float(duration_s), prior, float(tau_s), float(safety)
+        share, factor = calibration_table(calibration, params, n_levels)
+        self._share, self._factor = share, factor  # share ascending, factor descending
+        self._demand_kJ: Tensor | None = None
+
+    def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
+        super().reset(batch_size, device, dtype)
+        self._demand_kJ = torch.zeros(batch_size, device=device, dtype=dtype)
+
+    def __call__(self, obs: ControlInput) -> Tensor:
+        dt = self.params.vehicle.dt_s
+        t_s = obs.step.to(obs.soc.dtype) * dt
+        rate_kw = (self.prior_kw * self.tau_s + self._demand_kJ) / (self.tau_s + t_s)
+        left_kJ = rate_kw * (self.duration_s - t_s).clamp(min=dt)
+        share = self.safety * usable_energy_kJ(obs.soc, self.params) / left_kJ
+        self.equivalence = _interp_desc(share, self._share.to(share), self._factor.to(share))
+        self._demand_kJ = self._demand_kJ + obs.power_demand_kw * dt
+        return super().__call__(obs)
+
+    def scalar_twin(self):
+        return None  # no compiled twin yet: it runs on the torch path
+
+
+def usable_energy_kJ(soc: Tensor, params: TractorParams) -> Tensor:
+    """Chemical energy (kJ) of the pack between ``soc`` and SoC_ref (negative below it), at the OCV of the midpoint."""
+    bat = params.battery
+    ref = params.supervisor.soc_ref
+    ocv = torch.tensor(bat.ocv_V, dtype=soc.dtype, device=soc.device)
+    n = ocv.numel() - 1
+    x = ((soc + ref) / 2).clamp(0.0, 1.0) * n
+    i = x.floor().clamp(0, n - 1).long()
+    f = x - i
+    v = ocv[i] * (1 - f) + ocv[i + 1] * f
+    return (soc - ref) * bat.n_cells * bat.cell_capacity_Ah * 3.6 * v
+
+
+def _interp_desc(x: Tensor, xs: Tensor, ys: Tensor) -> Tensor:
+    """Piecewise-linear ``y(x)`` through ``(xs, ys)``, ``xs`` ascending, clamped at both ends."""
+    x = x.clamp(float(xs[0]), float(xs[-1])).contiguous()
+    i = torch.searchsorted(xs, x).clamp(1, xs.numel() - 1)
+    x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
+    w = ((x - x0) / (x1 - x0).clamp(min=1e-12)).clamp(0.0, 1.0)
+    return y0 + w * (y1 - y0)
+
+
+def calibration_table(cycle: Cycle | str, params: TractorParams, n_levels: int = 11) -> tuple[Tensor, Tensor]:
+    """``(share, factor)``: the pack's share of the demand energy an ECMS at each factor gives on ``cycle``, made
+    non-increasing in the factor and returned with the share ascending (float64, ``CALIBRATION_FACTORS`` points
+    over ``[s0 - 0.65, s0 + 0.35]`` around the vehicle's ``equivalence_s0``)."""
+    if isinstance(cycle, str):
+        return _table_named(cycle, params, n_levels)
+    return _table(cycle, params, n_levels)
+
+
+@lru_cache(maxsize=8)
+def _table_named(name: str, params: TractorParams, n_levels: int) -> tuple[Tensor, Tensor]:
+    from ems import cycles
+
+    return _table(cycles.load(name, vehicle=params), params, n_levels)
+
+
+def _table(cycle: Cycle, params: TractorParams, n_levels: int) -> tuple[Tensor, Tensor]:
+    from ems.simulate import simulate
+
+    s0 = params.reward.equivalence_s0
+    factors = torch.linspace(s0 - 0.65, s0 + 0.35, CALIBRATION_FACTORS, dtype=torch.float64)
+    soc0 = torch.full((CALIBRATION_FACTORS,), CALIBRATION_SOC, dtype=torch.float64)
+    m = simulate(cycle, ECMSController(factors, params=params, n_levels=n_levels), soc0, params=params,
+                 dtype=torch.float64, record_traces=False).metrics
+    demand_MJ = float(torch.as_tensor(cycle.power_demand_kw, dtype=torch.float64).sum()) * params.vehicle.dt_s / 1e3
+    share = torch.cummin(m.batt_chem_MJ / demand_MJ, 0).values  # non-increasing in the factor
+    share, factor = share.flip(0), factors.flip(0)
+    keep = torch.cat((torch.tensor([True]), share[1:] > share[:-1]))  # strictly ascending for the inverse
+    return share[keep].contiguous(), factor[keep].contiguous()

@@ -1,0 +1,76 @@
+"""The energy-budget ECMS (ems.ecms_budget): causal, a different rule from the adaptive ECMS where the pack can cover
+the shift, and reachable from the command line."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+import ems.cycles as cycles
+from ems.ecms import AdaptiveECMSController
+from ems.ecms_budget import BudgetECMSController, calibration_table, usable_energy_kJ
+from ems.params import TractorParams
+from ems.simulate import simulate
+from experiments.cli import main
+
+SOC0 = torch.tensor([0.3, 0.5, 0.7], dtype=torch.float64)
+
+
+def test_the_calibration_table_is_a_strictly_monotone_map():
+    share, factor = calibration_table("tow1", TractorParams())
+    assert bool((share[1:] > share[:-1]).all()) and bool((factor[1:] < factor[:-1]).all())
+    assert float(share[0]) < 0.0 < 1.0 < float(share[-1])  # from charging to the pack covering every step
+
+
+def test_usable_energy_is_zero_at_soc_ref_and_about_2_6_MJ_per_point():
+    e = usable_energy_kJ(torch.tensor([0.28, 0.29, 0.27], dtype=torch.float64), TractorParams())
+    assert float(e[0]) == 0.0 and float(e[2]) < 0.0
+    assert 2.4e3 < float(e[1]) < 2.8e3  # 8200 cells x 2.45 Ah x 3.6 V over one SoC point
+
+
+def test_its_decisions_never_read_the_demand_ahead():
+    base = cycles.load("tow1")
+    n, cut = 900, 450
+    short = replace(base, time_s=base.time_s[:n], power_demand_kw=base.power_demand_kw[:n].copy(),
+                    speed_mps=None, towed_mass_kg=None, grade_pct=None)
+    other = replace(short, power_demand_kw=short.power_demand_kw.copy())
+    other.power_demand_kw[cut:] = np.clip(other.power_demand_kw[cut:] * 1.7 + 20.0, None, 240.0)
+
+    def commands(cycle):
+        rule = BudgetECMSController(float(n), prior_kw=24.4, safety=1.5)
+        return simulate(cycle, rule, SOC0, dtype=torch.float64).traces["egu_command_kw"]
+
+    a, b = commands(short), commands(other)
+    assert torch.equal(a[:cut], b[:cut])
+    assert not torch.equal(a[cut:], b[cut:])  # the test can fail: the altered demand does change later steps
+
+
+def test_it_spends_the_pack_where_the_time_linear_rule_saves_it():
+    """tow1 from SoC0 70 %: the pack nearly covers the shift; the adaptive ECMS (time-linear target) ends near 31 %."""
+    cycle = cycles.load("tow1")
+    soc0 = torch.tensor([0.7], dtype=torch.float64)
+    budget = simulate(cycle, BudgetECMSController(float(len(cycle))), soc0, dtype=torch.float64,
+                      record_traces=False).metrics
+    adaptive = simulate(cycle, AdaptiveECMSController(), soc0, dtype=torch.float64, record_traces=False).metrics
+    assert float(budget.end_soc[0]) < 0.29 < float(adaptive.end_soc[0])
+    assert float(budget.charged_oec_MJ[0]) < 0.95 * float(adaptive.charged_oec_MJ[0])
+
+
+def test_the_command_line_runs_it_and_refuses_bad_arguments(capsys):
+    assert main(["simulate", "--cycle", "held3", "--soc0", "0.5", "--controller", "ecms-budget:24.4,1.5",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ecms_prior_kw"] == 24.4 and out["ecms_safety"] == 1.5 and out["charged_oec_MJ"] > 0
+    for bad in ("ecms-budget:x", "ecms-budget:0,1.5", "ecms-budget:24.4,-1", "ecms-budget:1,2,3"):
+        assert main(["simulate", "--controller", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("kwargs", [dict(duration_s=0.0), dict(duration_s=10.0, safety=0.0),
+                                    dict(duration_s=10.0, prior_kw=-1.0), dict(duration_s=10.0, tau_s=float("nan"))])
+def test_impossible_settings_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        BudgetECMSController(**kwargs)
