@@ -29,6 +29,7 @@ class VehicleParams:
     gear_ratio: float = 25.0  # [paper]
     wheel_radius_m: float = 0.55  # [decision]
     driveline_efficiency: float = 0.97  # [decision]
+    rotating_inertia_kg_m2: float = 0.0  # [decision] total wheel inertia of all wheels; 0 for the tractor
     air_density_kg_per_m3: float = 1.2
     gravity_m_per_s2: float = 9.81
     dt_s: float = 1.0  # [decision] cycle sample step

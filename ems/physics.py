@@ -97,8 +97,9 @@ def traction_demand(
     """DC-link demand of a speed trace sampled every ``vehicle.dt_s`` seconds (backward-facing).
 
     Sample ``t`` covers the interval from ``t-1`` to ``t``: acceleration is the backward difference,
-    speed the interval mean (the first sample has zero acceleration). Negative wheel power goes to the
-    friction brakes (no regeneration [paper]), so it gives zero demand.
+    speed the interval mean (the first sample has zero acceleration). The wheel power adds the wheels'
+    rotating inertia (:func:`wheel_inertia_power_kw`) where ``vehicle.rotating_inertia_kg_m2`` is not 0.
+    Negative wheel power goes to the friction brakes (no regeneration [paper]), so it gives zero demand.
     """
     dt = vehicle.dt_s
     prev = torch.cat([speed_mps[..., :1], speed_mps[..., :-1]], dim=-1)
@@ -114,6 +115,9 @@ def traction_demand(
         + mass * g * torch.sin(alpha)
     )
     wheel_power_kw = force_n * v_mean / 1000.0
+    inertia = vehicle.rotating_inertia_kg_m2
+    if inertia != 0.0:  # skipped at 0 (the tractor), so every tractor figure stays the same to the bit
+        wheel_power_kw = wheel_power_kw + wheel_inertia_power_kw(speed_mps, prev, vehicle)
     traction = wheel_power_kw > 0.0
     trm_power_kw = torch.where(traction, wheel_power_kw / vehicle.driveline_efficiency, torch.zeros_like(wheel_power_kw))
     trm_speed_rpm = v_mean / vehicle.wheel_radius_m * vehicle.gear_ratio * RPM_PER_RAD_S
@@ -132,6 +136,21 @@ def traction_demand(
         trm_loss_kw=trm_loss_kw,
         power_demand_kw=trm_power_kw + trm_loss_kw,
     )
+
+
+def wheel_inertia_power_kw(speed_mps: Tensor, prev_mps: Tensor, vehicle: VehicleParams) -> Tensor:
+    """Power (kW) that spins the wheels up over each step: the change of their kinetic energy over ``dt``.
+
+    Written as FASTSim writes it (``pwr_whl_inertia`` in FASTSim 3's ``set_pwr_prop_for_speed``, where its
+    per-wheel inertia times the wheel count is our total ``rotating_inertia_kg_m2``)::
+
+        0.5 * J * ((v / r)**2 - (v_prev / r)**2) / dt
+
+    which equals an equivalent mass ``J / r**2`` on the acceleration, times the interval-mean speed.
+    """
+    r = vehicle.wheel_radius_m
+    omega2 = (speed_mps / r) ** 2 - (prev_mps / r) ** 2
+    return 0.5 * vehicle.rotating_inertia_kg_m2 * omega2 / vehicle.dt_s / 1000.0
 
 
 class PowerFlow(NamedTuple):
