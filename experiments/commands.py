@@ -213,9 +213,13 @@ def cmd_cycles(args) -> int:
     from experiments.outputs import input_file
 
     outputs = _outputs(args, {"--plot": args.plot}, [("--cycle", input_file(c)) for c in args.cycle or ()])
-    cycles = [ems.cycles.load(c) for c in (args.cycle or list(ems.cycles.BUILTIN_CYCLES))]
+    # every named cycle, those above the vehicle's demand cap too (marked: the vehicle cannot drive them)
+    cycles = [ems.cycles.load(c, refuse_over_cap=False) for c in (args.cycle or list(ems.cycles.available()))]
+    cap_kw = TractorParams().supervisor.max_demand_kw
     rows = [{"cycle": c.name, "duration_s": c.duration_s, "demand_MJ": round(c.demand_energy_MJ, 2),
-             "peak_kw": round(float(c.power_demand_kw.max()), 1), "distance_km": round(c.distance_km, 2)}
+             "peak_kw": round(float(c.power_demand_kw.max()), 1), "distance_km": round(c.distance_km, 2),
+             "peak_speed_kmh": round(3.6 * float(c.speed_mps.max()), 1) if c.speed_mps is not None else None,
+             "within_cap": bool(c.power_demand_kw.max() <= cap_kw)}
             for c in cycles]
     if args.plot:
         from experiments.plots import plot_cycles
@@ -224,10 +228,13 @@ def cmd_cycles(args) -> int:
     if args.json:
         print(strict_dumps(rows))
     else:
-        print("| cycle | duration (min) | demand (MJ) | peak (kW) | distance (km) |\n|---|---|---|---|---|")
+        print("| cycle | duration (min) | distance (km) | peak speed (km/h) | demand (MJ) | peak (kW) |\n"
+              "|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['cycle']} | {r['duration_s'] / 60:.0f} | {r['demand_MJ']:.1f} | {r['peak_kw']:.0f} | "
-                  f"{r['distance_km']:.1f} |")
+            speed = "" if r["peak_speed_kmh"] is None else f"{r['peak_speed_kmh']:.0f}"
+            over = "" if r["within_cap"] else f" (above the {cap_kw:g} kW cap)"
+            print(f"| {r['cycle']} | {r['duration_s'] / 60:.0f} | {r['distance_km']:.1f} | {speed} | "
+                  f"{r['demand_MJ']:.1f} | {r['peak_kw']:.0f}{over} |")
     return 0
 
 

@@ -55,14 +55,14 @@ def plot_cycles(cycles: list[Cycle], path: str | Path, write=None) -> Path:
         t_min = cyc.time_s / 60.0
         ax.plot(t_min, cyc.power_demand_kw, lw=0.5, color="tab:red")
         ax.set_ylabel("demand (kW)", color="tab:red")
-        ax.set_ylim(0, 260)
+        ax.set_ylim(0, max(260.0, 1.05 * float(cyc.power_demand_kw.max())))
         ax.set_title(f"{cyc.name}: {cyc.duration_s / 60:.0f} min, {cyc.demand_energy_MJ:.1f} MJ demand, "
                      f"peak {cyc.power_demand_kw.max():.0f} kW", fontsize=9, loc="left")
         if cyc.speed_mps is not None:
             ax2 = ax.twinx()
             ax2.plot(t_min, cyc.speed_mps * 3.6, lw=0.5, color="tab:blue", alpha=0.6)
             ax2.set_ylabel("speed (km/h)", color="tab:blue")
-            ax2.set_ylim(0, 35)
+            ax2.set_ylim(0, max(35.0, 1.05 * 3.6 * float(cyc.speed_mps.max())))
     axes[-1, 0].set_xlabel("time (min)")
     fig.tight_layout()
     out = atomic_savefig(fig, path, write=write)

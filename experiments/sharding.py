@@ -70,7 +70,7 @@ class Shard:
         """Plain data a worker needs to train the shard anywhere: configurations, seeds and the cycle's text."""
         cycle = self.configs[0].cycle
         cycle_csv = None
-        if cycle not in ems.cycles.BUILTIN_CYCLES:
+        if cycle not in ems.cycles.available():
             # a worker on another machine has no copy of a custom cycle file: ship its text
             try:
                 cycle_csv = Path(cycle).read_text(encoding="utf-8")

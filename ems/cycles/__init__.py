@@ -1,4 +1,6 @@
-"""Drive cycles: the built-in synthetic towing cycles and a validating loader for user CSV files.
+"""Drive cycles: the built-in synthetic towing cycles, standard and real-world road cycles for a passenger car
+(``data/road/``, extracted from FASTSim's data by ``tools/extract_fastsim_cycles.py``; see ``docs/cycles.md``) and
+a validating loader for user CSV files.
 
 Two CSV formats (SPEC 6), each with a header row:
 
@@ -28,7 +30,10 @@ from ems.errors import MiB, InputError, check_input_file
 from ems.params import MotorParams, SupervisorParams, VehicleParams
 from ems.physics import traction_demand
 
-BUILTIN_CYCLES = ("tow1", "tow2", "tow3", "tow4")
+BUILTIN_CYCLES = ("tow1", "tow2", "tow3", "tow4")  # the tractor's cycles: the default set of every command
+# road cycles (data/road/, provenance in its PROVENANCE.md): too demanding for the tractor, made for a car
+ROAD_CYCLES = ("udds", "hwfet", "us06", "wltc3b", "trip1", "trip2", "trip3", "trip4", "trip5",
+               "day_city", "day_mixed", "day_highway")
 SPEED_COLUMNS = ("time_s", "speed_mps", "towed_mass_kg", "grade_pct")
 DEMAND_COLUMNS = ("time_s", "power_demand_kw")
 
@@ -90,20 +95,28 @@ class Cycle:
 
 
 def available() -> tuple[str, ...]:
-    return BUILTIN_CYCLES
+    """Every cycle :func:`load` knows by name: the tractor's towing cycles, then the road cycles."""
+    return BUILTIN_CYCLES + ROAD_CYCLES
 
 
 def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams = VehicleParams(),
-         motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams()) -> Cycle:
-    """A built-in cycle by name (``tow1``..``tow4``) or a CSV file by path."""
+         motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams(),
+         refuse_over_cap: bool = True) -> Cycle:
+    """A cycle by name (one of :func:`available`) or a CSV file by path, its demand derived for ``vehicle``.
+
+    A speed trace whose demand exceeds ``supervisor.max_demand_kw`` is refused, unless ``refuse_over_cap`` is
+    False (for summaries only: such a cycle is not one the vehicle can drive).
+    """
     name = str(name_or_path)
-    if name in BUILTIN_CYCLES:
-        text = resources.files("ems.cycles").joinpath("data", f"{name}.csv").read_text()
-        return parse_csv(text, source=name, name=name, dt_s=dt_s, vehicle=vehicle, motor=motor, supervisor=supervisor)
+    if name in BUILTIN_CYCLES or name in ROAD_CYCLES:
+        folder = ("data",) if name in BUILTIN_CYCLES else ("data", "road")
+        text = resources.files("ems.cycles").joinpath(*folder, f"{name}.csv").read_text(encoding="ascii")
+        return parse_csv(text, source=name, name=name, dt_s=dt_s, vehicle=vehicle, motor=motor, supervisor=supervisor,
+                         refuse_over_cap=refuse_over_cap)
     path = Path(name_or_path)
     if not path.exists():
         raise InputError(
-            f"no such cycle file (built-in cycles: {', '.join(BUILTIN_CYCLES)})", source=str(path)
+            f"no such cycle file (built-in cycles: {', '.join(available())})", source=str(path)
         )
     check_input_file(path, max_bytes=MAX_CYCLE_FILE_BYTES, what="cycle file")
     try:
@@ -111,11 +124,12 @@ def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams 
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read the file as UTF-8 text ({exc.__class__.__name__})", source=str(path)) from None
     return parse_csv(text, source=str(path), name=path.stem, dt_s=dt_s, vehicle=vehicle, motor=motor,
-                     supervisor=supervisor)
+                     supervisor=supervisor, refuse_over_cap=refuse_over_cap)
 
 
 def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: VehicleParams = VehicleParams(),
-              motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams()) -> Cycle:
+              motor: MotorParams = MotorParams(), supervisor: SupervisorParams = SupervisorParams(),
+              refuse_over_cap: bool = True) -> Cycle:
     """Parse and validate the text of a cycle CSV file (see the module docstring for the formats)."""
     if text.startswith("\ufeff"):  # a UTF-8 byte-order mark (spreadsheet exports): not part of the header
         text = text[1:]
@@ -159,7 +173,7 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
         vehicle = _with_dt(vehicle, dt_s)
     chain = traction_demand(torch.from_numpy(speed), torch.from_numpy(towed), torch.from_numpy(grade), vehicle, motor)
     demand = chain.power_demand_kw.numpy()
-    over = np.flatnonzero(~(demand <= max_kw))  # NaN-safe: a NaN is outside too
+    over = np.flatnonzero(~(demand <= (max_kw if refuse_over_cap else math.inf)))  # NaN-safe: a NaN is outside too
     if over.size:
         k = int(over[0])
         raise InputError(

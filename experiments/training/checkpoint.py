@@ -32,9 +32,9 @@ def file_sha256(path: str | Path) -> str:
 def input_digests(configs, files=()) -> dict[str, dict]:
     """``{path: {"what", "sha256"}}`` of a training's input files: each configuration's cycle when it is a
     file, and ``files`` (``(what, path)`` pairs: the ``--config`` or study file). A resume compares them."""
-    from ems.cycles import BUILTIN_CYCLES
+    from ems.cycles import available
 
-    named = [("cycle file", c.cycle) for c in configs if c.cycle not in BUILTIN_CYCLES] + list(files)
+    named = [("cycle file", c.cycle) for c in configs if c.cycle not in available()] + list(files)
     return {str(p): {"what": what, "sha256": file_sha256(p)} for what, p in dict.fromkeys(named)
             if p and Path(p).is_file()}
 
