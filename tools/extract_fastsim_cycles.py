@@ -9,7 +9,8 @@ reads the wheel as a zip archive (no fastsim install, no network)::
 
 It writes the project's speed CSV format (``time_s,speed_mps[,grade_pct]``, ASCII, 1 s step, see
 :mod:`ems.cycles`) and ``PROVENANCE.md`` beside the files, and it is deterministic: running it again on the same
-wheel gives the same bytes (``tests/test_road_cycles.py`` checks the files against the wheel when one is given).
+wheel gives the same bytes (``tests/test_road_cycles.py`` checks the files against the wheel named by the
+environment variable ``EMS_FASTSIM_215_WHEEL``).
 
 * Standard cycles (``resources/cycles/*.csv``, columns ``cycSecs,cycMps,cycGrade``): already 1 Hz in m/s with zero
   grade; each speed is written as the shortest decimal that reads back to the same float (the source's own
@@ -151,7 +152,8 @@ def extract(wheel: Path) -> dict[str, str]:
         for name, (folder, start, what) in CMAP.items():
             v, day, gap = cmap(zf, folder, start)
             out[f"{name}.csv"] = to_csv(v, decimals=6)
-            how = "1 Hz, no gap; mph to m/s" if gap == 1 else f"gaps up to {gap} s: linear to 1 s; mph to m/s"
+            how = ("1 Hz, no gap" if gap == 1 else f"gaps up to {gap} s: linear to 1 s") + \
+                "; mph x 0.44704 to m/s, rounded to 1e-6"
             table.append((name, f"`resources/cycles/{day}`, trip from {start}", f"CMAP recorded drive: {what}", how))
         for name, (pieces, rest, what) in DAYS.items():
             out[f"{name}.csv"] = to_csv(day_trip(speeds, pieces, rest))
@@ -175,9 +177,10 @@ def provenance(wheel: Path, table, notice: str) -> str:
         "",
         *("> " + ln if ln.strip() else ">" for ln in notice.strip().splitlines()),
         "",
-        "The recorded trips (`trip1`..`trip5`) are GPS speed traces of NREL's Transportation Secure Data Center "
-        "(TSDC); the CMAP ones come from the Chicago Metropolitan Agency for Planning's travel survey (folder names "
-        "`<sample>_<vehicle>`). They are taken here as the wheel ships them, under its licence.",
+        "The recorded trips are speed traces of real drives: `trip1` a trip of NREL's Transportation Secure Data "
+        "Center (TSDC), `trip2`..`trip5` drives of 2007 from the Chicago Metropolitan Agency for Planning (CMAP) "
+        "subset (folder names `<sampno>_<vehno>` of its `trips.csv`). They are taken as the wheel ships them, "
+        "under its licence.",
         "",
         "Format: `time_s,speed_mps[,grade_pct]`, 1 s step, ASCII (see `ems/cycles/__init__.py`).",
         "",
