@@ -56,7 +56,7 @@ def test_the_lazy_names_still_resolve():
     import experiments.cli as cli
     import experiments.commands
 
-    assert cli.resolve_controller is experiments.commands.resolve_controller
+    assert cli.resolve_controller is experiments.controller_specs.resolve_controller
     assert cli.train_config is experiments.commands.train_config
     assert all(getattr(cli, name) is getattr(experiments.commands, name) for name in COMMANDS)
     with pytest.raises(AttributeError):

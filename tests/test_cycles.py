@@ -13,7 +13,7 @@ from ems.simulate import simulate
 from experiments.cli import main
 
 
-@pytest.mark.parametrize("name", cycles.NAMED_CYCLES)
+@pytest.mark.parametrize("name", cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES)
 def test_builtin_cycle_is_a_towing_duty_cycle(name):
     c = cycles.load(name)
     assert len(c) >= 1800

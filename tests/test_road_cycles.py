@@ -28,7 +28,7 @@ PUBLISHED = {"udds": (1369, 11.99), "hwfet": (765, 16.51), "us06": (600, 12.89),
 
 def test_every_road_cycle_is_a_shipped_file_and_every_file_a_named_cycle():
     assert sorted(p.stem for p in ROAD.glob("*.csv")) == sorted(cycles.ROAD_CYCLES)
-    assert set(cycles.available()) == set(cycles.BUILTIN_CYCLES) | set(cycles.ROAD_CYCLES)
+    assert set(cycles.available()) == set(cycles.BUILTIN_CYCLES) | set(cycles.HELDOUT_CYCLES) | set(cycles.ROAD_CYCLES)
     assert {"udds", "hwfet", "us06", "wltc3b"} <= set(cycles.available())
 
 

@@ -1,0 +1,97 @@
+"""The controller grammar of the command line: ``--controller SPEC`` to a :class:`~ems.controllers.Controller`.
+
+Each spec is ``NAME[:ARGS]``; :func:`resolve_controller` lists them. A malformed spec raises
+:class:`ems.errors.InputError` naming ``--controller``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from ems.controllers import Controller, parse_rule_controller
+from ems.errors import InputError
+from ems.params import TractorParams
+
+
+def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams = TractorParams()) -> Controller:
+    """A controller from its command-line spec.
+
+    ``thermostat[:LOW,HIGH[,KW]]``, ``follower[:LOW,HIGH]``, ``constant:KW``, ``policy:PATH[@RUN]``,
+    ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
+    ``soc0``), ``ecms-fixed:S`` (a given factor), ``ecms-adaptive[:S0,K]`` (SoC feedback, no hindsight) and
+    ``ecms-budget[:PRIOR_KW,SAFETY]`` (the pack's share of the shift left, no hindsight: it knows the shift's
+    duration, here ``cycle``'s, and a prior demand rate).
+    """
+    name, _, arg = spec.partition(":")
+    if name == "policy":
+        from experiments.training import load_policy_file
+
+        return load_policy_file(arg)
+    if name == "dp":
+        from ems import dp
+
+        step = _float_arg(arg, 1e-4, "dp:GRID_STEP")
+        return dp.solve(cycle, params=params, soc_step=step, progress=sys.stderr.isatty()).controller()
+    if name == "ecms":
+        from ems import ecms
+
+        target = _float_arg(arg, params.supervisor.soc_ref, "ecms:TARGET_SOC")
+        if not 0.0 < target < 1.0:
+            raise InputError(f"the target SoC must lie in (0, 1), got {target:g}", field="--controller")
+        s, _ = ecms.tune(cycle, soc0, target_soc=target, params=params)
+        return ecms.ECMSController(s, params=params, name="ecms" if not arg else f"ecms:{target:g}")
+    if name == "ecms-fixed":
+        from ems import ecms
+
+        s = _float_arg(arg, float("nan"), "ecms-fixed:S")
+        if not 0.0 <= s <= 100.0:
+            raise InputError(f"expected ecms-fixed:S with a factor S in [0, 100], got {arg!r}", field="--controller")
+        return ecms.ECMSController(s, params=params)
+    if name == "ecms-adaptive":
+        from ems import ecms
+
+        parts = arg.split(",") if arg else [params.reward.equivalence_s0, params.reward.equivalence_k]
+        try:
+            s0, k = (float(x) for x in parts)
+        except ValueError:
+            raise InputError(f"cannot read {arg!r}; expected ecms-adaptive[:S0,K]", field="--controller") from None
+        if not (0.0 <= s0 <= 100.0 and abs(k) <= 1000.0):
+            raise InputError(f"expected S0 in [0, 100] and |K| <= 1000, got {arg!r}", field="--controller")
+        return ecms.AdaptiveECMSController(s0, k, params=params)
+    if name == "ecms-budget":
+        from ems import ecms_budget
+
+        parts = arg.split(",") if arg else [params.reward.expected_demand_kw, 1.5]
+        try:
+            prior, safety = (float(x) for x in parts)
+        except ValueError:
+            raise InputError(f"cannot read {arg!r}; expected ecms-budget[:PRIOR_KW,SAFETY]", field="--controller") from None
+        if not (0.0 < prior <= 1e4 and 0.0 < safety <= 100.0):
+            raise InputError(f"expected PRIOR_KW in (0, 1e4] and SAFETY in (0, 100], got {arg!r}", field="--controller")
+        return ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, prior_kw=prior, safety=safety,
+                                                params=params)
+    return parse_rule_controller(spec, params.egu)
+
+
+def equivalence_info(controller) -> dict:
+    """The ECMS factor a controller used, for the JSON output (empty for other controllers)."""
+    from ems import ecms
+
+    from ems import ecms_budget
+
+    if isinstance(controller, ecms_budget.BudgetECMSController):
+        return {"ecms_prior_kw": controller.prior_kw, "ecms_safety": controller.safety}
+    if isinstance(controller, ecms.AdaptiveECMSController):
+        return {"ecms_s0": controller.s0, "ecms_k": controller.k}
+    if isinstance(controller, ecms.ECMSController):
+        return {"ecms_equivalence": [float(x) for x in controller.equivalence]}
+    return {}
+
+
+def _float_arg(arg: str, default: float, form: str) -> float:
+    if not arg:
+        return default
+    try:
+        return float(arg)
+    except ValueError:
+        raise InputError(f"cannot read {arg!r}; expected {form}", field="--controller") from None
