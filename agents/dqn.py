@@ -56,13 +56,6 @@ def make_q_network(n_runs: int, in_features: int, n_actions: int, settings: DQNS
                device=device)
 
 
-def dqn_extra_inputs(grid) -> tuple[str, ...]:
-    """The continuous inputs a DQN adds to (demand, SoC) for a state grid's optional features: the deviation
-    from the SoC reference (``soc_feature="deviation"``) and the cycle's progress (``time_bins > 1``), the
-    neural counterparts of the tabular bins."""
-    return (("deviation",) if grid.soc_feature == "deviation" else ()) + (("progress",) if grid.time_bins > 1 else ())
-
-
 class DQNLearners:
     """``L`` DQN learners for each of ``R`` runs: the ensemble's group interface (see :mod:`agents.ensemble`).
 

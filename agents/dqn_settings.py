@@ -32,3 +32,10 @@ class DQNSettings:
     reward_scale: float = 0.01  # the network learns Q * reward_scale; values are reported unscaled
     bias: bool = True
     init: str = "default"
+
+
+def dqn_extra_inputs(grid) -> tuple[str, ...]:
+    """The continuous inputs a DQN adds to (demand, SoC) for a state grid's optional features: the deviation
+    from the SoC reference (``soc_feature="deviation"``) and the cycle's progress (``time_bins > 1``), the
+    neural counterparts of the tabular bins."""
+    return (("deviation",) if grid.soc_feature == "deviation" else ()) + (("progress",) if grid.time_bins > 1 else ())

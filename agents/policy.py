@@ -1,6 +1,9 @@
-"""A trained tabular ensemble as a :class:`~ems.controllers.Controller` (greedy, no exploration, no learning).
+"""A trained ensemble as a :class:`~ems.controllers.Controller` (greedy, no exploration, no learning).
 
-Saved as ``policy.pt``: tensors and plain data only, so it loads with ``torch.load(weights_only=True)``.
+Saved as ``policy.pt`` (:mod:`agents.policy_data`: tensors and plain data only, checked on load like an
+input): :func:`load_policy` gives a :class:`TabularEnsemblePolicy` for tabular ensembles, an
+:class:`EnsembleController` over frozen learners (:mod:`agents.frozen`) for ensembles with DQN learners.
+Either carries the file's ``vehicle`` record, its ``vehicle_params`` and, as provenance, the run's ``config``.
 """
 
 from __future__ import annotations
@@ -15,14 +18,13 @@ from torch import Tensor
 from agents import rng
 from agents.lam import combine
 from ems.controllers import ControlInput
-from ems.errors import MiB, InputError, check_input_file
+from agents.policy_data import MAX_TENSOR_FILE_BYTES, PolicyData, read_policy_file
+from ems.errors import InputError, check_input_file
 from envs.spaces import StateGrid
 
-POLICY_FORMAT = "ems-policy-v1"
-ENSEMBLE_POLICY_FORMAT = "ems-ensemble-policy-v1"  # ensembles with neural learners: configs + learner states
 GREEDY_EPISODE = 0  # the episode key of the random LAM's draws when a policy is evaluated
-
-MAX_TENSOR_FILE_BYTES = 4096 * MiB  # [decision] a policy or checkpoint above 4 GiB is not one of ours
+# inputs beyond this magnitude bin as infinities (past every paper-grid edge; float32 would overflow near 3.4e38)
+_FINITE_INPUT = 1e30
 
 
 class EnsembleController:
@@ -34,6 +36,9 @@ class EnsembleController:
     def __init__(self, agent, grid: StateGrid, seeds: Tensor, name: str = "ensemble", run: int | None = None):
         self.agent, self.grid, self.seeds, self.name, self.run = agent, grid, seeds, name, run
         self.config: dict | None = None  # the training configuration, when loaded from a policy file
+        self.learners: tuple[str, ...] = ()
+        self.vehicle: dict | None = None  # {name, sha256} of the vehicle it was trained for (a policy file's)
+        self.vehicle_params = None  # that vehicle's TractorParams (a policy file's)
 
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
         if self.run is None and batch_size != self.seeds.numel():
@@ -82,6 +87,9 @@ class TabularEnsemblePolicy:
         self.run = run
         self.name = name
         self.config: dict | None = None  # the training configuration, when loaded from a policy file
+        self.learners: tuple[str, ...] = ()
+        self.vehicle: dict | None = None  # {name, sha256} of the vehicle it was trained for (a policy file's)
+        self.vehicle_params = None  # that vehicle's TractorParams (a policy file's)
         self._select = None
 
     @property
@@ -116,72 +124,6 @@ class TabularEnsemblePolicy:
                          self.threshold[sel], y)
         return self.levels_kw[action].to(obs.soc.dtype).to(obs.soc.device)
 
-    def to_state(self, configs: list[dict]) -> dict:
-        g = self.grid
-        return {
-            "format": POLICY_FORMAT,
-            "q": self.q.cpu().contiguous(),
-            "levels_kw": self.levels_kw.cpu(),
-            "grid": {"power_bins": g.power_bins, "soc_bins": g.soc_bins, "power_min_kw": g.power_min_kw,
-                     "power_max_kw": g.power_max_kw, "soc_min": g.soc_min, "soc_max": g.soc_max,
-                     **({"soc_feature": g.soc_feature, "deviation_range": g.deviation_range,
-                         "time_bins": g.time_bins} if g.needs_reference else {})},
-            "lam_method": self.lam_method.cpu(),
-            "weights": self.weights.cpu(),
-            "threshold": self.threshold.cpu(),
-            "seeds": self.seeds.cpu(),
-            "configs": configs,
-        }
-
-    @classmethod
-    def from_state(cls, state: dict, run: int | None = None, device=None, source: str = "policy") -> "TabularEnsemblePolicy":
-        if state.get("format") == ENSEMBLE_POLICY_FORMAT:
-            raise InputError("this policy holds neural (DQN) learners: load it with "
-                             "experiments.training.load_policy_file (ems simulate does)", source=source)
-        try:
-            if state.get("format") != POLICY_FORMAT:
-                raise KeyError("format")
-            q = state["q"].to(device)
-            pol = cls(q, state["levels_kw"].to(device), StateGrid(**state["grid"]), state["lam_method"].to(device),
-                      state["weights"].to(device), state["threshold"].to(device), state["seeds"].to(device), run=run,
-                      name=f"policy:{source}" + (f"@{run}" if run is not None else ""))
-        except (KeyError, AttributeError, TypeError) as exc:
-            raise InputError(f"not an ems policy file (missing or bad entry {exc})", source=source) from None
-        _validate(pol, source)
-        if run is not None and not 0 <= run < pol.n_runs:
-            raise InputError(f"run {run} is not in this policy ({pol.n_runs} runs)", source=source)
-        configs = state.get("configs")
-        pol.config = configs[run or 0] if isinstance(configs, list) and configs and isinstance(configs[0], dict) \
-            else None  # the training configuration (its reward's SoC reference drives the deviation feature)
-        return pol
-
-
-def _validate(pol: "TabularEnsemblePolicy", source: str) -> None:
-    """A loaded policy's tables and settings must make sense together: one line naming what does not."""
-    from agents.lam import LamMethod
-    from ems.params import EGUParams
-
-    q, levels = pol.q, pol.levels_kw
-    if q.dim() != 4 or not q.is_floating_point():
-        raise InputError(f"Q-tables must be a float tensor [runs, learners, states, actions], got {tuple(q.shape)} "
-                         f"{q.dtype}", source=source)
-    runs, _, states, actions = q.shape
-    if states != pol.grid.n_states:
-        raise InputError(f"Q-tables have {states} states, the policy's grid {pol.grid.n_states} "
-                         f"({pol.grid.power_bins} x {pol.grid.soc_bins} x {pol.grid.time_bins})", source=source)
-    if levels.dim() != 1 or levels.numel() != actions:
-        raise InputError(f"Q-tables have {actions} actions, the policy {levels.numel()} EGU levels", source=source)
-    top = EGUParams().max_power_kw
-    if not bool(torch.isfinite(levels).all()) or bool((levels < 0).any()) or bool((levels > top + 1e-6).any()):
-        raise InputError(f"EGU levels must lie in [0, {top:g}] kW", source=source)
-    if not bool(torch.isfinite(q).all()):
-        run = int(torch.nonzero(~torch.isfinite(q).flatten(1).all(1)).flatten()[0])
-        raise InputError(f"Q-tables hold NaN or infinite values (run {run})", source=source)
-    codes = {int(m) for m in LamMethod}
-    if pol.lam_method.numel() != runs or any(int(c) not in codes for c in pol.lam_method.flatten().tolist()):
-        raise InputError(f"LAM methods must be {runs} codes among {sorted(codes)}", source=source)
-
-
 def policy_path(spec_path: str) -> tuple[Path, int, bool]:
     """``PATH[@RUN]`` as ``(policy file, run, whether RUN was given)``; a folder means its ``policy.pt``."""
     path_text, _, run_text = spec_path.partition("@")
@@ -199,16 +141,35 @@ def policy_path(spec_path: str) -> tuple[Path, int, bool]:
     return path, run, bool(run_text)
 
 
-def load_policy(spec_path: str, device=None) -> TabularEnsemblePolicy:
-    """``PATH`` (a policy.pt, or a training folder holding one) with an optional ``@RUN`` suffix; tabular
-    policies (``experiments.training.load_policy_file`` reads neural ones too)."""
+def load_policy(spec_path: str, device=None):
+    """``PATH`` (a policy.pt, or a training folder holding one) with an optional ``@RUN`` suffix, as a greedy
+    controller: a :class:`TabularEnsemblePolicy` or an :class:`EnsembleController` (neural learners)."""
     path, run, explicit = policy_path(spec_path)
-    state = safe_load(path)
-    pol = TabularEnsemblePolicy.from_state(state, run=run, device=device, source=str(path))
-    if not explicit and pol.n_runs > 1:
+    data = read_policy_file(path, device=device)
+    source = str(path)
+    if not 0 <= run < data.n_runs:
+        raise InputError(f"run {run} is not in this policy ({data.n_runs} runs)", source=source)
+    if not explicit and data.n_runs > 1:
         logging.getLogger("ems.policy").warning("%s holds %d runs; using run 0 (pick another with policy:PATH@RUN)",
-                                                path, pol.n_runs)
-    return pol
+                                                path, data.n_runs)
+    return controller_of(data, run, source)
+
+
+def controller_of(data: PolicyData, run: int, source: str = "policy"):
+    """The greedy controller of a checked policy file's run ``run``."""
+    from agents.ensemble import EnsembleAgent
+
+    if len(data.groups) == 1 and data.groups[0].kind == "tabular":
+        ctl = TabularEnsemblePolicy(data.groups[0].q, data.levels_kw, data.grid, data.lam_method,
+                                    data.weights.to(data.levels_kw.dtype), data.threshold, data.seeds, run=run,
+                                    name=f"policy:{source}@{run}")
+    else:
+        agent = EnsembleAgent(data.groups, data.lam_method, data.weights.to(data.levels_kw.dtype), data.threshold,
+                              data.levels_kw)
+        ctl = EnsembleController(agent, data.grid, data.seeds, run=run, name=f"policy:{source}@{run}")
+    ctl.config, ctl.learners = data.configs[run], data.learners
+    ctl.vehicle, ctl.vehicle_params = data.vehicle, data.vehicle_params
+    return ctl
 
 
 def safe_load(path: Path) -> dict:
@@ -267,14 +228,15 @@ class SingleVehiclePolicy:
         self._soc_bins = g.soc_bins
 
     def action(self, power_demand_kw: float, soc: float, step: int = 0) -> int:
-        f32 = self._f32
-        p0, ps, pn = self._p
-        s0, ss, sn = self._s
+        """The executed EGU level (an index into the levels) for one vehicle at step ``step``.
+
+        A NaN demand or SoC falls in the axis's first bin and an infinite one in its end bin, as
+        :meth:`StateGrid.index` and the exported C header's ``ems_bin`` put them: the level is then the one the
+        policy chose for that bin (the vehicle's SoC guard, downstream, still forces full power below its
+        reference)."""
         # StateGrid.index of the paper's grid in float32 scalars (a twin: tests/test_twins.py checks it); calling
         # envs.spaces.state_index_scalar instead gives the same states at three to four times the latency
-        pb = int((f32(power_demand_kw) - p0) * ps // 1)
-        sb = int((f32(soc) - s0) * ss // 1)
-        state = min(max(pb, 0), pn) * self._soc_bins + min(max(sb, 0), sn)
+        state = self._bin(power_demand_kw, self._p) * self._soc_bins + self._bin(soc, self._s)
         if not self._random:
             return self._table[state]
         y = (rng.hash_int(self._seed, GREEDY_EPISODE, step, rng.Purpose.LAM, 0) >> 8) * (1.0 / 16777216.0)
@@ -282,6 +244,13 @@ class SingleVehiclePolicy:
         if len(props) == 2:
             return props[0] if y >= self._threshold else props[1]
         return props[min(int(y * len(props)), len(props) - 1)]
+
+    def _bin(self, x: float, axis) -> int:
+        low, scale, last = axis
+        if -_FINITE_INPUT < x < _FINITE_INPUT:  # every ordinary value: no float32 overflow on the way
+            b = int((self._f32(x) - low) * scale // 1)
+            return min(max(b, 0), last)
+        return last if x > 0 else 0  # +inf (or a huge value) in the end bin; -inf and NaN in bin 0
 
     def egu_power_kw(self, power_demand_kw: float, soc: float, step: int = 0) -> float:
         """EGU command (kW) for one vehicle at one step."""

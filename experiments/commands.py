@@ -130,12 +130,8 @@ def cmd_simulate(args) -> int:
                        [("--cycle", input_file(args.cycle)), ("--controller", policy_input(args.controller))])
     cycle = ems.cycles.load(args.cycle)
     controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64))
-    params = TractorParams()
-    if getattr(controller, "config", None):  # a trained policy: its reward's SoC reference, as in training
-        from experiments.training import TrainConfig
-        from experiments.training import tractor_params
-
-        params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller))
+    # a trained policy: the vehicle it was trained for (its reward's SoC reference too), stored in its file
+    params = getattr(controller, "vehicle_params", None) or TractorParams()
     result = simulate(cycle, controller, args.soc0, params=params, device=device,
                       record_traces=bool(args.plot or args.trace))
     row = result.metrics.row(0)
@@ -315,7 +311,7 @@ def cmd_sweep(args) -> int:
 
         check_training([(study.configs[g[0]], len(g) * len(study.seeds)) for g in batch_groups(study.configs)],
                        force=args.force, runs_flag="runs (configurations x seeds)", episodes_flag="episodes")
-    with RunLock(out):
+    with RunLock(out, kind="sweep"):
         if args.backend == "ray":
             from experiments.ray_backend import run_study_ray
 

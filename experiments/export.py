@@ -64,7 +64,7 @@ def policy_table(pol: TabularEnsemblePolicy, run: int, source: str = "policy") -
     return PolicyTable(grid=pol.grid, dtype=pol.q.dtype, levels_kw=pol.levels_kw.cpu(), learner_levels=greedy.cpu(),
                        egu_level=None if executed is None else executed.cpu(), lam=LamMethod(method).name.lower(),
                        threshold=float(pol.threshold[run]), seed=int(pol.seeds[run]),
-                       learners=tuple((pol.config or {}).get("learners") or ()), source=source, run=run)
+                       learners=tuple(pol.learners), source=source, run=run)
 
 
 def _edges(lo: float, hi: float, n: int) -> list[float]:
@@ -117,6 +117,9 @@ def _c_array(values, indent: int = 1) -> str:
 def table_c_header(t: PolicyTable, guard: str) -> str:
     """A self-contained C99 header: the bins, the table(s), ``ems_policy_level`` (and the random LAM's draw)."""
     g, dt = t.grid, t.dtype
+    if not 0.0 <= t.threshold <= 1.0:  # a policy file's check refuses it first; a NaN would print as `nan`
+        raise InputError(f"the random LAM's threshold must be a number in [0, 1], got {t.threshold!r}",
+                         source=t.source)
     lo, hi = g.soc_axis
     deviation = g.soc_feature == "deviation"
     n_learners = t.learner_levels.shape[0]
@@ -227,15 +230,13 @@ def dqn_onnx(ctl, run: int, source: str = "policy") -> bytes:
         from onnx import TensorProto, helper, numpy_helper
     except ImportError:
         raise InputError("ONNX export needs the onnx package (pip install -e '.[export]')", field="--format") from None
-    from agents.dqn import DQNLearners, StackedLinear
-
     agent = ctl.agent
     group, method = agent.groups[0], int(agent.lam_method[run])
-    if len(agent.groups) != 1 or not isinstance(group, DQNLearners):
+    if len(agent.groups) != 1 or group.kind != "dqn":
         raise InputError("mixed tabular + DQN ensembles cannot be exported yet (ONNX takes all-DQN policies)",
                          source=source)
-    if group.settings.input != "features":
-        raise InputError(f"a DQN with --dqn-input {group.settings.input} cannot be exported yet (ONNX takes the "
+    if group.input != "features":
+        raise InputError(f"a DQN with --dqn-input {group.input} cannot be exported yet (ONNX takes the "
                          "features input)", source=source)
     if agent.n_learners > 1 and method == int(LamMethod.RANDOM):
         raise InputError("the random LAM draws per step; ONNX exports deterministic ensembles only (maximum, "
@@ -265,18 +266,15 @@ def dqn_onnx(ctl, run: int, source: str = "policy") -> bytes:
                     else column(k))
     features = op("Concat", *cols, axis=1)
     greedy, values, q_all = [], [], []
-    for member in group.members:
+    for layers in group.members:  # FrozenDQN.q_values: ReLU between the layers
         h = features
-        for layer in member["net"]:
-            if isinstance(layer, StackedLinear):
-                h = op("MatMul", h, const(layer.weight[run].detach().T.contiguous().numpy()))
-                if layer.bias is not None:
-                    h = op("Add", h, const(layer.bias[run].detach().numpy()))
-            elif isinstance(layer, torch.nn.ReLU):
+        for j, (weight, bias) in enumerate(layers):
+            h = op("MatMul", h, const(weight[run].cpu().T.contiguous().numpy()))
+            if bias is not None:
+                h = op("Add", h, const(bias[run].cpu().numpy()))
+            if j < len(layers) - 1:
                 h = op("Relu", h)
-            else:
-                raise InputError(f"a DQN layer {type(layer).__name__} cannot be exported yet", source=source)
-        q = op("Div", h, const(group.settings.reward_scale))  # [N, A], unscaled as DQNLearners.q_values
+        q = op("Div", h, const(group.reward_scale))  # [N, A], unscaled as DQNLearners.q_values
         greedy.append(op("ArgMax", q, axis=1, keepdims=1))  # the first maximum, as torch's max
         values.append(op("ReduceMax", q, axes=[1], keepdims=1))
         q_all.append(op("Unsqueeze", q, const(torch.tensor([1]).numpy())))
@@ -303,12 +301,11 @@ def dqn_onnx(ctl, run: int, source: str = "policy") -> bytes:
                               [helper.make_tensor_value_info(k, *v) for k, v in outputs.items()], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", ONNX_OPSET)], producer_name="ems export")
     model.ir_version = 8  # the IR of opset 17, so that older runtimes load it too
-    config = ctl.config or {}
     model.doc_string = (f"Greedy DQN policy of {source}, run {run}. Input state [N, {len(names)}] float32: "
                         f"{', '.join(names)} (raw, normalised inside).")
     helper.set_model_props(model, {"ems.inputs": ",".join(names), "ems.run": str(run), "ems.source": source,
                                    "ems.seed": str(int(ctl.seeds[run])), "ems.lam": LamMethod(method).name.lower(),
-                                   "ems.learners": "+".join(config.get("learners") or ()),
+                                   "ems.learners": "+".join(ctl.learners),
                                    "ems.levels_kw": ",".join(repr(x) for x in agent.levels_kw.tolist())})
     onnx.checker.check_model(model)
     return model.SerializeToString()

@@ -133,7 +133,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
     out_dir = Path(out_dir)
     budget = Budget.of(quick)
     t0 = time.perf_counter()
-    with RunLock(out_dir):
+    with RunLock(out_dir, kind="reproduce"):
         study = paper_study(budget)
         results = run_study(study, out_dir / "study", engine=engine, progress=progress, resume=resume)
         t_train = time.perf_counter() - t0

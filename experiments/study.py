@@ -261,7 +261,7 @@ def run_study(study: Study, out_dir: Path, *, engine: str = "auto", progress: bo
         res = train(configs, seeds, out_dir / "batches" / f"batch{k}", resume=resume, device=device,
                     progress=progress, engine=engine, tb_dir=out_dir / "tb", compare_thermostat=False,
                     input_files=[("study file", study.source)] if study.source else ())
-        q = torch.load(out_dir / "batches" / f"batch{k}" / "policy.pt", weights_only=True).get("q")
+        q = tabular_tables(out_dir / "batches" / f"batch{k}" / "policy.pt")
         for j, i in enumerate(idx):
             sel = slice(j * n_seeds, (j + 1) * n_seeds)
             results[i] = ConfigResult(
@@ -269,6 +269,14 @@ def run_study(study: Study, out_dir: Path, *, engine: str = "auto", progress: bo
                 history={key: v[:, sel].numpy() for key, v in res.history.items()},
                 theta=res.theta[:, sel].numpy(), greedy=res.greedy[sel], q=None if q is None else q[sel].clone())
     return results
+
+
+def tabular_tables(path: Path):
+    """The Q-tables ``[R, L, S, A]`` of a tabular ensemble's policy file, or ``None`` (neural learners)."""
+    from agents.policy_data import read_policy_file
+
+    groups = read_policy_file(path).groups
+    return groups[0].q if len(groups) == 1 and groups[0].kind == "tabular" else None
 
 
 def summary_rows(results: list[ConfigResult]) -> list[dict]:

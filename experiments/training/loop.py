@@ -49,7 +49,7 @@ def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = N
         return _loop(trainer, episodes, None, None, progress, checkpoint_every, evaluate, compare_thermostat)
     out_dir = Path(out_dir)
     trainer.inputs = input_digests(configs, input_files)
-    with RunLock(out_dir):
+    with RunLock(out_dir, kind="training"):
         ckpt = out_dir / "checkpoint.pt"
         if ckpt.exists():
             if not resume:

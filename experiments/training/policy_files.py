@@ -1,19 +1,24 @@
-"""Policy files (``policy.pt``): written from a trained batch, read back as a greedy controller of any kind."""
+"""Policy files (``policy.pt``, :mod:`agents.policy_data`): written from a trained batch as data (tables or
+network weights, grid, normalisation, LAM parameters, the vehicle), read back as a greedy controller of any
+kind without a trainer."""
 
 from __future__ import annotations
 
-import logging
+import re
 from pathlib import Path
 
 import torch
 
-from ems.errors import InputError
+from agents.dqn_settings import dqn_extra_inputs
+from agents.policy_data import policy_state
 from experiments.training.batch import RunBatch
-from experiments.training.config import TrainConfig
+from experiments.training.config import DTYPES
 from experiments.training.io import atomic_write_torch
-from experiments.training.trainer import tabular_policy
+from experiments.training.trainer import state_grid, tractor_params
+from envs.spaces import egu_levels_kw
 
-log = logging.getLogger("ems.policy")
+# the online network's layers in a DQN learner's state (TorchRL's DQNLoss around the MLP): m{member}/.../{layer}
+_ONLINE_LAYER = re.compile(r"^m(\d+)/loss/value_network_params\.module\.0\.module\.(\d+)\.(weight|bias)$")
 
 
 def save_policy(trainer, path: Path) -> None:
@@ -31,57 +36,65 @@ def learner_weights(trainer) -> dict:
             for k, v in trainer.agent.state_dict().items()}
 
 
-def ensemble_policy_state(batch: RunBatch, weights: dict) -> dict:
-    """A ``policy.pt`` of an ensemble with neural learners: configurations, seeds and learner weights."""
-    from agents.policy import ENSEMBLE_POLICY_FORMAT
+def _stretches(kinds: tuple[str, ...]) -> list[tuple[str, int]]:
+    """``(kind, learners)`` of each group: one per stretch of learners of one kind, as the trainer builds them."""
+    out: list[tuple[str, int]] = []
+    for k in kinds:
+        if out and out[-1][0] == k:
+            out[-1] = (k, out[-1][1] + 1)
+        else:
+            out.append((k, 1))
+    return out
 
-    return {"format": ENSEMBLE_POLICY_FORMAT, "configs": [c.to_dict() for c in batch.configs],
-            "seeds": batch.seeds.cpu(), "agent": weights}
+
+def _dqn_group(state: dict, batch: RunBatch, n_learners: int) -> dict:
+    """A DQN group's entry of a policy file from its learner state: each member's online network."""
+    cfg = batch.base
+    grid = state_grid(cfg)
+    layers: dict[int, dict[int, dict]] = {}
+    for key, value in state.items():
+        found = _ONLINE_LAYER.match(key)
+        if found:
+            member, layer, what = int(found.group(1)), int(found.group(2)), found.group(3)
+            layers.setdefault(member, {}).setdefault(layer, {"weight": None, "bias": None})[what] = value
+    if sorted(layers) != list(range(n_learners)):
+        raise ValueError(f"expected the networks of {n_learners} DQN learners, found {sorted(layers)}")
+    s = cfg.dqn_settings()
+    return {"kind": "dqn", "input": s.input, "extra_inputs": list(dqn_extra_inputs(grid)),
+            "demand_scale_kw": float(grid.power_max_kw), "soc_range": [0.0, 1.0],
+            "deviation_range": float(grid.deviation_range), "reward_scale": float(s.reward_scale),
+            "members": [[layers[m][j] for j in sorted(layers[m])] for m in range(n_learners)]}
+
+
+def policy_file_state(batch: RunBatch, weights: dict) -> dict:
+    """The ``policy.pt`` of ``batch`` with learner states ``weights`` (:func:`learner_weights`, or a study shard's
+    merged ones): what acting needs, as data."""
+    cfg = batch.base
+    dtype = DTYPES[cfg.dtype]
+    params = tractor_params(cfg)
+    groups = []
+    for i, (kind, n) in enumerate(_stretches(cfg.learner_kinds)):
+        state = weights[f"group{i}"]
+        groups.append({"kind": "tabular", "q": state["q"]} if kind == "tabular" else _dqn_group(state, batch, n))
+    levels = egu_levels_kw(cfg.n_levels, params.egu.max_power_kw, dtype=dtype)
+    return policy_state(levels, state_grid(cfg), batch.lam_method, batch.weights.to(dtype), batch.threshold,
+                        batch.seeds, groups, cfg.learners, [c.to_dict() for c in batch.configs], params)
 
 
 def save_ensemble_policy(batch: RunBatch, weights: dict, path: Path) -> None:
     """``policy.pt`` of learner weights merged from study shards (DQN and mixed ensembles): no trainer."""
-    atomic_write_torch(path, ensemble_policy_state(batch, weights))
-
-
-def load_policy_file(spec: str, device=None):
-    """``PATH[@RUN]`` (a ``policy.pt`` or a training folder holding one) as a greedy controller, tabular or
-    neural: a :class:`~agents.policy.TabularEnsemblePolicy`, or for ensembles with DQN learners an
-    :class:`~agents.policy.EnsembleController` over the rebuilt learners with the saved weights."""
-    from agents.policy import ENSEMBLE_POLICY_FORMAT, EnsembleController, load_policy, policy_path, safe_load
-
-    path, run, explicit = policy_path(spec)
-    state = safe_load(path)
-    if state.get("format") != ENSEMBLE_POLICY_FORMAT:
-        return load_policy(spec, device=device)
-    source = str(path)
-    try:
-        configs = [TrainConfig.from_dict(c, source=source) for c in state["configs"]]
-        seeds = [int(x) for x in state["seeds"].tolist()]
-        from experiments.training.trainer import Trainer
-
-        trainer = Trainer(RunBatch.build(configs, seeds, device=device), device=device)
-        trainer.agent.load_weights({k: {kk: vv.to(trainer.device) for kk, vv in v.items()}
-                                    for k, v in state["agent"].items()})
-    except InputError:
-        raise
-    except (KeyError, ValueError, RuntimeError, TypeError, AttributeError) as exc:
-        raise InputError(f"not a loadable ems ensemble policy ({exc.__class__.__name__}: {exc})",
-                         source=source) from None
-    bad = trainer.agent.first_nonfinite_run()
-    if bad is not None:
-        raise InputError(f"the learners hold NaN or infinite values (run {bad})", source=source)
-    if not 0 <= run < len(seeds):
-        raise InputError(f"run {run} is not in this policy ({len(seeds)} runs)", source=source)
-    if not explicit and len(seeds) > 1:
-        log.warning("%s holds %d runs; using run 0 (pick another with policy:PATH@RUN)", path, len(seeds))
-    ctl = EnsembleController(trainer.agent, trainer.grid, trainer.batch.seeds, run=run,
-                             name=f"policy:{source}@{run}")
-    ctl.config = configs[run].to_dict()
-    return ctl
+    atomic_write_torch(path, policy_file_state(batch, weights))
 
 
 def save_tabular_policy(batch: RunBatch, q: torch.Tensor, path: Path) -> None:
     """``policy.pt`` of trained tables ``q`` ``[R, L, S, A]`` of ``batch`` (a trained batch or a merged study
     shard's): no trainer needed."""
-    atomic_write_torch(path, tabular_policy(batch, q).to_state([c.to_dict() for c in batch.configs]))
+    atomic_write_torch(path, policy_file_state(batch, {"group0": {"q": q}}))
+
+
+def load_policy_file(spec: str, device=None):
+    """``PATH[@RUN]`` (a ``policy.pt`` or a training folder holding one) as a greedy controller, tabular or
+    neural (:func:`agents.policy.load_policy`): no trainer is built and no path inside the file is read."""
+    from agents.policy import load_policy
+
+    return load_policy(spec, device=device)

@@ -92,7 +92,8 @@ class Trainer:
                 groups.append(TabularLearners(schedule, self.grid.n_states, self.stepper.n_actions, lane_offset=start,
                                               update=cfg.update, layout=layout, device=self.device, dtype=self.dtype))
             else:
-                from agents.dqn import DQNLearners, dqn_extra_inputs
+                from agents.dqn import DQNLearners
+                from agents.dqn_settings import dqn_extra_inputs
 
                 groups.append(DQNLearners(schedule, batch.seeds, self.grid.n_states, self.stepper.n_actions,
                                           batch.gamma, cfg.dqn_settings(), lane_offset=start,
