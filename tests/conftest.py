@@ -45,6 +45,17 @@ def write_cycle_slice(folder, seconds: int, start: int = 1800, name: str = "shor
     return str(path)
 
 
+def same_data(a, b) -> bool:
+    """Plain data with tensors in it (a policy file's dictionary) equal entry by entry, tensors bit for bit."""
+    if torch.is_tensor(a) or torch.is_tensor(b):
+        return torch.is_tensor(a) and torch.is_tensor(b) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_data(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same_data(x, y) for x, y in zip(a, b))
+    return a == b
+
+
 def write_small_study(folder, name: str, seconds: int, episodes: int, seeds: int = 3) -> Path:
     """A study file of ``exd`` and ``sbd+exd`` on ``seconds`` of tow1 from minute 28; returns its path."""
     cycle = write_cycle_slice(folder, seconds, start=1700)

@@ -5,7 +5,7 @@ import warnings
 
 import pytest
 import torch
-from conftest import write_cycle_slice
+from conftest import same_data, write_cycle_slice
 
 from agents.dqn import DQNLearners, DQNSettings, StackedLinear
 from agents.ensemble import AgentState
@@ -95,7 +95,7 @@ def test_mixed_ensemble_trains_from_the_cli(capsys, tmp_path, short_cycle):
     assert len(out["runs"]) == 2 and len(out["runs"][0]["episodes"]) == 2
     assert 0 < out["runs"][0]["greedy"]["energy_efficiency"] < 1
     policy = torch.load(tmp_path / "mixed" / "policy.pt", weights_only=True)
-    assert policy["format"] == "ems-ensemble-policy-v1"
+    assert policy["format"] == "ems-policy-v2" and [g["kind"] for g in policy["groups"]] == ["tabular", "dqn"]
     # the saved policy drives ems simulate: run 1 gives the training's own greedy evaluation of run 1 (the
     # same decisions; the training evaluates in float32, ems simulate in float64)
     assert main(["simulate", "--json", "--cycle", short_cycle, "--controller",
@@ -106,10 +106,7 @@ def test_mixed_ensemble_trains_from_the_cli(capsys, tmp_path, short_cycle):
     assert sim["oec_MJ"] != pytest.approx(out["runs"][0]["greedy"]["oec_MJ"], rel=1e-6)  # run 0 differs
     # a policy whose network weights are not finite is refused in one line
     bad = tmp_path / "bad.pt"
-    for k, v in policy["agent"]["group1"].items():
-        if k.endswith("weight") and v.is_floating_point():
-            v.view(-1)[0] = float("nan")
-            break
+    policy["groups"][1]["members"][0][0]["weight"].view(-1)[0] = float("nan")
     torch.save(policy, bad)
     assert main(["simulate", "--cycle", short_cycle, "--controller", f"policy:{bad}"]) == 2
     err = capsys.readouterr().err
@@ -190,12 +187,9 @@ def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cy
     group = sharding.merge_group([cfg] * 3, seeds, sharding.finished_runs(tmp_path / "shards"))
     sharding.write_group_outputs(group, tmp_path / "merged", "ray")
     local, merged = safe_load(tmp_path / "local" / "policy.pt"), safe_load(tmp_path / "merged" / "policy.pt")
-    assert merged["format"] == local["format"] and merged["configs"] == local["configs"]
-    assert set(merged["agent"]) == set(local["agent"])
-    for g in local["agent"]:
-        assert set(merged["agent"][g]) == set(local["agent"][g])
-        for k, v in local["agent"][g].items():
-            assert torch.equal(merged["agent"][g][k], v), (g, k)
+    assert merged.keys() == local.keys()
+    for k in local:
+        assert same_data(merged[k], local[k]), k
 
 
 def test_linear_learning_rate_schedule_is_declared_once_and_needs_its_horizon():

@@ -75,10 +75,12 @@ def tow2(tabular_pt, folder):
     return {**read_trace(trace), "progress": progress.numpy(), "soc_reference": ref.reshape(-1).numpy()}
 
 
-def variant(src, dst, **changes):
-    """A copy of the tabular policy file ``src`` with some entries replaced."""
+def variant(src, dst, q=None, **changes):
+    """A copy of the tabular policy file ``src`` with some entries replaced (``q``: its one group's tables)."""
     state = safe_load(src)
     state.update(changes)
+    if q is not None:
+        state["groups"] = [{"kind": "tabular", "q": q}]
     torch.save(state, dst)
     return dst
 
@@ -92,7 +94,7 @@ def random_tables(src, dst, grid: dict, learners: int, lam: LamMethod, dtype=tor
     return variant(src, dst, q=torch.randn(2, learners, states, 11, generator=g, dtype=torch.float64).to(dtype),
                    levels_kw=base["levels_kw"].to(dtype), grid=grid, lam_method=torch.full((2,), int(lam)),
                    weights=weights, threshold=torch.tensor([0.3, 0.7], dtype=torch.float64),
-                   seeds=torch.tensor([5, 2**32 + 7]))
+                   seeds=torch.tensor([5, 2**32 - 7]), learners=["exd", "sbd", "rbd"][:learners])
 
 
 def edge_probes(lo, hi, bins, outside=True):
@@ -215,25 +217,22 @@ def design_weights(path, seed):
     state = safe_load(path)
     g = torch.Generator().manual_seed(seed)
     noise = lambda t: torch.randn(t.shape, generator=g) * 0.02  # noqa: E731
-    for group in state["agent"].values():
-        weights = [k for k in group if "value_network_params" in k and k.endswith(".weight")]
-        position = lambda k: int(k.rsplit(".", 2)[-2])  # noqa: E731 - the layer's place in the MLP
-        first, last = min(weights, key=position), max(weights, key=position)
-        for key in weights:
-            w, bias = noise(group[key]), key[: -len("weight")] + "bias"
-            b = noise(group[bias])
-            if key == last:
-                c = torch.linspace(0, 1, w.shape[1])
-                k1 = 1.2 * (1 + 0.3 * int(key.split("/")[0][1:]))  # member m0, m1, ...: a different slope
-                w[:, :, 0] += 2 * c * k1
-                w[:, :, 1] -= 2 * c * 0.8
-                b += 2 * c * 0.64 - c * c
-            else:  # demand and SoC through the first two units (ReLU passes them: both are >= 0)
-                w[:, 0, 0] += 1
-                w[:, 1, 1] += 1
-                if key == first:
-                    w[:, 0, 2:] += 0.5
-            group[key], group[bias] = w, b
+    for group in (g for g in state["groups"] if g["kind"] == "dqn"):
+        for m, layers in enumerate(group["members"]):
+            for j, layer in enumerate(layers):
+                w, b = noise(layer["weight"]), noise(layer["bias"])
+                if j == len(layers) - 1:
+                    c = torch.linspace(0, 1, w.shape[1])
+                    k1 = 1.2 * (1 + 0.3 * m)  # member m0, m1, ...: a different slope
+                    w[:, :, 0] += 2 * c * k1
+                    w[:, :, 1] -= 2 * c * 0.8
+                    b += 2 * c * 0.64 - c * c
+                else:  # demand and SoC through the first two units (ReLU passes them: both are >= 0)
+                    w[:, 0, 0] += 1
+                    w[:, 1, 1] += 1
+                    if j == 0 and m == 0:
+                        w[:, 0, 2:] += 0.5
+                layer["weight"], layer["bias"] = w, b
     torch.save(state, path)
     return path
 

@@ -36,8 +36,8 @@ def _edited(src, dst, edit):
 
 
 @pytest.mark.parametrize("edit, words", [
-    (lambda s: s["q"].view(-1)[7].fill_(float("nan")), ("NaN or infinite", "run 0")),
-    (lambda s: s.update(q=s["q"][:, :, :10]), ("states", "grid")),
+    (lambda s: s["groups"][0]["q"].view(-1)[7].fill_(float("nan")), ("NaN or infinite", "run 0")),
+    (lambda s: s["groups"][0].update(q=s["groups"][0]["q"][:, :, :10].contiguous()), ("states", "grid")),
     (lambda s: s.update(levels_kw=s["levels_kw"] * 10), ("EGU levels",)),
     (lambda s: s.update(lam_method=s["lam_method"] + 7), ("LAM methods",)),
 ])

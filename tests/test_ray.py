@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import write_small_study
+from conftest import same_data, write_small_study
 from experiments.cli import main
 from experiments.sharding import plan_shards, run_key
 from experiments.study import load_study, run_study, write_sweep_outputs
@@ -160,7 +160,7 @@ def _assert_same_outputs(ref: Path, out: Path):
         pb = torch.load(out / "batches" / name / "policy.pt", weights_only=True)
         assert pa.keys() == pb.keys()
         for k in pa:
-            assert torch.equal(pa[k], pb[k]) if torch.is_tensor(pa[k]) else pa[k] == pb[k], k
+            assert same_data(pa[k], pb[k]), k
         ja = json.loads((ref / "batches" / name / "result.json").read_text())
         jb = json.loads((out / "batches" / name / "result.json").read_text())
         assert ja["runs"] == jb["runs"] and ja["config"] == jb["config"]

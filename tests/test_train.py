@@ -35,8 +35,8 @@ def test_a_run_is_the_same_alone_or_inside_a_batch(capsys, tmp_path, short_cycle
     assert alone["runs"][0]["seed"] == batch["runs"][3]["seed"] == 3
     assert alone["runs"][0]["episodes"] == batch["runs"][3]["episodes"]
     assert alone["runs"][0]["greedy"] == batch["runs"][3]["greedy"]
-    qa = torch.load(tmp_path / "a" / "policy.pt", weights_only=True)["q"]
-    qb = torch.load(tmp_path / "b" / "policy.pt", weights_only=True)["q"]
+    qa = torch.load(tmp_path / "a" / "policy.pt", weights_only=True)["groups"][0]["q"]
+    qb = torch.load(tmp_path / "b" / "policy.pt", weights_only=True)["groups"][0]["q"]
     assert torch.equal(qa[0], qb[3])
     # different seeds give different runs
     assert batch["runs"][0]["episodes"] != batch["runs"][1]["episodes"]
@@ -181,8 +181,8 @@ def _reference_and_victim(tmp_path, cycle, episodes, stderr=subprocess.DEVNULL):
 
 
 def _same_tables(ref, out) -> bool:
-    return torch.equal(torch.load(ref / "policy.pt", weights_only=True)["q"],
-                       torch.load(out / "policy.pt", weights_only=True)["q"])
+    return torch.equal(torch.load(ref / "policy.pt", weights_only=True)["groups"][0]["q"],
+                       torch.load(out / "policy.pt", weights_only=True)["groups"][0]["q"])
 
 
 def test_sigkill_then_resume_ends_with_the_same_q_tables(tmp_path, short_cycle):
