@@ -357,3 +357,22 @@ def test_refusals_are_one_error_line(tabular_pt, dqn_pt, folder, capsys, monkeyp
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert not any((folder / f).exists() for f in ("x.h", "x.csv", "x.onnx", "x.txt", "x_example.c"))
+
+
+@needs_cc
+@pytest.mark.parametrize("lam", [LamMethod.RANDOM, LamMethod.WEIGHTED])
+def test_nan_and_infinite_inputs_give_the_same_level_in_python_and_in_c(tabular_pt, folder, lam):
+    """A NaN demand or SoC bins into the axis's first bin and an infinite one into its end bin, in the exported C,
+    in the policy and in the real-time ``SingleVehiclePolicy`` alike (which used to raise on a NaN)."""
+    from agents.policy import SingleVehiclePolicy
+
+    policy = variant(tabular_pt, folder / f"nan_{lam.name}.pt", lam_method=torch.full((2,), int(lam)))
+    odd = [math.nan, math.inf, -math.inf, 1e300, -1e300, 0.5, 120.0]
+    p, s = (np.array(x).ravel() for x in np.meshgrid(odd, odd))
+    states = {"power_demand_kw": p, "soc": s, "soc_reference": np.zeros(p.size), "progress": np.zeros(p.size)}
+    pol = load_policy_file(f"{policy}@{RUN}")
+    fast = SingleVehiclePolicy(pol, run=RUN)
+    single = np.array([fast.action(float(a), float(b), k) for k, (a, b) in enumerate(zip(p, s))])
+    c, _ = run_c(policy, folder, f"nan_{lam.name.lower()}", states)
+    np.testing.assert_array_equal(c, single)
+    np.testing.assert_array_equal(python_levels(pol, states), single)

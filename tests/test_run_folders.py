@@ -1,5 +1,6 @@
 """Run folders that cannot be clobbered: the flock lock, the marker, study names."""
 
+import json
 import multiprocessing as mp
 import os
 import time
@@ -96,3 +97,60 @@ def test_a_study_name_cannot_leave_the_output_root(tmp_path, capsys):
     assert main(["sweep", "--config", str(study)]) == 2
     err = capsys.readouterr().err
     assert "study.name" in err and err.count("\n") == 1
+
+
+def _hold(folder, ready, done):
+    with RunLock(folder):
+        ready.set()
+        done.wait(20)
+
+
+def test_removing_the_lock_file_does_not_free_the_folder(tmp_path):
+    # the lock is on the folder itself: a second job is refused after `rm D/.lock`, and gets it once the first ends
+    folder = tmp_path / "run"
+    ctx = mp.get_context("fork")
+    ready, done = ctx.Event(), ctx.Event()
+    holder = ctx.Process(target=_hold, args=(folder, ready, done))
+    holder.start()
+    try:
+        assert ready.wait(20)
+        (folder / ".lock").unlink()
+        results = ctx.Queue()
+        second = ctx.Process(target=_contend, args=(folder, time.time(), results))
+        second.start()
+        second.join(20)
+        kind, message, _ = results.get(timeout=5)
+        assert kind == "refused" and "another job" in message
+    finally:
+        done.set()
+        holder.join(20)
+    with RunLock(folder):
+        pass
+
+
+def test_a_folder_of_another_kind_is_refused_in_one_line(tmp_path, capsys, short_cycle):
+    from conftest import write_small_study
+
+    training = tmp_path / "training"
+    assert main(["train", "--learner", "exd", "--episodes", "1", "--cycle", short_cycle, "--out", str(training),
+                 "--no-tensorboard", "--quiet"]) == 0
+    capsys.readouterr()
+    assert json.loads((training / RUN_MARKER).read_text()) == {"kind": "training"}
+    before = {p.name: p.read_bytes() for p in training.iterdir() if p.is_file() and p.name != ".lock"}
+    study = write_small_study(tmp_path, "kinds", 60, 1, seeds=1)
+    assert main(["sweep", "--config", str(study), "--out", str(training), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "is a training folder" in err, err
+    assert {p.name: p.read_bytes() for p in training.iterdir() if p.is_file() and p.name != ".lock"} == before
+    sweep = tmp_path / "sweep"
+    with RunLock(sweep, kind="sweep"):
+        pass
+    for extra in ([], ["--resume"]):
+        assert main(["train", "--learner", "exd", "--episodes", "1", "--cycle", short_cycle, "--out", str(sweep),
+                     "--no-tensorboard", "--quiet", *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1 and "is a sweep folder" in err, err
+    assert sorted(p.name for p in sweep.iterdir()) == [".ems-run", ".lock"]
+    with pytest.raises(InputError, match="is a sweep folder"):
+        with RunLock(sweep, kind="reproduce"):
+            pass
