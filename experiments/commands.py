@@ -64,11 +64,7 @@ def cmd_simulate(args) -> int:
     params, vehicle = run_vehicle(args)
     cycle = ems.cycles.load(args.cycle, vehicle=params)
     controller = resolve_controller(args.controller, cycle, torch.tensor([args.soc0], dtype=torch.float64), params)
-    check_policy_vehicle(controller, vehicle, args.allow_other_vehicle)
-    if getattr(controller, "config", None):  # a trained policy: its reward's SoC reference, as in training
-        from experiments.training import TrainConfig, tractor_params
-
-        params = tractor_params(TrainConfig.from_dict(controller.config, source=args.controller), params)
+    params = check_policy_vehicle(controller, params, vehicle, args.allow_other_vehicle)
     result = simulate(cycle, controller, args.soc0, params=params, device=device,
                       record_traces=bool(args.plot or args.trace))
     row = result.metrics.row(0)
@@ -109,8 +105,8 @@ def cmd_compare(args) -> int:
         dp_oec, dp_charged = {}, {}
         for spec in specs:
             controller = resolve_controller(spec, cycle, soc_t, params)
-            check_policy_vehicle(controller, vehicle, args.allow_other_vehicle)
-            res = simulate(cycle, controller, soc_t, params=params, device=device, record_traces=False)
+            run_params = check_policy_vehicle(controller, params, vehicle, args.allow_other_vehicle)
+            res = simulate(cycle, controller, soc_t, params=run_params, device=device, record_traces=False)
             info = equivalence_info(controller)
             for i, (soc0, m) in enumerate(zip(socs, res.metrics.rows())):
                 if spec.startswith("dp"):
@@ -260,7 +256,7 @@ def cmd_sweep(args) -> int:
 
         check_training([(study.configs[g[0]], len(g) * len(study.seeds)) for g in batch_groups(study.configs)],
                        force=args.force, runs_flag="runs (configurations x seeds)", episodes_flag="episodes")
-    with RunLock(out):
+    with RunLock(out, kind="sweep"):
         if args.backend == "ray":
             from experiments.ray_backend import run_study_ray
 

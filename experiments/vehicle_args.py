@@ -28,11 +28,18 @@ def run_vehicle(args):
     return ems.vehicles.resolve(getattr(args, "vehicle", None))
 
 
-def check_policy_vehicle(controller, info, allow: bool) -> None:
-    """Refuse a trained policy on a vehicle whose file differs from its training vehicle's (by content)."""
-    trained = getattr(controller, "vehicle", None)
-    if trained is None or allow or trained.get("sha256") == info.sha256:
-        return
-    raise InputError(f"this policy was trained on vehicle {trained.get('name')!r} (sha256 "
-                     f"{str(trained.get('sha256'))[:12]}...), not on {info.name!r} ({info.sha256[:12]}...); give "
-                     "--vehicle with its vehicle, or --allow-other-vehicle to run it anyway", field="--vehicle")
+def check_policy_vehicle(controller, params, info, allow: bool):
+    """The parameters to run ``controller`` with on the run's vehicle ``params`` (named ``info.name``): for a trained
+    policy, the run's vehicle with the policy's reward (its SoC reference, as in training). A policy trained on a
+    vehicle whose parameters differ from the run's is refused unless ``allow`` (``--allow-other-vehicle``)."""
+    from dataclasses import replace
+
+    trained = getattr(controller, "vehicle_params", None)
+    if trained is None:
+        return params
+    if not allow and replace(trained, reward=params.reward) != params:
+        record = getattr(controller, "vehicle", None) or {}
+        raise InputError(f"this policy was trained on vehicle {record.get('name')!r}, whose parameters differ from "
+                         f"{info.name!r}'s; give --vehicle with its vehicle, or --allow-other-vehicle to run it anyway",
+                         field="--vehicle")
+    return replace(params, reward=trained.reward)

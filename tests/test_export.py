@@ -75,10 +75,12 @@ def tow2(tabular_pt, folder):
     return {**read_trace(trace), "progress": progress.numpy(), "soc_reference": ref.reshape(-1).numpy()}
 
 
-def variant(src, dst, **changes):
-    """A copy of the tabular policy file ``src`` with some entries replaced."""
+def variant(src, dst, q=None, **changes):
+    """A copy of the tabular policy file ``src`` with some entries replaced (``q``: its one group's tables)."""
     state = safe_load(src)
     state.update(changes)
+    if q is not None:
+        state["groups"] = [{"kind": "tabular", "q": q}]
     torch.save(state, dst)
     return dst
 
@@ -92,7 +94,7 @@ def random_tables(src, dst, grid: dict, learners: int, lam: LamMethod, dtype=tor
     return variant(src, dst, q=torch.randn(2, learners, states, 11, generator=g, dtype=torch.float64).to(dtype),
                    levels_kw=base["levels_kw"].to(dtype), grid=grid, lam_method=torch.full((2,), int(lam)),
                    weights=weights, threshold=torch.tensor([0.3, 0.7], dtype=torch.float64),
-                   seeds=torch.tensor([5, 2**32 + 7]))
+                   seeds=torch.tensor([5, 2**32 - 7]), learners=["exd", "sbd", "rbd"][:learners])
 
 
 def edge_probes(lo, hi, bins, outside=True):
@@ -215,25 +217,22 @@ def design_weights(path, seed):
     state = safe_load(path)
     g = torch.Generator().manual_seed(seed)
     noise = lambda t: torch.randn(t.shape, generator=g) * 0.02  # noqa: E731
-    for group in state["agent"].values():
-        weights = [k for k in group if "value_network_params" in k and k.endswith(".weight")]
-        position = lambda k: int(k.rsplit(".", 2)[-2])  # noqa: E731 - the layer's place in the MLP
-        first, last = min(weights, key=position), max(weights, key=position)
-        for key in weights:
-            w, bias = noise(group[key]), key[: -len("weight")] + "bias"
-            b = noise(group[bias])
-            if key == last:
-                c = torch.linspace(0, 1, w.shape[1])
-                k1 = 1.2 * (1 + 0.3 * int(key.split("/")[0][1:]))  # member m0, m1, ...: a different slope
-                w[:, :, 0] += 2 * c * k1
-                w[:, :, 1] -= 2 * c * 0.8
-                b += 2 * c * 0.64 - c * c
-            else:  # demand and SoC through the first two units (ReLU passes them: both are >= 0)
-                w[:, 0, 0] += 1
-                w[:, 1, 1] += 1
-                if key == first:
-                    w[:, 0, 2:] += 0.5
-            group[key], group[bias] = w, b
+    for group in (g for g in state["groups"] if g["kind"] == "dqn"):
+        for m, layers in enumerate(group["members"]):
+            for j, layer in enumerate(layers):
+                w, b = noise(layer["weight"]), noise(layer["bias"])
+                if j == len(layers) - 1:
+                    c = torch.linspace(0, 1, w.shape[1])
+                    k1 = 1.2 * (1 + 0.3 * m)  # member m0, m1, ...: a different slope
+                    w[:, :, 0] += 2 * c * k1
+                    w[:, :, 1] -= 2 * c * 0.8
+                    b += 2 * c * 0.64 - c * c
+                else:  # demand and SoC through the first two units (ReLU passes them: both are >= 0)
+                    w[:, 0, 0] += 1
+                    w[:, 1, 1] += 1
+                    if j == 0 and m == 0:
+                        w[:, 0, 2:] += 0.5
+                layer["weight"], layer["bias"] = w, b
     torch.save(state, path)
     return path
 
@@ -358,3 +357,22 @@ def test_refusals_are_one_error_line(tabular_pt, dqn_pt, folder, capsys, monkeyp
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert not any((folder / f).exists() for f in ("x.h", "x.csv", "x.onnx", "x.txt", "x_example.c"))
+
+
+@needs_cc
+@pytest.mark.parametrize("lam", [LamMethod.RANDOM, LamMethod.WEIGHTED])
+def test_nan_and_infinite_inputs_give_the_same_level_in_python_and_in_c(tabular_pt, folder, lam):
+    """A NaN demand or SoC bins into the axis's first bin and an infinite one into its end bin, in the exported C,
+    in the policy and in the real-time ``SingleVehiclePolicy`` alike (which used to raise on a NaN)."""
+    from agents.policy import SingleVehiclePolicy
+
+    policy = variant(tabular_pt, folder / f"nan_{lam.name}.pt", lam_method=torch.full((2,), int(lam)))
+    odd = [math.nan, math.inf, -math.inf, 1e300, -1e300, 0.5, 120.0]
+    p, s = (np.array(x).ravel() for x in np.meshgrid(odd, odd))
+    states = {"power_demand_kw": p, "soc": s, "soc_reference": np.zeros(p.size), "progress": np.zeros(p.size)}
+    pol = load_policy_file(f"{policy}@{RUN}")
+    fast = SingleVehiclePolicy(pol, run=RUN)
+    single = np.array([fast.action(float(a), float(b), k) for k, (a, b) in enumerate(zip(p, s))])
+    c, _ = run_c(policy, folder, f"nan_{lam.name.lower()}", states)
+    np.testing.assert_array_equal(c, single)
+    np.testing.assert_array_equal(python_levels(pol, states), single)
