@@ -1,5 +1,6 @@
 """A run's vehicle reaches every cycle load: the envs, the command line and trained policies."""
 
+import dataclasses
 import contextlib
 import io
 import json
@@ -109,7 +110,12 @@ def test_a_policy_runs_only_on_its_vehicle(speed_csv, tmp_path):
                        "general", "--no-tensorboard", "--quiet", "--out", str(out)])
     assert rc == 0, err
     state = torch.load(out / "policy.pt", weights_only=True)
-    assert state["vehicle"] == ems.vehicles.load("car")[1].record()
+    from agents.policy_data import params_from_plain
+
+    assert state["vehicle"]["name"] == "car"  # and the car's parameters as data (the reward is the training's)
+    trained = params_from_plain(type(ems.vehicles.load("car")[0]), state["vehicle_params"])
+    car = ems.vehicles.load("car")[0]
+    assert dataclasses.replace(trained, reward=car.reward) == car
     assert state["configs"][0]["vehicle"] == "car"
     spec = ["--cycle", str(speed_csv), "--controller", f"policy:{out}", "--json"]
     rc, _, err = _run(["simulate", *spec])
