@@ -193,7 +193,7 @@ class RewardParams:
     equivalence_k: float = 5.0  # [decision] SoC feedback gain (per unit of SoC)
     soc_reference: str = "linear"
     # [decision] the ``energy`` reference's expected DC-link demand rate: 0.8 x tow1's mean demand (30.5 kW), the
-    # factor chosen on tow1..tow4 from SoC0 30/50/70 % with the adaptive ECMS (README, "A causal rule at every start")
+    # factor chosen on tow1..tow4 from SoC0 30/50/70 % with the adaptive ECMS (docs/causal_rule.md)
     expected_demand_kw: float = 24.4
 
     def __post_init__(self):

@@ -163,19 +163,19 @@ def naive_rate(steps: int, repeats: int, kind: str = "run") -> float | None:
 
 def weight_study_seconds() -> float:
     from experiments.study import builtin_study
-    from experiments.trainer import train
+    from experiments.training import train
 
     study = builtin_study("e3_weights")
     configs = [c for c in study.configs for _ in study.seeds]
     seeds = [s for _ in study.configs for s in study.seeds]
     t0 = time.perf_counter()
-    train(configs, seeds, None, progress=False, evaluate=False, compare_thermostat=False, backend="fused")
+    train(configs, seeds, None, progress=False, evaluate=False, compare_thermostat=False, engine="fused")
     return time.perf_counter() - t0
 
 
 def decision_latency_us(samples: int = 20000) -> float:
     from agents.policy import SingleVehiclePolicy
-    from experiments.trainer import Trainer
+    from experiments.training import Trainer
 
     cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9)
     tr = Trainer(RunBatch.build([cfg], [0]))

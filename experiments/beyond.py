@@ -133,7 +133,7 @@ def run_e7(dp_results: dict, *, episodes: int, seeds: int, dqn_episodes: int, dq
                     "dp_charged_MJ": dp_oec}
         out["entries"][e.key] = {"label": e.label, "config": e.config.to_dict(), "seeds": e.seeds,
                                  "episodes": e.episodes, "cells": cells,
-                                 "engine": tr.backend}
+                                 "engine": tr.engine}
         oec_by_key[e.key] = cells
     for a, b in (("priced_exd", "paper_exd"), ("priced_wbd", "paper_wbd"), ("priced_wbd", "priced_exd"),
                  ("priced_max", "priced_exd"), ("priced_dqn", "paper_dqn"), ("priced_exd", "priced_dqn")):

@@ -46,7 +46,7 @@ class MethodRuns:
 
     @classmethod
     def from_result(cls, result, neural: bool = False) -> MethodRuns:
-        """From an ``experiments.trainer.TrainResult`` that evaluated its greedy policies."""
+        """From an ``experiments.training.TrainResult`` that evaluated its greedy policies."""
         if not result.greedy:
             raise ValueError("the training did not evaluate its greedy policies")
         return cls(efficiency=result.history["energy_efficiency"].numpy(),

@@ -39,9 +39,9 @@ import ems.cycles
 from ems import dp
 from ems.controllers import ThermostatController
 from ems.simulate import simulate
-from experiments.config import TrainConfig
+from experiments.training import TrainConfig
 from experiments.stats import band, summarize
-from experiments.trainer import train
+from experiments.training import train
 
 # %matplotlib inline
 torch.set_num_threads(1)  # tiny per-step tensors: one thread is faster than two
@@ -111,7 +111,7 @@ plt.show()
 config = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9, episodes=EPISODES, cycle=CYCLE, soc0=SOC0)
 result = train([config] * len(SEEDS), SEEDS, out_dir=None, progress=False)
 print(f"{config.label()}: {len(SEEDS)} runs x {EPISODES} episodes in {result.wall_s:.1f} s "
-      f"({result.env_steps / result.wall_s / 1e6:.2f} M env-steps/s, {result.backend} backend)")
+      f"({result.env_steps / result.wall_s / 1e6:.2f} M env-steps/s, {result.engine} engine)")
 
 # %%
 eff = 100 * result.history["energy_efficiency"].numpy()  # [episodes, seeds]

@@ -45,7 +45,7 @@ from experiments import reproduce as rp
 from experiments.plots import plot_schedules
 from experiments.report import claims, md_table, robustness_rows, write_report
 from experiments.study import Study, run_study
-from experiments.trainer import environment_info
+from experiments.training import environment_info
 
 torch.set_num_threads(1)  # tiny per-step tensors: one thread is faster than two
 

@@ -55,9 +55,9 @@ from ems import dp
 from ems.simulate import simulate
 from experiments.beyond import DQN_LEARNING, PRICED_TABULAR
 from experiments.comparison import Comparison, conclusion_markdown, table_markdown
-from experiments.config import TrainConfig
+from experiments.training import TrainConfig
 from experiments.stats import band
-from experiments.trainer import train
+from experiments.training import train
 
 # %matplotlib inline
 torch.set_num_threads(1)  # tiny per-step tensors: one thread is faster than two
@@ -80,7 +80,7 @@ print(f"{len(SEEDS)} seeds x {EPISODES} episodes of {len(cycle)} steps, DP at {1
 # %% [markdown]
 # ## The methods
 #
-# Every field not named keeps its default (`experiments/config.py`): learning rate 0.5 for the tables; for the
+# Every field not named keeps its default (`experiments/training/config.py`): learning rate 0.5 for the tables; for the
 # DQN a 64-64 MLP on the normalized demand, SoC and deviation from the SoC target, Adam with its learning rate
 # falling linearly from 1e-3 to 1e-4 over the episodes (E7's `DQN_LEARNING`: at a constant rate the greedy
 # policy keeps moving with the last minibatches), a 20 000-step replay, a minibatch of 32 every 4 steps after
@@ -115,7 +115,7 @@ results = {}
 for name, config in METHODS.items():
     results[name] = res = train([config] * len(SEEDS), SEEDS, out_dir=None, progress=False)
     print(f"{name:>15}: {res.wall_s:7.1f} s, {res.env_steps / res.wall_s / 1e3:8.1f} k env-steps/s "
-          f"({res.backend} backend)")
+          f"({res.engine} engine)")
 
 # %% [markdown]
 # ## The DP optimum from the same SoC

@@ -70,8 +70,8 @@ def _dqn_config(cycle, **kw):
 
 def test_a_dqn_run_is_the_same_alone_or_inside_a_batch(short_cycle):
     cfg = _dqn_config(short_cycle)
-    alone = Trainer(RunBatch.build([cfg], [5]), backend="general")
-    batch = Trainer(RunBatch.build([cfg] * 3, [4, 5, 6]), backend="general")
+    alone = Trainer(RunBatch.build([cfg], [5]), engine="general")
+    batch = Trainer(RunBatch.build([cfg] * 3, [4, 5, 6]), engine="general")
     ha = [alone.train_episode() for _ in range(2)]
     hb = [batch.train_episode() for _ in range(2)]
     for ea, eb in zip(ha, hb):
@@ -157,7 +157,7 @@ def test_dqn_checkpoint_resume_continues_identically(tmp_path, short_cycle):
           compare_thermostat=False)
     # continue the 2-episode run to 3 episodes from its checkpoint
     ckpt = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
-    tr = Trainer(RunBatch.build([cfg] * 2, [0, 1]), backend="general")
+    tr = Trainer(RunBatch.build([cfg] * 2, [0, 1]), engine="general")
     tr.agent.load_state_dict(ckpt["agent"])
     tr.episodes_done = 2
     last = tr.train_episode()

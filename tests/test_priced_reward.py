@@ -24,7 +24,7 @@ def _train(cfg: TrainConfig, engine: str, seeds=(0, 1, 2)):
 def test_fused_kernel_equals_general_pipeline_under_every_reward_mode(short_speed_cycle, extra, learners):
     cfg = TrainConfig(learners=learners, episodes=3, cycle=short_speed_cycle, soc0=0.45, **extra)
     (tf, hf), (tg, hg) = _train(cfg, "fused"), _train(cfg, "general")
-    assert tf.backend == "fused" and tg.backend == "general"
+    assert tf.engine == "fused" and tg.engine == "general"
     assert torch.equal(tf.learners.q, tg.learners.q)
     for ef, eg in zip(hf, hg):
         for k in ef:

@@ -31,17 +31,17 @@ log = logging.getLogger("ems.train")
 def train(configs: list[TrainConfig], seeds: list[int], out_dir: Path | None = None, *, resume: bool = False,
           device=None, progress: bool = True, checkpoint_every: int = 1, tensorboard: bool = True,
           evaluate: bool = True, compare_thermostat: bool = True, engine: str = "auto",
-          tb_dir: Path | None = None, backend: str | None = None, tb_per_run: bool = False,
+          tb_dir: Path | None = None, tb_per_run: bool = False,
           input_files=()) -> TrainResult:
     """Train a batch of runs; with ``out_dir``, log to TensorBoard and checkpoint every ``checkpoint_every`` episodes.
 
     ``engine``: ``fused`` (the Numba kernel), ``general`` (the tensor pipeline), ``compiled`` (it under
-    ``torch.compile``) or ``auto`` (fused when the configuration allows); ``backend`` is its old name. ``tb_dir`` puts the TensorBoard runs (one per configuration, named after it) elsewhere
+    ``torch.compile``) or ``auto`` (fused when the configuration allows). ``tb_dir`` puts the TensorBoard runs (one per configuration,
+    named after it) elsewhere
     than ``out_dir/tb``; ``tb_per_run`` adds one TensorBoard curve per run. The sha256 of the input files
     (the cycle when a path, ``input_files``: ``(what, path)`` pairs) is kept in the checkpoint and
     ``config.json``; a resume after one changed is refused.
     """
-    engine = backend if backend is not None else engine
     batch = RunBatch.build(configs, seeds, device=device)
     trainer = Trainer(batch, device=device, engine=engine)
     episodes = batch.base.episodes

@@ -30,11 +30,6 @@ class TrainResult:
     episodes_run: int = 0  # episodes trained by this call (fewer than the history's after a resume)
 
     @property
-    def backend(self) -> str:
-        """The old name of :attr:`engine`."""
-        return self.engine
-
-    @property
     def env_steps_per_s_after_first(self) -> float | None:
         """Env-steps per second over the episodes after the first (None with one episode): the steady speed."""
         n = self.episodes_run

@@ -56,9 +56,7 @@ def state_grid(config: TrainConfig, params: TractorParams | None = None) -> Stat
 class Trainer:
     """The agent, the physics and the per-episode history of one batch of runs."""
 
-    def __init__(self, batch: RunBatch, device=None, engine: str = "auto", *, backend: str | None = None):
-        if backend is not None:  # the old name of `engine`, kept for scripts written before the rename
-            engine = backend
+    def __init__(self, batch: RunBatch, device=None, engine: str = "auto"):
         cfg = batch.base
         self.batch = batch
         self.device = torch.device(device) if device is not None else torch.device("cpu")
@@ -114,11 +112,6 @@ class Trainer:
                                           device=self.device))
             start = stop
         return groups
-
-    @property
-    def backend(self) -> str:
-        """The old name of :attr:`engine` (``backend`` now means local or Ray, in ``ems sweep``)."""
-        return self.engine
 
     def _choose_engine(self, engine: str) -> str:
         if engine not in ENGINES:

@@ -1,0 +1,76 @@
+"""Causal rules against DP on every start and on cycles never used for tuning (issue 25's yardstick study).
+
+For each of tow1..tow4 and the held-out held0..held9, DP on the charged objective (``--dp-step``, default 5e-5) and
+the rules from SoC0 30/50/70 %: the adaptive ECMS (time-linear SoC target, the default ``ecms-adaptive``), the same
+with the energy-clock target (k = 10), the energy-budget ECMS (``ecms-budget``, its defaults) and, for scale, the
+ECMS tuned in hindsight per cell (``ecms``). Prints a Markdown table of charged OEC in % of DP and the worst cell
+of each group, and writes every figure to ``--out`` (JSON).
+
+    python benchmarks/causal_rules.py --out runs/causal_rules.json     # about 10 minutes on 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+import ems.cycles as cycles
+from ems import dp, ecms
+from ems.ecms_budget import BudgetECMSController
+from ems.params import TractorParams
+from ems.simulate import simulate
+
+SOC0 = (0.3, 0.5, 0.7)
+TARGETS = {0.3: 101.5, 0.5: 101.5, 0.7: 103.0}  # issue 25: within 1.5 % of DP at 30/50 %, 3 % at 70 %
+
+
+def rules(cycle, params: TractorParams):
+    energy = replace(params, reward=replace(params.reward, soc_reference="energy"))
+    return {
+        "ecms-adaptive (time-linear target, k=5)": (ecms.AdaptiveECMSController(params=params), params),
+        "ecms-adaptive (energy target, k=10)": (ecms.AdaptiveECMSController(k=10.0, params=energy), energy),
+        "ecms-budget (defaults)": (BudgetECMSController(cycle.duration_s, params=params), params),
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dp-step", type=float, default=5e-5)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args(argv)
+    params = TractorParams()
+    soc = torch.tensor(SOC0, dtype=torch.float64)
+    names = cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES
+    pct: dict[str, dict[str, list[float]]] = {}
+    t0 = time.perf_counter()
+    for name in names:
+        c = cycles.load(name)
+        best = dp.solve(c, soc_step=args.dp_step).replay(list(SOC0))["charged_oec_MJ"]
+        best = [float(x) for x in best]
+        tuned, _ = ecms.tune(c, soc)
+        controllers = {"ecms (tuned per cell in hindsight)": (ecms.ECMSController(tuned), params), **rules(c, params)}
+        for label, (ctl, p) in controllers.items():
+            m = simulate(c, ctl, soc, params=p, dtype=torch.float64, record_traces=False).metrics
+            pct.setdefault(label, {})[name] = [100.0 * float(m.charged_oec_MJ[i]) / best[i] for i in range(3)]
+        print(f"{name}: done at {time.perf_counter() - t0:.0f} s", flush=True)
+    print("\n| rule | cells | " + " | ".join(f"worst from SoC0 {s:g}" for s in SOC0) + " |\n|---|---|---|---|---|")
+    for label, by_cycle in pct.items():
+        for group, members in (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES)):
+            worst = [max(by_cycle[n][i] for n in members) for i in range(3)]
+            marks = ["" if w <= TARGETS[s] else " (over)" for w, s in zip(worst, SOC0)]
+            print(f"| {label} | {group} | " + " | ".join(f"{w:.2f}{m}" for w, m in zip(worst, marks)) + " |")
+    print("\nper cell (% of DP from SoC0 30/50/70 %):")
+    for label, by_cycle in pct.items():
+        print(f"  {label}: " + ", ".join(f"{n} " + "/".join(f"{x:.1f}" for x in v) for n, v in by_cycle.items()))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"dp_step": args.dp_step, "soc0": SOC0, "pct_of_dp": pct}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
