@@ -199,3 +199,24 @@ def test_the_fast_reader_agrees_with_the_row_reader(cell, sep):
     assert fast is None or fast == slow
     if cell in ("0", "5.", ".5", "+.5e-3", "\f1\v", "1E+05", "-0", " 7 ", "250.75", "1e999"):
         assert fast is not None  # the fast reader took it
+
+
+def test_ems_train_parses_a_cycle_file_once(tmp_path, monkeypatch):
+    """``ems train --cycle PATH`` checks the file, then its environment loads it: one parse (issue 27)."""
+    from experiments.cli import main
+
+    path = tmp_path / "short.csv"
+    path.write_text(generate.to_csv(generate.generate(generate.RECIPES[0])[:400]))
+    calls = []
+    real = cycles.parse_csv
+    monkeypatch.setattr(cycles, "parse_csv", lambda text, **kw: calls.append(kw["source"]) or real(text, **kw))
+    rc = main(["train", "--cycle", str(path), "--episodes", "1", "--engine", "general", "--no-tensorboard", "--quiet",
+               "--out", str(tmp_path / "run")])
+    assert rc == 0
+    assert calls == [str(path)]
+
+
+def test_a_loaded_cycle_is_the_callers_own():
+    a = cycles.load("tow1")
+    a.power_demand_kw[:] = 0.0
+    assert cycles.load("tow1").power_demand_kw.max() > 0.0

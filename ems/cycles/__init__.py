@@ -15,11 +15,12 @@ Time starts at 0 and rises by the step (1 s by default). The first problem found
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import itertools
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from importlib import resources
 from pathlib import Path
 
@@ -117,8 +118,8 @@ def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams 
     if name in NAMED_CYCLES:
         folder = ("data", "road") if name in ROAD_CYCLES else ("data",)
         text = resources.files("ems.cycles").joinpath(*folder, f"{name}.csv").read_text(encoding="ascii")
-        return parse_csv(text, source=name, name=name, dt_s=dt_s, vehicle=vehicle, motor=motor, supervisor=supervisor,
-                         refuse_over_cap=refuse_over_cap)
+        return _parse_once(text, source=name, name=name, dt_s=dt_s, vehicle=vehicle, motor=motor,
+                           supervisor=supervisor, refuse_over_cap=refuse_over_cap)
     path = Path(name_or_path)
     if not path.exists():
         raise InputError(
@@ -129,8 +130,27 @@ def load(name_or_path: str | Path, *, dt_s: float = 1.0, vehicle: VehicleParams 
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read the file as UTF-8 text ({exc.__class__.__name__})", source=str(path)) from None
-    return parse_csv(text, source=str(path), name=path.stem, dt_s=dt_s, vehicle=vehicle, motor=motor,
-                     supervisor=supervisor, refuse_over_cap=refuse_over_cap)
+    return _parse_once(text, source=str(path), name=path.stem, dt_s=dt_s, vehicle=vehicle, motor=motor,
+                       supervisor=supervisor, refuse_over_cap=refuse_over_cap)
+
+
+_PARSED: dict[tuple, Cycle] = {}  # the last few parses, by the text's sha256 and every argument
+_PARSED_MAX, _PARSED_MAX_STEPS = 8, 200_000
+
+
+def _parse_once(text: str, **kwargs) -> Cycle:
+    """:func:`parse_csv`, remembered: a command that loads one file several times (``ems train`` checks it, then
+    its environment loads it) parses it once. Each call returns its own copy of the arrays."""
+    key = (hashlib.sha256(text.encode("utf-8")).hexdigest(), *sorted(kwargs.items()))
+    cycle = _PARSED.get(key)
+    if cycle is None:
+        cycle = parse_csv(text, **kwargs)
+        if len(cycle) <= _PARSED_MAX_STEPS:
+            if len(_PARSED) >= _PARSED_MAX:
+                _PARSED.pop(next(iter(_PARSED)))
+            _PARSED[key] = cycle
+    return replace(cycle, **{f.name: getattr(cycle, f.name).copy() for f in fields(cycle)
+                             if isinstance(getattr(cycle, f.name), np.ndarray)})
 
 
 def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: VehicleParams = VehicleParams(),
