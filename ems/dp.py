@@ -70,6 +70,7 @@ class DPResult:
     unmet_kJ_per_kW: float = UNMET_PENALTY_KJ_PER_KW  # the stage cost of 1 kW unmet for one step
     guard_split: int = -1  # grid points below the guard's threshold, read apart from the rest (``_interp``)
     demand_kw: Tensor | None = None  # [T] float64 on the CPU, the cycle's demand (for :func:`ems.dp_replay.replay`)
+    extrap_kJ: float = 0.0  # the bound of the split grid's extrapolation per cell (:func:`_interp`)
 
     def optimal_oec_MJ(self, soc0: float) -> float:
         """Optimal objective (MJ) from ``soc0``, by interpolation of the stage-0 cost-to-go: the charged OEC in the
@@ -89,7 +90,7 @@ class DPResult:
 
 
 def _interp(values: Tensor, soc: Tensor, soc_min: float, step: float, split: int = -1,
-            soc_ref: float = 0.0) -> Tensor:
+            soc_ref: float = 0.0, extrap_kJ: float = 0.0) -> Tensor:
     """Linear interpolation of grid ``values`` at ``soc``; outside the grid is infeasible.
 
     With ``split >= 0`` (the ``charged`` mode) the grid's first ``split`` points lie below the SoC guard's
@@ -97,7 +98,10 @@ def _interp(values: Tensor, soc: Tensor, soc_min: float, step: float, split: int
     own side only (extrapolating across the last cell before the threshold): the cost-to-go jumps at the guard,
     whose forced charge starts below it, and an interpolation across the jump would smear it over a grid cell.
     There a SoC next to an infeasible grid point is infeasible too, so that every finite cost-to-go is a real
-    cost (a mixture with the infeasible cost could not be extrapolated)."""
+    cost (a mixture with the infeasible cost could not be extrapolated). An extrapolation ``e`` cells beyond its cell
+    is held within ``e * extrap_kJ`` of the cell's values (:func:`extrapolation_bound_kJ`, a slope no real
+    cost-to-go reaches), so that each stage can add at most ``extrap_kJ`` to the sup norm: the recursion is bounded
+    by construction, where the free extrapolation could amplify itself stage after stage."""
     n = values.shape[-1]
     x = (soc - soc_min) / step
     inside = (x >= -1e-9) & (x <= n - 1 + 1e-9)
@@ -110,9 +114,26 @@ def _interp(values: Tensor, soc: Tensor, soc_min: float, step: float, split: int
     f = x - i
     lo, hi = values[i], values[i + 1]
     v = lo + f * (hi - lo)
+    if split >= 0:
+        e = torch.maximum(f - 1.0, -f) * extrap_kJ
+        held = torch.minimum(torch.maximum(v, torch.minimum(lo, hi) - e), torch.maximum(lo, hi) + e)
+        v = torch.where((f < 0.0) | (f > 1.0), held, v)
     if split >= 0:  # strict: next to an infeasible point is infeasible (no mixture to extrapolate from)
         inside = inside & (torch.maximum(lo, hi) < INFEASIBLE)
     return torch.where(inside, v, torch.full_like(v, INFEASIBLE))
+
+
+EXTRAP_SLOPE_FACTOR = 10.0  # [decision] the tractor's cost-to-go is at most 2.8x as steep as its terminal cost
+# (1.51e6 kJ per unit SoC, tow1..4 at the step 1e-4), so the bound holds it free by a margin of 3.6
+
+
+def extrapolation_bound_kJ(params: TractorParams, soc_min: float, soc_step: float) -> float:
+    """The most an extrapolated read of :func:`_interp` may leave its cell's values per cell (kJ): the grid step times
+    :data:`EXTRAP_SLOPE_FACTOR` times the steepest slope of the terminal cost (the standstill recharge at the grid's
+    floor)."""
+    g = torch.tensor([soc_min, soc_min + soc_step], dtype=torch.float64)
+    s = shortfall_charge_kJ(g, params)
+    return EXTRAP_SLOPE_FACTOR * abs(float(s[0] - s[1]))
 
 
 def guard_split(grid: Tensor, soc_ref: float) -> int:
@@ -165,6 +186,7 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
     levels_kw = levels_kw.to(device=dev, dtype=dtype)
     n_act = levels_kw.numel()
     split = guard_split(grid, params.supervisor.soc_ref) if charged else -1
+    extrap_kJ = extrapolation_bound_kJ(params, soc_min, soc_step) if charged else 0.0
     if charged:
         j_next = shortfall_charge_kJ(grid, params).to(device=dev, dtype=dtype)
         unmet_cost = params.vehicle.dt_s * unmet_price_per_kJ(params)
@@ -185,7 +207,7 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
         history[n_steps] = j_next
     common = dict(soc_grid=grid, levels_kw=levels_kw, soc_step=soc_step, soc_min=soc_min, terminal_soc=target,
                   terminal_mode=terminal_mode, params=params, cost_to_go_kJ=history, unmet_kJ_per_kW=unmet_cost,
-                  guard_split=split, demand_kw=demand.detach().to("cpu") if charged else None)
+                  guard_split=split, extrap_kJ=extrap_kJ, demand_kw=demand.detach().to("cpu") if charged else None)
     soc_mat = grid.unsqueeze(-1).expand(n, n_act)
     cmd_mat = levels_kw.unsqueeze(0).expand(n, n_act)
     dt = params.vehicle.dt_s
@@ -193,12 +215,13 @@ def solve(cycle: Cycle, *, params: TractorParams = TractorParams(), soc_step: fl
         raise InputError(f"the fused DP engine runs on the CPU, not on {dev}", field="dp")
     if engine != "torch" and dev.type == "cpu":
         j0, pol = _solve_fused(pt, grid, levels_kw, demand, j_next, soc_min, soc_step, progress, unmet_cost, history,
-                               split)
+                               split, extrap_kJ)
         return DPResult(cost_to_go_start_kJ=_check_bounded(j0, soc_step), policy=pol, **common)
     for t in tqdm(range(n_steps - 1, -1, -1), desc="dp", disable=not progress, leave=False):
         flow = pt.step(soc_mat, demand[t].expand(n, n_act), cmd_mat)
         stage = (flow.fuel_power_kw + flow.batt_chem_power_kw) * dt + unmet_cost * flow.unmet_demand_kw
-        total = stage + _interp(j_next, flow.soc_next, soc_min, soc_step, split, params.supervisor.soc_ref)
+        total = stage + _interp(j_next, flow.soc_next, soc_min, soc_step, split, params.supervisor.soc_ref,
+                                extrap_kJ)
         best, arg = total.min(dim=-1)
         policy[t] = arg.to(torch.int16)
         j_next = best.clamp(max=INFEASIBLE)
@@ -218,7 +241,7 @@ def _check_bounded(j0: Tensor, soc_step: float) -> Tensor:
 
 def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor, j_end: Tensor, soc_min: float,
                  soc_step: float, progress: bool, unmet_cost: float, history: Tensor | None,
-                 split: int) -> tuple[Tensor, Tensor]:
+                 split: int, extrap_kJ: float) -> tuple[Tensor, Tensor]:
     """The fused engine: per-grid-point cell tables and pack limits once (they do not depend on the step, and
     are the torch step's own tensors), then the backward recursion in :func:`_backward_kernel`."""
     p = pt.params
@@ -228,7 +251,7 @@ def _solve_fused(pt: Powertrain, grid: Tensor, levels_kw: Tensor, demand: Tensor
     n_steps, n = demand.numel(), grid.numel()
     policy = np.empty((n_steps, n), dtype=np.int16)
     j = j_end.numpy().copy()
-    consts = constants64(pt, soc_min, soc_step, unmet_cost, INFEASIBLE, n, split)
+    consts = constants64(pt, soc_min, soc_step, unmet_cost, INFEASIBLE, n, split, extrap_kJ)
     args = (grid.numpy(), ocv.numpy(), res.numpy(), p_dis.numpy(), p_chg.numpy(), guard.numpy(), levels_kw.numpy())
     d_np = demand.numpy()
     values, counts = np.unique(d_np, return_counts=True)

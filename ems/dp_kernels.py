@@ -36,14 +36,19 @@ def _transition(i, level, d, grid, ocv, res, p_dis, p_chg, guard, c):
 
 
 @nb.njit(inline="always")
-def _read(j, k, f, infeasible, strict):
+def _read(j, k, f, infeasible, strict, c):
     """``j`` at the interpolation point ``(k, f)``, as :func:`_interp`; ``strict`` (the split grid of the charged
-    mode): a point next to an infeasible one is infeasible."""
+    mode): an extrapolation is held within ``c[16]`` kJ per cell of the cell's values, and a point next to an
+    infeasible one is infeasible."""
     lo = j[k]
     hi = j[k + 1]
     v = lo + f * (hi - lo)
-    if strict and max(lo, hi) >= infeasible:
-        v = infeasible
+    if strict:
+        if f < 0.0 or f > 1.0:  # the extrapolation's bound (_interp)
+            e = max(f - 1.0, -f) * c[16]
+            v = min(max(v, min(lo, hi) - e), max(lo, hi) + e)
+        if max(lo, hi) >= infeasible:
+            v = infeasible
     return v
 
 
@@ -82,7 +87,7 @@ def _backward_kernel(j, policy, hist, record, demand, start, stop, grid, ocv, re
             if tabulated:
                 for a in range(n_a):
                     k = k_tab[i, a]
-                    v = _read(j, k, f_tab[i, a], infeasible, strict) if inside_tab[i, a] else infeasible
+                    v = _read(j, k, f_tab[i, a], infeasible, strict, c) if inside_tab[i, a] else infeasible
                     total = stage_tab[i, a] + v
                     if total < best:  # the first minimum, as torch's min(dim)
                         best = total
@@ -90,7 +95,7 @@ def _backward_kernel(j, policy, hist, record, demand, start, stop, grid, ocv, re
             else:
                 for a in range(n_a):
                     stage, inside, k, f, _, _ = _transition(i, levels[a], d, grid, ocv, res, p_dis, p_chg, guard, c)
-                    v = _read(j, k, f, infeasible, strict) if inside else infeasible
+                    v = _read(j, k, f, infeasible, strict, c) if inside else infeasible
                     total = stage + v
                     if total < best:
                         best = total

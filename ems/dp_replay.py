@@ -89,7 +89,8 @@ def lookahead_args(r) -> tuple:
     tables, the cell's current limits, the constants of :func:`_transition`."""
     pt = Powertrain(r.params, dtype=torch.float64)
     ocv_pts, res_pts = pt.cell_table_points()
-    consts = constants64(pt, r.soc_min, r.soc_step, r.unmet_kJ_per_kW, INFEASIBLE, r.soc_grid.numel(), r.guard_split)
+    consts = constants64(pt, r.soc_min, r.soc_step, r.unmet_kJ_per_kW, INFEASIBLE, r.soc_grid.numel(), r.guard_split,
+                         r.extrap_kJ)
     return (r.cost_to_go_kJ.detach().to("cpu").numpy(), r.levels_kw.detach().to("cpu").double().numpy(),
             ocv_pts.numpy(), res_pts.numpy(), cell_limits64(r.params), consts)
 
@@ -113,7 +114,7 @@ def lookahead_choice(soc, d, row, levels, ocv_pts, res_pts, cell, c, tab):
     for a in range(levels.shape[0]):
         stage, inside, k, f, soc_next, unmet = _transition(0, levels[a], d, tab[0:1], tab[1:2], tab[2:3], tab[3:4],
                                                            tab[4:5], tab[5:6], c)
-        v = _read(row, k, f, infeasible, strict) if inside else infeasible
+        v = _read(row, k, f, infeasible, strict, c) if inside else infeasible
         if stage + v < best:
             best = stage + v
             arg = a

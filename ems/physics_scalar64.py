@@ -18,18 +18,19 @@ import numpy as np
 
 # indices into constants64's vector
 (C_GUARD_KW, C_EGU_MAX_KW, C_INV_SCALE, C_SCALE, C_DT_S, C_CAP_AS, C_B2, C_B1, C_B0_KW, C_SOC_MIN, C_SOC_STEP,
- C_UNMET_COST, C_INFEASIBLE, C_GRID_N, C_SPLIT, C_SOC_REF) = range(16)
+ C_UNMET_COST, C_INFEASIBLE, C_GRID_N, C_SPLIT, C_SOC_REF, C_EXTRAP_KJ) = range(17)
 
 
 def constants64(powertrain, soc_min: float = 0.0, soc_step: float = 1.0, unmet_cost: float = 0.0,
-                infeasible: float = 0.0, n: int = 0, split: int = -1) -> np.ndarray:
+                infeasible: float = 0.0, n: int = 0, split: int = -1, extrap_kJ: float = 0.0) -> np.ndarray:
     """The float64 constants of the twins from a :class:`~ems.physics.Powertrain`; the DP grid's fields
-    (``soc_min`` .. ``split``) are read by the DP kernels only."""
+    (``soc_min`` .. ``split``, ``extrap_kJ``: the bound of :func:`ems.dp._interp`'s extrapolation per grid cell) are read
+    by the DP kernels only."""
     p = powertrain.params
     return np.array([p.supervisor.guard_power_kw, p.egu.max_power_kw, 1000.0 / p.battery.n_cells,
                      p.battery.n_cells / 1000.0, p.vehicle.dt_s, powertrain.cell_capacity_As, p.egu.fuel_b2_per_kw,
                      p.egu.fuel_b1, p.egu.fuel_b0_kw, soc_min, soc_step, unmet_cost, infeasible, n, split,
-                     p.supervisor.soc_ref], dtype=np.float64)
+                     p.supervisor.soc_ref, extrap_kJ], dtype=np.float64)
 
 
 def cell_limits64(params) -> np.ndarray:
