@@ -147,3 +147,21 @@ def test_the_report_names_the_lowest_run_and_flags_one_below_dp():
     assert "no controller is below DP" in lowest_line(e7, ["tow1@0.5"])
     e7["entries"]["a"]["cells"] = cells([101.0, 99.9], 100.0)
     assert lowest(e7, ["tow1@0.5"])[1] == "A" and "below DP" in lowest_line(e7, ["tow1@0.5"])
+
+
+def test_the_split_grids_extrapolation_is_held_near_its_cell():
+    """A read beyond its cell (the last cell below SoC_ref) leaves the cell's values by at most e x extrap_kJ, e cells
+    out, so no stage can amplify the next one's values (the car's DP once diverged to -3.5e25 through it)."""
+    from ems.dp import _interp, extrapolation_bound_kJ, guard_split
+
+    grid = 0.26 + 1e-3 * torch.arange(41, dtype=torch.float64)
+    split = guard_split(grid, 0.2805)  # SoC_ref off the grid: points up to 0.280 lie below it
+    values = torch.zeros(41, dtype=torch.float64)
+    values[split - 1] = -1e9  # a steep last cell below the threshold
+    soc = torch.tensor([0.2803], dtype=torch.float64)  # 0.3 cells beyond it, still below SoC_ref
+    bound = 100.0
+    held = _interp(values, soc, 0.26, 1e-3, split, 0.2805, bound)
+    free = _interp(values, soc, 0.26, 1e-3, split, 0.2805, float("inf"))
+    assert float(free[0]) < -1.2e9  # the test can fail: the free read extrapolates (-1.3e9)
+    assert -1e9 - 0.3 * bound - 1e-3 <= float(held[0]) <= -1e9 + 1e-3  # within 0.3 x the bound of the cell's values
+    assert extrapolation_bound_kJ(TractorParams(), 0.10, 1e-4) > 0.0
