@@ -239,8 +239,19 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
     """Run ``b.theta.shape[0]`` episodes of every run of a :class:`~agents.fused.KernelBatch` ``b`` (its tabular
     members, ``b.q`` ``[R, Lt, S, A]``) with the DQN members of ``n`` (:class:`agents.dqn_fused.NetBatch`):
     training ones, or, without ``explore`` and ``learn``, the greedy policy's pass."""
+    counters0 = out_counters.copy()  # run 0 writes the counters back while other runs may still be starting
+    # the parallel loop holds only the call: its analysis is slow on a large body, and an int64 index keeps the
+    # callee to one specialization
+    for r in nb.prange(b.seeds.shape[0]):
+        _run_episodes(np.int64(r), b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, out_stats,
+                      out_counters, counters0)
+
+
+@nb.njit(cache=True, nogil=True)
+def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_counters,
+                  counters0):
+    """Every episode of run ``r`` (the body of :func:`episodes`' parallel loop), its counters from ``counters0``."""
     q, demand, progress, k, levels = b.q, b.demand_kw, b.progress, b.physics, b.levels_kw
-    n_runs = b.seeds.shape[0]
     n_learners = b.weights.shape[1]
     n_actions = levels.shape[0]
     n_actions_f = np.float64(n_actions)
@@ -257,117 +268,115 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
     n_batch, n_buffer = si[I_BATCH], si[I_BUFFER]
     starts, every = max(1, si[I_STARTS]), si[I_EVERY]
     reward_scale = np.float32(sf[F_REWARD_SCALE])
-    # the replay arrays as locals: stores into a tuple field's array inside the parallel loop did not persist
+    # the replay arrays as locals (stores into a tuple field's array inside a parallel loop did not persist)
     replay_obs, replay_next, replay_action, replay_reward = n.replay_obs, n.replay_next, n.replay_action, n.replay_reward
-    counters0 = out_counters.copy()  # run 0 writes the counters back while other runs may still be starting
-    for r in nb.prange(n_runs):
-        props = np.empty(n_learners, dtype=np.int64)
-        pq = np.empty(n_learners, dtype=np.float32)
-        greedy = np.empty(n_learners, dtype=np.int64)  # tabular members: first argmax of the row at ``state``
-        qv = np.empty((max(n_members, 1), n_actions), dtype=np.float32)  # DQN members' Q-values at ``state``
-        row = np.empty((n_layers + 1, 1, width), dtype=np.float32)  # one input's activations (acting)
-        acts = np.empty((n_layers + 1, max(n_batch, 1) * width), dtype=np.float32)  # a minibatch's, per layer
-        tacts = np.empty_like(acts)
-        oacts = np.empty_like(acts)
-        delta = np.empty(max(n_batch, 1) * width, dtype=np.float32)
-        other = np.empty_like(delta)
-        grad = np.empty(n.params.shape[2], dtype=np.float32)
-        idx = np.empty(max(n_batch, 1), dtype=np.int64)
-        x = np.empty(n_feat, dtype=np.float32)
-        x_next = np.empty(n_feat, dtype=np.float32)
-        counters = counters0.copy()  # every run counts the same; run 0 writes them back
-        stats = out_stats[r]
-        qr = q[r]
-        method, weights, threshold, table = b.lam_method[r], b.weights[r], b.threshold[r], b.lam_table[r]
-        soc0, soc_drop, gamma = b.soc0[r], b.soc_drop[r], b.gamma[r]
-        h_seed = _seed_hash(b.seeds[r])
-        for e in range(n_episodes):
-            episode = b.episode0 + e
-            h_ep = _absorb(h_seed, episode)
-            soc = soc0
-            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
-            reward_sum = 0.0
-            lr_e = b.lr[e, r]
-            theta_e = b.theta[e, r]
-            ref = _soc_reference(soc0, soc_drop, progress[0], k)
-            state = _state_code(demand[0], soc, ref, progress[0], b.grid, b.power_bins, b.soc_bins)
-            _features(x, demand[0], soc, ref, progress[0], sf, si)
+    props = np.empty(n_learners, dtype=np.int64)
+    pq = np.empty(n_learners, dtype=np.float32)
+    greedy = np.empty(n_learners, dtype=np.int64)  # tabular members: first argmax of the row at ``state``
+    qv = np.empty((max(n_members, 1), n_actions), dtype=np.float32)  # DQN members' Q-values at ``state``
+    row = np.empty((n_layers + 1, 1, width), dtype=np.float32)  # one input's activations (acting)
+    acts = np.empty((n_layers + 1, max(n_batch, 1) * width), dtype=np.float32)  # a minibatch's, per layer
+    tacts = np.empty_like(acts)
+    oacts = np.empty_like(acts)
+    delta = np.empty(max(n_batch, 1) * width, dtype=np.float32)
+    other = np.empty_like(delta)
+    grad = np.empty(n.params.shape[2], dtype=np.float32)
+    idx = np.empty(max(n_batch, 1), dtype=np.int64)
+    x = np.empty(n_feat, dtype=np.float32)
+    x_next = np.empty(n_feat, dtype=np.float32)
+    counters = counters0.copy()  # every run counts the same; run 0 writes them back
+    stats = out_stats[r]
+    qr = q[r]
+    method, weights, threshold, table = b.lam_method[r], b.weights[r], b.threshold[r], b.lam_table[r]
+    soc0, soc_drop, gamma = b.soc0[r], b.soc_drop[r], b.gamma[r]
+    h_seed = _seed_hash(b.seeds[r])
+    for e in range(n_episodes):
+        episode = b.episode0 + e
+        h_ep = _absorb(h_seed, episode)
+        soc = soc0
+        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
+        reward_sum = 0.0
+        lr_e = b.lr[e, r]
+        theta_e = b.theta[e, r]
+        ref = _soc_reference(soc0, soc_drop, progress[0], k)
+        state = _state_code(demand[0], soc, ref, progress[0], b.grid, b.power_bins, b.soc_bins)
+        _features(x, demand[0], soc, ref, progress[0], sf, si)
+        for l in range(n_learners):
+            if n.learner_kind[l] == 0:
+                greedy[l] = _first_argmax(qr[n.learner_slot[l], state], n_actions)
+        for m in range(n_members):
+            _member_values(n.params[r, m], sizes, bias, x, row, qv[m], reward_scale)
+        for t in range(n_steps):
+            h_t = _absorb(h_ep, t)
+            for l in range(n_learners):
+                slot = n.learner_slot[l]
+                if n.learner_kind[l] == 0:
+                    a_l = greedy[l]
+                else:
+                    a_l = _first_argmax(qv[slot], n_actions)
+                    if explore:  # a training step: the logs' max-Q (the greedy evaluation is not counted)
+                        stats[3] += np.float64(qv[slot, a_l]) / n_members
+                if explore:
+                    u = _uniform(_absorb(_absorb(h_t, _EXPLORE), l))
+                    a_rand = _draw_index(_absorb(_absorb(h_t, _RANDOM_ACTION), l), n_actions_f)
+                    a_l = a_rand if u < theta_e[l] else a_l
+                props[l] = a_l
+                pq[l] = qr[slot, state, a_l] if n.learner_kind[l] == 0 else qv[slot, a_l]
+            (finite, executed, soc_next, reward, ref_next, next_state, t_next, s0, s1, s2, s3, s4, s5, s6, s7,
+             s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
+                                pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
+            if not finite:
+                out_bad[r] = e * n_steps + t
+                break
+            _features(x_next, demand[t_next], soc_next, ref_next, progress[t_next], sf, si)
             for l in range(n_learners):
                 if n.learner_kind[l] == 0:
-                    greedy[l] = _first_argmax(qr[n.learner_slot[l], state], n_actions)
-            for m in range(n_members):
-                _member_values(n.params[r, m], sizes, bias, x, row, qv[m], reward_scale)
-            for t in range(n_steps):
-                h_t = _absorb(h_ep, t)
-                for l in range(n_learners):
-                    slot = n.learner_slot[l]
-                    if n.learner_kind[l] == 0:
-                        a_l = greedy[l]
+                    if learn:
+                        greedy[l] = _q_update(qr, n.learner_slot[l], state, next_state, executed, props[l],
+                                              reward, gamma, lr_e, b.literal)
                     else:
-                        a_l = _first_argmax(qv[slot], n_actions)
-                        if explore:  # a training step: the logs' max-Q (the greedy evaluation is not counted)
-                            stats[3] += np.float64(qv[slot, a_l]) / n_members
-                    if explore:
-                        u = _uniform(_absorb(_absorb(h_t, _EXPLORE), l))
-                        a_rand = _draw_index(_absorb(_absorb(h_t, _RANDOM_ACTION), l), n_actions_f)
-                        a_l = a_rand if u < theta_e[l] else a_l
-                    props[l] = a_l
-                    pq[l] = qr[slot, state, a_l] if n.learner_kind[l] == 0 else qv[slot, a_l]
-                (finite, executed, soc_next, reward, ref_next, next_state, t_next, s0, s1, s2, s3, s4, s5, s6, s7,
-                 s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
-                                    pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
-                if not finite:
-                    out_bad[r] = e * n_steps + t
-                    break
-                _features(x_next, demand[t_next], soc_next, ref_next, progress[t_next], sf, si)
-                for l in range(n_learners):
-                    if n.learner_kind[l] == 0:
-                        if learn:
-                            greedy[l] = _q_update(qr, n.learner_slot[l], state, next_state, executed, props[l],
-                                                  reward, gamma, lr_e, b.literal)
-                        else:
-                            greedy[l] = _first_argmax(qr[n.learner_slot[l], next_state], n_actions)
-                if n_members and learn:
-                    c = counters[C_CURSOR]  # the replay memory's round-robin write, then the update on schedule
-                    for f in range(n_feat):
-                        replay_obs[c, r, f] = x[f]
-                        replay_next[c, r, f] = x_next[f]
-                    replay_action[c, r] = executed
-                    replay_reward[c, r] = reward * reward_scale
-                    counters[C_CURSOR] = (c + 1) % n_buffer
-                    counters[C_FILLED] = min(counters[C_FILLED] + 1, n_buffer)
-                    counters[C_ENV_STEPS] += 1
-                    counters[C_STAT_STEPS] += 1
-                    if counters[C_ENV_STEPS] >= starts and counters[C_ENV_STEPS] % every == 0:
-                        for m in range(n_members):
-                            _update_member(r, n.params[r, m], n.target[r, m], n.adam_m[r, m], n.adam_v[r, m], n, h_t,
-                                           n.member_lane[m], gamma, n.lr[e], counters, acts, tacts, oacts, delta,
-                                           other, grad, idx, stats, n_members)
-                        counters[C_ADAM_STEP] += 1
-                        if si[I_TARGET] == TARGET_HARD:
-                            counters[C_HARD] = 0 if counters[C_HARD] + 1 >= si[I_TARGET_EVERY] else counters[C_HARD] + 1
-                        counters[C_UPDATES] += 1
-                        counters[C_STAT_UPDATES] += 1
-                if n_members:
-                    for m in range(n_members):
-                        _member_values(n.params[r, m], sizes, bias, x_next, row, qv[m], reward_scale)
+                        greedy[l] = _first_argmax(qr[n.learner_slot[l], next_state], n_actions)
+            if n_members and learn:
+                c = counters[C_CURSOR]  # the replay memory's round-robin write, then the update on schedule
                 for f in range(n_feat):
-                    x[f] = x_next[f]
-                reward_sum += np.float64(reward)
-                soc = soc_next
-                state = next_state
-                ref = ref_next
-            store_episode(r, e, s0, s1, s2, s3, s4, s5, s6, s7, s8, soc, reward_sum, out_sums, out_soc_end,
-                          out_reward)
-            if out_bad[r] >= 0:
-                break
-        if r == 0:
-            for i in range(out_counters.shape[0]):
-                out_counters[i] = counters[i]
+                    replay_obs[c, r, f] = x[f]
+                    replay_next[c, r, f] = x_next[f]
+                replay_action[c, r] = executed
+                replay_reward[c, r] = reward * reward_scale
+                counters[C_CURSOR] = (c + 1) % n_buffer
+                counters[C_FILLED] = min(counters[C_FILLED] + 1, n_buffer)
+                counters[C_ENV_STEPS] += 1
+                counters[C_STAT_STEPS] += 1
+                if counters[C_ENV_STEPS] >= starts and counters[C_ENV_STEPS] % every == 0:
+                    for m in range(n_members):
+                        _update_member(r, n.params[r, m], n.target[r, m], n.adam_m[r, m], n.adam_v[r, m], n, h_t,
+                                       n.member_lane[m], gamma, n.lr[e], counters, acts, tacts, oacts, delta,
+                                       other, grad, idx, stats, n_members)
+                    counters[C_ADAM_STEP] += 1
+                    if si[I_TARGET] == TARGET_HARD:
+                        counters[C_HARD] = 0 if counters[C_HARD] + 1 >= si[I_TARGET_EVERY] else counters[C_HARD] + 1
+                    counters[C_UPDATES] += 1
+                    counters[C_STAT_UPDATES] += 1
+            if n_members:
+                for m in range(n_members):
+                    _member_values(n.params[r, m], sizes, bias, x_next, row, qv[m], reward_scale)
+            for f in range(n_feat):
+                x[f] = x_next[f]
+            reward_sum += np.float64(reward)
+            soc = soc_next
+            state = next_state
+            ref = ref_next
+        store_episode(r, e, s0, s1, s2, s3, s4, s5, s6, s7, s8, soc, reward_sum, out_sums, out_soc_end,
+                      out_reward)
+        if out_bad[r] >= 0:
+            break
+    if r == 0:
+        for i in range(out_counters.shape[0]):
+            out_counters[i] = counters[i]
 
 
 # every function here is cached on its own, and the kernel links the cached callees: each carries the twins' stamp
 for _kernel in (_dense, _forward, _forward_rows, _backward, _optimize, _features, _update_member, _member_values,
-                episodes):
+                _run_episodes, episodes):
     fused._stamp_dependencies(_kernel, (fused.rng, fused.lam, fused.tabular, fused.physics_scalar, fused.metrics,
                                         fused.spaces, fused))

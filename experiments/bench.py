@@ -6,7 +6,9 @@ tensor pipeline eager and (optionally) under ``torch.compile``, and the fused Nu
 1, 64, 1024 and 16384 runs, as the median of repeated runs in one process; DQN training at 1 and 32
 runs (the batch speed-up). Beside the kernel, at every batch size, a plain C loop of the same step
 (``benchmarks/c_reference``, built with ``cc`` when there is one) is timed call for call in turn with it,
-and ``fused_vs_c_reference`` is the kernel's speed as a fraction of the C loop's in that same run.
+and ``fused_vs_c_reference`` is the kernel's speed as a fraction of the C loop's in that same run. Beside the
+DQN kernel, a BLAS yardstick of its minibatch products (:func:`blas_products`) is timed in turn with it, and
+``dqn_vs_blas_reference`` is the kernel's speed as a fraction of the yardstick's.
 """
 
 from __future__ import annotations
@@ -80,15 +82,77 @@ DQN_RUNS_CUDA = (1024,)  # added on a GPU, where the batch is the point
 DQN_STEPS = 1000  # env steps per run and timed episode of the fused DQN (its pack/unpack is per call)
 
 
+def _dqn_trainer(n_runs: int, device, engine: str):
+    from experiments.training import Trainer
+
+    cfg = TrainConfig(learners=("dqn",), dqn_learning_starts=1)
+    return Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device, engine=engine)
+
+
 def dqn_rate(n_runs: int, steps: int, repeats: int, device, engine: str = "auto") -> float:
     """Env-steps/s of DQN training as ``ems train --learner dqn`` runs it (whole training episodes: the fused
     kernel on the CPU, its packing of the TorchRL objects included; ``engine="general"``: the TorchRL pipeline),
     a gradient step every 4 env steps, replay warm from the first step."""
-    from experiments.training import Trainer
-
-    cfg = TrainConfig(learners=("dqn",), dqn_learning_starts=1)
-    tr = Trainer(RunBatch.build([cfg] * n_runs, list(range(n_runs)), device=device), device=device, engine=engine)
+    tr = _dqn_trainer(n_runs, device, engine)
     return _episode_rate(tr, steps, repeats, tr.train_episode)
+
+
+def blas_products(tr):
+    """One gradient step's matrix products of every run and DQN member of trainer ``tr`` through BLAS
+    (``torch.bmm`` over the runs, into preallocated outputs): the minibatch's forward pass of the online network
+    and of the target network (and the online one again on the next inputs for double DQN), then the backward
+    pass's weight gradients of every layer and input gradients of every layer but the first. These are the
+    multiply-adds the DQN kernel makes per update, in the same shapes; nothing else it does (acting, physics,
+    replay, biases, ReLU, Adam) is in it. Returns ``(products, env_steps)``: a callable doing one round, and the
+    env-steps that round stands for in the kernel (``train_every`` per run)."""
+    dqn = next(g for g in tr.agent.groups if g.kind == "dqn")
+    s = dqn.settings
+    sizes = [dqn.in_features, *s.hidden, dqn.n_actions]
+    r, bsz = tr.n_runs * len(dqn.members), s.batch_size
+    gen = torch.Generator().manual_seed(0)
+    w = [torch.rand(r, i, o, generator=gen) - 0.5 for i, o in zip(sizes[:-1], sizes[1:])]
+    acts = [torch.rand(r, bsz, n, generator=gen) for n in sizes]  # inputs and each layer's outputs
+    grads = [torch.empty_like(wk) for wk in w]
+    deltas = [torch.rand(r, bsz, n, generator=gen) for n in sizes]  # the gradient at each layer's output
+    passes = 3 if s.double_dqn else 2
+
+    def products():
+        for _ in range(passes):
+            for k, wk in enumerate(w):
+                torch.bmm(acts[k], wk, out=acts[k + 1])
+        for k in range(len(w) - 1, -1, -1):
+            torch.bmm(acts[k].transpose(1, 2), deltas[k + 1], out=grads[k])
+            if k > 0:
+                torch.bmm(deltas[k + 1], w[k].transpose(1, 2), out=deltas[k])
+
+    return products, tr.n_runs * s.train_every
+
+
+def dqn_blas_rates(n_runs: int, steps: int, repeats: int) -> dict:
+    """The fused DQN kernel's env-steps/s (as :func:`dqn_rate`) timed call for call in turn with the BLAS yardstick
+    of :func:`blas_products` doing the products of the same number of updates: its rate (env-steps/s were the
+    kernel to spend only the products' time) and ``vs_blas`` = the median over the timed pairs of yardstick time
+    / kernel time (the kernel's rate as a fraction of the yardstick's; 1 would be a kernel as fast as its
+    products alone through BLAS)."""
+    tr = _dqn_trainer(n_runs, torch.device("cpu"), "auto")
+    _shorten(tr, steps)
+    products, per_round = blas_products(tr)
+    rounds = max(1, n_runs * steps // per_round)
+
+    def yardstick():
+        for _ in range(rounds):
+            products()
+
+    kernel_s, blas_s = [], []
+    for _ in range(repeats + 1):  # the first pair warms up (compilation, caches)
+        for fn, times in ((tr.train_episode, kernel_s), (yardstick, blas_s)):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    kernel_s, blas_s = kernel_s[1:], blas_s[1:]
+    return {"dqn": n_runs * steps / statistics.median(kernel_s),
+            "blas": rounds * per_round / statistics.median(blas_s),
+            "vs_blas": statistics.median(n_runs * steps / (rounds * per_round) * b / k for k, b in zip(kernel_s, blas_s))}
 
 
 def _benchmark_module(name: str, *parts: str):
@@ -223,7 +287,13 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
                               "note": note}
     if dqn:
         dqn_runs = DQN_RUNS + DQN_RUNS_CUDA if dev.type == "cuda" else DQN_RUNS
-        rates["dqn"] = {str(r): dqn_rate(r, DQN_STEPS, repeats, dev) for r in dqn_runs}
+        if dev.type == "cpu":
+            timed = {str(r): dqn_blas_rates(r, DQN_STEPS, repeats) for r in dqn_runs}
+            rates["dqn"] = {r: t["dqn"] for r, t in timed.items()}
+            rates["dqn_blas_reference"] = {r: t["blas"] for r, t in timed.items()}
+            out["dqn_vs_blas_reference"] = {r: t["vs_blas"] for r, t in timed.items()}
+        else:
+            rates["dqn"] = {str(r): dqn_rate(r, DQN_STEPS, repeats, dev) for r in dqn_runs}
         out["dqn_batch_speedup"] = {str(r): rates["dqn"][str(r)] / rates["dqn"]["1"] for r in dqn_runs}
         if dev.type == "cpu":  # off the CPU the engine ems train picks is the general pipeline itself
             rates["dqn_general"] = {str(r): dqn_rate(r, general_steps, repeats, dev, engine="general")
@@ -266,6 +336,10 @@ def format_table(res: dict) -> str:
     for r, ratio in res.get("dqn_fused_vs_general", {}).items():
         lines.append(f"DQN at {r} runs: the engine `ems train` picks makes {ratio:.1f}x the env-steps/s of the "
                      "general TorchRL pipeline, same run")
+    if res.get("dqn_vs_blas_reference"):
+        ratios = ", ".join(f"{v:.2f} at {r} runs" for r, v in res["dqn_vs_blas_reference"].items())
+        lines.append(f"DQN kernel / BLAS yardstick of its minibatch products (the same multiply-adds per env-step "
+                     f"through torch.bmm; 1 = as fast as the products alone), same run: {ratios}")
     for r, ratio in res.get("dqn_batch_speedup", {}).items():
         if r != "1":
             lines.append(f"DQN: {r} runs in one batch make {ratio:.1f}x the env-steps/s of one run alone")

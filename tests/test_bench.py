@@ -23,6 +23,10 @@ def test_bench_json_has_every_path_and_figure(capsys):
     assert rates["naive_loop"]["1"] > 0 and rates["naive_python"]["1"] > 0
     assert set(rates["dqn"]) == set(rates["dqn_general"]) == {"1", "32", "256"}
     assert res["dqn_batch_speedup"]["32"] > 1 and set(res["dqn_fused_vs_general"]) == {"1", "32", "256"}
+    # the DQN kernel against the BLAS yardstick of its minibatch products, timed in the same run
+    assert set(res["dqn_vs_blas_reference"]) == set(rates["dqn_blas_reference"]) == {"1", "32", "256"}
+    assert all(math.isfinite(v) and v > 0 for v in res["dqn_vs_blas_reference"].values())
+    assert all(v > 0 for v in rates["dqn_blas_reference"].values())
     assert res["ratio_vs_naive"]["fused"]["1"] > 1
     assert res["decision_latency_us"] > 0
     c = res["c_reference"]
