@@ -130,18 +130,30 @@ def blas_products(tr):
 
 def dqn_blas_rates(n_runs: int, steps: int, repeats: int) -> dict:
     """The fused DQN kernel's env-steps/s (as :func:`dqn_rate`) timed call for call in turn with the BLAS yardstick
-    of :func:`blas_products` doing the products of the same number of updates: its rate (env-steps/s were the
-    kernel to spend only the products' time) and ``vs_blas`` = the median over the timed pairs of yardstick time
-    / kernel time (the kernel's rate as a fraction of the yardstick's; 1 would be a kernel as fast as its
-    products alone through BLAS)."""
+    of :func:`blas_products` doing the products of the same number of updates.
+
+    The yardstick runs on one torch thread and its time is divided by the threads the kernel spreads its runs
+    over (as many as runs, at most Numba's thread count): the products' time on one core, shared out perfectly.
+    (Two torch threads on a shared 2-core machine make each small product wait for a descheduled thread, up to
+    100x slower; see docs/performance.md.) Returns the kernel's rate, the yardstick's (the env-steps/s of a
+    kernel spending only the products' time) and ``vs_blas`` = the median over the timed pairs of yardstick time
+    / kernel time, the kernel's rate as a fraction of the yardstick's (1: as fast as its products alone)."""
+    from ems.jit import numba
+
     tr = _dqn_trainer(n_runs, torch.device("cpu"), "auto")
     _shorten(tr, steps)
     products, per_round = blas_products(tr)
     rounds = max(1, n_runs * steps // per_round)
+    lanes = min(n_runs, numba.get_num_threads())
 
     def yardstick():
-        for _ in range(rounds):
-            products()
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            for _ in range(rounds):
+                products()
+        finally:
+            torch.set_num_threads(threads)
 
     kernel_s, blas_s = [], []
     for _ in range(repeats + 1):  # the first pair warms up (compilation, caches)
@@ -149,7 +161,7 @@ def dqn_blas_rates(n_runs: int, steps: int, repeats: int) -> dict:
             t0 = time.perf_counter()
             fn()
             times.append(time.perf_counter() - t0)
-    kernel_s, blas_s = kernel_s[1:], blas_s[1:]
+    kernel_s, blas_s = kernel_s[1:], [b / lanes for b in blas_s[1:]]
     return {"dqn": n_runs * steps / statistics.median(kernel_s),
             "blas": rounds * per_round / statistics.median(blas_s),
             "vs_blas": statistics.median(n_runs * steps / (rounds * per_round) * b / k for k, b in zip(kernel_s, blas_s))}
@@ -338,8 +350,9 @@ def format_table(res: dict) -> str:
                      "general TorchRL pipeline, same run")
     if res.get("dqn_vs_blas_reference"):
         ratios = ", ".join(f"{v:.2f} at {r} runs" for r, v in res["dqn_vs_blas_reference"].items())
-        lines.append(f"DQN kernel / BLAS yardstick of its minibatch products (the same multiply-adds per env-step "
-                     f"through torch.bmm; 1 = as fast as the products alone), same run: {ratios}")
+        lines.append("DQN kernel / BLAS yardstick of its minibatch products (the same multiply-adds per env-step "
+                     "through torch.bmm on one thread, shared over the kernel's; 1 = as fast as the products "
+                     f"alone), same run: {ratios}")
     for r, ratio in res.get("dqn_batch_speedup", {}).items():
         if r != "1":
             lines.append(f"DQN: {r} runs in one batch make {ratio:.1f}x the env-steps/s of one run alone")
