@@ -241,13 +241,13 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
     training ones, or, without ``explore`` and ``learn``, the greedy policy's pass."""
     counters0 = out_counters.copy()  # run 0 writes the counters back while other runs may still be starting
     # the parallel loop holds only the call: its analysis is slow on a large body, and an int64 index keeps the
-    # callee to one specialization
+    # callee to one specialization; the callee has the parallel body's error model (NumPy's), as agents.fused
     for r in nb.prange(b.seeds.shape[0]):
         _run_episodes(np.int64(r), b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, out_stats,
                       out_counters, counters0)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_counters,
                   counters0):
     """Every episode of run ``r`` (the body of :func:`episodes`' parallel loop), its counters from ``counters0``."""

@@ -248,12 +248,13 @@ def episode_results(batch: KernelBatch, sums, soc_end, reward, bad):
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
     # the parallel loop holds only the call: its analysis is slow on a large body (the run's loop as one function
-    # compiles in a fraction of the time), and an int64 index keeps the callee to one specialization
+    # compiles in a fraction of the time), and an int64 index keeps the callee to one specialization. The callee
+    # has the parallel body's error model (Numba compiles a prange body with NumPy's: no zero-division checks)
     for r in nb.prange(b.q.shape[0]):
         _run_episodes(np.int64(r), b, explore, learn, out_sums, out_soc_end, out_reward, out_bad)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _run_episodes(r, b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
     """Every episode of run ``r`` (the body of :func:`_episodes`' parallel loop)."""
     q, demand, progress, k, levels = b.q, b.demand_kw, b.progress, b.physics, b.levels_kw
