@@ -247,71 +247,62 @@ def episode_results(batch: KernelBatch, sums, soc_end, reward, bad):
 
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
-    # the parallel loop holds only the call: its analysis is slow on a large body (the run's loop as one function
-    # compiles in a fraction of the time), and an int64 index keeps the callee to one specialization. The callee
-    # has the parallel body's error model (Numba compiles a prange body with NumPy's: no zero-division checks)
-    for r in nb.prange(b.q.shape[0]):
-        _run_episodes(np.int64(r), b, explore, learn, out_sums, out_soc_end, out_reward, out_bad)
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _run_episodes(r, b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
-    """Every episode of run ``r`` (the body of :func:`_episodes`' parallel loop)."""
     q, demand, progress, k, levels = b.q, b.demand_kw, b.progress, b.physics, b.levels_kw
-    _, n_learners, _, n_actions = q.shape
+    n_runs, n_learners, _, n_actions = q.shape
     n_actions_f = np.float64(n_actions)
     n_episodes = b.theta.shape[0]
     n_steps = demand.shape[0]
-    props = np.empty(n_learners, dtype=np.int64)
-    pq = np.empty(n_learners, dtype=np.float32)
-    greedy = np.empty(n_learners, dtype=np.int64)  # first argmax of each learner's row at ``state``
-    qr = q[r]
-    method, weights, threshold, table = b.lam_method[r], b.weights[r], b.threshold[r], b.lam_table[r]
-    soc0, soc_drop, gamma = b.soc0[r], b.soc_drop[r], b.gamma[r]
-    h_seed = _seed_hash(b.seeds[r])
-    for e in range(n_episodes):
-        h_ep = _absorb(h_seed, b.episode0 + e)
-        soc = soc0
-        s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
-        reward_sum = 0.0
-        lr_e = b.lr[e, r]
-        theta_e = b.theta[e, r]
-        ref = _soc_reference(soc0, soc_drop, progress[0], k)
-        state = _state_code(demand[0], soc, ref, progress[0], b.grid, b.power_bins, b.soc_bins)
-        for l in range(n_learners):
-            greedy[l] = _first_argmax(qr[l, state], n_actions)
-        for t in range(n_steps):
-            h_t = _absorb(h_ep, t)
+    for r in nb.prange(n_runs):
+        props = np.empty(n_learners, dtype=np.int64)
+        pq = np.empty(n_learners, dtype=np.float32)
+        greedy = np.empty(n_learners, dtype=np.int64)  # first argmax of each learner's row at ``state``
+        qr = q[r]
+        method, weights, threshold, table = b.lam_method[r], b.weights[r], b.threshold[r], b.lam_table[r]
+        soc0, soc_drop, gamma = b.soc0[r], b.soc_drop[r], b.gamma[r]
+        h_seed = _seed_hash(b.seeds[r])
+        for e in range(n_episodes):
+            h_ep = _absorb(h_seed, b.episode0 + e)
+            soc = soc0
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
+            reward_sum = 0.0
+            lr_e = b.lr[e, r]
+            theta_e = b.theta[e, r]
+            ref = _soc_reference(soc0, soc_drop, progress[0], k)
+            state = _state_code(demand[0], soc, ref, progress[0], b.grid, b.power_bins, b.soc_bins)
             for l in range(n_learners):
-                a_l = greedy[l]
-                if explore:
-                    u = _uniform(_absorb(_absorb(h_t, _EXPLORE), l))
-                    # the random action is drawn every step and selected without a branch: exploring is a
-                    # coin flip, which a branch predictor cannot learn
-                    a_rand = _draw_index(_absorb(_absorb(h_t, _RANDOM_ACTION), l), n_actions_f)
-                    a_l = a_rand if u < theta_e[l] else a_l
-                props[l] = a_l
-                pq[l] = qr[l, state, a_l]
-            (finite, executed, soc_next, reward, ref_next, next_state, t_next, s0, s1, s2, s3, s4, s5, s6, s7,
-             s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
-                                pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
-            if not finite:
-                out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
+                greedy[l] = _first_argmax(qr[l, state], n_actions)
+            for t in range(n_steps):
+                h_t = _absorb(h_ep, t)
+                for l in range(n_learners):
+                    a_l = greedy[l]
+                    if explore:
+                        u = _uniform(_absorb(_absorb(h_t, _EXPLORE), l))
+                        # the random action is drawn every step and selected without a branch: exploring is a
+                        # coin flip, which a branch predictor cannot learn
+                        a_rand = _draw_index(_absorb(_absorb(h_t, _RANDOM_ACTION), l), n_actions_f)
+                        a_l = a_rand if u < theta_e[l] else a_l
+                    props[l] = a_l
+                    pq[l] = qr[l, state, a_l]
+                (finite, executed, soc_next, reward, ref_next, next_state, t_next, s0, s1, s2, s3, s4, s5, s6, s7,
+                 s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
+                                    pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
+                if not finite:
+                    out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
+                    break
+                for l in range(n_learners):
+                    if learn:
+                        greedy[l] = _q_update(qr, l, state, next_state, executed, props[l], reward, gamma, lr_e,
+                                              b.literal)
+                    else:
+                        greedy[l] = _first_argmax(qr[l, next_state], n_actions)
+                reward_sum += np.float64(reward)
+                soc = soc_next
+                state = next_state
+                ref = ref_next
+            store_episode(r, e, s0, s1, s2, s3, s4, s5, s6, s7, s8, soc, reward_sum, out_sums, out_soc_end,
+                          out_reward)
+            if out_bad[r] >= 0:
                 break
-            for l in range(n_learners):
-                if learn:
-                    greedy[l] = _q_update(qr, l, state, next_state, executed, props[l], reward, gamma, lr_e,
-                                          b.literal)
-                else:
-                    greedy[l] = _first_argmax(qr[l, next_state], n_actions)
-            reward_sum += np.float64(reward)
-            soc = soc_next
-            state = next_state
-            ref = ref_next
-        store_episode(r, e, s0, s1, s2, s3, s4, s5, s6, s7, s8, soc, reward_sum, out_sums, out_soc_end,
-                      out_reward)
-        if out_bad[r] >= 0:
-            break
 
 
 def _stamp_dependencies(kernel, modules) -> None:
@@ -330,5 +321,4 @@ def _stamp_dependencies(kernel, modules) -> None:
         pass
 
 
-for _kernel in (_episodes, _run_episodes):
-    _stamp_dependencies(_kernel, (rng, lam, tabular, physics_scalar, metrics, spaces))
+_stamp_dependencies(_episodes, (rng, lam, tabular, physics_scalar, metrics, spaces))

@@ -4,8 +4,8 @@ The fused training kernels (tabular and DQN), the fused DP kernels and the scala
 install and cached by Numba beside their sources (``__pycache__``); without this step the first ``ems train``,
 ``ems simulate`` or DP solve on a fresh install spends a minute or so compiling (with a notice on stderr). Small
 inputs compile the same machine code as real ones (Numba specializes on types, not sizes). Compiling is
-single-threaded, so on a machine with two cores or more the DQN kernel (the longest) compiles in a second
-process while this one compiles the rest; ``--part`` compiles one group alone.
+single-threaded, so on a machine with two cores or more the DP, scalar and DQN kernels compile in a second
+process while this one compiles the tabular kernel; ``--part`` compiles one group alone.
 """
 
 from __future__ import annotations
@@ -77,15 +77,16 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     child = None
     here = list(PARTS)
-    if (os.cpu_count() or 1) > 1:
-        here.remove("dqn")
-        child = subprocess.Popen([sys.executable, "-m", "experiments.warmup", "--part", "dqn"])
+    if (os.cpu_count() or 1) > 1:  # the tabular kernel here, the rest (about as long in all) beside it
+        here = ["tabular"]
+        beside = [a for p in PARTS if p != "tabular" for a in ("--part", p)]
+        child = subprocess.Popen([sys.executable, "-m", "experiments.warmup", *beside])
     done = _compile_timed(here)
     if child is not None and child.wait() != 0:
-        print("ems: compiling the DQN kernel failed (see above)", file=sys.stderr)
+        print("ems: compiling the DP, scalar or DQN kernels failed (see above)", file=sys.stderr)
         return child.returncode
     print(f"ems: Numba kernels ready in {time.perf_counter() - t0:.0f} s ({', '.join(done)}"
-          f"{'; the DQN kernel beside them' if child is not None else ''})", file=sys.stderr)
+          f"{'; the DP, scalar and DQN kernels beside it' if child is not None else ''})", file=sys.stderr)
     return 0
 
 
