@@ -11,7 +11,7 @@ DOCS = ROOT / "docs"
 MAX_README_LINES = 200
 # Pages that other branches are writing at the same time; the README links them already. Remove a name once
 # its page has landed, so that a missing page fails again.
-LANDING_ELSEWHERE = {"docs/performance.md"}
+LANDING_ELSEWHERE: set[str] = set()
 
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 FENCE = re.compile(r"^(```|~~~)")
