@@ -28,6 +28,7 @@ from ems.ecms import ECMSController
 from ems.params import TractorParams
 
 CALIBRATION_FACTORS = 101  # factors on the calibration grid
+CALIBRATION_CYCLES = ("tow1", "udds")  # [decision] the tractor's shift, else a car's standard urban cycle
 CALIBRATION_SOC = 0.97  # the calibration runs start here: the guard never acts on a one-hour tow
 
 
@@ -35,7 +36,7 @@ class BudgetECMSController(ECMSController):
     """ECMS whose factor each step is ``g^-1(safety * E_usable / expected remaining demand)`` (module docstring)."""
 
     def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = 1200.0,
-                 safety: float = 1.5, calibration: Cycle | str = "tow1", params: TractorParams = TractorParams(),
+                 safety: float = 1.5, calibration: Cycle | str | None = None, params: TractorParams = TractorParams(),
                  n_levels: int = 11):
         if not duration_s > 0:
             raise ValueError(f"the budget ECMS needs the shift's duration (s) > 0, got {duration_s!r}")
@@ -47,7 +48,8 @@ class BudgetECMSController(ECMSController):
         super().__init__(params.reward.equivalence_s0, params=params, n_levels=n_levels,
                          name=f"ecms-budget:prior={prior:g},safety={safety:g}")
         self.duration_s, self.prior_kw, self.tau_s, self.safety = float(duration_s), prior, float(tau_s), float(safety)
-        share, factor = calibration_table(calibration, params, n_levels)
+        share, factor = calibration_table(default_calibration(params) if calibration is None else calibration,
+                                          params, n_levels)
         self._share, self._factor = share, factor  # share ascending, factor descending
         self._demand_kJ: Tensor | None = None
 
@@ -89,6 +91,21 @@ def _interp_desc(x: Tensor, xs: Tensor, ys: Tensor) -> Tensor:
     x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
     w = ((x - x0) / (x1 - x0).clamp(min=1e-12)).clamp(0.0, 1.0)
     return y0 + w * (y1 - y0)
+
+
+def default_calibration(params: TractorParams) -> str:
+    """The calibration cycle of a vehicle: the first of ``CALIBRATION_CYCLES`` whose demand it can meet (tow1 for
+    the tractor, UDDS for a car, whose demand cap refuses a towed aircraft)."""
+    from ems import cycles
+    from ems.errors import InputError
+
+    for name in CALIBRATION_CYCLES[:-1]:
+        try:
+            cycles.load(name, vehicle=params)
+        except InputError:
+            continue
+        return name
+    return CALIBRATION_CYCLES[-1]  # its own refusal, if any, is the error the user sees
 
 
 def calibration_table(cycle: Cycle | str, params: TractorParams, n_levels: int = 11) -> tuple[Tensor, Tensor]:

@@ -113,7 +113,9 @@ class TrainConfig:
     reward: str = setting("paper", "paper (losses, battery energy at par with fuel) or equivalent-fuel (fuel "
                           "plus s(t) x chemical battery power, s(t) = s0 + k (SoC_target(t) - SoC))",
                           section="reward", check=OneOf("paper", "equivalent-fuel"), batch=True)
-    equivalence_s0: float = setting(2.85, "equivalent-fuel: base factor s0 (kJ of fuel per kJ of battery energy)",
+    equivalence_s0: float | None = setting(None, "equivalent-fuel: base factor s0 (kJ of fuel per kJ of battery "
+                                           "energy); none: the vehicle's energy_management.equivalence_s0 "
+                                           "(tractor 2.85, car 3.4)",
                                     section="reward", check=Range(0.0), flag="--s0", batch=True)
     equivalence_k: float = setting(5.0, "equivalent-fuel: SoC feedback gain k (per unit of SoC)", section="reward",
                                    flag="--k", batch=True)

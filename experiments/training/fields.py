@@ -118,7 +118,8 @@ SOC0_DRAW = Soc0Draw()
 def kind_of(f: Field) -> str:
     t = str(f.type).replace(" ", "")
     return {"str": "str", "int": "int", "float": "float", "bool": "bool", "tuple[str,...]": "names",
-            "tuple[int,...]": "ints", "tuple[float,...]|None": "numbers"}[t]
+            "tuple[int,...]": "ints", "tuple[float,...]|None": "numbers",
+            "float|None": "float_or_none"}[t]
 
 
 def check_kind(kind: str, v) -> str | None:
@@ -129,6 +130,8 @@ def check_kind(kind: str, v) -> str | None:
         return f"expected a whole number, got {v!r}"
     if kind == "float" and (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v)):
         return f"expected a finite number, got {v!r}"
+    if kind == "float_or_none" and v is not None:
+        return check_kind("float", v)
     if kind == "names" and (not isinstance(v, tuple) or not all(isinstance(x, str) for x in v)):
         return f"expected a list of names, got {v!r}"
     if kind == "ints" and (not isinstance(v, tuple) or not all(isinstance(x, int) and not isinstance(x, bool)
@@ -191,7 +194,7 @@ def add_arguments(parser: argparse.ArgumentParser, declared: tuple[Field, ...], 
             kwargs.update(type=_number(int, "a whole number"))
         elif kind == "float" and f.name == "soc0":  # 0.5, a list 0.3,0.5,0.7 or a range 0.3:0.7
             kwargs.update(type=_soc0_flag)
-        elif kind == "float":
+        elif kind in ("float", "float_or_none"):
             kwargs.update(type=_number(float, "a number"))
         elif kind == "ints":
             kwargs.update(type=_number(int, "a whole number"), nargs="*")

@@ -36,13 +36,14 @@ log = logging.getLogger("ems.train")
 
 def tractor_params(config: TrainConfig, vehicle: TractorParams | None = None) -> TractorParams:
     """The parameters of a configuration: its vehicle's (``vehicle``, else the file ``config.vehicle`` loaded)
-    with the configuration's reward."""
+    with the configuration's reward (its ``equivalence_s0`` the vehicle's unless the configuration gives one)."""
     if vehicle is None:
         import ems.vehicles
 
         vehicle = ems.vehicles.load(config.vehicle)[0]
+    s0 = vehicle.reward.equivalence_s0 if config.equivalence_s0 is None else config.equivalence_s0
     return replace(vehicle, reward=replace(vehicle.reward, r_ini_kw=config.r_ini_kw, mu_soc_kw=config.mu_soc_kw,
-                                           mode=config.reward, equivalence_s0=config.equivalence_s0,
+                                           mode=config.reward, equivalence_s0=s0,
                                            equivalence_k=config.equivalence_k, soc_reference=config.soc_ref))
 
 
