@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 import ems.cycles
+import ems.vehicles
 from agents.policy import safe_load
 from ems.errors import InputError, NumericalError
 from experiments.study import ConfigResult, Study, batch_groups
@@ -67,7 +68,8 @@ class Shard:
         return f"batch{self.group}_runs{self.positions[0]}-{self.positions[-1]}_{digest.hexdigest()[:10]}"
 
     def spec(self) -> dict:
-        """Plain data a worker needs to train the shard anywhere: configurations, seeds and the cycle's text."""
+        """Plain data a worker needs to train the shard anywhere: configurations, seeds, and the texts of a custom
+        cycle file and of a custom vehicle file."""
         cycle = self.configs[0].cycle
         cycle_csv = None
         if cycle not in ems.cycles.available():
@@ -76,8 +78,14 @@ class Shard:
                 cycle_csv = Path(cycle).read_text(encoding="utf-8")
             except (OSError, UnicodeDecodeError) as exc:
                 raise InputError(f"cannot read the cycle file ({exc.__class__.__name__})", source=cycle) from None
+        vehicle, vehicle_toml = self.configs[0].vehicle, None
+        if vehicle not in ems.vehicles.available():  # nor of a custom vehicle file: ship its text as well
+            try:
+                vehicle_toml = Path(vehicle).read_bytes().decode("utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise InputError(f"cannot read the vehicle file ({exc.__class__.__name__})", source=vehicle) from None
         return {"key": self.key, "configs": [c.to_dict() for c in self.configs], "seeds": list(self.seeds),
-                "positions": list(self.positions), "cycle_csv": cycle_csv}
+                "positions": list(self.positions), "cycle_csv": cycle_csv, "vehicle_toml": vehicle_toml}
 
 
 def study_groups(study: Study) -> list[tuple[list[int], list[TrainConfig], list[int]]]:
@@ -119,6 +127,11 @@ def train_shard(spec: dict, engine: str = "auto", device: str = "cpu", on_episod
             local = Path(tmp) / Path(configs[0].cycle).name
             local.write_text(spec["cycle_csv"], encoding="utf-8")
             configs = [replace(c, cycle=str(local)) for c in configs]
+        if spec.get("vehicle_toml") is not None:  # the same bytes, so the same content hash
+            local = Path(tmp) / "vehicle" / Path(configs[0].vehicle).name
+            local.parent.mkdir()
+            local.write_bytes(spec["vehicle_toml"].encode("utf-8"))
+            configs = [replace(c, vehicle=str(local)) for c in configs]
         batch = RunBatch.build(configs, seeds, device=device)
         trainer = Trainer(batch, device=device, engine=engine)
         episode_wall = []
