@@ -74,7 +74,7 @@ def cmd_simulate(args) -> int:
         from experiments.plots import plot_simulation
 
         plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}",
-                        write=outputs.write)
+                        soc_ref=params.supervisor.soc_ref, write=outputs.write)
         out["plot"] = str(args.plot)
     if args.trace:
         from experiments.training.io import trace_columns, write_trace

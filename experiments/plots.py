@@ -15,9 +15,9 @@ from experiments.training.io import atomic_savefig  # noqa: E402
 
 
 def plot_simulation(result: SimulationResult, cycle: Cycle, path: str | Path, title: str = "", vehicle: int = 0,
-                    soc_ref: float = 0.28, write=None) -> Path:
+                    soc_ref: float | None = None, write=None) -> Path:
     """Power flows, losses and SoC of one simulated vehicle, as a PNG (``write(path, bytes)`` writes it; default
-    atomically)."""
+    atomically). ``soc_ref``: the simulated vehicle's SoC guard, drawn on the SoC panel when given."""
     tr = {k: v[:, vehicle].cpu().numpy() for k, v in result.traces.items()}
     t_min = cycle.time_s / 60.0
     fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
@@ -35,7 +35,8 @@ def plot_simulation(result: SimulationResult, cycle: Cycle, path: str | Path, ti
     ax.legend(loc="upper right", fontsize=8)
     ax = axes[2]
     ax.plot(t_min, 100 * tr["soc"], color="tab:green", label="SoC")
-    ax.axhline(100 * soc_ref, color="tab:red", ls="--", lw=0.8, label=f"SoC_ref {100 * soc_ref:g} %")
+    if soc_ref is not None:
+        ax.axhline(100 * soc_ref, color="tab:red", ls="--", lw=0.8, label=f"SoC_ref {100 * soc_ref:g} %")
     ax.set_ylabel("SoC (%)")
     ax.set_xlabel("time (min)")
     ax.legend(loc="upper right", fontsize=8)
