@@ -42,6 +42,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 from agents import rng
 from agents.dqn_modules import RunSampler, StackedLinear
 from agents.dqn_settings import DQNSettings
+from agents.frozen import network_input
 from agents.schedules import BatchedSchedule
 
 # TorchRL logs storage initializations at INFO on stdout, which would corrupt ``--json`` outputs
@@ -145,22 +146,9 @@ class DQNLearners:
 
     # --- inputs ------------------------------------------------------------------------------------------
     def features(self, state) -> Tensor:
-        """Network input ``[R, in]`` of an :class:`~agents.ensemble.AgentState`."""
-        if self.settings.input == "one_hot":
-            return nn.functional.one_hot(state.index, self.n_states).to(torch.float32)
-        lo, hi = self.soc_range
-        soc = state.soc.to(torch.float32)
-        cols = [state.power_demand_kw.to(torch.float32) / self.demand_scale_kw, (soc - lo) / (hi - lo)]
-        for name in self.extra_inputs:
-            if name == "deviation":
-                if state.soc_reference is None:
-                    raise ValueError("the DQN's deviation input needs the step's SoC reference")
-                cols.append((soc - state.soc_reference.to(torch.float32)) / self.deviation_range)
-            else:
-                if state.progress is None:
-                    raise ValueError("the DQN's progress input needs the step's progress")
-                cols.append(torch.as_tensor(state.progress, dtype=torch.float32, device=soc.device).expand_as(soc))
-        return torch.stack(cols, dim=-1)
+        """Network input ``[R, in]`` of an :class:`~agents.ensemble.AgentState` (:func:`agents.frozen.network_input`)."""
+        return network_input(state, self.settings.input, self.n_states, self.soc_range, self.demand_scale_kw,
+                             self.extra_inputs, self.deviation_range)
 
     def q_values(self, x: Tensor, member: int) -> Tensor:
         """``[R, A]`` unscaled Q-values of member ``member`` at inputs ``x [R, in]``."""

@@ -17,6 +17,28 @@ DQN_INPUTS = ("features", "one_hot")
 DQN_EXTRA_INPUTS = ("deviation", "progress")
 
 
+
+def network_input(state, input_kind: str, n_states: int, soc_range, demand_scale_kw: float, extra_inputs,
+                  deviation_range: float) -> Tensor:
+    """A DQN's input ``[R, in]`` at an :class:`~agents.ensemble.AgentState`: the state's one-hot index, or the
+    demand and SoC scaled to about [0, 1] and the ``extra_inputs`` (``deviation``: SoC minus its reference over
+    ``deviation_range``; ``progress``: the fraction of the cycle done). The live learners and frozen policies share it."""
+    if input_kind == "one_hot":
+        return nn.functional.one_hot(state.index, n_states).to(torch.float32)
+    lo, hi = soc_range
+    soc = state.soc.to(torch.float32)
+    cols = [state.power_demand_kw.to(torch.float32) / demand_scale_kw, (soc - lo) / (hi - lo)]
+    for name in extra_inputs:
+        if name == "deviation":
+            if state.soc_reference is None:
+                raise ValueError("the DQN's deviation input needs the step's SoC reference")
+            cols.append((soc - state.soc_reference.to(torch.float32)) / deviation_range)
+        else:
+            if state.progress is None:
+                raise ValueError("the DQN's progress input needs the step's progress")
+            cols.append(torch.as_tensor(state.progress, dtype=torch.float32, device=soc.device).expand_as(soc))
+    return torch.stack(cols, dim=-1)
+
 class FrozenTabular:
     """``q [R, l, S, A]``: ``l`` greedy tabular learners of ``R`` runs."""
 
@@ -67,22 +89,9 @@ class FrozenDQN:
         self.n_actions = members[0][-1][0].shape[1]
 
     def features(self, state) -> Tensor:
-        """Network input ``[R, in]`` of an :class:`~agents.ensemble.AgentState` (twin of ``DQNLearners.features``)."""
-        if self.input == "one_hot":
-            return nn.functional.one_hot(state.index, self.n_states).to(torch.float32)
-        lo, hi = self.soc_range
-        soc = state.soc.to(torch.float32)
-        cols = [state.power_demand_kw.to(torch.float32) / self.demand_scale_kw, (soc - lo) / (hi - lo)]
-        for name in self.extra_inputs:
-            if name == "deviation":
-                if state.soc_reference is None:
-                    raise ValueError("the DQN's deviation input needs the step's SoC reference")
-                cols.append((soc - state.soc_reference.to(torch.float32)) / self.deviation_range)
-            else:
-                if state.progress is None:
-                    raise ValueError("the DQN's progress input needs the step's progress")
-                cols.append(torch.as_tensor(state.progress, dtype=torch.float32, device=soc.device).expand_as(soc))
-        return torch.stack(cols, dim=-1)
+        """Network input ``[R, in]`` of an :class:`~agents.ensemble.AgentState` (:func:`network_input`)."""
+        return network_input(state, self.input, self.n_states, self.soc_range, self.demand_scale_kw,
+                             self.extra_inputs, self.deviation_range)
 
     @torch.no_grad()
     def q_values(self, x: Tensor, member: int) -> Tensor:

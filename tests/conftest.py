@@ -45,6 +45,23 @@ def write_cycle_slice(folder, seconds: int, start: int = 1800, name: str = "shor
     return str(path)
 
 
+
+def one_error_line(capsys, *words) -> str:
+    """The captured stderr, checked to be one ``error:`` line without a traceback that names every one of ``words``."""
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w in err, err
+    return err
+
+
+def edited_copy(src, dst, edit):
+    """``dst``: the torch file ``src`` (weights only) after ``edit(state)`` changed its state in place."""
+    state = torch.load(src, weights_only=True)
+    edit(state)
+    torch.save(state, dst)
+    return dst
+
 def same_data(a, b) -> bool:
     """Plain data with tensors in it (a policy file's dictionary) equal entry by entry, tensors bit for bit."""
     if torch.is_tensor(a) or torch.is_tensor(b):

@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from conftest import write_cycle_slice
+from conftest import write_cycle_slice, edited_copy, one_error_line
 
 from experiments.cli import main
 
@@ -21,31 +21,17 @@ def trained(tmp_path_factory, short_cycle):
     return out, args
 
 
-def _one_line(capsys, *words):
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
-    for w in words:
-        assert w in err, err
-
-
-def _edited(src, dst, edit):
-    state = torch.load(src, weights_only=True)
-    edit(state)
-    torch.save(state, dst)
-    return dst
-
-
 @pytest.mark.parametrize("edit, words", [
     (lambda s: s["groups"][0]["q"].view(-1)[7].fill_(float("nan")), ("NaN or infinite", "run 0")),
     (lambda s: s["groups"][0].update(q=s["groups"][0]["q"][:, :, :10].contiguous()), ("states", "grid")),
     (lambda s: s.update(levels_kw=s["levels_kw"] * 10), ("EGU levels",)),
     (lambda s: s.update(lam_method=s["lam_method"] + 7), ("LAM methods",)),
 ])
-def test_a_policy_that_makes_no_sense_is_refused_in_one_line(trained, tmp_path, capsys, short_cycle, edit, words):
+def test_a_policy_that_makes_no_sense_is_refused_inone_error_line(trained, tmp_path, capsys, short_cycle, edit, words):
     out, _ = trained
-    bad = _edited(out / "policy.pt", tmp_path / "bad.pt", edit)
+    bad = edited_copy(out / "policy.pt", tmp_path / "bad.pt", edit)
     assert main(["simulate", "--cycle", short_cycle, "--controller", f"policy:{bad}"]) == 2
-    _one_line(capsys, str(bad), *words)
+    one_error_line(capsys, str(bad), *words)
 
 
 @pytest.mark.parametrize("edit, words", [
@@ -60,11 +46,11 @@ def test_a_checkpoint_that_makes_no_sense_is_not_resumed(trained, tmp_path, caps
     for f in out.iterdir():
         if f.is_file():
             (copy / f.name).write_bytes(f.read_bytes())
-    _edited(copy / "checkpoint.pt", copy / "checkpoint.pt", edit)
+    edited_copy(copy / "checkpoint.pt", copy / "checkpoint.pt", edit)
     before = {f.name: f.read_bytes() for f in copy.iterdir() if f.is_file() and f.name != ".lock"}
     resume = [a if a != str(out) else str(copy) for a in args] + ["--resume"]
     assert main(resume) == 2
-    _one_line(capsys, "checkpoint.pt", *words)
+    one_error_line(capsys, "checkpoint.pt", *words)
     assert {f.name: f.read_bytes() for f in copy.iterdir() if f.is_file() and f.name != ".lock"} == before
 
 
@@ -72,5 +58,5 @@ def test_a_diverging_dqn_stops_with_a_located_line_and_writes_no_policy(tmp_path
     out = tmp_path / "div"
     assert main(["train", "--learner", "dqn", "--dqn-lr", "1e30", "--dqn-learning-starts", "10", "--episodes", "2",
                  "--cycle", short_cycle, "--out", str(out), "--no-tensorboard", "--quiet"]) == 2
-    _one_line(capsys, "numerical failure at run 0", "episode 1", "network weights")
+    one_error_line(capsys, "numerical failure at run 0", "episode 1", "network weights")
     assert not (out / "policy.pt").exists()

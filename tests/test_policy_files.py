@@ -5,7 +5,7 @@ import time
 
 import pytest
 import torch
-from conftest import write_cycle_slice
+from conftest import write_cycle_slice, edited_copy, one_error_line
 
 import ems.cycles
 from agents.policy_data import MAX_RUNS, vehicle_plain, vehicle_record
@@ -27,20 +27,6 @@ def policies(tmp_path_factory):
     return folder
 
 
-def _one_line(capsys, *words):
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
-    for w in words:
-        assert w in err, err
-
-
-def _edited(src, dst, edit):
-    state = torch.load(src, weights_only=True)
-    edit(state)
-    torch.save(state, dst)
-    return dst
-
-
 @pytest.mark.parametrize("kind", ["tab", "dqn"])
 def test_a_policy_acts_after_its_training_cycle_is_gone_and_reads_no_path_inside(policies, tmp_path, capsys,
                                                                               monkeypatch, kind):
@@ -51,7 +37,7 @@ def test_a_policy_acts_after_its_training_cycle_is_gone_and_reads_no_path_inside
     loaded = []
     real_load = ems.cycles.load
     monkeypatch.setattr(ems.cycles, "load", lambda name, *a, **k: loaded.append(str(name)) or real_load(name, *a, **k))
-    hostile = _edited(src, tmp_path / "p.pt", lambda s: [c.update(cycle="/etc/passwd") for c in s["configs"]])
+    hostile = edited_copy(src, tmp_path / "p.pt", lambda s: [c.update(cycle="/etc/passwd") for c in s["configs"]])
     assert main(["simulate", "--json", "--cycle", "tow2", "--controller", f"policy:{hostile}@1"]) == 0
     assert json.loads(capsys.readouterr().out)["oec_MJ"] == before["oec_MJ"]
     assert loaded == ["tow2"]  # the --cycle, never the path inside the file
@@ -96,11 +82,11 @@ def _old_ensemble(state):
     ("dqn", lambda s: s["groups"][0].update(reward_scale=float("nan")), ("normalisation",)),
 ])
 def test_a_hostile_policy_file_is_refused_in_one_line_at_once(policies, tmp_path, capsys, kind, edit, words):
-    bad = _edited(policies / kind / "policy.pt", tmp_path / "bad.pt", edit)
+    bad = edited_copy(policies / kind / "policy.pt", tmp_path / "bad.pt", edit)
     t0 = time.perf_counter()
     assert main(["simulate", "--cycle", "tow2", "--controller", f"policy:{bad}"]) == 2
     assert time.perf_counter() - t0 < 5.0
-    _one_line(capsys, str(bad), *words)
+    one_error_line(capsys, str(bad), *words)
 
 
 def test_the_copy_of_a_policy_is_checked_against_the_memory_available(policies, capsys, monkeypatch):
@@ -109,7 +95,7 @@ def test_the_copy_of_a_policy_is_checked_against_the_memory_available(policies, 
     monkeypatch.setattr(ems.resources, "available_memory_bytes", lambda: 1000)
     src = policies / "dqn" / "policy.pt"
     assert main(["simulate", "--cycle", "tow2", "--controller", f"policy:{src}"]) == 2
-    _one_line(capsys, "the policy's tables and weights", "this machine has 1.0 kB available")
+    one_error_line(capsys, "the policy's tables and weights", "this machine has 1.0 kB available")
 
 
 def test_a_nan_threshold_is_refused_by_the_c_export_too(policies):

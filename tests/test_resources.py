@@ -8,7 +8,7 @@ import signal
 import socket
 
 import pytest
-from conftest import write_cycle_slice, write_small_study
+from conftest import write_cycle_slice, write_small_study, one_error_line
 
 from ems.errors import InputError
 from ems.resources import Need, format_bytes, require
@@ -28,14 +28,6 @@ def no_hang():
     signal.signal(signal.SIGALRM, old)
 
 
-def _one_line(capsys, *words):
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
-    for w in words:
-        assert w in err, err
-    return err
-
-
 @pytest.mark.parametrize("flags, words", [
     (["--runs", "1000000000"], ("--runs 1000000000", "the Q-tables alone need", "TB", "available")),
     (["--episodes", "1000000000"], ("--episodes 1000000000", "history",)),
@@ -45,7 +37,7 @@ def _one_line(capsys, *words):
 def test_training_that_cannot_fit_is_refused_before_any_work(tmp_path, capsys, flags, words):
     out = tmp_path / "run"
     assert main(["train", *flags, "--out", str(out), "--quiet", "--no-tensorboard"]) == 2
-    err = _one_line(capsys, *words, "--force")
+    err = one_error_line(capsys, *words, "--force")
     assert not out.exists(), err  # refused before the run folder was made
 
 
@@ -56,7 +48,7 @@ def test_a_study_whose_batch_cannot_fit_names_the_field(tmp_path, capsys):
                      "soc_bins = 100000000\n[grid]\nlr = [0.5]\n")
     out = tmp_path / "out"
     assert main(["sweep", "--config", str(study), "--out", str(out), "--quiet"]) == 2
-    _one_line(capsys, "soc_bins = 100000000", "Q-tables")
+    one_error_line(capsys, "soc_bins = 100000000", "Q-tables")
     assert not out.exists()
 
 
@@ -70,19 +62,19 @@ def test_study_files_are_bounded_in_size_seeds_and_nesting(tmp_path, capsys, bod
     study = tmp_path / "s.toml"
     study.write_text(body)
     assert main(["sweep", "--config", str(study), "--out", str(tmp_path / "out"), "--quiet"]) == 2
-    _one_line(capsys, str(study), *words)
+    one_error_line(capsys, str(study), *words)
 
 
 def test_a_deeply_nested_yaml_study_is_refused(tmp_path, capsys):
     study = tmp_path / "deep.yaml"
     study.write_text("study:\n  name: d\nbase:\n  weights: " + "[" * 5000 + "]" * 5000 + "\n")
     assert main(["sweep", "--config", str(study), "--out", str(tmp_path / "out"), "--quiet"]) == 2
-    _one_line(capsys, str(study), "nested")
+    one_error_line(capsys, str(study), "nested")
 
 
 def test_a_dp_grid_that_cannot_fit_is_refused(capsys):
     assert main(["simulate", "--controller", "dp:1e-9"]) == 2
-    _one_line(capsys, "dp:1e-09", "DP cost-to-go of every stage", "available")
+    one_error_line(capsys, "dp:1e-09", "DP cost-to-go of every stage", "available")
 
 
 def _special_files(tmp_path):
@@ -109,16 +101,16 @@ def test_a_cycle_that_is_not_a_regular_file_is_refused_before_reading(tmp_path, 
         assert main(["simulate", "--cycle", path]) == 2
     finally:
         sock.close()
-    _one_line(capsys, path, words)
+    one_error_line(capsys, path, words)
 
 
 def test_policies_and_study_files_that_are_not_regular_files_are_refused(tmp_path, capsys):
     fifo = tmp_path / "p.pt"
     os.mkfifo(fifo)
     assert main(["simulate", "--controller", f"policy:{fifo}"]) == 2
-    _one_line(capsys, str(fifo), "FIFO")
+    one_error_line(capsys, str(fifo), "FIFO")
     assert main(["sweep", "--config", "/dev/zero", "--out", str(tmp_path / "o"), "--quiet"]) == 2
-    _one_line(capsys, "/dev/zero", "character device")
+    one_error_line(capsys, "/dev/zero", "character device")
 
 
 def test_require_refuses_only_past_the_headroom_and_force_skips():
