@@ -38,7 +38,7 @@ def test_a_nan_in_the_physics_stops_training_before_it_reaches_the_tables(demand
     demand = [30.0] * 40
     cycle = demand_cycle(demand)
     cfg = TrainConfig(learners=("exd",), episodes=1, cycle="tow1")
-    tr = Trainer(RunBatch.build([cfg] * 3, [5, 6, 7]), backend=engine)
+    tr = Trainer(RunBatch.build([cfg] * 3, [5, 6, 7]), engine=engine)
     tr.stepper.cycle = cycle
     bad = cycle.demand_tensor(dtype=tr.dtype)
     bad[11] = float("inf")

@@ -14,7 +14,7 @@ PRICED = [
 
 
 def _train(cfg: TrainConfig, engine: str, seeds=(0, 1, 2)):
-    tr = Trainer(RunBatch.build([cfg] * len(seeds), list(seeds)), backend=engine)
+    tr = Trainer(RunBatch.build([cfg] * len(seeds), list(seeds)), engine=engine)
     hist = [tr.train_episode() for _ in range(cfg.episodes)]
     return tr, hist
 

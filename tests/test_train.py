@@ -62,7 +62,7 @@ def test_fused_path_equals_general_pipeline(short_cycle, lam):
 
         runs = []
         for cfg in cfgs:  # the update rule is batch-wide, so one batch per config
-            tr = Trainer(RunBatch.build([cfg] * 4, seeds), backend=backend)
+            tr = Trainer(RunBatch.build([cfg] * 4, seeds), engine=backend)
             hist = [tr.train_episode() for _ in range(3)]
             runs.append((tr.learners.q.clone(), hist))
         results[backend] = runs
@@ -266,7 +266,7 @@ def test_compiled_general_pipeline_equals_the_fused_kernel(short_cycle):
     from experiments.training import Trainer
 
     cfg = TrainConfig(learners=("sbd", "exd"), lam="weighted", mu=0.9, episodes=2, cycle=short_cycle)
-    trainers = {backend: Trainer(RunBatch.build([cfg] * 3, [0, 1, 2]), backend=backend)
+    trainers = {backend: Trainer(RunBatch.build([cfg] * 3, [0, 1, 2]), engine=backend)
                 for backend in ("fused", "compiled")}
     hist = {backend: [tr.train_episode() for _ in range(2)] for backend, tr in trainers.items()}
     assert torch.equal(trainers["fused"].learners.q, trainers["compiled"].learners.q)
