@@ -26,6 +26,7 @@ from ems.controllers import ControlInput
 from ems.cycles import Cycle
 from ems.ecms import ECMSController
 from ems.params import TractorParams
+from ems.physics import Powertrain
 
 CALIBRATION_FACTORS = 101  # factors on the calibration grid
 CALIBRATION_CYCLES = ("tow1", "udds")  # [decision] the tractor's shift, else a car's standard urban cycle
@@ -62,7 +63,7 @@ class BudgetECMSController(ECMSController):
         t_s = obs.step.to(obs.soc.dtype) * dt
         rate_kw = (self.prior_kw * self.tau_s + self._demand_kJ) / (self.tau_s + t_s)
         left_kJ = rate_kw * (self.duration_s - t_s).clamp(min=dt)
-        share = self.safety * usable_energy_kJ(obs.soc, self.params) / left_kJ
+        share = self.safety * usable_energy_kJ(obs.soc, self._pt) / left_kJ
         self.equivalence = _interp_desc(share, self._share.to(share), self._factor.to(share))
         self._demand_kJ = self._demand_kJ + obs.power_demand_kw * dt
         return super().__call__(obs)
@@ -71,17 +72,13 @@ class BudgetECMSController(ECMSController):
         return None  # no compiled twin yet: it runs on the torch path
 
 
-def usable_energy_kJ(soc: Tensor, params: TractorParams) -> Tensor:
-    """Chemical energy (kJ) of the pack between ``soc`` and SoC_ref (negative below it), at the OCV of the midpoint."""
-    bat = params.battery
-    ref = params.supervisor.soc_ref
-    ocv = torch.tensor(bat.ocv_V, dtype=soc.dtype, device=soc.device)
-    n = ocv.numel() - 1
-    x = ((soc + ref) / 2).clamp(0.0, 1.0) * n
-    i = x.floor().clamp(0, n - 1).long()
-    f = x - i
-    v = ocv[i] * (1 - f) + ocv[i + 1] * f
-    return (soc - ref) * bat.n_cells * bat.cell_capacity_Ah * 3.6 * v
+def usable_energy_kJ(soc: Tensor, powertrain: Powertrain) -> Tensor:
+    """Chemical energy (kJ) of the pack between ``soc`` and SoC_ref (negative below it), at the OCV of the midpoint
+    (read through the powertrain's own cell table, in its dtype)."""
+    bat = powertrain.params.battery
+    ref = powertrain.params.supervisor.soc_ref
+    ocv, _ = powertrain.cell_tables((soc + ref) / 2)
+    return (soc - ref) * bat.n_cells * bat.cell_capacity_Ah * 3.6 * ocv
 
 
 def _interp_desc(x: Tensor, xs: Tensor, ys: Tensor) -> Tensor:

@@ -12,6 +12,7 @@ import ems.cycles as cycles
 from ems.ecms import AdaptiveECMSController
 from ems.ecms_budget import BudgetECMSController, calibration_table, usable_energy_kJ
 from ems.params import TractorParams
+from ems.physics import Powertrain
 from ems.simulate import simulate
 from experiments.cli import main
 
@@ -25,7 +26,8 @@ def test_the_calibration_table_is_a_strictly_monotone_map():
 
 
 def test_usable_energy_is_zero_at_soc_ref_and_about_2_6_MJ_per_point():
-    e = usable_energy_kJ(torch.tensor([0.28, 0.29, 0.27], dtype=torch.float64), TractorParams())
+    e = usable_energy_kJ(torch.tensor([0.28, 0.29, 0.27], dtype=torch.float64),
+                         Powertrain(TractorParams(), dtype=torch.float64))
     assert float(e[0]) == 0.0 and float(e[2]) < 0.0
     assert 2.4e3 < float(e[1]) < 2.8e3  # 8200 cells x 2.45 Ah x 3.6 V over one SoC point
 
