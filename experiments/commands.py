@@ -251,6 +251,10 @@ def cmd_sweep(args) -> int:
     if args.backend != "ray" and given:
         raise InputError("applies to --backend ray only", field="--" + next(iter(given)).replace("_", "-"))
     progress = not args.quiet and not args.json
+    if args.resume:
+        from experiments.training.run_folder import require_run_folder
+
+        require_run_folder(out, kind="sweep")
     if args.backend != "ray":  # Ray shards are sized and placed by the cluster
         from experiments.training.preflight import check_training
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import write_cycle_slice
+from conftest import write_cycle_slice, write_small_study
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -167,6 +167,14 @@ def test_resume_of_a_folder_that_does_not_exist_is_refused(tmp_path, capsys, cyc
     out = tmp_path / "typo"
     assert main(["train", "--episodes", "1", "--cycle", cycle, "--out", str(out), "--resume", "--quiet",
                  "--no-tensorboard"]) == 2
+    _one_error_line(capsys, str(out), "--resume")
+    assert not out.exists()
+
+
+def test_a_sweep_resume_of_a_folder_that_does_not_exist_is_refused(tmp_path, capsys):
+    study = write_small_study(tmp_path, "typo", seconds=60, episodes=1, seeds=1)
+    out = tmp_path / "typo"
+    assert main(["sweep", "--config", str(study), "--out", str(out), "--resume", "--quiet"]) == 2
     _one_error_line(capsys, str(out), "--resume")
     assert not out.exists()
 

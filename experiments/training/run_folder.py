@@ -130,8 +130,9 @@ def check_kind(folder: Path, kind: str, flag: str = "--out") -> None:
                          f"{FOLDER_KINDS[kind]} needs its own: choose another {flag}", source=str(folder))
 
 
-def require_run_folder(folder: Path | None) -> None:
-    """``--resume`` continues a run: refuse it where ``folder`` is not given, missing, or holds no run of ours."""
+def require_run_folder(folder: Path | None, kind: str = "training") -> None:
+    """``--resume`` continues a run: refuse it where ``folder`` is not given, missing, or holds no run of ours, or
+    one of another ``kind`` (training, sweep)."""
     if folder is None:
         raise InputError("continues the run in --out; give --out, the run folder to continue", field="--resume")
     folder = Path(folder)
@@ -142,4 +143,4 @@ def require_run_folder(folder: Path | None) -> None:
     if not names & {RUN_MARKER, "checkpoint.pt"}:
         raise InputError("--resume continues a run, and this folder holds none of ours (no .ems-run marker or "
                          "checkpoint); drop --resume to start a new run", source=str(folder))
-    check_kind(folder, "training")
+    check_kind(folder, kind)
