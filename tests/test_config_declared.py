@@ -99,3 +99,17 @@ def test_version_flag(capsys):
     with pytest.raises(SystemExit) as done:
         build_parser().parse_args(["--version"])
     assert done.value.code == 0 and capsys.readouterr().out.startswith("ems ")
+
+
+def test_unused_settings_are_stored_at_their_defaults_and_the_config_is_never_mutated():
+    tabular = TrainConfig(learners=("sbd",), dqn_lr=0.5, dqn_hidden=(8,))
+    assert tabular == TrainConfig(learners=("sbd",)) and hash(tabular) == hash(TrainConfig(learners=("sbd",)))
+    assert tabular.dqn_lr == DQNSettings().lr and "dqn_lr" not in tabular.to_dict()
+    constant = TrainConfig(learners=("dqn",), dqn_lr=0.5, dqn_lr_end=0.1)  # a constant rate has no end rate
+    assert constant.dqn_lr == 0.5 and constant.dqn_lr_end == DQNSettings().lr_end
+    linear = TrainConfig(learners=("dqn",), dqn_lr_schedule="linear", dqn_lr_end=0.1)
+    assert linear.dqn_lr_end == 0.1
+    with pytest.raises(TypeError):
+        TrainConfig(("sbd",))  # keywords only: a 40-field configuration is never built by position
+    with pytest.raises(AttributeError):
+        tabular.dqn_lr = 0.5  # frozen

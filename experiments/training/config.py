@@ -11,6 +11,7 @@ the command line's parser reads these declarations, and ``ems train --help`` mus
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import TYPE_CHECKING
@@ -51,7 +52,31 @@ def learner_schedule(name: str) -> str:
     return name[len("dqn:"):] if name.startswith("dqn:") else "exd"
 
 
-@dataclass(frozen=True)
+def _unused_at_defaults(cls):
+    """Puts ``cls``'s generated ``__init__`` behind one step: the settings a configuration does not use (every
+    ``dqn_*`` one of a configuration without a DQN learner, ``dqn_lr_end`` under the constant DQN learning rate) are
+    dropped from the arguments, so they are stored at their defaults and the frozen configuration is built once.
+    Equality, batching and ``to_dict()`` then agree: a study grid over ``dqn_lr`` must not split or relabel its
+    tabular baseline."""
+    init = cls.__init__
+    default = {f.name: f.default for f in fields(cls)}
+
+    @functools.wraps(init)
+    def __init__(self, **given):
+        learners = given.get("learners", default["learners"])
+        names = learners if isinstance(learners, tuple) else ()
+        if not any(isinstance(n, str) and learner_kind(n) == "dqn" for n in names):
+            given = {k: v for k, v in given.items() if not k.startswith("dqn_")}
+        if given.get("dqn_lr_schedule", default["dqn_lr_schedule"]) == "constant":
+            given.pop("dqn_lr_end", None)
+        init(self, **given)
+
+    cls.__init__ = __init__
+    return cls
+
+
+@_unused_at_defaults
+@dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """One configuration of the ensemble Q-learning method (SPEC 2). Defaults reproduce the paper's set-up."""
 
@@ -167,15 +192,6 @@ class TrainConfig:
                             dqn="init", check=OneOf("default", "zeros"), batch=True)
 
     def __post_init__(self):
-        names = self.learners if isinstance(self.learners, tuple) else ()
-        if not any(isinstance(n, str) and learner_kind(n) == "dqn" for n in names):
-            # unused DQN settings of a tabular configuration are reset, so that equality, batching and
-            # to_dict() agree (a study grid over dqn_lr must not split or relabel its tabular baseline)
-            for f in fields(self):
-                if f.name.startswith("dqn_"):
-                    object.__setattr__(self, f.name, f.default)
-        if self.dqn_lr_schedule == "constant":  # unused then: it must not split or relabel a study either
-            object.__setattr__(self, "dqn_lr_end", DQN.lr_end)
         self.validate()
 
     @property
