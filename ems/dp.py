@@ -80,6 +80,20 @@ class DPResult:
         value = float(j[0])
         return math.inf if value >= INFEASIBLE / 10 else value / 1000.0
 
+    def require_feasible(self, soc0, cycle_name: str = "the cycle") -> None:
+        """Raise :class:`~ems.errors.InputError` where a start in ``soc0`` (a float or a sequence) has no feasible
+        path on this grid. A read beside an infeasible grid point counts as infeasible (:func:`_interp`), so where
+        the SoC must fall for long stretches (demand near the EGU's full power) the feasible region's edge rises by
+        up to one step per stage, and a coarse grid can call a feasible start infeasible: its replay then ends
+        below the grid and its cost is not the optimum (held7 from 30 % at 1e-4: 871.8 MJ, 854.3 at 5e-5)."""
+        starts = [float(s) for s in torch.as_tensor(soc0, dtype=torch.float64).reshape(-1)]
+        bad = [s for s in starts if math.isinf(self.optimal_oec_MJ(s))]
+        if bad:
+            raise InputError(f"DP at SoC step {self.soc_step:g} finds no feasible path from SoC0 {bad[0]:g} on "
+                             f"{cycle_name} (the grid's floor is {self.soc_min:g}, and its feasible edge rises by up to "
+                             f"one step per stage where the SoC must fall); solve on a finer grid, e.g. "
+                             f"dp:{self.soc_step / 4:g}", field="dp")
+
     def controller(self) -> DPController:
         """A :class:`~ems.dp_replay.DPController` replaying this solution."""
         return DPController(self)

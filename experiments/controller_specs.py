@@ -31,7 +31,10 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         from ems import dp
 
         step = _float_arg(arg, 1e-4, "dp:GRID_STEP")
-        return dp.solve(cycle, params=params, soc_step=step, progress=sys.stderr.isatty()).controller()
+        result = dp.solve(cycle, params=params, soc_step=step, progress=sys.stderr.isatty())
+        if soc0 is not None:
+            result.require_feasible(soc0, cycle.name)
+        return result.controller()
     if name == "ecms":
         from ems import ecms
 

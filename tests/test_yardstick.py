@@ -12,6 +12,7 @@ from conftest import SequenceController
 import ems.cycles as cycles
 from ems import dp, ecms
 from ems.controllers import ConstantController, ThermostatController
+from ems.errors import InputError
 from ems.metrics import shortfall_charge_kJ, unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.physics import Powertrain
@@ -165,3 +166,19 @@ def test_the_split_grids_extrapolation_is_held_near_its_cell():
     assert float(free[0]) < -1.2e9  # the test can fail: the free read extrapolates (-1.3e9)
     assert -1e9 - 0.3 * bound - 1e-3 <= float(held[0]) <= -1e9 + 1e-3  # within 0.3 x the bound of the cell's values
     assert extrapolation_bound_kJ(TractorParams(), 0.10, 1e-4) > 0.0
+
+
+def test_a_start_that_a_coarse_grid_calls_infeasible_is_refused_not_replayed():
+    # 150 kW for 300 s drains the pack even with the EGU at full power: the feasible edge lies near SoC 0.19, and
+    # at a 0.025 % step the reads beside infeasible points raise it above 0.2 (it rises a step per stage at most)
+    drain = cycles.Cycle("drain", np.arange(300, dtype=float), np.full(300, 150.0))
+    coarse = dp.solve(drain, soc_step=2.5e-4)
+    with pytest.raises(InputError, match=r"no feasible path from SoC0 0.2 on drain .* finer grid, e\.g\. dp:"):
+        coarse.require_feasible([0.5, 0.2], "drain")
+    fine = dp.solve(drain, soc_step=1e-4)
+    fine.require_feasible(0.2, "drain")
+    assert fine.replay([0.2])["end_soc"][0] >= fine.soc_min
+    from experiments.controller_specs import resolve_controller
+
+    with pytest.raises(InputError, match="finer grid"):
+        resolve_controller("dp:0.00025", drain, torch.tensor([0.2], dtype=torch.float64))
