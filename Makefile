@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet $(TORCH_SPEC)
 	$(BIN)/python -m pip install --quiet -e ".[dev,ray,sb3,export,fastsim]"
-	$(BIN)/python -m experiments.warmup
+	$(BIN)/python -m experiments.speed.warmup
 	touch $(STAMP)
 
 install: $(STAMP)

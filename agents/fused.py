@@ -213,7 +213,7 @@ def run_episodes(batch, episode0: int | None = None, n_episodes: int | None = No
     :data:`ems.metrics.METRIC_SUMS`. A run whose SoC or reward stops being finite stops at that step, before
     the value reaches its tables, and raises :class:`~ems.errors.NumericalError`. An object with a
     ``kernel_batch(episode0, n_episodes)`` method (a Trainer) may stand for ``batch``, with ``episode0`` and
-    ``n_episodes`` then naming the episodes (``experiments.bench`` calls it so).
+    ``n_episodes`` then naming the episodes (``experiments.speed.bench`` calls it so).
     """
     if not isinstance(batch, KernelBatch):
         batch = batch.kernel_batch(1 if episode0 is None else episode0, n_episodes or 1)

@@ -1,5 +1,5 @@
 """The priced-reward DQN trained on tow1 and frozen on tow1..tow4: greedy OEC as % of DP, charged for any SoC
-shortfall as E7 charges it (``experiments.beyond``), mean and 95 % CI over seeds.
+shortfall as E7 charges it (``experiments.paper.e7``), mean and 95 % CI over seeds.
 
 Run: ``.venv/bin/python benchmarks/dqn_frozen.py [--episodes 30] [--seeds 25] [--soc0 0.5] [--hidden 64 64]
 [--constant-lr] [--soc-ref linear] [--s0 2.85] [--k 5] [--json]`` (about 2 minutes on 2 cores: training in the
@@ -25,8 +25,8 @@ import ems.cycles
 from ems import dp
 from ems.params import SOC_REFERENCES
 from ems.simulate import simulate
-from experiments.beyond import DQN_LEARNING, LEARN_CYCLE, PRICED_TABULAR, UNSEEN_CYCLES, charged_oec
-from experiments.stats import summarize
+from experiments.analysis.stats import summarize
+from experiments.paper.e7 import DQN_LEARNING, LEARN_CYCLE, PRICED_TABULAR, UNSEEN_CYCLES, charged_oec
 from experiments.training import RunBatch, TrainConfig, Trainer
 
 

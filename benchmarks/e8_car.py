@@ -25,8 +25,8 @@ import ems.cycles
 import ems.vehicles
 from ems import dp, ecms, ecms_budget
 from ems.simulate import simulate
-from experiments.beyond import DQN_LEARNING, PRICED_TABULAR
-from experiments.stats import summarize
+from experiments.analysis.stats import summarize
+from experiments.paper.e7 import DQN_LEARNING, PRICED_TABULAR
 from experiments.training import RunBatch, TrainConfig, Trainer
 
 VEHICLE = "car"

@@ -40,7 +40,7 @@ from ems import dp
 from ems.controllers import ThermostatController
 from ems.simulate import simulate
 from experiments.training import TrainConfig
-from experiments.stats import band, summarize
+from experiments.analysis.stats import band, summarize
 from experiments.training import train
 
 # %matplotlib inline

@@ -12,7 +12,7 @@
 # The experiments E1-E6 of the paper (SPEC 5) at the budget of `ems reproduce --quick`: the 14 distinct
 # configurations of E1-E3 x 5 seeds x 30 episodes on `tow1`, DP at 0.1 % SoC, the trained policies replayed on
 # `tow1` (E5) and on the test cycles `tow2`..`tow4` (E6). The cells below are the steps of
-# `experiments.reproduce.reproduce`, one by one, and the figures are the report's own. The full-size report
+# `experiments.paper.reproduce.reproduce`, one by one, and the figures are the report's own. The full-size report
 # (25 seeds x 125 episodes) is `docs/report_full.md`; at this budget the curves are shorter and the intervals
 # wider. `EMS_NOTEBOOK_BUDGET=small`: 2 seeds x 3 episodes on minutes 30-40 of every cycle, DP at 1 % SoC.
 
@@ -41,10 +41,10 @@ import ems.cycles
 from agents.schedules import ScheduleSpec
 from ems import dp
 from ems.simulate import simulate
-from experiments import reproduce as rp
-from experiments.plots import plot_schedules
-from experiments.report import claims, md_table, robustness_rows, write_report
-from experiments.study import Study, run_study
+from experiments.analysis.plots import plot_schedules
+from experiments.paper import reproduce as rp
+from experiments.paper.report import claims, md_table, robustness_rows, write_report
+from experiments.sweeps.study import Study, run_study
 from experiments.training import environment_info
 
 torch.set_num_threads(1)  # tiny per-step tensors: one thread is faster than two
@@ -89,7 +89,7 @@ print(f"{len(study.configs)} configurations x {len(study.seeds)} seeds x {budget
 # ## Statistics, DP, E5 and E6
 #
 # Summaries and paired tests over seeds, the DP optimum on every cycle from SoC 30/50/70 % (what
-# `experiments.reproduce.dp_optimum` does), the best weighted ensemble and EXD replayed on the learning cycle
+# `experiments.paper.reproduce.dp_optimum` does), the best weighted ensemble and EXD replayed on the learning cycle
 # (E5) and on the test cycles (E6); then the report.
 
 # %%

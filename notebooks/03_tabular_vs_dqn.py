@@ -53,10 +53,10 @@ from IPython.display import Markdown, display
 import ems.cycles
 from ems import dp
 from ems.simulate import simulate
-from experiments.beyond import DQN_LEARNING, PRICED_TABULAR
-from experiments.comparison import Comparison, conclusion_markdown, table_markdown
+from experiments.analysis.comparison import Comparison, conclusion_markdown, table_markdown
+from experiments.analysis.stats import band
+from experiments.paper.e7 import DQN_LEARNING, PRICED_TABULAR
 from experiments.training import TrainConfig
-from experiments.stats import band
 from experiments.training import train
 
 # %matplotlib inline
@@ -85,7 +85,7 @@ print(f"{len(SEEDS)} seeds x {EPISODES} episodes of {len(cycle)} steps, DP at {1
 # falling linearly from 1e-3 to 1e-4 over the episodes (E7's `DQN_LEARNING`: at a constant rate the greedy
 # policy keeps moving with the last minibatches), a 20 000-step replay, a minibatch of 32 every 4 steps after
 # 500 warm-up steps, a soft target network (tau 0.01).
-# `PRICED_TABULAR` is E7's best tabular set-up (`experiments/beyond.py`): the priced reward, gamma 0, the
+# `PRICED_TABULAR` is E7's best tabular set-up (`experiments/paper/e7.py`): the priced reward, gamma 0, the
 # deviation axis over +-10 % in 12 bins, 80 demand bins.
 
 # %%
@@ -160,7 +160,7 @@ plt.show()
 # Greedy OEC: every run's trained policy drives the cycle once without exploring; the percentage is of the DP
 # optimum. Sample efficiency: the first episode at which a run's training efficiency reaches 95 % of its own
 # final efficiency (mean of its last five episodes), in env steps. These figures, the paired tests and the
-# conclusion are computed by `experiments/comparison.py` from the run's plain numbers.
+# conclusion are computed by `experiments/analysis/comparison.py` from the run's plain numbers.
 
 # %%
 comparison = Comparison.from_results(results, NEURAL, dp_oec, thermostat, len(cycle), SOC0)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from agents import fused
-from experiments import bench
 from experiments.cli import main
+from experiments.speed import bench
 from experiments.training import RunBatch, Trainer, TrainConfig
 
 

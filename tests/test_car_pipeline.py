@@ -107,8 +107,8 @@ def test_a_study_file_trains_the_car(tmp_path):
 
 
 def test_a_shard_carries_a_custom_vehicle_file(tmp_path):
-    from experiments.sharding import plan_shards, train_shard
-    from experiments.study import Study
+    from experiments.sweeps.sharding import plan_shards, train_shard
+    from experiments.sweeps.study import Study
 
     vehicle = tmp_path / "my_car.toml"
     shutil.copyfile(resources.files("ems.vehicles").joinpath("car.toml"), vehicle)

@@ -49,16 +49,16 @@ def test_help_version_and_usage_errors_load_no_heavy_library():
         assert rc == 2 and not out and err.startswith("error: ") and err.count("\n") == 1, (argv, rc, err)
     loaded = sorted({m.split(".")[0] for m in result["modules"]} & set(HEAVY))
     assert not loaded, f"the parser loaded {loaded}"
-    assert "experiments.commands" not in result["modules"]
+    assert "experiments.cli.commands" not in result["modules"]
 
 
 def test_the_lazy_names_still_resolve():
     import experiments.cli as cli
-    import experiments.commands
+    import experiments.cli.commands
 
-    assert cli.resolve_controller is experiments.controller_specs.resolve_controller
-    assert cli.train_config is experiments.commands.train_config
-    assert all(getattr(cli, name) is getattr(experiments.commands, name) for name in COMMANDS)
+    assert cli.resolve_controller is experiments.cli.controller_specs.resolve_controller
+    assert cli.train_config is experiments.cli.commands.train_config
+    assert all(getattr(cli, name) is getattr(experiments.cli.commands, name) for name in COMMANDS)
     with pytest.raises(AttributeError):
         cli.no_such_name  # noqa: B018
 
@@ -86,7 +86,7 @@ def test_stdout_none_or_closed_in_process(monkeypatch, capsys):
 def test_stdout_closed_under_the_command(monkeypatch, capsys):
     import io
 
-    import experiments.commands
+    import experiments.cli.commands
 
     monkeypatch.setattr(sys, "stdout", io.StringIO())
 
@@ -95,7 +95,7 @@ def test_stdout_closed_under_the_command(monkeypatch, capsys):
         print("lost")
         return 0
 
-    monkeypatch.setattr(experiments.commands, "cmd_schedules", closes_then_prints)
+    monkeypatch.setattr(experiments.cli.commands, "cmd_schedules", closes_then_prints)
     assert main(["schedules"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: stdout: ") and err.count("\n") == 1, err
@@ -124,28 +124,28 @@ def test_verbose_shows_that_warning_after_the_error_line(overflowing_cycle):
 
 
 def test_a_successful_command_still_shows_its_warnings(monkeypatch, capsys):
-    import experiments.commands
+    import experiments.cli.commands
 
     def warns(args):
         warnings.warn("a warning of the command", UserWarning)
         print("done")
         return 0
 
-    monkeypatch.setattr(experiments.commands, "cmd_schedules", warns)
+    monkeypatch.setattr(experiments.cli.commands, "cmd_schedules", warns)
     with pytest.warns(UserWarning, match="a warning of the command"):
         assert main(["schedules"]) == 0
     assert capsys.readouterr().out == "done\n"
 
 
 def test_a_command_ending_on_a_user_mistake_drops_its_warnings(monkeypatch, capsys):
-    import experiments.commands
+    import experiments.cli.commands
     from ems.errors import InputError
 
     def warns_then_fails(args):
         warnings.warn("noise on the way", RuntimeWarning)
         raise InputError("bad value", field="--episodes")
 
-    monkeypatch.setattr(experiments.commands, "cmd_schedules", warns_then_fails)
+    monkeypatch.setattr(experiments.cli.commands, "cmd_schedules", warns_then_fails)
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
         assert main(["schedules"]) == 2

@@ -1,4 +1,5 @@
-"""experiments.comparison: notebook 03's figures, paired tests and conclusion, on hand-made per-seed results."""
+"""experiments.analysis.comparison: notebook 03's figures, paired tests and conclusion, on hand-made per-seed
+results."""
 
 import json
 from dataclasses import replace
@@ -9,7 +10,7 @@ import pytest
 import torch
 from scipy import stats as sps
 
-from experiments.comparison import (RECORD_MIME, YARDSTICK, Comparison, MethodRuns, conclusion_markdown,
+from experiments.analysis.comparison import (RECORD_MIME, YARDSTICK, Comparison, MethodRuns, conclusion_markdown,
                                     table_markdown)
 
 DP_MJ = 200.0

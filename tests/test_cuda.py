@@ -11,7 +11,7 @@ import torch
 from conftest import write_cycle_slice
 
 from envs import SeriesHEVEnv
-from experiments import bench
+from experiments.speed import bench
 from experiments.training import RunBatch, TrainConfig, Trainer
 
 pytestmark = pytest.mark.cuda

@@ -169,7 +169,7 @@ def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cy
     # Ray shards merge back into one batch folder: for DQN and mixed ensembles, a policy.pt of the learners'
     # weights equal to the local batch's (runs own their streams, so a shard's runs match the batch's)
     from agents.policy import safe_load
-    from experiments import sharding
+    from experiments.sweeps import sharding
 
     cfg = TrainConfig(learners=("exd", "dqn"), episodes=2, cycle=short_cycle, dqn_hidden=(8,), dqn_learning_starts=10,
                       dqn_batch=4, dqn_buffer=200)

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from ems.errors import InputError
 from experiments.cli import main
-from experiments.study import load_study, load_train_config
+from experiments.sweeps.study import load_study, load_train_config
 
 TOKENS = st.sampled_from(["0", "1", "2", "-1", "3.5", "nan", "inf", "-inf", "abc", "", " ", "1e9", "250", "300",
                           "8.9", "0.0", "1,2", "\"x\"", "NaN", "1e-3"])

@@ -10,7 +10,7 @@ from pathlib import Path
 import nbformat
 import pytest
 
-from experiments.comparison import RECORD_MIME, Comparison, conclusion_markdown
+from experiments.analysis.comparison import RECORD_MIME, Comparison, conclusion_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"

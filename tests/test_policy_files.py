@@ -102,7 +102,7 @@ def test_a_nan_threshold_is_refused_by_the_c_export_too(policies):
     from dataclasses import replace
 
     from ems.errors import InputError
-    from experiments.export import policy_table, table_c_header
+    from experiments.export.policy import policy_table, table_c_header
 
     pol = load_policy_file(f"{policies / 'tab'}@0")
     table = replace(policy_table(pol, 0), threshold=float("nan"))

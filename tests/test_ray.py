@@ -25,8 +25,8 @@ import torch
 
 from conftest import same_data, write_small_study
 from experiments.cli import main
-from experiments.sharding import plan_shards, run_key
-from experiments.study import load_study, run_study, write_sweep_outputs
+from experiments.sweeps.sharding import plan_shards, run_key
+from experiments.sweeps.study import load_study, run_study, write_sweep_outputs
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                reason="ray is not installed (pip install -e '.[ray]')")
@@ -99,7 +99,7 @@ class _Node:
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
     """A head (no CPUs: it only schedules) and one worker node with 2 CPUs, all on 127.0.0.1."""
-    from experiments.ray_backend import ray_session
+    from experiments.sweeps.ray_backend import ray_session
 
     logs = tmp_path_factory.mktemp("ray_logs")
     temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's unix socket paths must stay < 107 chars
@@ -276,7 +276,7 @@ def test_a_study_on_a_ray_cluster_equals_the_local_backend(cluster, study, refer
 def test_a_worker_killed_mid_study_still_gives_the_complete_identical_result(cluster, study, reference, tmp_path):
     """SIGKILL the worker process of a running shard once another shard has finished: Ray retries the killed
     shard on a new worker, the finished one is not run again, and the result equals the local backend's."""
-    from experiments.ray_backend import run_study_ray
+    from experiments.sweeps.ray_backend import run_study_ray
 
     ref, ref_results = reference
     out = tmp_path / "ray"

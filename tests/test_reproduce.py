@@ -87,7 +87,7 @@ def test_report_names_the_metric_behind_each_choice_of_mu(quick_report):
 
 def test_e7_goal_line_names_only_configurations_meeting_both_goals():
     """goal_entries keeps a configuration only when tow1 is within 100.5 % and every unseen cycle within 101 %."""
-    from experiments.beyond import DQN_LEARNING, goal_entries, report_lines
+    from experiments.paper.e7 import DQN_LEARNING, goal_entries, report_lines
     from experiments.training import TrainConfig
 
     tables = TrainConfig(learners=("exd",)).to_dict()

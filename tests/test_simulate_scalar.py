@@ -20,7 +20,7 @@ from ems.errors import NumericalError
 from ems.params import EGUParams, TractorParams
 from ems.physics import Powertrain
 from ems.simulate import TRACE_FIELDS, simulate
-from experiments.commands import resolve_controller
+from experiments.cli.commands import resolve_controller
 
 SOCS = torch.tensor([0.3, 0.5, 0.7], dtype=torch.float64)
 EXACT = ("egu_command_kw", "power_demand_kw", "guard_active", "flagged")

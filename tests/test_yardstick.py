@@ -136,7 +136,7 @@ def test_simulate_and_compare_report_the_charged_oec_and_unmet_demand(tmp_path, 
 
 
 def test_the_report_names_the_lowest_run_and_flags_one_below_dp():
-    from experiments.beyond import lowest, lowest_line
+    from experiments.paper.e7 import lowest, lowest_line
 
     def cells(charged, dp_charged):
         return {"tow1@0.5": {"charged_MJ": charged, "dp_charged_MJ": dp_charged}}

@@ -4,7 +4,7 @@
 :class:`CReference` takes the fused kernel's own inputs (an ``agents.fused.KernelBatch``: the cycle's demand
 and progress, the run seeds and schedules, the LAM tables, the physics and grid constants and the cell
 tables), copies the Q-tables, and runs the batch's episodes on the copy. ``ems bench`` times it beside the
-kernel in one process (``experiments.bench``).
+kernel in one process (``experiments.speed.bench``).
 """
 
 from __future__ import annotations

@@ -14,9 +14,9 @@ import torch
 import ems.cycles
 from ems.errors import InputError
 from ems.simulate import simulate
+from experiments.cli.controller_specs import equivalence_info, resolve_controller
+from experiments.cli.vehicle_args import check_policy_vehicle, run_vehicle
 from experiments.training.io import dumps as strict_dumps
-from experiments.controller_specs import equivalence_info, resolve_controller
-from experiments.vehicle_args import check_policy_vehicle, run_vehicle
 
 log = logging.getLogger("ems")
 
@@ -45,8 +45,8 @@ def _device(text: str | None) -> torch.device:
 
 
 def _outputs(args, flags: dict[str, Path | None], inputs=()):
-    """The command's user-named outputs, claimed before any work (:mod:`experiments.outputs`)."""
-    from experiments.outputs import Outputs
+    """The command's user-named outputs, claimed before any work (:mod:`experiments.cli.outputs`)."""
+    from experiments.cli.outputs import Outputs
 
     outputs = Outputs(overwrite=getattr(args, "overwrite", False), inputs=inputs)
     for flag, path in flags.items():
@@ -56,7 +56,7 @@ def _outputs(args, flags: dict[str, Path | None], inputs=()):
 
 
 def cmd_simulate(args) -> int:
-    from experiments.outputs import input_file, policy_input
+    from experiments.cli.outputs import input_file, policy_input
 
     device = _device(args.device)  # before a DP solve or a kernel compile: a bad flag answers at once
     outputs = _outputs(args, {"--plot": args.plot, "--trace": args.trace},
@@ -71,7 +71,7 @@ def cmd_simulate(args) -> int:
     out = {"vehicle": vehicle.name, "cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
            **{k: row[k] for k in SIMULATE_KEYS}, **equivalence_info(controller)}
     if args.plot:
-        from experiments.plots import plot_simulation
+        from experiments.analysis.plots import plot_simulation
 
         plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}",
                         soc_ref=params.supervisor.soc_ref, write=outputs.write)
@@ -141,7 +141,7 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def cmd_cycles(args) -> int:
-    from experiments.outputs import input_file
+    from experiments.cli.outputs import input_file
 
     outputs = _outputs(args, {"--plot": args.plot}, [("--cycle", input_file(c)) for c in args.cycle or ()])
     params, vehicle = run_vehicle(args)
@@ -156,7 +156,7 @@ def cmd_cycles(args) -> int:
              "within_cap": bool(c.power_demand_kw.max() <= cap_kw)}
             for c in cycles]
     if args.plot:
-        from experiments.plots import plot_cycles
+        from experiments.analysis.plots import plot_cycles
 
         plot_cycles(cycles, args.plot, write=outputs.write)
     if args.json:
@@ -181,7 +181,7 @@ def train_config(args):
     fields = {}
     source = None
     if args.config is not None:
-        from experiments.study import load_train_config
+        from experiments.sweeps.study import load_train_config
 
         fields, source = load_train_config(args.config), str(args.config)
     flags = given(args, DECLARED)
@@ -239,7 +239,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from experiments.study import batch_groups, load_study, run_study, summary_rows, write_sweep_outputs
+    from experiments.sweeps.study import batch_groups, load_study, run_study, summary_rows, write_sweep_outputs
     from experiments.training import RunLock
 
     study = load_study(args.config)
@@ -258,7 +258,7 @@ def cmd_sweep(args) -> int:
                        force=args.force, runs_flag="runs (configurations x seeds)", episodes_flag="episodes")
     with RunLock(out, kind="sweep"):
         if args.backend == "ray":
-            from experiments.ray_backend import run_study_ray
+            from experiments.sweeps.ray_backend import run_study_ray
 
             results = run_study_ray(study, out, engine=args.engine, progress=progress, resume=args.resume,
                                     **{**ray_options, **given})
@@ -273,7 +273,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from experiments.reproduce import reproduce
+    from experiments.paper.reproduce import reproduce
 
     out = args.out or Path("runs") / ("reproduce_quick" if args.quick else "reproduce")
     reproduce(out, quick=args.quick, progress=not args.quiet, engine=args.engine, resume=True)
@@ -299,7 +299,7 @@ def cmd_schedules(args) -> int:
     episodes = list(range(1, args.episodes + 1))
     table = {s.label: [s.value_at(k) for k in episodes] for s in specs}
     if args.plot:
-        from experiments.plots import plot_schedules
+        from experiments.analysis.plots import plot_schedules
 
         plot_schedules(episodes, table, args.plot, write=outputs.write)
     if args.json:
@@ -313,7 +313,7 @@ def cmd_schedules(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from experiments.export import export_policy
+    from experiments.export.policy import export_policy
 
     files = [str(f) for f in export_policy(args.policy, args.out, args.format, overwrite=args.overwrite)]
     print(strict_dumps({"policy": args.policy, "files": files}) if args.json else "\n".join(files))
@@ -321,7 +321,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from experiments.bench import RUNS, format_table, run_bench
+    from experiments.speed.bench import RUNS, format_table, run_bench
 
     runs = tuple(args.runs) if args.runs else RUNS
     res = run_bench(runs=runs, repeats=args.repeats, compiled=args.compiled, device=args.device,

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from agents.schedules import ScheduleSpec
+from experiments.analysis.stats import band, paired, summarize
+from experiments.analysis.tables import md_table
 from experiments.training.io import atomic_savefig, atomic_write_json, atomic_write_text
-from experiments.stats import band, paired, summarize
-from experiments.tables import md_table
 
 
 def beyond_lines(e7: dict) -> list[str]:
-    from experiments.beyond import report_lines
+    from experiments.paper.e7 import report_lines
 
     return report_lines(e7)
 

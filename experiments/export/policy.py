@@ -21,7 +21,7 @@ from agents import rng
 from agents.lam import LamMethod, combine
 from agents.policy import GREEDY_EPISODE, TabularEnsemblePolicy, policy_path
 from ems.errors import InputError
-from experiments.c_text import c_comment, c_example, c_identifier, check_header_name
+from experiments.export.c_text import c_comment, c_example, c_identifier, check_header_name
 from envs.spaces import StateGrid
 
 FORMATS = ("csv", "c", "onnx")
@@ -337,9 +337,9 @@ def output_path(out: Path, fmt: str | None) -> tuple[Path, str]:
 def export_policy(spec: str, out: Path, fmt: str | None = None, overwrite: bool = False) -> list[Path]:
     """Write run ``RUN`` of the policy ``PATH[@RUN]`` as ``fmt`` to ``out``; returns the files written.
 
-    The files are claimed first (:class:`experiments.outputs.Outputs`): never the policy itself, a device or
+    The files are claimed first (:class:`experiments.cli.outputs.Outputs`): never the policy itself, a device or
     a link's place, nor an existing file without ``overwrite``."""
-    from experiments.outputs import Outputs, input_file
+    from experiments.cli.outputs import Outputs, input_file
     from experiments.training import load_policy_file
 
     path, fmt = output_path(out, fmt)

@@ -32,11 +32,10 @@ import torch
 import yaml
 
 from ems.errors import MiB, InputError, check_input_file
+from experiments.analysis.stats import summarize
 from experiments.training import BATCH_KEYS, MAX_SEED, TrainConfig, config_labels, environment_info, train
 from experiments.training.io import atomic_write_json, atomic_write_text
-from experiments.stats import summarize
 
-STUDY_DIR = Path(__file__).with_name("studies")
 MAX_STUDY_FILE_BYTES = 1 * MiB  # [decision] bounds on a study file: its size, its nesting, its grid
 MAX_STUDY_DEPTH = 4  # file -> table -> list of values -> value (a schedule's list of pieces at most)
 MAX_GRID_POINTS = 10_000  # configurations; the paper's largest study has 9
@@ -211,10 +210,6 @@ def study_from_dict(data, src: str = "study") -> Study:
         raise InputError(f"expected a plain name (letters, digits, _ . -, no '..', at most 100), got {name!r}",
                          source=src, field="study.name")
     return Study(name=name, configs=configs, seeds=seeds, source=src)
-
-
-def builtin_study(name: str) -> Study:
-    return load_study(STUDY_DIR / f"{name}.toml")
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Compile the Numba kernels ahead of the first run: ``python -m experiments.warmup`` (``make install`` runs it).
+"""Compile the Numba kernels ahead of the first run: ``python -m experiments.speed.warmup`` (``make install`` runs it).
 
 The fused training kernels (tabular and DQN), the fused DP kernels and the scalar simulator are compiled once per
 install and cached by Numba beside their sources (``__pycache__``); without this step the first ``ems train``,
@@ -68,7 +68,7 @@ def _compile_timed(parts) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m experiments.warmup", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.speed.warmup", description=__doc__.splitlines()[0])
     parser.add_argument("--part", choices=PARTS, action="append", help="compile only these kernels, here")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     if (os.cpu_count() or 1) > 1:  # the tabular kernel here, the rest (about as long in all) beside it
         here = ["tabular"]
         beside = [a for p in PARTS if p != "tabular" for a in ("--part", p)]
-        child = subprocess.Popen([sys.executable, "-m", "experiments.warmup", *beside])
+        child = subprocess.Popen([sys.executable, "-m", "experiments.speed.warmup", *beside])
     done = _compile_timed(here)
     if child is not None and child.wait() != 0:
         print("ems: compiling the DP, scalar or DQN kernels failed (see above)", file=sys.stderr)

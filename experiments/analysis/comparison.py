@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments.stats import Paired, Summary, paired, summarize
+from experiments.analysis.stats import Paired, Summary, paired, summarize
 
 RECORD_MIME = "application/vnd.ems.comparison+json"  # the output that carries a recorded comparison
 YARDSTICK = "EXD paper reward"  # a reference point only: never the "best tabular" learner

@@ -1,5 +1,5 @@
 """Text that is safe in generated C: identifiers, comments, the header name an ``#include`` takes, and the
-example driver of an exported header (:mod:`experiments.export`)."""
+example driver of an exported header (:mod:`experiments.export.policy`)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import re
 from pathlib import Path
 
 from ems.errors import InputError
-from experiments.outputs import shown
+from experiments.cli.outputs import shown
 
 # C99 6.4.7: a ', \\ or " between the quotes of an #include is undefined or ends it, a control character
 # (a newline) ends the line, and ?? may start a trigraph (-std=c99 reads ??/ as a backslash)

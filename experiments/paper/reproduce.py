@@ -19,8 +19,9 @@ import torch
 import ems.cycles
 from ems import dp
 from ems.simulate import simulate
-from experiments.stats import paired, summarize
-from experiments.study import ConfigResult, Study, builtin_study, run_study
+from experiments.analysis.stats import paired, summarize
+from experiments.paper.studies import builtin_study
+from experiments.sweeps.study import ConfigResult, Study, run_study
 from experiments.training import RunLock, TrainConfig, Trainer, environment_info, frozen_trainer
 
 log = logging.getLogger("ems.reproduce")
@@ -128,7 +129,7 @@ def dp_optimum(budget: Budget, progress: bool) -> tuple[dict, dict]:
 def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engine: str = "auto",
               resume: bool = False) -> dict:
     """Run E1-E6 and DP, then write ``report.md`` with its figures; returns the results dictionary."""
-    from experiments.report import write_report
+    from experiments.paper.report import write_report
 
     out_dir = Path(out_dir)
     budget = Budget.of(quick)
@@ -147,7 +148,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
             e6[cycle] = {"exd": evaluate_elsewhere(exd, cycle, TEST_SOCS), "wbd": evaluate_elsewhere(best, cycle,
                                                                                                      TEST_SOCS)}
         data["e6_raw"] = e6
-        from experiments.beyond import run_e7
+        from experiments.paper.e7 import run_e7
 
         t_e7 = time.perf_counter()
         data["e7"] = run_e7(data["dp"], episodes=budget.episodes, seeds=budget.seeds, dqn_episodes=budget.dqn_episodes,

@@ -169,7 +169,7 @@ def dqn_blas_rates(n_runs: int, steps: int, repeats: int) -> dict:
 
 def _benchmark_module(name: str, *parts: str):
     """``benchmarks/<parts>`` loaded as module ``name``, or None where the checkout has no such file."""
-    path = Path(__file__).resolve().parents[1].joinpath("benchmarks", *parts)
+    path = Path(__file__).resolve().parents[2].joinpath("benchmarks", *parts)
     if not path.exists():
         return None
     spec = importlib.util.spec_from_file_location(name, path)
@@ -238,7 +238,7 @@ def naive_rate(steps: int, repeats: int, kind: str = "run") -> float | None:
 
 
 def weight_study_seconds() -> float:
-    from experiments.study import builtin_study
+    from experiments.paper.studies import builtin_study
     from experiments.training import train
 
     study = builtin_study("e3_weights")

@@ -1,6 +1,6 @@
 """``ems sweep --backend ray``: a study's batches split into shards, trained as Ray tasks, merged on the driver.
 
-Each shard (:mod:`experiments.sharding`) is one Ray task that trains its runs as one batch on whatever the
+Each shard (:mod:`experiments.sweeps.sharding`) is one Ray task that trains its runs as one batch on whatever the
 worker offers (CPUs, or a GPU with ``gpus_per_shard``). Workers stream their episodes to a small progress
 actor; the driver takes finished shards as they come (``ray.wait``), writes each to ``shards/<key>.pt`` at
 once, and at the end merges them into the same results, batch folders, TensorBoard runs and report as the
@@ -147,7 +147,7 @@ def remote_train_shard(spec: dict, engine: str, progress, threads: int) -> dict:
     report("start")
     import torch
 
-    from experiments.sharding import train_shard
+    from experiments.sweeps.sharding import train_shard
 
     torch.set_num_threads(threads)
     try:
@@ -231,7 +231,7 @@ def run_study_ray(study, out_dir: Path, *, address: str | None = None, engine: s
     """
     from tqdm.auto import tqdm
 
-    from experiments import sharding
+    from experiments.sweeps import sharding
     from experiments.training import ENGINES
 
     out_dir = Path(out_dir)
@@ -278,8 +278,8 @@ def _run_shards(ray, shards, shard_dir: Path, *, engine, cpus, gpus, max_retries
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     from ems.errors import NumericalError
-    from experiments import sharding
-    from experiments.ray_progress import ProgressLog
+    from experiments.sweeps import sharding
+    from experiments.sweeps.ray_progress import ProgressLog
 
     shard_dir.mkdir(parents=True, exist_ok=True)
     ledger = _Ledger(shard_dir / "progress.json")

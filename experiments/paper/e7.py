@@ -19,9 +19,9 @@ import torch
 import ems.cycles
 from ems import ecms
 from ems.simulate import simulate
+from experiments.analysis.stats import paired, summarize
+from experiments.analysis.tables import md_table
 from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
-from experiments.stats import paired, summarize
-from experiments.tables import md_table
 
 LEARN_CYCLE = "tow1"
 UNSEEN_CYCLES = ("tow2", "tow3", "tow4")

@@ -9,7 +9,7 @@ A finished shard is a file ``shards/<key>.pt`` (tensors and plain data only, rea
 ``torch.load(weights_only=True)``, written atomically). Runs are matched to files by their configuration
 and seed, not by the file name, so a resume reuses every finished run whatever the shard size was.
 
-This module knows nothing of where shards run: :mod:`experiments.ray_backend` runs them on a Ray cluster.
+This module knows nothing of where shards run: :mod:`experiments.sweeps.ray_backend` runs them on a Ray cluster.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import ems.cycles
 import ems.vehicles
 from agents.policy import safe_load
 from ems.errors import InputError, NumericalError
-from experiments.study import ConfigResult, Study, batch_groups
+from experiments.sweeps.study import ConfigResult, Study, batch_groups
 from experiments.training import (EPISODE_KEYS, RunBatch, TensorBoardLog, TrainConfig, Trainer, TrainResult,
                                   environment_info, learner_weights, save_ensemble_policy, save_tabular_policy)
 from experiments.training.io import atomic_write_json, atomic_write_torch
