@@ -68,7 +68,7 @@ def test_thermostat_keeps_its_band():
 def test_simulate_trace_writes_every_step_and_sums_to_the_metrics(capsys, tmp_path):
     import csv
 
-    from experiments.training.io import TRACE_COLUMNS
+    from experiments.cli.trace import TRACE_COLUMNS
 
     path = tmp_path / "trace.csv"
     assert main(["simulate", "--cycle", "tow2", "--soc0", "0.5", "--controller", "thermostat", "--json",

@@ -77,7 +77,7 @@ def cmd_simulate(args) -> int:
                         soc_ref=params.supervisor.soc_ref, write=outputs.write)
         out["plot"] = str(args.plot)
     if args.trace:
-        from experiments.training.io import trace_columns, write_trace
+        from experiments.cli.trace import trace_columns, write_trace
 
         try:
             write_trace(args.trace, trace_columns(result, params.egu.kw_per_L_per_h), write=outputs.write)
