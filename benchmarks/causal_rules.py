@@ -24,6 +24,7 @@ from ems import dp, ecms
 from ems.ecms_budget import BudgetECMSController
 from ems.params import TractorParams
 from ems.simulate import simulate
+from experiments.analysis.tables import md_table
 
 SOC0 = (0.3, 0.5, 0.7)
 TARGETS = {0.3: 101.5, 0.5: 101.5, 0.7: 103.0}  # issue 25: within 1.5 % of DP at 30/50 %, 3 % at 70 %
@@ -58,12 +59,13 @@ def main(argv=None) -> None:
             m = simulate(c, ctl, soc, params=p, dtype=torch.float64, record_traces=False).metrics
             pct.setdefault(label, {})[name] = [100.0 * float(m.charged_oec_MJ[i]) / best[i] for i in range(3)]
         print(f"{name}: done at {time.perf_counter() - t0:.0f} s", flush=True)
-    print("\n| rule | cells | " + " | ".join(f"worst from SoC0 {s:g}" for s in SOC0) + " |\n|---|---|---|---|---|")
+    rows = []
     for label, by_cycle in pct.items():
         for group, members in (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES)):
             worst = [max(by_cycle[n][i] for n in members) for i in range(3)]
             marks = ["" if w <= TARGETS[s] else " (over)" for w, s in zip(worst, SOC0)]
-            print(f"| {label} | {group} | " + " | ".join(f"{w:.2f}{m}" for w, m in zip(worst, marks)) + " |")
+            rows.append([label, group, *(f"{w:.2f}{m}" for w, m in zip(worst, marks))])
+    print("\n" + md_table(["rule", "cells", *(f"worst from SoC0 {s:g}" for s in SOC0)], rows))
     print("\nper cell (% of DP from SoC0 30/50/70 %):")
     for label, by_cycle in pct.items():
         print(f"  {label}: " + ", ".join(f"{n} " + "/".join(f"{x:.1f}" for x in v) for n, v in by_cycle.items()))

@@ -11,6 +11,7 @@ import contextlib
 import io
 import json
 
+from experiments.analysis.tables import md_table
 from experiments.cli import main
 
 CONTROLLERS = ("dp", "ecms", "ecms-adaptive", "thermostat", "follower", "constant:0")
@@ -27,7 +28,7 @@ def rows() -> list[dict]:
 
 
 def table(data: list[dict]) -> str:
-    lines = ["| cycle | SoC0 | DP OEC (MJ) | DP fuel (L) | " + " | ".join(HEADS) + " |", "|" + "---|" * (4 + len(HEADS))]
+    rows = []
     keys = sorted({(r["cycle"], r["soc0"]) for r in data})
     for cycle, soc0 in keys:
         cell = [r for r in data if r["cycle"] == cycle and r["soc0"] == soc0]
@@ -38,8 +39,8 @@ def table(data: list[dict]) -> str:
             corr = 100 * r["oec_soc_corrected_MJ"] / dp["oec_soc_corrected_MJ"]
             factor = f", s {r['ecms_equivalence']:.2f}" if "ecms_equivalence" in r else ""
             out.append(f"{r['oec_pct_of_dp']:.1f} % (end {100 * r['end_soc']:.1f} %, corr. {corr:.1f} %{factor})")
-        lines.append("| " + " | ".join(out) + " |")
-    return "\n".join(lines)
+        rows.append(out)
+    return md_table(["cycle", "SoC0", "DP OEC (MJ)", "DP fuel (L)", *HEADS], rows)
 
 
 if __name__ == "__main__":

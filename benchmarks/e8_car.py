@@ -26,6 +26,7 @@ import ems.vehicles
 from ems import dp, ecms, ecms_budget
 from ems.simulate import simulate
 from experiments.analysis.stats import summarize
+from experiments.analysis.tables import md_table
 from experiments.paper.e7 import DQN_LEARNING, PRICED_TABULAR
 from experiments.training import RunBatch, TrainConfig, Trainer
 
@@ -95,12 +96,10 @@ def main() -> None:
           f"{LEARN_CYCLE} (SoC0 drawn in {SOCS}), frozen; charged OEC as % of DP (dp:{args.dp_step:g}); "
           f"learners: mean (95 % CI over seeds). Trained in "
           + ", ".join(f"{k} {t:.0f} s" for k, t in out["train_s"].items()) + f"; {out['wall_s']:.0f} s in all.\n")
-    print("| cycle | SoC0 | DP (MJ) | " + " | ".join(learners) + " | ecms-adaptive | ecms-budget |")
-    print("|---|---|---|" + "---|" * (len(learners) + 2))
-    for c in out["cells"]:
-        cols = [f"{c[k]['mean']:.2f} ({c[k]['ci_low']:.2f}..{c[k]['ci_high']:.2f})" for k in learners]
-        print(f"| {c['cycle']} | {100 * c['soc0']:.0f} % | {c['dp_charged_oec_MJ']:.2f} | " + " | ".join(cols)
-              + f" | {c['ecms-adaptive']:.2f} | {c['ecms-budget']:.2f} |")
+    print(md_table(["cycle", "SoC0", "DP (MJ)", *learners, "ecms-adaptive", "ecms-budget"],
+                   [[c["cycle"], f"{100 * c['soc0']:.0f} %", f"{c['dp_charged_oec_MJ']:.2f}",
+                     *(f"{c[k]['mean']:.2f} ({c[k]['ci_low']:.2f}..{c[k]['ci_high']:.2f})" for k in learners),
+                     f"{c['ecms-adaptive']:.2f}", f"{c['ecms-budget']:.2f}"] for c in out["cells"]]))
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from experiments.analysis.stats import Paired, Summary, paired, summarize
+from experiments.analysis.tables import md_table
 
 RECORD_MIME = "application/vnd.ems.comparison+json"  # the output that carries a recorded comparison
 YARDSTICK = "EXD paper reward"  # a reference point only: never the "best tabular" learner
@@ -191,16 +192,13 @@ def _engines(c: Comparison, tab: str, net: str) -> str:
 
 def table_markdown(comparison: Comparison) -> str:
     """The results table, one row per method and one for the thermostat."""
-    lines = ["| method | first episode (%) | final training efficiency (%) | greedy OEC (% of DP) | 95 % CI | "
-             "greedy end SoC (%) | env steps to 95 % of final (per run) | training wall time (s) |", "|" + "---|" * 8]
-    for name, r in comparison.summaries().items():
-        p = r.pct_dp_summary
-        lines.append(f"| {name} | {r.first:.2f} | {r.final.mean:.2f} | {p.mean:.2f} | "
-                     f"{p.ci_low:.2f} .. {p.ci_high:.2f} | {100 * r.end_soc:.2f} | {r.steps95.mean:,.0f} | "
-                     f"{r.wall_s:.2f} |")
-    thermo_soc = 100 * comparison.thermostat_end_soc
-    lines.append(f"| thermostat | | | {comparison.thermostat_pct_dp:.2f} | | {thermo_soc:.2f} | | |")
-    return "\n".join(lines)
+    rows = [[name, f"{r.first:.2f}", f"{r.final.mean:.2f}", f"{r.pct_dp_summary.mean:.2f}",
+             f"{r.pct_dp_summary.ci_low:.2f} .. {r.pct_dp_summary.ci_high:.2f}", f"{100 * r.end_soc:.2f}",
+             f"{r.steps95.mean:,.0f}", f"{r.wall_s:.2f}"] for name, r in comparison.summaries().items()]
+    rows.append(["thermostat", None, None, f"{comparison.thermostat_pct_dp:.2f}", None,
+                 f"{100 * comparison.thermostat_end_soc:.2f}", None, None])
+    return md_table(["method", "first episode (%)", "final training efficiency (%)", "greedy OEC (% of DP)", "95 % CI",
+                     "greedy end SoC (%)", "env steps to 95 % of final (per run)", "training wall time (s)"], rows)
 
 
 def _against_thermostat(comparison: Comparison, name: str) -> str:

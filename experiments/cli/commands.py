@@ -125,19 +125,22 @@ def cmd_compare(args) -> int:
 
 
 def markdown_table(rows: list[dict]) -> str:
+    """``ems compare``'s table, one row per cycle, SoC0 and controller (with the % of DP where DP ran)."""
+    from experiments.analysis.tables import md_table
+
     with_dp = any("oec_pct_of_dp" in r for r in rows)
     head = ["cycle", "SoC0", "controller", "OEC (MJ)", "OEC SoC-corr. (MJ)", "fuel (L)", "efficiency (%)",
             "end SoC (%)", "unmet (kWh)", "charged OEC (MJ)"] + (["OEC % of DP", "charged % of DP"] if with_dp else [])
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    cells = []
     for r in rows:
-        line = (f"| {r['cycle']} | {100 * r['soc0']:.0f} % | {r['controller']} | {r['oec_MJ']:.1f} | "
-                f"{r['oec_soc_corrected_MJ']:.1f} | {r['fuel_L']:.2f} | {100 * r['energy_efficiency']:.2f} | "
-                f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} | {r['charged_oec_MJ']:.1f} |")
+        row = [r["cycle"], f"{100 * r['soc0']:.0f} %", r["controller"], f"{r['oec_MJ']:.1f}",
+               f"{r['oec_soc_corrected_MJ']:.1f}", f"{r['fuel_L']:.2f}", f"{100 * r['energy_efficiency']:.2f}",
+               f"{100 * r['end_soc']:.2f}", f"{r['unmet_demand_kWh']:.2f}", f"{r['charged_oec_MJ']:.1f}"]
         if with_dp:
-            line += (f" {r['oec_pct_of_dp']:.1f} | {r['charged_pct_of_dp']:.2f} |" if "oec_pct_of_dp" in r
-                     else " | |")
-        lines.append(line)
-    return "\n".join(lines)
+            row += ([f"{r['oec_pct_of_dp']:.1f}", f"{r['charged_pct_of_dp']:.2f}"] if "oec_pct_of_dp" in r
+                    else [None, None])
+        cells.append(row)
+    return md_table(head, cells)
 
 
 def cmd_cycles(args) -> int:
@@ -162,13 +165,16 @@ def cmd_cycles(args) -> int:
     if args.json:
         print(strict_dumps(rows))
     else:
-        print("| cycle | duration (min) | distance (km) | peak speed (km/h) | demand (MJ) | peak (kW) |\n"
-              "|---|---|---|---|---|---|")
+        from experiments.analysis.tables import md_table
+
+        cells = []
         for r in rows:
             speed = "" if r["peak_speed_kmh"] is None else f"{r['peak_speed_kmh']:.0f}"
             over = "" if r["within_cap"] else f" (above the {cap_kw:g} kW cap)"
-            print(f"| {r['cycle']} | {r['duration_s'] / 60:.0f} | {r['distance_km']:.1f} | {speed} | "
-                  f"{r['demand_MJ']:.1f} | {r['peak_kw']:.0f}{over} |")
+            cells.append([r["cycle"], f"{r['duration_s'] / 60:.0f}", f"{r['distance_km']:.1f}", speed,
+                          f"{r['demand_MJ']:.1f}", f"{r['peak_kw']:.0f}{over}"])
+        print(md_table(["cycle", "duration (min)", "distance (km)", "peak speed (km/h)", "demand (MJ)", "peak (kW)"],
+                       cells))
     return 0
 
 
@@ -305,10 +311,10 @@ def cmd_schedules(args) -> int:
     if args.json:
         print(strict_dumps({"episodes": episodes, "theta": table}))
     else:
+        from experiments.analysis.tables import md_table
+
         marks = [k for k in (1, 10, 20, 40, 60, 80, 100, 125) if k <= args.episodes]
-        print("| K | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))
-        for k in marks:
-            print(f"| {k} | " + " | ".join(f"{table[n][k - 1]:.4g}" for n in table) + " |")
+        print(md_table(["K", *table], [[k, *(f"{table[n][k - 1]:.4g}" for n in table)] for k in marks]))
     return 0
 
 

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from agents.schedules import ScheduleSpec
-from experiments.analysis.stats import band, paired, summarize
+from experiments.analysis.stats import paired, summarize
 from experiments.analysis.tables import md_table
-from experiments.training.io import atomic_savefig, atomic_write_json, atomic_write_text
+from experiments.training.io import atomic_write_json, atomic_write_text
 
 
 def beyond_lines(e7: dict) -> list[str]:
@@ -35,89 +35,31 @@ def ci_pct(s: dict, nd: int = 2) -> str:
 
 
 def _figures(out: Path, data: dict) -> dict[str, str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """The report's figures under ``out/figures`` (drawn by :mod:`experiments.analysis.plots`): file name -> link."""
+    from experiments.analysis import plots
 
     fig_dir = out / "figures"
-    names = {}
-
-    def curves(groups: dict[str, dict], title: str, fname: str):
-        fig, ax = plt.subplots(figsize=(7.5, 4.2))
-        for label, d in groups.items():
-            c = np.asarray(d["curve"])
-            m, lo, hi = band(c)
-            k = np.arange(1, len(m) + 1)
-            ax.plot(k, 100 * m, label=label, lw=1.4)
-            ax.fill_between(k, 100 * lo, 100 * hi, alpha=0.25)
-        ax.set_xlabel("episode")
-        ax.set_ylabel("energy efficiency (%)")
-        ax.set_title(title + " (mean and 95 % CI over seeds)")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        atomic_savefig(fig, fig_dir / fname)
-        plt.close(fig)
-        names[fname] = f"figures/{fname}"
-
-    curves({k.upper(): v for k, v in data["e1"].items()}, "E1: single learners", "fig6_single_learners.png")
-    curves({k: v for k, v in data["e2"].items()}, "E2: LAM methods (A = SBD, B = EXD)", "fig8_lam_methods.png")
+    e1 = data["e1"]
+    singles = {k.upper(): v["curve"] for k, v in e1.items()}
     best = data["e4"]["best"]
-    curves({best["label"]: best, **{k.upper(): v for k, v in data["e1"].items()}}, "E4: best weighted vs single",
-           "fig9_best_vs_single.png")
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    episodes = np.arange(1, len(data["e1"]["exd"]["curve"]) + 1)
-    for name in ("exd", "sbd", "rbd"):
-        th = np.asarray(data["e1"][name]["theta"])[:, 0]
-        ax.plot(episodes, th, label=name.upper())
-    ax.set_xlabel("episode K")
-    ax.set_ylabel(r"exploration probability $\theta$")
-    ax.set_title("E2E trajectories (as run)")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    atomic_savefig(fig, fig_dir / "fig7_e2e.png")
-    plt.close(fig)
-    names["fig7_e2e.png"] = "figures/fig7_e2e.png"
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    mus = [row["mu"] for row in data["e3"]["table"]]
-    means = [100 * row["final"]["mean"] for row in data["e3"]["table"]]
-    err = [100 * (row["final"]["ci_high"] - row["final"]["mean"]) for row in data["e3"]["table"]]
-    ax.errorbar(mus, means, yerr=err, fmt="o-", capsize=3)
-    ax.set_xlabel("proportion of learner A (SBD)")
-    ax.set_ylabel("final energy efficiency (%)")
-    ax.set_title("E3: weighted LAM proportions (95 % CI)")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    atomic_savefig(fig, fig_dir / "fig_e3_weights.png")
-    plt.close(fig)
-    names["fig_e3_weights.png"] = "figures/fig_e3_weights.png"
-
-    e5 = data["e5"]
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    for label, d in (("EXD", e5["exd"]), ("weighted", e5["wbd"])):
-        t = np.asarray(d["time_s"]) / 60.0
-        m, lo, hi = band(np.asarray(d["cumulative_loss_MJ"]))
-        axes[0].plot(t, m, label=label)
-        axes[0].fill_between(t, lo, hi, alpha=0.25)
-        ms, los, his = band(100 * np.asarray(d["soc"]))
-        axes[1].plot(t, ms, label=label)
-        axes[1].fill_between(t, los, his, alpha=0.25)
-    axes[1].axhline(28.0, color="tab:red", ls="--", lw=0.8, label="SoC_ref")
-    axes[0].set_ylabel("cumulative loss (MJ)")
-    axes[1].set_ylabel("SoC (%)")
-    axes[1].set_xlabel("time (min)")
-    axes[0].legend()
-    axes[1].legend()
-    axes[0].set_title("E5: trained greedy policies on tow1 from SoC 50 % (mean and 95 % CI over seeds)")
-    fig.tight_layout()
-    atomic_savefig(fig, fig_dir / "fig10_realtime.png")
-    plt.close(fig)
-    names["fig10_realtime.png"] = "figures/fig10_realtime.png"
-    return names
+    episodes = np.arange(1, len(e1["exd"]["curve"]) + 1)
+    drawn = {
+        "fig6_single_learners.png": lambda path: plots.plot_learning_curves(singles, "E1: single learners", path),
+        "fig8_lam_methods.png": lambda path: plots.plot_learning_curves(
+            {k: v["curve"] for k, v in data["e2"].items()}, "E2: LAM methods (A = SBD, B = EXD)", path),
+        "fig9_best_vs_single.png": lambda path: plots.plot_learning_curves(
+            {best["label"]: best["curve"], **singles}, "E4: best weighted vs single", path),
+        "fig7_e2e.png": lambda path: plots.plot_schedules(
+            episodes, {n: np.asarray(e1[n]["theta"])[:, 0] for n in ("exd", "sbd", "rbd")}, path,
+            title="E2E trajectories (as run)", from_zero=False),
+        "fig_e3_weights.png": lambda path: plots.plot_weight_study(data["e3"]["table"], path),
+        "fig10_realtime.png": lambda path: plots.plot_realtime(
+            {"EXD": data["e5"]["exd"], "weighted": data["e5"]["wbd"]},
+            "E5: trained greedy policies on tow1 from SoC 50 % (mean and 95 % CI over seeds)", path),
+    }
+    for name, draw in drawn.items():
+        draw(fig_dir / name)
+    return {name: f"figures/{name}" for name in drawn}
 
 
 def robustness_rows(data: dict) -> list[dict]:
@@ -320,7 +262,7 @@ def write_report(out: Path, data: dict, results) -> None:
         *refinement_lines(data),
         "## Set-up",
         "",
-        md_table(["item", "value"], [[k, v] for k, v in data["environment"].items()]),
+        md_table(["item", "value"], [[k, str(v)] for k, v in data["environment"].items()]),  # not found: None
         "",
     ]
     results_json = {k: v for k, v in data.items() if k not in ("e5", "e6_raw")}

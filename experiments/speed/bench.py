@@ -324,16 +324,13 @@ def run_bench(runs=RUNS, repeats: int = 3, general_steps: int = 100, compiled: b
 
 
 def format_table(res: dict) -> str:
+    from experiments.analysis.tables import md_table
+
     rates = res["env_steps_per_s"]
     runs = sorted({int(k) for d in rates.values() for k in d})
-    lines = ["| path | " + " | ".join(f"{r} runs" for r in runs) + " |", "|---|" + "---|" * len(runs)]
-    for path, d in rates.items():
-        cells = []
-        for r in runs:
-            v = d.get(str(r))
-            cells.append("-" if v is None else f"{v / 1e6:.3f} M")
-        lines.append(f"| {path} | " + " | ".join(cells) + " |")
-    lines.append("")
+    cells = [[path, *("-" if d.get(str(r)) is None else f"{d[str(r)] / 1e6:.3f} M" for r in runs)]
+             for path, d in rates.items()]
+    lines = [md_table(["path", *(f"{r} runs" for r in runs)], cells), ""]
     if res.get("weight_study_s") is not None:
         lines.append(f"weight study (225 runs x 125 episodes, fused): {res['weight_study_s']:.1f} s")
     lines.append(f"single-vehicle greedy decision: {res['decision_latency_us']:.2f} us (median)")

@@ -33,6 +33,7 @@ import yaml
 
 from ems.errors import MiB, InputError, check_input_file
 from experiments.analysis.stats import summarize
+from experiments.analysis.tables import md_table
 from experiments.training import BATCH_KEYS, MAX_SEED, TrainConfig, config_labels, environment_info, train
 from experiments.training.io import atomic_write_json, atomic_write_text
 
@@ -292,16 +293,15 @@ def summary_rows(results: list[ConfigResult]) -> list[dict]:
 
 def write_sweep_outputs(study: Study, results: list[ConfigResult], out_dir: Path) -> None:
     rows = summary_rows(results)
+    head = ["configuration", "seeds", "final efficiency (%)", "95 % CI (%)", "greedy OEC (MJ)", "95 % CI (MJ)"]
+    table = md_table(head, [[r["config"], r["seeds"], f"{100 * r['final_efficiency_mean']:.3f}",
+                             f"{100 * r['final_efficiency_ci_low']:.3f} .. {100 * r['final_efficiency_ci_high']:.3f}",
+                             f"{r.get('greedy_oec_MJ_mean', math.nan):.2f}",
+                             f"{r.get('greedy_oec_MJ_ci_low', math.nan):.2f} .. "
+                             f"{r.get('greedy_oec_MJ_ci_high', math.nan):.2f}"] for r in rows])
     lines = [f"# Study {study.name}", "", f"{len(study.configs)} configurations x {len(study.seeds)} seeds "
              f"(seeds {study.seeds[0]}..{study.seeds[-1]}); final efficiency is the mean of the last 10 episodes; "
-             "95 % CIs over seeds.", "",
-             "| configuration | seeds | final efficiency (%) | 95 % CI (%) | greedy OEC (MJ) | 95 % CI (MJ) |",
-             "|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['config']} | {r['seeds']} | {100 * r['final_efficiency_mean']:.3f} | "
-                     f"{100 * r['final_efficiency_ci_low']:.3f} .. {100 * r['final_efficiency_ci_high']:.3f} | "
-                     f"{r.get('greedy_oec_MJ_mean', math.nan):.2f} | {r.get('greedy_oec_MJ_ci_low', math.nan):.2f} .. "
-                     f"{r.get('greedy_oec_MJ_ci_high', math.nan):.2f} |")
+             "95 % CIs over seeds.", "", table]
     atomic_write_text(out_dir / "summary.md", "\n".join(lines) + "\n")
     atomic_write_json(out_dir / "results.json", {
         "study": study.name, "source": study.source, "seeds": study.seeds,
