@@ -21,20 +21,17 @@ from ems import ecms
 from ems.simulate import simulate
 from experiments.analysis.stats import paired, summarize
 from experiments.analysis.tables import md_table
+from experiments.paper.studies import builtin_study
 from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
 
 LEARN_CYCLE = "tow1"
 UNSEEN_CYCLES = ("tow2", "tow3", "tow4")
 SOCS = (0.3, 0.5, 0.7)
-# the priced reward's best tabular set-up found on tow1 (README "Beyond the paper"): no discount (the action does
-# not move the next step's demand, whose noise a bootstrap target would carry), the SoC axis as the deviation from
-# the reference, and fine demand bins (the priced reward's differences between actions are a few kW)
-PRICED_TABULAR = dict(reward="equivalent-fuel", gamma=0.0, lr=0.5, soc_feature="deviation", power_bins=80,
-                      soc_bins=12, deviation_range=0.1)
-# E7's DQN learners (both rewards): a learning rate falling linearly from 1e-3 to 1e-4 over the episodes. At a
-# constant rate the greedy policy kept moving with the last minibatches (one seed's greedy OEC on tow1 jumped
-# between 100.2 % and 108 % of DP from one episode to the next; README "Beyond the paper")
-DQN_LEARNING = dict(dqn_lr_schedule="linear", dqn_lr_end=1e-4)
+# E7's configurations are its study file's (paper/studies/e7_priced.toml), as E1-E3's are theirs. Two of its sets
+# are used elsewhere too: the priced reward's best tabular set-up found on tow1 (gamma 0, the SoC's deviation from
+# the reference, 80 demand bins) and the DQN's learning rate falling linearly from 1e-3 to 1e-4; why each, there
+STUDY = "e7_priced"
+PRICED_TABULAR, DQN_LEARNING = (builtin_study(STUDY).sets[name] for name in ("priced", "dqn"))
 # issue 18's goals for a learned configuration: % of DP on the learning cycle, and frozen on every unseen one
 LEARN_GOAL_PCT, UNSEEN_GOAL_PCT = 100.5, 101.0
 
@@ -49,27 +46,15 @@ class Entry:
 
 
 def entries(episodes: int, seeds: int, dqn_episodes: int, dqn_seeds: int, paper_dqn: bool = False) -> list[Entry]:
-    base = TrainConfig(cycle=LEARN_CYCLE, soc0=0.5, episodes=episodes)
-    priced = replace(base, **PRICED_TABULAR)
-    dqn = replace(base, learners=("dqn",), episodes=dqn_episodes, **DQN_LEARNING)
-    # the priced DQN sees what the priced tables see: gamma 0 and the SoC's deviation from the target (a
-    # continuous input; the tabular bin counts of PRICED_TABULAR do not reach a network)
-    priced_dqn = replace(priced, learners=("dqn",), episodes=dqn_episodes, **DQN_LEARNING)
-    out = [
-        Entry("paper_exd", "EXD, paper reward", replace(base, learners=("exd",)), seeds, episodes),
-        Entry("paper_wbd", "SBD+EXD weighted 0.9, paper reward", replace(base, learners=("sbd", "exd"), mu=0.9), seeds,
-              episodes),
-        Entry("priced_exd", "EXD, priced reward", replace(priced, learners=("exd",)), seeds, episodes),
-        Entry("priced_sbd", "SBD, priced reward", replace(priced, learners=("sbd",)), seeds, episodes),
-        Entry("priced_wbd", "SBD+EXD weighted 0.9, priced reward", replace(priced, learners=("sbd", "exd"), mu=0.9),
-              seeds, episodes),
-        Entry("priced_max", "SBD+EXD maximum, priced reward", replace(priced, learners=("sbd", "exd"), lam="maximum"),
-              seeds, episodes),
-    ]
-    if dqn_seeds > 0:
-        if paper_dqn:
-            out.append(Entry("paper_dqn", "DQN, paper reward", dqn, dqn_seeds, dqn_episodes))
-        out.append(Entry("priced_dqn", "DQN, priced reward, deviation input", priced_dqn, dqn_seeds, dqn_episodes))
+    """E7's configurations at a budget: the tabular ones at ``episodes`` x ``seeds``, those with a DQN at
+    ``dqn_episodes`` x ``dqn_seeds`` (none at 0 seeds; the DQN on the paper's reward only with ``paper_dqn``)."""
+    study = builtin_study(STUDY)
+    out = []
+    for key, label, config in zip(study.names, study.labels, study.configs):
+        if config.has_dqn and (dqn_seeds <= 0 or (config.reward == "paper" and not paper_dqn)):
+            continue
+        n_seeds, n_episodes = (dqn_seeds, dqn_episodes) if config.has_dqn else (seeds, episodes)
+        out.append(Entry(key, label, replace(config, episodes=n_episodes), n_seeds, n_episodes))
     return out
 
 

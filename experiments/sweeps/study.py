@@ -14,6 +14,18 @@ A study file (TOML or YAML) has three tables::
     [grid]            # every combination of these values
     mu = [0.1, 0.5, 0.9]
 
+Instead of a grid, a study may name its configurations, each a table over ``[base]`` that may first merge
+shared ``[sets]`` of fields (E7's file, ``experiments/paper/studies/e7_priced.toml``)::
+
+    [sets.priced]
+    reward = "equivalent-fuel"
+    gamma = 0.0
+
+    [configs.priced_exd]
+    label = "EXD, priced reward"   # how reports name it (default: the configuration's own label)
+    sets = ["priced"]               # merged in order, after [base] and before the table's own fields
+    learners = ["exd"]
+
 Runs that can share a batch (same cycle, episodes, number of learners, ...) are trained as one tensor
 batch; every configuration sees the same seeds, so methods are compared pairwise on common seeds.
 """
@@ -38,9 +50,10 @@ from experiments.training import BATCH_KEYS, MAX_SEED, TrainConfig, config_label
 from experiments.training.io import atomic_write_json, atomic_write_text
 
 MAX_STUDY_FILE_BYTES = 1 * MiB  # [decision] bounds on a study file: its size, its nesting, its grid
-MAX_STUDY_DEPTH = 4  # file -> table -> list of values -> value (a schedule's list of pieces at most)
+MAX_STUDY_DEPTH = 5  # file -> configs -> a configuration -> list of values -> value (a schedule's pieces at most)
 MAX_GRID_POINTS = 10_000  # configurations; the paper's largest study has 9
 MAX_SEEDS = 100_000  # seeds per configuration; the paper uses 25
+STUDY_TABLES = ("study", "base", "grid", "sets", "configs")
 
 
 @dataclass
@@ -49,11 +62,14 @@ class Study:
     configs: list[TrainConfig]
     seeds: list[int]
     source: str = ""
+    names: list[str] = field(default_factory=list)  # of each configuration, in a file of [configs] (else empty)
+    labels: list[str] = field(default_factory=list)  # how reports name each of them, beside ``names``
+    sets: dict[str, dict] = field(default_factory=dict)  # the file's shared [sets] of fields
 
     def with_budget(self, episodes: int | None = None, n_seeds: int | None = None) -> "Study":
         configs = [replace(c, episodes=episodes) for c in self.configs] if episodes else self.configs
         seeds = self.seeds[:n_seeds] if n_seeds else self.seeds
-        return Study(self.name, configs, seeds, self.source)
+        return replace(self, configs=configs, seeds=seeds)
 
 
 def read_document(path: str | Path, what: str = "study file") -> dict:
@@ -119,18 +135,19 @@ def load_study(path: str | Path) -> Study:
 
 def load_train_config(path: str | Path) -> dict:
     """The fields of ``ems train --config FILE``: a flat table of configuration fields, or a study file whose
-    ``[base]`` table holds them (its grid must be empty: a grid is for ``ems sweep``)."""
+    ``[base]`` table holds them (without a grid or named configurations: those are for ``ems sweep``)."""
     data = read_document(path, "config file")
     if not isinstance(data, dict):
         raise InputError("expected a table of configuration fields", source=str(path))
-    if {"study", "base", "grid"} & set(data):
+    if set(STUDY_TABLES) & set(data):
         for key in data:
-            if key not in ("study", "base", "grid"):  # it would be ignored, or lose to base's value
-                raise InputError("a field beside the study tables (study, base, grid); put it in base",
+            if key not in STUDY_TABLES:  # it would be ignored, or lose to base's value
+                raise InputError(f"a field beside the study tables ({', '.join(STUDY_TABLES)}); put it in base",
                                  source=str(path), field=str(key))
-        if data.get("grid"):
-            raise InputError("a grid trains many configurations: use ems sweep --config; ems train takes one",
-                             source=str(path), field="grid")
+        for key, what in (("grid", "a grid"), ("configs", "named configurations")):
+            if data.get(key):
+                raise InputError(f"{what} train many configurations: use ems sweep --config; ems train takes one",
+                                 source=str(path), field=key)
         data = data.get("base") or {}
         if not isinstance(data, dict):
             raise InputError("expected a table", source=str(path), field="base")
@@ -147,16 +164,18 @@ def _nesting_depth(value, limit: int = MAX_STUDY_DEPTH + 1) -> int:
 
 def study_from_dict(data, src: str = "study") -> Study:
     if not isinstance(data, dict):
-        raise InputError("expected tables [study], [base] and [grid]", source=src)
-    unknown = sorted(set(data) - {"study", "base", "grid"})
+        raise InputError("expected tables [study], [base] and [grid] (or [configs])", source=src)
+    unknown = sorted(set(data) - set(STUDY_TABLES))
     if unknown:
-        raise InputError("unknown table; expected study, base and grid", source=src, field=unknown[0])
-    head = data.get("study", {}) or {}
-    base = data.get("base", {}) or {}
-    grid = data.get("grid", {}) or {}
-    for name, table in (("study", head), ("base", base), ("grid", grid)):
+        raise InputError(f"unknown table; expected {', '.join(STUDY_TABLES)}", source=src, field=unknown[0])
+    head, base, grid, sets, named = (data.get(name, {}) or {} for name in STUDY_TABLES)
+    for name, table in zip(STUDY_TABLES, (head, base, grid, sets, named)):
         if not isinstance(table, dict):
             raise InputError("expected a table", source=src, field=name)
+    if grid and named:
+        raise InputError("a study has a grid or named configurations, not both", source=src, field="configs")
+    if sets and not named:
+        raise InputError("sets are merged into named configurations; add [configs] tables", source=src, field="sets")
     bad = sorted(set(head) - {"name", "seeds", "seed0"})
     if bad:
         raise InputError("unknown key; expected name, seeds, seed0", source=src, field=f"study.{bad[0]}")
@@ -179,6 +198,24 @@ def study_from_dict(data, src: str = "study") -> Study:
     else:
         raise InputError(f"expected a count >= 1 or a non-empty list of whole numbers, got {seeds_spec!r}",
                          source=src, field="study.seeds")
+    names, labels = [], []
+    if named:
+        configs, names, labels = _named_configs(base, sets, named, src)
+    else:
+        configs = _grid_configs(base, grid, src)
+    # without a name, the file's own, made safe
+    name = head.get("name", re.sub(r"[^A-Za-z0-9_.-]", "_", Path(src).stem).lstrip("._-").replace("..", "_")
+                    or "study")
+    # the name becomes a folder under runs/: one plain path component
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name) or ".." in name:
+        raise InputError(f"expected a plain name (letters, digits, _ . -, no '..', at most 100), got {name!r}",
+                         source=src, field="study.name")
+    return Study(name=name, configs=configs, seeds=seeds, source=src, names=names, labels=labels,
+                 sets={str(k): dict(v) for k, v in sets.items()})
+
+
+def _grid_configs(base: dict, grid: dict, src: str) -> list[TrainConfig]:
+    """Every combination of the grid's values over ``base``, each configuration once."""
     keys = list(grid)
     for k in keys:
         if not isinstance(grid[k], list) or not grid[k]:
@@ -202,15 +239,46 @@ def study_from_dict(data, src: str = "study") -> Study:
     if not configs:
         raise InputError("the grid is empty", source=src, field="grid")
     # a grid over DQN settings repeats its tabular configurations (their DQN settings are unused): train each once
-    configs = list(dict.fromkeys(configs))
-    # without a name, the file's own, made safe
-    name = head.get("name", re.sub(r"[^A-Za-z0-9_.-]", "_", Path(src).stem).lstrip("._-").replace("..", "_")
-                    or "study")
-    # the name becomes a folder under runs/: one plain path component
-    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name) or ".." in name:
-        raise InputError(f"expected a plain name (letters, digits, _ . -, no '..', at most 100), got {name!r}",
-                         source=src, field="study.name")
-    return Study(name=name, configs=configs, seeds=seeds, source=src)
+    return list(dict.fromkeys(configs))
+
+
+def _named_configs(base: dict, sets: dict, named: dict, src: str) -> tuple[list[TrainConfig], list[str], list[str]]:
+    """The ``[configs.NAME]`` tables: ``[base]``, then each set the table names (``sets = [...]``, in order), then
+    its own fields. Returns the configurations, their names and their labels; a mistake names the table it is in."""
+    for key, table in sets.items():
+        if not isinstance(table, dict):
+            raise InputError("expected a table of configuration fields", source=src, field=f"sets.{key}")
+    configs, names, labels = [], [], []
+    for key, table in named.items():
+        where = f"configs.{key}"
+        if not isinstance(table, dict):
+            raise InputError("expected a table of configuration fields", source=src, field=where)
+        own = dict(table)
+        label, used = own.pop("label", None), own.pop("sets", [])
+        used = [used] if isinstance(used, str) else used
+        if not isinstance(used, list) or not all(isinstance(s, str) for s in used):
+            raise InputError("expected a list of set names", source=src, field=f"{where}.sets")
+        missing = [s for s in used if s not in sets]
+        if missing:
+            raise InputError(f"no set {missing[0]!r} in [sets] ({', '.join(map(str, sets)) or 'none'})", source=src,
+                             field=f"{where}.sets")
+        if label is not None and not isinstance(label, str):
+            raise InputError(f"expected a text, got {label!r}", source=src, field=f"{where}.label")
+        fields_, origin = dict(base), dict.fromkeys(base, "base")
+        for part, values in [*((f"sets.{s}", sets[s]) for s in used), (where, own)]:
+            fields_.update(values)
+            origin.update(dict.fromkeys(values, part))
+        try:
+            config = TrainConfig.from_dict(fields_, source=src)
+        except InputError as exc:
+            field_ = f"{origin[exc.field]}.{exc.field}" if exc.field in origin else where
+            raise InputError(exc.message, source=src, field=field_) from None
+        except TypeError as exc:
+            raise InputError(f"bad value ({exc})", source=src, field=where) from None
+        configs.append(config)
+        names.append(str(key))
+        labels.append(config.label() if label is None else label)
+    return configs, names, labels
 
 
 @dataclass

@@ -1,5 +1,6 @@
-"""The paper's study files, E1-E3 (``e1_single.toml``, ``e2_lam.toml``, ``e3_weights.toml``): read by name with
-:func:`builtin_study`, or given to ``ems sweep --config``."""
+"""The paper's study files, E1-E3 (``e1_single.toml``, ``e2_lam.toml``, ``e3_weights.toml``, grids) and E7
+(``e7_priced.toml``, named configurations): read by name with :func:`builtin_study`, or given to
+``ems sweep --config``."""
 
 from __future__ import annotations
 
