@@ -147,3 +147,10 @@ def test_no_source_file_is_over_400_lines():
                 if n > MAX_LINES:
                     long.append(f"{path.relative_to(ROOT)}: {n}")
     assert not long, "files over 400 lines: " + ", ".join(long)
+
+
+def test_experiments_holds_wings_not_loose_modules():
+    # experiments/ is its wings (cli, sweeps, paper, analysis, export, speed) and the training layer: a module
+    # beside its __init__ (a config.py, trainer.py or io.py above all) belongs in one of them
+    loose = sorted(p.name for p in (ROOT / "experiments").glob("*.py") if p.name != "__init__.py")
+    assert not loose, f"modules directly under experiments/: {loose}"
