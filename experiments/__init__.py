@@ -1,4 +1,6 @@
-"""Entry points: the ``ems`` command line, trainers, studies and reports."""
+"""Entry points, in wings: the ``ems`` command line (``cli``), studies and sweeps (``sweeps``), the paper's
+experiments and report (``paper``), statistics, tables and figures (``analysis``), exports (``export``), the
+benchmark and warm-up (``speed``); ``training`` is the training layer beneath them."""
 
 import os
 

@@ -13,7 +13,7 @@ from experiments.analysis.tables import md_table
 from experiments.training.io import atomic_write_json, atomic_write_text
 
 
-def beyond_lines(e7: dict) -> list[str]:
+def e7_lines(e7: dict) -> list[str]:
     from experiments.paper.e7 import report_lines
 
     return report_lines(e7)
@@ -242,7 +242,7 @@ def write_report(out: Path, data: dict, results) -> None:
                    pct(r["saving_soc_corrected"]), f"{r['exd_pct_of_dp']:.2f}", f"{r['wbd_pct_of_dp']:.2f}"]
                   for r in rob]),
         "",
-        *(beyond_lines(data["e7"]) if "e7" in data else []),
+        *(e7_lines(data["e7"]) if "e7" in data else []),
         "## DP optimum",
         "",
         "### Table DP",
