@@ -14,9 +14,9 @@ import torch
 import ems.cycles
 from ems.errors import InputError
 from ems.simulate import simulate
+from experiments.cli.controller_specs import equivalence_info, resolve_controller
+from experiments.cli.vehicle_args import check_policy_vehicle, run_vehicle
 from experiments.training.io import dumps as strict_dumps
-from experiments.controller_specs import equivalence_info, resolve_controller
-from experiments.vehicle_args import check_policy_vehicle, run_vehicle
 
 log = logging.getLogger("ems")
 
@@ -45,8 +45,8 @@ def _device(text: str | None) -> torch.device:
 
 
 def _outputs(args, flags: dict[str, Path | None], inputs=()):
-    """The command's user-named outputs, claimed before any work (:mod:`experiments.outputs`)."""
-    from experiments.outputs import Outputs
+    """The command's user-named outputs, claimed before any work (:mod:`experiments.cli.outputs`)."""
+    from experiments.cli.outputs import Outputs
 
     outputs = Outputs(overwrite=getattr(args, "overwrite", False), inputs=inputs)
     for flag, path in flags.items():
@@ -56,7 +56,7 @@ def _outputs(args, flags: dict[str, Path | None], inputs=()):
 
 
 def cmd_simulate(args) -> int:
-    from experiments.outputs import input_file, policy_input
+    from experiments.cli.outputs import input_file, policy_input
 
     device = _device(args.device)  # before a DP solve or a kernel compile: a bad flag answers at once
     outputs = _outputs(args, {"--plot": args.plot, "--trace": args.trace},
@@ -71,13 +71,13 @@ def cmd_simulate(args) -> int:
     out = {"vehicle": vehicle.name, "cycle": cycle.name, "soc0": args.soc0, "controller": controller.name,
            **{k: row[k] for k in SIMULATE_KEYS}, **equivalence_info(controller)}
     if args.plot:
-        from experiments.plots import plot_simulation
+        from experiments.analysis.plots import plot_simulation
 
         plot_simulation(result, cycle, args.plot, title=f"{cycle.name}, {controller.name}, SoC0 {args.soc0:g}",
                         soc_ref=params.supervisor.soc_ref, write=outputs.write)
         out["plot"] = str(args.plot)
     if args.trace:
-        from experiments.training.io import trace_columns, write_trace
+        from experiments.cli.trace import trace_columns, write_trace
 
         try:
             write_trace(args.trace, trace_columns(result, params.egu.kw_per_L_per_h), write=outputs.write)
@@ -125,23 +125,26 @@ def cmd_compare(args) -> int:
 
 
 def markdown_table(rows: list[dict]) -> str:
+    """``ems compare``'s table, one row per cycle, SoC0 and controller (with the % of DP where DP ran)."""
+    from experiments.analysis.tables import md_table
+
     with_dp = any("oec_pct_of_dp" in r for r in rows)
     head = ["cycle", "SoC0", "controller", "OEC (MJ)", "OEC SoC-corr. (MJ)", "fuel (L)", "efficiency (%)",
             "end SoC (%)", "unmet (kWh)", "charged OEC (MJ)"] + (["OEC % of DP", "charged % of DP"] if with_dp else [])
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    cells = []
     for r in rows:
-        line = (f"| {r['cycle']} | {100 * r['soc0']:.0f} % | {r['controller']} | {r['oec_MJ']:.1f} | "
-                f"{r['oec_soc_corrected_MJ']:.1f} | {r['fuel_L']:.2f} | {100 * r['energy_efficiency']:.2f} | "
-                f"{100 * r['end_soc']:.2f} | {r['unmet_demand_kWh']:.2f} | {r['charged_oec_MJ']:.1f} |")
+        row = [r["cycle"], f"{100 * r['soc0']:.0f} %", r["controller"], f"{r['oec_MJ']:.1f}",
+               f"{r['oec_soc_corrected_MJ']:.1f}", f"{r['fuel_L']:.2f}", f"{100 * r['energy_efficiency']:.2f}",
+               f"{100 * r['end_soc']:.2f}", f"{r['unmet_demand_kWh']:.2f}", f"{r['charged_oec_MJ']:.1f}"]
         if with_dp:
-            line += (f" {r['oec_pct_of_dp']:.1f} | {r['charged_pct_of_dp']:.2f} |" if "oec_pct_of_dp" in r
-                     else " | |")
-        lines.append(line)
-    return "\n".join(lines)
+            row += ([f"{r['oec_pct_of_dp']:.1f}", f"{r['charged_pct_of_dp']:.2f}"] if "oec_pct_of_dp" in r
+                    else [None, None])
+        cells.append(row)
+    return md_table(head, cells)
 
 
 def cmd_cycles(args) -> int:
-    from experiments.outputs import input_file
+    from experiments.cli.outputs import input_file
 
     outputs = _outputs(args, {"--plot": args.plot}, [("--cycle", input_file(c)) for c in args.cycle or ()])
     params, vehicle = run_vehicle(args)
@@ -156,19 +159,22 @@ def cmd_cycles(args) -> int:
              "within_cap": bool(c.power_demand_kw.max() <= cap_kw)}
             for c in cycles]
     if args.plot:
-        from experiments.plots import plot_cycles
+        from experiments.analysis.plots import plot_cycles
 
         plot_cycles(cycles, args.plot, write=outputs.write)
     if args.json:
         print(strict_dumps(rows))
     else:
-        print("| cycle | duration (min) | distance (km) | peak speed (km/h) | demand (MJ) | peak (kW) |\n"
-              "|---|---|---|---|---|---|")
+        from experiments.analysis.tables import md_table
+
+        cells = []
         for r in rows:
             speed = "" if r["peak_speed_kmh"] is None else f"{r['peak_speed_kmh']:.0f}"
             over = "" if r["within_cap"] else f" (above the {cap_kw:g} kW cap)"
-            print(f"| {r['cycle']} | {r['duration_s'] / 60:.0f} | {r['distance_km']:.1f} | {speed} | "
-                  f"{r['demand_MJ']:.1f} | {r['peak_kw']:.0f}{over} |")
+            cells.append([r["cycle"], f"{r['duration_s'] / 60:.0f}", f"{r['distance_km']:.1f}", speed,
+                          f"{r['demand_MJ']:.1f}", f"{r['peak_kw']:.0f}{over}"])
+        print(md_table(["cycle", "duration (min)", "distance (km)", "peak speed (km/h)", "demand (MJ)", "peak (kW)"],
+                       cells))
     return 0
 
 
@@ -181,7 +187,7 @@ def train_config(args):
     fields = {}
     source = None
     if args.config is not None:
-        from experiments.study import load_train_config
+        from experiments.sweeps.study import load_train_config
 
         fields, source = load_train_config(args.config), str(args.config)
     flags = given(args, DECLARED)
@@ -239,7 +245,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from experiments.study import batch_groups, load_study, run_study, summary_rows, write_sweep_outputs
+    from experiments.sweeps.study import batch_groups, load_study, run_study, summary_rows, write_sweep_outputs
     from experiments.training import RunLock
 
     study = load_study(args.config)
@@ -262,7 +268,7 @@ def cmd_sweep(args) -> int:
                        force=args.force, runs_flag="runs (configurations x seeds)", episodes_flag="episodes")
     with RunLock(out, kind="sweep"):
         if args.backend == "ray":
-            from experiments.ray_backend import run_study_ray
+            from experiments.sweeps.ray_backend import run_study_ray
 
             results = run_study_ray(study, out, engine=args.engine, progress=progress, resume=args.resume,
                                     **{**ray_options, **given})
@@ -277,7 +283,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from experiments.reproduce import reproduce
+    from experiments.paper.reproduce import reproduce
 
     out = args.out or Path("runs") / ("reproduce_quick" if args.quick else "reproduce")
     reproduce(out, quick=args.quick, progress=not args.quiet, engine=args.engine, resume=True)
@@ -303,21 +309,21 @@ def cmd_schedules(args) -> int:
     episodes = list(range(1, args.episodes + 1))
     table = {s.label: [s.value_at(k) for k in episodes] for s in specs}
     if args.plot:
-        from experiments.plots import plot_schedules
+        from experiments.analysis.plots import plot_schedules
 
         plot_schedules(episodes, table, args.plot, write=outputs.write)
     if args.json:
         print(strict_dumps({"episodes": episodes, "theta": table}))
     else:
+        from experiments.analysis.tables import md_table
+
         marks = [k for k in (1, 10, 20, 40, 60, 80, 100, 125) if k <= args.episodes]
-        print("| K | " + " | ".join(table) + " |\n|---|" + "---|" * len(table))
-        for k in marks:
-            print(f"| {k} | " + " | ".join(f"{table[n][k - 1]:.4g}" for n in table) + " |")
+        print(md_table(["K", *table], [[k, *(f"{table[n][k - 1]:.4g}" for n in table)] for k in marks]))
     return 0
 
 
 def cmd_export(args) -> int:
-    from experiments.export import export_policy
+    from experiments.export.policy import export_policy
 
     files = [str(f) for f in export_policy(args.policy, args.out, args.format, overwrite=args.overwrite)]
     print(strict_dumps({"policy": args.policy, "files": files}) if args.json else "\n".join(files))
@@ -325,7 +331,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from experiments.bench import RUNS, format_table, run_bench
+    from experiments.speed.bench import RUNS, format_table, run_bench
 
     runs = tuple(args.runs) if args.runs else RUNS
     res = run_bench(runs=runs, repeats=args.repeats, compiled=args.compiled, device=args.device,
