@@ -118,7 +118,7 @@ def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch
     else:
         q, literal = np.zeros((n_runs, 0, 1, trainer.stepper.n_actions), dtype=np.float32), False
     kb = fused.batch_arrays(agent, trainer.stepper, trainer.grid, b.seeds, b.soc0, b.gamma, b.lr_schedule, episode0,
-                            n_episodes, q, literal)
+                            n_episodes, q, literal, trainer.episode_cycles)  # a training episode's cycles, if drawn
     members = dqn.members
     stack = lambda arrays: np.ascontiguousarray(np.stack(arrays, 1))  # noqa: E731 - [R, M, P]
     params = stack([_flat([(l.weight, l.bias) for l in _layers(m)], n_runs) for m in members])
@@ -224,6 +224,11 @@ def run_episodes(trainer, episode0: int, n_episodes: int = 1, explore: bool = Tr
     ``(sums [E, R, N_SUMS], soc_end [E, R], reward_sum [E, R])`` and raises
     :class:`~ems.errors.NumericalError` at the first run whose SoC or reward stopped being finite."""
     kb, n, counters = pack(trainer, episode0, n_episodes)
+    fused.check_cycles(kb)
+    steps = np.diff(kb.cycle_start)[kb.cycle_of]  # [E, R]
+    if (steps != steps[:, :1]).any():
+        raise ValueError("the DQN kernel's runs share their step counters: in each episode every run's cycle must "
+                         "have the same length")
     out = fused.episode_outputs(n_episodes, trainer.n_runs)
     stats = np.zeros((trainer.n_runs, K.N_STATS), dtype=np.float64)
     with compile_notice("the fused DQN training kernel", K.episodes):

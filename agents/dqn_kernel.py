@@ -251,12 +251,12 @@ def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, o
 def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_counters,
                   counters0):
     """Every episode of run ``r`` (the body of :func:`episodes`' parallel loop), its counters from ``counters0``."""
-    q, demand, progress, k, levels = b.q, b.demand_kw, b.progress, b.physics, b.levels_kw
+    q, k, levels = b.q, b.physics, b.levels_kw
     n_learners = b.weights.shape[1]
     n_actions = levels.shape[0]
     n_actions_f = np.float64(n_actions)
     n_episodes = b.theta.shape[0]
-    n_steps = demand.shape[0]
+    stride = b.demand_kw.shape[0]  # out_bad's steps per episode (agents.fused)
     sizes, sf, si = n.sizes, n.settings_f, n.settings_i
     bias = si[I_BIAS] != 0
     n_members = n.params.shape[1]
@@ -291,6 +291,10 @@ def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, ou
     soc0, soc_drop, gamma = b.soc0[r], b.soc_drop[r], b.gamma[r]
     h_seed = _seed_hash(b.seeds[r])
     for e in range(n_episodes):
+        c = b.cycle_of[e, r]  # this episode's cycle (every run's has the same length: the counters are shared)
+        lo, hi = b.cycle_start[c], b.cycle_start[c + 1]
+        demand, progress = b.demand_kw[lo:hi], b.progress[lo:hi]
+        n_steps = hi - lo
         episode = b.episode0 + e
         h_ep = _absorb(h_seed, episode)
         soc = soc0
@@ -326,7 +330,7 @@ def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, ou
              s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
                                 pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
             if not finite:
-                out_bad[r] = e * n_steps + t
+                out_bad[r] = e * stride + t
                 break
             _features(x_next, demand[t_next], soc_next, ref_next, progress[t_next], sf, si)
             for l in range(n_learners):

@@ -113,12 +113,15 @@ class EnsembleAgent:
         return action, proposals
 
     def learn(self, state: AgentState, executed: Tensor, reward: Tensor, next_state: AgentState, lr: Tensor,
-              gamma: Tensor, proposals: Tensor, *, episode: int = 0, step: int = 0) -> None:
+              gamma: Tensor, proposals: Tensor, *, episode: int = 0, step: int = 0, active: Tensor | None = None) -> None:
+        """Every group's update; ``active`` (``[R]`` bool, tabular groups only) leaves the other runs' tables as
+        they are (their cycle has ended)."""
         start = 0
+        masked = {} if active is None else {"active": active}
         for g in self.groups:
             stop = start + g.n_learners
             g.learn(state, executed, reward, next_state, lr, gamma, proposals[:, start:stop], episode=episode,
-                    step=step)
+                    step=step, **masked)
             start = stop
 
     def take_episode_stats(self) -> dict[str, Tensor]:

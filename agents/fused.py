@@ -71,7 +71,8 @@ def vehicle_step(b, k, levels, demand, progress, method, weights, threshold, tab
                  ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8):
     """One step of a run once its learners have proposed (``props``, values ``pq``): the LAM's choice, the physics,
     the reward, the step's metric terms, and what the learners see next. Shared by this kernel and the DQN kernel
-    (``agents.dqn_kernel``). ``k`` .. ``progress`` are ``b``'s physics constants, levels, demand and progress, and
+    (``agents.dqn_kernel``). ``k`` .. ``progress`` are ``b``'s physics constants and levels and the episode's cycle's
+    demand and progress, and
     ``method`` .. ``table`` the run's LAM parameters, all taken out of ``b`` once per call or run by the caller
     (a per-step array view costs a reference-count pair, about 5 % of the step). ``s0..s8`` are the episode's metric sums so far (scalars, so that they
     stay in registers; the parallel loop's analysis fails on a nested tuple). Returns ``(finite, executed,
@@ -111,8 +112,10 @@ class KernelBatch(NamedTuple):
     episodes. Arrays are C-contiguous NumPy, mostly views of the trainer's tensors (:func:`kernel_batch`)."""
 
     q: np.ndarray  # [R, L, S, A] float32: the Q-tables, learnt in place
-    demand_kw: np.ndarray  # [T] float32: the cycle's DC-link demand
-    progress: np.ndarray  # [T] float32: the cycle's fraction done at each step (the SoC reference's clock)
+    demand_kw: np.ndarray  # [C] float32: the cycles' DC-link demand, end to end (one cycle: its T steps)
+    progress: np.ndarray  # [C] float32: each cycle's fraction done at each step (the SoC reference's clock)
+    cycle_start: np.ndarray  # [K + 1] int64: cycle k is demand_kw[cycle_start[k]:cycle_start[k + 1]]
+    cycle_of: np.ndarray  # [E, R] int64: the cycle each run drives in each episode
     seeds: np.ndarray  # [R] int64
     soc0: np.ndarray  # [R] float32: initial SoC
     soc_drop: np.ndarray  # [R] float32: SoC_ref - SoC0, as Powertrain.soc_reference computes it
@@ -138,7 +141,8 @@ class KernelBatch(NamedTuple):
 
 _F32, _F64, _I64 = np.dtype(np.float32), np.dtype(np.float64), np.dtype(np.int64)
 _DTYPES = tuple((KernelBatch._fields.index(name), name, dtype) for name, dtype in (
-    ("q", _F32), ("demand_kw", _F32), ("progress", _F32), ("seeds", _I64), ("soc0", _F32), ("soc_drop", _F32),
+    ("q", _F32), ("demand_kw", _F32), ("progress", _F32), ("cycle_start", _I64), ("cycle_of", _I64), ("seeds", _I64),
+    ("soc0", _F32), ("soc_drop", _F32),
     ("gamma", _F32), ("lam_method", _I64), ("weights", _F32), ("threshold", _F64), ("lam_table", np.dtype(np.uint8)),
     ("theta", _F64), ("lr", _F32), ("levels_kw", _F32), ("physics", _F32), ("ocv_V", _F32), ("resistance_ohm", _F32),
     ("grid", _F32)))
@@ -157,11 +161,13 @@ def supported(device, dtype, learner_kinds) -> tuple[bool, str]:
 
 
 def kernel_batch(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0: int,
-                 n_episodes: int = 1) -> KernelBatch:
+                 n_episodes: int = 1, cycles=None) -> KernelBatch:
     """The :class:`KernelBatch` of an all-tabular :class:`~agents.ensemble.EnsembleAgent` on a
     :class:`~envs.core.CycleStepper` and :class:`~envs.spaces.StateGrid`, for ``n_episodes`` episodes from 1-based
-    ``episode0``: per-run ``seeds``, ``soc0`` and ``gamma`` tensors and the learning-rate schedule. Its ``q`` shares
-    the learners' memory; build it right before the run (it drops the learners' kept rows)."""
+    ``episode0``: per-run ``seeds``, ``soc0`` and ``gamma`` tensors and the learning-rate schedule. Every run drives
+    the stepper's cycle, or with ``cycles`` (:class:`~envs.core.EpisodeCycles`, ``of`` ``[E, R]``) the cycle it
+    drew for each episode. Its ``q`` shares the learners' memory; build it right before the run (it drops the
+    learners' kept rows)."""
     if len(agent.groups) != 1 or agent.groups[0].kind != "tabular":
         raise ValueError("the fused path runs one group of tabular learners")
     learners = agent.groups[0]
@@ -169,21 +175,29 @@ def kernel_batch(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0
         raise ValueError("the fused path needs the run-major Q-table layout (Trainer(engine='fused') builds it)")
     learners.forget_rows()  # the kernel writes the table behind torch's back
     return batch_arrays(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0, n_episodes, learners.q.numpy(),
-                        learners.update_rule == "literal")
+                        learners.update_rule == "literal", cycles)
 
 
 def batch_arrays(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0: int, n_episodes: int, q: np.ndarray,
-                 literal: bool) -> KernelBatch:
+                 literal: bool, cycles=None) -> KernelBatch:
     """:func:`kernel_batch` around given tabular tables ``q`` ``[R, Lt, S, A]`` (``Lt`` may be 0 or fewer than the
     agent's learners: the DQN kernel, :mod:`agents.dqn_kernel`, takes the other members from elsewhere)."""
     pt = stepper.powertrain
+    if cycles is None:  # the stepper's one cycle (the same arrays as before cycles could be drawn)
+        demand, progress = stepper.demand_kw.numpy(), stepper.progress.numpy()
+        start = np.array([0, demand.shape[0]], dtype=np.int64)
+        cycle_of = np.zeros((n_episodes, seeds.numel()), dtype=np.int64)
+    else:
+        st = cycles.stack
+        demand, progress, start = st.demand_kw.numpy(), st.progress.numpy(), st.start.numpy()
+        cycle_of = np.ascontiguousarray(cycles.of.numpy().reshape(n_episodes, seeds.numel()))
     episodes = range(episode0, episode0 + n_episodes)
     table = agent.lam_table  # the weighted method's precomputed snaps (None when not built)
     use_table = table is not None and table.dtype == torch.uint8
     ocv, res = pt.cell_table_points()
     return KernelBatch(
-        q=q, demand_kw=stepper.demand_kw.numpy(), progress=stepper.progress.numpy(),
-        seeds=seeds.numpy(), soc0=soc0.numpy(), soc_drop=(pt.params.supervisor.soc_ref - soc0).numpy(),
+        q=q, demand_kw=demand, progress=progress, cycle_start=start, cycle_of=cycle_of, seeds=seeds.numpy(),
+        soc0=soc0.numpy(), soc_drop=(pt.params.supervisor.soc_ref - soc0).numpy(),
         gamma=gamma.numpy(), lam_method=agent.lam_method.numpy(), weights=agent.weights.numpy(),
         threshold=agent.threshold.numpy(),
         lam_table=table.numpy() if use_table else np.zeros((seeds.numel(), 1), dtype=np.uint8), use_table=use_table,
@@ -203,6 +217,16 @@ def _check(b: KernelBatch) -> None:
     n_runs, n_learners, _, n_actions = b.q.shape
     if b.theta.shape[1:] != (n_runs, n_learners) or b.lr.shape != b.theta.shape[:2] or b.levels_kw.shape != (n_actions,):
         raise ValueError("KernelBatch: theta, lr and levels_kw do not match the Q-tables")
+    check_cycles(b)
+
+
+def check_cycles(b: KernelBatch) -> None:
+    """Refuse cycle indices out of range: the kernels read the cycles without bounds checks."""
+    start, n_cycles = b.cycle_start, b.cycle_start.shape[0] - 1
+    if (n_cycles < 1 or start[0] != 0 or start[-1] != b.demand_kw.shape[0] or b.progress.shape[0] < start[-1]
+            or bool((np.diff(start) < 1).any()) or b.cycle_of.shape != b.lr.shape
+            or (b.cycle_of.size and not 0 <= int(b.cycle_of.min()) <= int(b.cycle_of.max()) < n_cycles)):
+        raise ValueError("KernelBatch: cycle_start and cycle_of do not describe the cycles of demand_kw")
 
 
 def run_episodes(batch, episode0: int | None = None, n_episodes: int | None = None, explore: bool = True,
@@ -247,11 +271,11 @@ def episode_results(batch: KernelBatch, sums, soc_end, reward, bad):
 
 @nb.njit(parallel=True, cache=True, nogil=True)
 def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
-    q, demand, progress, k, levels = b.q, b.demand_kw, b.progress, b.physics, b.levels_kw
+    q, k, levels = b.q, b.physics, b.levels_kw
     n_runs, n_learners, _, n_actions = q.shape
     n_actions_f = np.float64(n_actions)
     n_episodes = b.theta.shape[0]
-    n_steps = demand.shape[0]
+    stride = b.demand_kw.shape[0]  # out_bad's steps per episode: every cycle's, end to end
     for r in nb.prange(n_runs):
         props = np.empty(n_learners, dtype=np.int64)
         pq = np.empty(n_learners, dtype=np.float32)
@@ -261,6 +285,10 @@ def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
         soc0, soc_drop, gamma = b.soc0[r], b.soc_drop[r], b.gamma[r]
         h_seed = _seed_hash(b.seeds[r])
         for e in range(n_episodes):
+            c = b.cycle_of[e, r]  # this episode's cycle, as views of its steps
+            lo, hi = b.cycle_start[c], b.cycle_start[c + 1]
+            demand, progress = b.demand_kw[lo:hi], b.progress[lo:hi]
+            n_steps = hi - lo
             h_ep = _absorb(h_seed, b.episode0 + e)
             soc = soc0
             s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = s8 = 0.0  # the metric sums, in registers
@@ -287,7 +315,7 @@ def _episodes(b, explore, learn, out_sums, out_soc_end, out_reward, out_bad):
                  s8) = vehicle_step(b, k, levels, demand, progress, method, weights, threshold, table, t, h_t, props,
                                     pq, n_learners, soc, ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8)
                 if not finite:
-                    out_bad[r] = e * n_steps + t  # stop this run before the value reaches its tables
+                    out_bad[r] = e * stride + t  # stop this run before the value reaches its tables
                     break
                 for l in range(n_learners):
                     if learn:

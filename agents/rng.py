@@ -34,6 +34,7 @@ class Purpose(enum.IntEnum):
     REPLAY = 4  # replay-buffer sampling (neural learners)
     INIT = 5  # parameter initialization (neural learners)
     START = 6  # the episode's initial SoC, when training draws it (``--soc0 A,B,C`` or ``A:B``)
+    CYCLE = 7  # the episode's cycle, when training draws it: lane 0 the entry, lane 1 a generated cycle's seed
 
 
 def _signed(c: int) -> int:

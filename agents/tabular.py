@@ -158,8 +158,9 @@ class TabularLearners:
 
     @torch.no_grad()
     def learn(self, state: Tensor, executed: Tensor, reward: Tensor, next_state: Tensor, lr: Tensor, gamma: Tensor,
-              proposals: Tensor, **_) -> None:
-        """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``).
+              proposals: Tensor, *, active: Tensor | None = None, **_) -> None:
+        """One Q-learning update per run and learner (all ``[R]`` tensors except ``proposals`` ``[R, L]``); runs
+        not ``active`` (``[R]`` bool, when given) write their cells' old values back.
 
         The rows at ``state`` come from the last update when it read them as its ``next_state``; the rows at
         ``next_state`` are read once, for the target here and, with the cell just written patched in where
@@ -180,6 +181,8 @@ class TabularLearners:
         else:  # literal updates of two learners never collide (each learner has its own table)
             column = proposals.reshape(-1).to(self._idx)
             written = self._pick(block, column) + step
+        if active is not None:  # an exact select: the values are finite
+            written = _select(self._per_pair(active.to(dtype)), written, self._pick(block, column))
         # put_ (flat) is about twice as fast as index_copy_ on the CPU; no two pairs write the same cell
         self._table.put_((rows * self.n_actions + column).long(), written)
         # the written cell is also in next_block where the next state is the same: put the written value

@@ -100,8 +100,9 @@ class MetricAccumulator:
             return self.sums[METRIC_SUMS.index(name)]
         raise AttributeError(name)
 
-    def add(self, soc: Tensor, flow: PowerFlow) -> None:
-        """Book one step that started at ``soc``. Twin: :func:`step_sums_scalar` (one vehicle, in the fused kernel)."""
+    def add(self, soc: Tensor, flow: PowerFlow, active: Tensor | None = None) -> None:
+        """Book one step that started at ``soc`` (of the ``active`` vehicles only, ``[B]`` bool, when given).
+        Twin: :func:`step_sums_scalar` (one vehicle, in the fused kernel)."""
         dt = self.dt_s
         # the guard runs exactly when soc < soc_ref, so its mask counts the steps below the reference
         below = (soc < self.soc_ref).to(soc.dtype) if flow.guard_mask is None else flow.guard_mask
@@ -111,8 +112,12 @@ class MetricAccumulator:
             flow.unmet_demand_kw * dt, flow.egu_surplus_kw * dt, flow.engine_loss_kw * dt, flow.batt_loss_kw * dt,
             below, flagged,
         ))
+        if active is not None:
+            step = torch.where(active, step, 0.0)
+            self.soc_end.copy_(torch.where(active, flow.soc_next.to(self.soc_end.dtype), self.soc_end))
+        else:
+            self.soc_end.copy_(flow.soc_next)
         self.sums += step  # promoted to the sums' dtype element by element
-        self.soc_end.copy_(flow.soc_next)
 
     def _correction_MJ(self, ref: Tensor) -> Tensor:
         """The SoC gap from the end SoC up to ``ref`` priced at the EGU's best efficiency (SPEC 4): the fuel

@@ -32,6 +32,41 @@ def env_params(params: TractorParams | None = None, vehicle=None) -> TractorPara
     return ems.vehicles.load(vehicle)[0]
 
 
+def cycle_tensors(cycle: Cycle, params: TractorParams, device=None, dtype=torch.float32) -> tuple[Tensor, Tensor]:
+    """A cycle's demand (kW) and progress (the SoC reference's clock: the fraction done at the start of each step),
+    both ``[T]``, as :class:`CycleStepper` holds them."""
+    demand = cycle.demand_tensor(device=device, dtype=dtype)
+    return demand, torch.as_tensor(cycle.reference_progress(params.reward), device=device, dtype=dtype)
+
+
+class CycleStack(NamedTuple):
+    """``K`` cycles end to end, as the engines read them when the runs of a batch drive different cycles: cycle
+    ``k`` is ``demand_kw[start[k]:start[k + 1]]``, with its own progress beside it."""
+
+    demand_kw: Tensor  # [C]
+    progress: Tensor  # [C]
+    start: Tensor  # [K + 1] int64, start[0] = 0 and start[K] = C
+
+    @classmethod
+    def of(cls, pairs: list[tuple[Tensor, Tensor]]) -> "CycleStack":
+        """The stack of (demand, progress) pairs (:func:`cycle_tensors`), in order."""
+        lengths = [int(d.numel()) for d, _ in pairs]
+        start = torch.tensor([0, *lengths], dtype=torch.int64).cumsum(0)
+        return cls(torch.cat([d for d, _ in pairs]), torch.cat([p for _, p in pairs]), start)
+
+    @property
+    def steps(self) -> Tensor:
+        """``[K]`` each cycle's steps."""
+        return self.start[1:] - self.start[:-1]
+
+
+class EpisodeCycles(NamedTuple):
+    """The cycles of some episodes of a batch: a :class:`CycleStack` and the cycle each run drives in each."""
+
+    stack: CycleStack
+    of: Tensor  # [E, R] int64: index into the stack
+
+
 class Transition(NamedTuple):
     flow: PowerFlow
     reward: Tensor  # [B], dtype of the physics
@@ -49,11 +84,9 @@ class CycleStepper:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.dtype = dtype
         self.powertrain = Powertrain(params, device=self.device, dtype=dtype)
-        self.demand_kw = self.cycle.demand_tensor(device=self.device, dtype=dtype)
+        # the demand and the fraction of the cycle done at the start of each step (the SoC reference's clock), [T]
+        self.demand_kw, self.progress = cycle_tensors(self.cycle, params, device=self.device, dtype=dtype)
         self.cycle_steps = len(self.cycle)
-        # fraction of the cycle done at the start of each step (the SoC reference's clock), [T]
-        self.progress = torch.as_tensor(self.cycle.reference_progress(params.reward), device=self.device,
-                                        dtype=dtype)
         if egu_levels is None:
             levels = egu_levels_kw(n_levels, params.egu.max_power_kw, device=self.device, dtype=dtype)
         else:

@@ -40,9 +40,10 @@ def test_every_flag_sets_its_field():
     assert cfg.dqn_train_every == 2 and cfg.dqn_double is True and cfg.equivalence_s0 == 2.5
     assert cfg.dqn_bias is False and cfg.dqn_init == "zeros"
     every = {f.name for f in DECLARED}
-    # every field has a flag; soc0_draw's is --soc0 with a list or a range
-    assert every - {"soc0_draw"} == {f.name for f in DECLARED if f.metadata["cli"]}, "every field has a flag"
+    # every field has a flag; soc0_draw's is --soc0 with a list or a range, cycle_draw's --cycle repeated
+    assert every - {"soc0_draw", "cycle_draw"} == {f.name for f in DECLARED if f.metadata["cli"]}, "every field has a flag"
     assert train_config(_args("--soc0", "0.3:0.7")).soc0_draw == "0.3:0.7"
+    assert train_config(_args("--cycle", "tow1", "--cycle", "tow3")).cycle_draw == ("tow1", "tow3")
 
 
 def test_the_dqn_settings_have_one_set_of_defaults():

@@ -115,6 +115,8 @@ class CReference:
         n_runs, n_learners, n_states, n_actions = batch.q.shape
         if n_learners > MAX_LEARNERS:
             raise ValueError(f"the C reference runs at most {MAX_LEARNERS} learners")
+        if batch.cycle_start.shape[0] != 2:
+            raise ValueError("the C reference runs one cycle (a batch whose runs drew cycles has several)")
         if n_learners > 1 and not batch.use_table and (batch.lam_method == 2).any():
             raise ValueError("the C reference runs the weighted LAM only through its precomputed table")
         self.batch = batch

@@ -171,7 +171,31 @@ def parse_csv(text: str, *, source: str, name: str, dt_s: float = 1.0, vehicle: 
         values, lines = plain
     else:
         values, lines = _parse_rows(rows, header, header_line, source)
+    return _cycle_of(values, lines, columns, source=source, name=name, dt_s=dt_s, vehicle=vehicle, motor=motor,
+                     supervisor=supervisor, refuse_over_cap=refuse_over_cap)
 
+
+def from_rows(rows: np.ndarray, columns: tuple[str, ...], *, source: str, name: str, dt_s: float = 1.0,
+              vehicle: VehicleParams | TractorParams = VehicleParams(), motor: MotorParams = MotorParams(),
+              supervisor: SupervisorParams = SupervisorParams(), refuse_over_cap: bool = True) -> Cycle:
+    """A cycle from rows ``[T, len(columns)]`` in memory (a CSV file's columns, e.g. :data:`SPEED_COLUMNS`): the
+    checks and the demand of :func:`parse_csv` on the same values, a problem named by the line it would have
+    in the file. ``vehicle`` as in :func:`load`."""
+    if isinstance(vehicle, TractorParams):
+        vehicle, motor, supervisor = vehicle.vehicle, vehicle.motor, vehicle.supervisor
+    rows = np.asarray(rows, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] != len(columns) or rows.shape[0] < 2:
+        raise ValueError(f"expected rows [T >= 2, {len(columns)}], got {rows.shape}")
+    kind = _check_header(list(columns), source, 1)
+    values = {c: np.ascontiguousarray(rows[:, j]) for j, c in enumerate(columns)}
+    return _cycle_of(values, np.arange(2, rows.shape[0] + 2, dtype=np.int64), kind, source=source, name=name,
+                     dt_s=dt_s, vehicle=vehicle, motor=motor, supervisor=supervisor, refuse_over_cap=refuse_over_cap)
+
+
+def _cycle_of(values: dict, lines: np.ndarray, columns: str, *, source: str, name: str, dt_s: float,
+              vehicle: VehicleParams, motor: MotorParams, supervisor: SupervisorParams,
+              refuse_over_cap: bool) -> Cycle:
+    """The cycle of a file's parsed columns ``values`` (``lines``: each row's line in the file), checked."""
     time_s = values["time_s"]
     if abs(time_s[0]) > 1e-9:
         raise InputError(f"time must start at 0, found {time_s[0]:g}", source=source, line=int(lines[0]),

@@ -14,13 +14,13 @@ output is a pure function of the seeds below, and a test checks that the shipped
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ems.params import VehicleParams
+from ems.params import TractorParams, VehicleParams
 from ems.physics import traction_demand
 
 DATA_DIR = Path(__file__).with_name("data")
@@ -57,6 +57,35 @@ HELDOUT_RECIPES = tuple(
     for i, r in ((i, RECIPES[i % 4]) for i in range(10))
 )
 
+# Generated training cycles (``ems train --cycle generated[:RECIPE]``) [decision]: RECIPE's recipe with the seed
+# TRAINING_SEED_BASE + key, key a 32-bit draw of the counter RNG for (run seed, episode). Every shipped cycle's seed
+# (tow1..4: 111..404, held0..9: 9000 + 17 i) lies below 2**32, so a training cycle is never a shipped one.
+TRAINING_SEED_BASE = 1 << 32
+TRAINING_RECIPES = {r.name: r for r in RECIPES}
+
+
+def training_recipe(recipe: str, key: int) -> CycleRecipe:
+    """The recipe of one generated training cycle: ``recipe``'s (tow1..tow4) with seed ``TRAINING_SEED_BASE + key``
+    (``key`` in [0, 2**32))."""
+    if recipe not in TRAINING_RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; expected one of {', '.join(TRAINING_RECIPES)}")
+    if not 0 <= key < TRAINING_SEED_BASE:
+        raise ValueError(f"a generated cycle's key is a 32-bit value, got {key!r}")
+    seed = TRAINING_SEED_BASE + int(key)
+    return replace(TRAINING_RECIPES[recipe], name=f"generated:{recipe}#{key}", seed=seed,
+                   description=f"generated training cycle: {recipe}'s recipe, seed {seed}")
+
+
+def training_cycle(recipe: str, key: int, params: TractorParams = TractorParams()):
+    """The generated training cycle ``key`` of ``recipe`` (:func:`training_recipe`): drawn as the shipped cycles
+    are (the tractor's chassis), then loaded through the run's vehicle ``params`` as a shipped cycle's file is
+    (:func:`ems.cycles.from_rows`: the same values, checks and demand as its CSV, without the text)."""
+    from ems.cycles import SPEED_COLUMNS, from_rows
+
+    r = training_recipe(recipe, key)
+    return from_rows(generate(r), SPEED_COLUMNS, source=f"generated:{recipe} (seed {r.seed})", name=r.name,
+                     vehicle=params)
+
 
 class _Trace:
     def __init__(self, vehicle: VehicleParams):
@@ -88,7 +117,8 @@ class _Trace:
                 v_next = max(v - decel_mps2, 0.0)
             else:
                 wobble = 0.9 * wobble + rng.normal(0.0, 0.02)
-                target = min(cruise_mps * (1.0 + float(np.clip(wobble, -0.08, 0.08))), MAX_SPEED_MPS)
+                # np.clip's value, without its cost on a scalar (a third of the generator's time)
+                target = min(cruise_mps * (1.0 + min(max(wobble, -0.08), 0.08)), MAX_SPEED_MPS)
                 v_mid = max(v + 0.5 * accel_mps2, 0.5)
                 aero = 0.5 * veh.air_density_kg_per_m3 * veh.drag_coefficient * veh.frontal_area_m2 * v_mid**2
                 a_cap = (ACCEL_POWER_CAP_KW * 1000.0 / v_mid - resist - aero) / mass

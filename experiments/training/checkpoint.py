@@ -30,11 +30,14 @@ def file_sha256(path: str | Path) -> str:
 
 
 def input_digests(configs, files=()) -> dict[str, dict]:
-    """``{path: {"what", "sha256"}}`` of a training's input files: each configuration's cycle when it is a
-    file, and ``files`` (``(what, path)`` pairs: the ``--config`` or study file). A resume compares them."""
+    """``{path: {"what", "sha256"}}`` of a training's input files: each configuration's cycles that are files (the
+    evaluation cycle and every drawn one), and ``files`` (``(what, path)`` pairs: the ``--config`` or study file).
+    A resume compares them."""
     from ems.cycles import available
+    from experiments.training.fields import generated_recipe
 
-    named = [("cycle file", c.cycle) for c in configs if c.cycle not in available()] + list(files)
+    cycles = [p for c in configs for p in (c.cycle, *c.cycle_draw) if generated_recipe(p) is None]
+    named = [("cycle file", p) for p in cycles if p not in available()] + list(files)
     return {str(p): {"what": what, "sha256": file_sha256(p)} for what, p in dict.fromkeys(named)
             if p and Path(p).is_file()}
 

@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING
 
 from agents.dqn_settings import DQNSettings
 from ems.errors import InputError
-from experiments.training.fields import (PROBABILITY, SOC0_DRAW, OneOf, Range, at_least, check_field, setting,
-                                         split_soc0)
+from experiments.training.fields import (CYCLE_DRAW, GENERATED, PROBABILITY, SOC0_DRAW, OneOf, Range, at_least,
+                                         check_field, setting, split_cycles, split_soc0)
 
 if TYPE_CHECKING:
     from agents.schedules import ScheduleSpec
@@ -34,7 +34,7 @@ DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
 # schedule existed)
 REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
-LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw", "vehicle")
+LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw", "vehicle", "cycle_draw")
 LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
                 "(a DQN exploring by that schedule; dqn explores by exd)")
 
@@ -69,7 +69,16 @@ class TrainConfig:
     # --- learning and exploration ---
     episodes: int = setting(125, "learning episodes, one pass through the cycle each [paper: 125]",
                             section="learning", check=at_least(1), batch=True)
-    cycle: str = setting("tow1", "training cycle: a built-in name or a CSV path", section="learning", batch=True)
+    cycle: str = setting("tow1", "training cycle: a built-in name or a CSV path; repeated, each training episode of "
+                         "each run draws one of them (uniformly, from the run's seed and the episode); generated or "
+                         "generated:RECIPE (RECIPE tow1..tow4) is a fresh cycle of that recipe (ems.cycles.generate) "
+                         "every episode. The greedy evaluation, the thermostat's comparison and the policy's "
+                         "`cycle` are the first one's (generated:RECIPE: the shipped RECIPE); cycle_draw lists them "
+                         "all", section="learning", batch=True)
+    cycle_draw: tuple[str, ...] = setting((), "the training episodes' cycles, each a name, a path or "
+                                          "generated:RECIPE (empty: cycle every episode); `--cycle` repeated or "
+                                          "generated sets it", section="learning", check=CYCLE_DRAW, batch=True,
+                                          cli=False, flag="--cycle")
     vehicle: str = setting("tractor", "vehicle: a shipped name (tractor, car) or a vehicle file's path "
                            "(docs/vehicles.md); the cycle's demand comes from its chassis", section="learning",
                            batch=True)
@@ -258,7 +267,10 @@ class TrainConfig:
         if not self.has_dqn:  # keep tabular configurations (and their files and tables) free of unused fields
             d = {k: v for k, v in d.items() if not k.startswith("dqn_")}
         defaults = {f.name: f.default for f in fields(self)}
-        return {k: v for k, v in d.items() if k not in LATER_FIELDS or v != defaults[k]}
+        out = {k: v for k, v in d.items() if k not in LATER_FIELDS or v != defaults[k]}
+        if "cycle_draw" in out:
+            out["cycle_draw"] = list(out["cycle_draw"])
+        return out
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> "TrainConfig":
@@ -274,7 +286,17 @@ class TrainConfig:
                 data["soc0"], data["soc0_draw"] = split_soc0(text)
             except ValueError as exc:
                 raise InputError(str(exc), source=source, field="soc0") from None
-        for key in ("learners", "weights", "dqn_hidden"):
+        cycle = data.get("cycle")
+        if isinstance(cycle, list) or cycle == GENERATED or (isinstance(cycle, str) and cycle.startswith(GENERATED + ":")):
+            # a study file's cycle = ["tow1", "tow3"] (each episode draws one) or "generated[:RECIPE]"
+            if "cycle_draw" in data:
+                raise InputError("give a list or a generated cycle in cycle alone: it sets cycle_draw",
+                                 source=source, field="cycle_draw")
+            try:
+                data["cycle"], data["cycle_draw"] = split_cycles(tuple(cycle) if isinstance(cycle, list) else cycle)
+            except ValueError as exc:
+                raise InputError(str(exc), source=source, field="cycle") from None
+        for key in ("learners", "weights", "dqn_hidden", "cycle_draw"):
             value = data.get(key)
             if isinstance(value, str) and key == "learners":
                 value = [value]

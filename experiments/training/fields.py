@@ -113,6 +113,60 @@ class Soc0Draw:
 
 SOC0_DRAW = Soc0Draw()
 
+GENERATED = "generated"
+# the recipes of ems.cycles.generate.TRAINING_RECIPES, named here without importing it (it loads torch; the
+# command line's errors must not wait for it); a test keeps the two equal
+GENERATED_RECIPES = ("tow1", "tow2", "tow3", "tow4")
+
+
+def cycle_entry(text: str) -> str:
+    """One ``--cycle`` entry: a name or path as given, ``generated`` spelt ``generated:tow1`` (``generated:RECIPE``
+    kept); ValueError for an unknown recipe."""
+    if not isinstance(text, str):
+        raise ValueError(f"expected a cycle name, a CSV path or generated[:RECIPE], got {text!r}")
+    if text != GENERATED and not text.startswith(GENERATED + ":"):
+        return text
+    recipe = text[len(GENERATED) + 1:] if text != GENERATED else GENERATED_RECIPES[0]
+    if recipe not in GENERATED_RECIPES:
+        raise ValueError(f"expected generated or generated:RECIPE with RECIPE one of {', '.join(GENERATED_RECIPES)}, "
+                         f"got {text!r}")
+    return f"{GENERATED}:{recipe}"
+
+
+def generated_recipe(entry: str) -> str | None:
+    """The recipe of a normalized ``generated:RECIPE`` entry (:func:`cycle_entry`), else ``None``."""
+    return entry[len(GENERATED) + 1:] if entry.startswith(GENERATED + ":") else None
+
+
+def split_cycles(entries) -> tuple[str, tuple[str, ...]]:
+    """``(cycle, cycle_draw)`` of the ``--cycle`` entries: one named cycle draws nothing; several, or a generated
+    one, draw per episode, and the greedy evaluation runs on the first entry (for ``generated:RECIPE``: the shipped
+    cycle RECIPE)."""
+    entries = tuple(cycle_entry(e) for e in ((entries,) if isinstance(entries, str) else entries))
+    if not entries:
+        raise ValueError("expected at least one cycle")
+    if len(entries) == 1 and generated_recipe(entries[0]) is None:
+        return entries[0], ()
+    return generated_recipe(entries[0]) or entries[0], entries
+
+
+class CycleDraw:
+    def __call__(self, v) -> str | None:
+        if v == ():
+            return None
+        try:
+            normal = tuple(cycle_entry(e) for e in v)
+        except ValueError as exc:
+            return str(exc)
+        if normal != tuple(v):
+            return f"expected generated:RECIPE for a generated cycle, got {list(v)!r}"
+        if len(v) == 1 and generated_recipe(v[0]) is None:
+            return f"a draw needs two or more cycles or a generated one, got {list(v)!r}"
+        return None
+
+
+CYCLE_DRAW = CycleDraw()
+
 
 # --- kinds, from the annotation ------------------------------------------------------------------------------
 def kind_of(f: Field) -> str:
@@ -194,6 +248,8 @@ def add_arguments(parser: argparse.ArgumentParser, declared: tuple[Field, ...], 
             kwargs.update(type=_number(int, "a whole number"))
         elif kind == "float" and f.name == "soc0":  # 0.5, a list 0.3,0.5,0.7 or a range 0.3:0.7
             kwargs.update(type=_soc0_flag)
+        elif f.name == "cycle":  # repeatable: each training episode draws one (split by split_cycles)
+            kwargs.update(type=_cycle_flag, action="append", metavar="CYCLE")
         elif kind in ("float", "float_or_none"):
             kwargs.update(type=_number(float, "a number"))
         elif kind == "ints":
@@ -214,6 +270,14 @@ def _soc0_flag(text: str):
     return values[0] if kind == "one" else text.strip()
 
 
+def _cycle_flag(text: str) -> str:
+    """``--cycle``: a name, a path or ``generated[:RECIPE]`` (normalized by :func:`cycle_entry`)."""
+    try:
+        return cycle_entry(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def given(args: argparse.Namespace, declared: tuple[Field, ...]) -> dict:
     """The declared fields the user gave on the command line (lists as tuples)."""
     out = {}
@@ -223,4 +287,6 @@ def given(args: argparse.Namespace, declared: tuple[Field, ...]) -> dict:
             out[f.name] = tuple(v) if isinstance(v, list) else v
     if isinstance(out.get("soc0"), str):  # --soc0 A,B,C or A:B
         out["soc0"], out["soc0_draw"] = split_soc0(out["soc0"])
+    if "cycle" in out:  # --cycle given once or more: it replaces a --config file's cycles, draw included
+        out["cycle"], out["cycle_draw"] = split_cycles(out["cycle"])
     return out

@@ -29,6 +29,7 @@ from envs.core import CycleStepper
 from envs.spaces import StateGrid, egu_levels_kw
 from experiments.training.batch import RunBatch
 from experiments.training.config import DTYPES, ENGINES, TrainConfig
+from experiments.training.cycle_draws import Course, CycleDraws
 from experiments.training.results import EPISODE_KEYS
 
 log = logging.getLogger("ems.train")
@@ -69,6 +70,14 @@ class Trainer:
         self.stepper = CycleStepper(cfg.cycle, self.params, n_levels=cfg.n_levels, device=self.device,
                                     dtype=self.dtype)
         self.grid = state_grid(cfg, self.params)
+        # the cycles training episodes draw (cycle_draw), and a training episode's own while it trains (None: the
+        # stepper's cycle, which the greedy evaluation drives)
+        self.cycles = CycleDraws(cfg.cycle_draw, self.params, self.device, self.dtype) if cfg.cycle_draw else None
+        self.episode_cycles = None
+        if self.cycles is not None and cfg.has_dqn and len(set(self.cycles.steps.values())) > 1:
+            raise InputError("DQN learners need drawn cycles of one length (a batch's runs fill their replay memories "
+                             f"step for step); got {', '.join(f'{k} {v}' for k, v in self.cycles.steps.items())} "
+                             "steps", field="--cycle")
         self.engine = self._choose_engine(engine)
         groups = self._learner_groups(batch)
         # the one stacked table of an all-tabular ensemble (the fused kernel and policy files use it)
@@ -141,14 +150,15 @@ class Trainer:
             ok, why = dqn_fused.supported(stretches, cfg.dqn_settings())
         return ok, why
 
-    def kernel_batch(self, episode0: int, n_episodes: int = 1):
+    def kernel_batch(self, episode0: int, n_episodes: int = 1, cycles=None):
         """The fused kernel's inputs (:class:`agents.fused.KernelBatch`) for ``n_episodes`` episodes from 1-based
-        ``episode0``, sharing this trainer's Q-tables."""
+        ``episode0``, sharing this trainer's Q-tables, on the stepper's cycle or on ``cycles``
+        (:class:`envs.core.EpisodeCycles`)."""
         from agents import fused
 
         b = self.batch
         return fused.kernel_batch(self.agent, self.stepper, self.grid, b.seeds, b.soc0, b.gamma, b.lr_schedule, episode0,
-                                  n_episodes)
+                                  n_episodes, cycles)
 
     def _metrics_of(self, sums: torch.Tensor, soc_end: torch.Tensor):
         """Whole-cycle metrics from the fused kernel's ``[R, 9]`` sums and end SoCs (the same formulas as the loop)."""
@@ -165,12 +175,13 @@ class Trainer:
         return out
 
     def run_episode(self, episode: int, explore: bool = True, learn: bool = True) -> dict[str, torch.Tensor]:
-        """One pass through the cycle for every run; ``episode`` is 1-based (it keys schedules and draws)."""
+        """One pass through the cycle for every run (a training episode's drawn cycles while it trains: runs whose
+        cycle ends first wait, unchanged); ``episode`` is 1-based (it keys schedules and draws)."""
         b = self.batch
         stepper, grid, agent = self.stepper, self.grid, self.agent
-        demand = stepper.demand_kw
-        n_steps = stepper.cycle_steps
         n_runs = self.n_runs
+        course = Course(stepper, self.episode_cycles, n_runs)
+        n_steps = course.steps
         soc = b.soc0.clone()
         seeds = b.seeds
         lr = b.lr_schedule(episode).to(self.dtype)
@@ -179,14 +190,13 @@ class Trainer:
         reward_sum = torch.zeros(n_runs, dtype=torch.float64, device=self.device)
         # the SoC reference (priced reward, deviation feature) and the time fraction (time bins) of each step
         with_ref = stepper.priced or grid.needs_reference
-        progress = stepper.progress
 
-        def observe(t: int, p_dem, soc_now) -> tuple[AgentState, torch.Tensor | None]:
-            ref = stepper.powertrain.soc_reference(b.soc0, progress[t]) if with_ref else None
-            return AgentState(grid.index(p_dem, soc_now, ref, progress[t]), p_dem, soc_now, ref, progress[t]), ref
+        def observe(t: int, soc_now) -> tuple[AgentState, torch.Tensor | None]:
+            p_dem, progress = course.at(t)
+            ref = stepper.powertrain.soc_reference(b.soc0, progress) if with_ref else None
+            return AgentState(grid.index(p_dem, soc_now, ref, progress), p_dem, soc_now, ref, progress), ref
 
-        p_dem = demand[0].expand(n_runs)
-        state, ref = observe(0, p_dem, soc)
+        state, ref = observe(0, soc)
         theta = agent.theta(episode).to(self.device) if explore else None
         watch = FiniteWatch(("soc", "reward"), n_runs, self.device)
         block = max(1, min(n_steps, (1 << 18) // max(1, n_runs * (2 * agent.n_learners + 1))))
@@ -198,11 +208,14 @@ class Trainer:
             p_dem = state.power_demand_kw
             flow, reward, executed = stepper.transition(soc, p_dem, action, ref if stepper.priced else None)
             soc_next = flow.soc_next
-            p_next = demand[(t + 1) % n_steps].expand(n_runs)
-            next_state, next_ref = observe((t + 1) % n_steps, p_next, soc_next)
+            active = course.active(t)  # None, or the runs whose cycle has not ended
+            if active is not None:
+                soc_next, reward = torch.where(active, soc_next, soc), torch.where(active, reward, 0.0)
+            next_state, next_ref = observe(t + 1, soc_next)
             if learn:
-                agent.learn(state, executed, reward, next_state, lr, gamma, proposals, episode=episode, step=t)
-            acc.add(soc, flow)
+                agent.learn(state, executed, reward, next_state, lr, gamma, proposals, episode=episode, step=t,
+                            active=active)
+            acc.add(soc, flow, active)
             watch.observe(t, soc_next, reward)
             reward_sum += reward
             soc, state, ref = soc_next, next_state, next_ref
@@ -215,12 +228,15 @@ class Trainer:
     def train_episode(self) -> dict[str, torch.Tensor]:
         episode = self.episodes_done + 1
         evaluation_soc0 = self.batch.soc0
-        # every engine reads the runs' initial SoC from the batch: the episode's draw while it trains
+        # every engine reads the runs' initial SoC from the batch and their cycles from the trainer: the episode's
+        # draws while it trains
         self.batch.soc0 = self.batch.start_soc(episode)
+        self.episode_cycles = self.cycles.episodes(self.batch.seeds, episode) if self.cycles is not None else None
         try:
             return self._train_episode(episode)
         finally:
             self.batch.soc0 = evaluation_soc0
+            self.episode_cycles = None
 
     def _train_episode(self, episode: int) -> dict[str, torch.Tensor]:
         if self.engine == "fused":
@@ -231,7 +247,7 @@ class Trainer:
 
                 sums, soc_end, reward = dqn_fused.run_episodes(self, episode)
             else:
-                sums, soc_end, reward = fused.run_episodes(self.kernel_batch(episode))
+                sums, soc_end, reward = fused.run_episodes(self.kernel_batch(episode, cycles=self.episode_cycles))
             metrics = self._metrics_from_sums(sums[0], soc_end[0], reward[0])
         else:
             metrics = self.run_episode(episode)
