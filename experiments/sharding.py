@@ -32,6 +32,7 @@ from ems.errors import InputError, NumericalError
 from experiments.study import ConfigResult, Study, batch_groups
 from experiments.training import (EPISODE_KEYS, RunBatch, TensorBoardLog, TrainConfig, Trainer, TrainResult,
                                   environment_info, learner_weights, save_ensemble_policy, save_tabular_policy)
+from experiments.training.fields import generated_recipe
 from experiments.training.io import atomic_write_json, atomic_write_torch
 
 SHARD_FORMAT = "ems-study-shard-v1"
@@ -68,14 +69,16 @@ class Shard:
         return f"batch{self.group}_runs{self.positions[0]}-{self.positions[-1]}_{digest.hexdigest()[:10]}"
 
     def spec(self) -> dict:
-        """Plain data a worker needs to train the shard anywhere: configurations, seeds, and the texts of a custom
-        cycle file and of a custom vehicle file."""
-        cycle = self.configs[0].cycle
-        cycle_csv = None
-        if cycle not in ems.cycles.available():
+        """Plain data a worker needs to train the shard anywhere: configurations, seeds, and the texts of its custom
+        cycle files (the evaluation cycle's and every drawn one's) and of a custom vehicle file."""
+        cycle_files = {}
+        c = self.configs[0]
+        for cycle in dict.fromkeys((c.cycle, *c.cycle_draw)):
+            if cycle in ems.cycles.available() or generated_recipe(cycle) is not None:
+                continue
             # a worker on another machine has no copy of a custom cycle file: ship its text
             try:
-                cycle_csv = Path(cycle).read_text(encoding="utf-8")
+                cycle_files[cycle] = Path(cycle).read_text(encoding="utf-8")
             except (OSError, UnicodeDecodeError) as exc:
                 raise InputError(f"cannot read the cycle file ({exc.__class__.__name__})", source=cycle) from None
         vehicle, vehicle_toml = self.configs[0].vehicle, None
@@ -85,7 +88,7 @@ class Shard:
             except (OSError, UnicodeDecodeError) as exc:
                 raise InputError(f"cannot read the vehicle file ({exc.__class__.__name__})", source=vehicle) from None
         return {"key": self.key, "configs": [c.to_dict() for c in self.configs], "seeds": list(self.seeds),
-                "positions": list(self.positions), "cycle_csv": cycle_csv, "vehicle_toml": vehicle_toml}
+                "positions": list(self.positions), "cycle_files": cycle_files, "vehicle_toml": vehicle_toml}
 
 
 def study_groups(study: Study) -> list[tuple[list[int], list[TrainConfig], list[int]]]:
@@ -123,10 +126,14 @@ def train_shard(spec: dict, engine: str = "auto", device: str = "cpu", on_episod
     seeds = list(spec["seeds"])
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="ems-shard-") as tmp:
-        if spec.get("cycle_csv") is not None:
-            local = Path(tmp) / Path(configs[0].cycle).name
-            local.write_text(spec["cycle_csv"], encoding="utf-8")
-            configs = [replace(c, cycle=str(local)) for c in configs]
+        local = {}  # each shipped cycle file, written under its own name
+        for i, (cycle, text) in enumerate((spec.get("cycle_files") or {}).items()):
+            local[cycle] = Path(tmp) / "cycles" / str(i) / Path(cycle).name
+            local[cycle].parent.mkdir(parents=True)
+            local[cycle].write_text(text, encoding="utf-8")
+        if local:
+            configs = [replace(c, cycle=str(local.get(c.cycle, c.cycle)),
+                               cycle_draw=tuple(str(local.get(p, p)) for p in c.cycle_draw)) for c in configs]
         if spec.get("vehicle_toml") is not None:  # the same bytes, so the same content hash
             local = Path(tmp) / "vehicle" / Path(configs[0].vehicle).name
             local.parent.mkdir()
