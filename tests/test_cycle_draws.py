@@ -111,15 +111,15 @@ def test_dqn_learners_refuse_drawn_cycles_of_different_lengths(capsys, cycles):
     one_error_line(capsys, "--cycle", "one length")
 
 
-@pytest.mark.parametrize("engine", ["fused", "general"])
-def test_two_chunks_with_a_checkpoint_between_equal_one(cycles, engine):
+@pytest.mark.parametrize("engine, generated", [("fused", False), ("general", False), ("fused", True)])
+def test_two_chunks_with_a_checkpoint_between_equal_one(cycles, engine, generated):
     a, b, _ = cycles
-    cfg = TrainConfig(learners=("sbd", "exd"), episodes=4, cycle=a, cycle_draw=(b, a))
+    cfg = TrainConfig(learners=("sbd", "exd"), episodes=4, cycle=a,
+                      cycle_draw=("generated:tow1", b) if generated else (b, a))
     whole = _trained(cfg, [0, 1, 2], engine)
     first = _trained(cfg, [0, 1, 2], engine, episodes=2)
     state = first.checkpoint_state()
     resumed = Trainer(RunBatch.build([cfg] * 3, [0, 1, 2]), engine=engine)
-    resumed.inputs = first.inputs = {}
     resumed.load_checkpoint_state(state, "checkpoint")
     for _ in range(2):
         resumed.train_episode()
