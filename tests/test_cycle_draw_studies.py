@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from conftest import write_cycle_slice
 
-from experiments.sharding import plan_shards, train_shard
-from experiments.study import load_study, run_study
+from experiments.sweeps.sharding import plan_shards, train_shard
+from experiments.sweeps.study import load_study, run_study
 from experiments.training import RunBatch, TrainConfig, Trainer
 
 

@@ -163,7 +163,7 @@ def test_config_and_study_files_take_a_list_of_cycles(tmp_path, cycles):
                        ({"cycle": a, "cycle_draw": [a]}, "cycle_draw"), ({"cycle": []}, "cycle")):
         with pytest.raises(Exception, match=field):
             TrainConfig.from_dict(bad, source="study.toml")
-    from experiments.study import batch_groups, study_from_dict
+    from experiments.sweeps.study import batch_groups, study_from_dict
 
     study = study_from_dict({"study": {"seeds": 2}, "base": {"episodes": 2, "cycle": [a, b]},
                              "grid": {"learners": [["sbd", "exd"]], "mu": [0.5, 0.9]}}, "s.toml")

@@ -178,7 +178,7 @@ def test_a_start_that_a_coarse_grid_calls_infeasible_is_refused_not_replayed():
     fine = dp.solve(drain, soc_step=1e-4)
     fine.require_feasible(0.2, "drain")
     assert fine.replay([0.2])["end_soc"][0] >= fine.soc_min
-    from experiments.controller_specs import resolve_controller
+    from experiments.cli.controller_specs import resolve_controller
 
     with pytest.raises(InputError, match="finer grid"):
         resolve_controller("dp:0.00025", drain, torch.tensor([0.2], dtype=torch.float64))
