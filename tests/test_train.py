@@ -21,15 +21,23 @@ def short_cycle(tmp_path_factory):
     return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 600)
 
 
+@pytest.fixture(scope="module")
+def five_minutes(tmp_path_factory):
+    """The first half of ``short_cycle``: enough for per-step checks in the general pipeline, whose cost is per step
+    (some 10 ms whatever the batch), where ten minutes add steps of the same kind (demand left unmet on the
+    peaks, the SoC falling from 0.5 towards 0.44; neither slice reaches the SoC guard)."""
+    return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 300)
+
+
 def _train_json(capsys, *args):
     assert main(["train", "--json", "--no-tensorboard", *args]) == 0
     return json.loads(capsys.readouterr().out)
 
 
 @pytest.mark.parametrize("backend", ["fused", "general"])
-def test_a_run_is_the_same_alone_or_inside_a_batch(capsys, tmp_path, short_cycle, backend):
+def test_a_run_is_the_same_alone_or_inside_a_batch(capsys, tmp_path, five_minutes, backend):
     common = ["--learner", "sbd", "--learner", "exd", "--lam", "weighted", "--mu", "0.9", "--episodes", "3",
-              "--cycle", short_cycle, "--engine", backend]
+              "--cycle", five_minutes, "--engine", backend]
     alone = _train_json(capsys, *common, "--seed", "3", "--runs", "1", "--out", str(tmp_path / "a"))
     batch = _train_json(capsys, *common, "--seed", "0", "--runs", "8", "--out", str(tmp_path / "b"))
     assert alone["runs"][0]["seed"] == batch["runs"][3]["seed"] == 3
@@ -50,27 +58,29 @@ def test_same_seed_twice_gives_identical_runs(short_cycle):
         assert torch.equal(a.history[k], b.history[k])
 
 
-@pytest.mark.parametrize("lam", ["maximum", "random", "weighted"])
-def test_fused_path_equals_general_pipeline(short_cycle, lam):
-    cfgs = [TrainConfig(learners=("sbd", "exd"), lam=lam, mu=mu, episodes=3, cycle=short_cycle, update=update)
-            for mu in (0.2, 0.9) for update in ("executed", "literal")]
-    seeds = [0, 1, 2, 3]
-    results = {}
-    for backend in ("fused", "general"):
-        from experiments.training import RunBatch
-        from experiments.training import Trainer
+def test_fused_path_equals_general_pipeline(short_cycle):
+    """Every LAM method at two proportions mu, four seeds each, as the runs of one batch (the method and mu are
+    per run: each run draws its own stream, so it makes the steps it would make alone), once per update rule
+    (the rule is batch-wide)."""
+    from experiments.training import RunBatch
+    from experiments.training import Trainer
 
-        runs = []
-        for cfg in cfgs:  # the update rule is batch-wide, so one batch per config
-            tr = Trainer(RunBatch.build([cfg] * 4, seeds), engine=backend)
-            hist = [tr.train_episode() for _ in range(3)]
-            runs.append((tr.learners.q.clone(), hist))
-        results[backend] = runs
-    for (qf, hf), (qg, hg) in zip(results["fused"], results["general"]):
-        assert torch.equal(qf, qg)
+    seeds = [0, 1, 2, 3]
+    for update in ("executed", "literal"):
+        cfgs = [TrainConfig(learners=("sbd", "exd"), lam=lam, mu=mu, episodes=3, cycle=short_cycle, update=update)
+                for lam in ("maximum", "random", "weighted") for mu in (0.2, 0.9) for _ in seeds]
+        runs = {}
+        for backend in ("fused", "general"):
+            tr = Trainer(RunBatch.build(cfgs, seeds * 6), engine=backend)
+            assert tr.agent.lam_table is not None  # two learners: the weighted runs look their snaps up
+            runs[backend] = tr, [tr.train_episode() for _ in range(3)]
+        (tf, hf), (tg, hg) = runs["fused"], runs["general"]
+        assert torch.equal(tf.learners.q, tg.learners.q), update
         for ef, eg in zip(hf, hg):
             for k in ef:
-                assert torch.equal(ef[k], eg[k]), k
+                assert torch.equal(ef[k], eg[k]), (update, k)
+        # the batch mixes what it claims: seed 0 ends apart under each method, and mu moves only the weighted one
+        assert len({float(x) for x in hf[-1]["oec_MJ"][0::4]}) == 4, update
 
 
 MANY_LEARNERS = [  # (learners, levels, LAM, weights, update, whether the weighted lookup table is built)
@@ -88,7 +98,7 @@ MANY_LEARNERS = [  # (learners, levels, LAM, weights, update, whether the weight
 @pytest.mark.parametrize("learners, n_levels, lam, weights, update, table", MANY_LEARNERS,
                          ids=lambda v: "+".join(v) if isinstance(v, tuple) and isinstance(v[0], str) else None)
 def test_fused_path_equals_general_pipeline_for_more_learners_and_without_the_weighted_table(
-        short_cycle, monkeypatch, learners, n_levels, lam, weights, update, table):
+        five_minutes, monkeypatch, learners, n_levels, lam, weights, update, table):
     """3 and 4 learners, 5-21 levels, every LAM method, and the weighted method computed per step (the lookup table
     not built) as well as looked up; the greedy evaluation too (its general path never uses the table)."""
     import agents.lam
@@ -98,7 +108,7 @@ def test_fused_path_equals_general_pipeline_for_more_learners_and_without_the_we
     if lam == "weighted" and not table:
         monkeypatch.setattr(agents.lam, "MAX_TABLE_ENTRIES", 0)  # as if the table were too large to build
     cfg = TrainConfig(learners=learners, lam=lam, mu=0.7, weights=weights, n_levels=n_levels, episodes=3,
-                      cycle=short_cycle, update=update)
+                      cycle=five_minutes, update=update)
     seeds = [0, 1, 2, 5]
     runs = {}
     for engine in ("fused", "general"):
