@@ -31,16 +31,18 @@ def policies(tmp_path_factory):
 def test_a_policy_acts_after_its_training_cycle_is_gone_and_reads_no_path_inside(policies, tmp_path, capsys,
                                                                               monkeypatch, kind):
     src = policies / kind / "policy.pt"
-    assert main(["simulate", "--json", "--cycle", "tow2", "--controller", f"policy:{src}@1"]) == 0
+    # another part of tow1 than the training slice (a whole named cycle, 80 minutes of tow2, costs a minute here)
+    other = write_cycle_slice(tmp_path, 300, start=600, name="other.csv")
+    assert main(["simulate", "--json", "--cycle", other, "--controller", f"policy:{src}@1"]) == 0
     before = json.loads(capsys.readouterr().out)
     assert before["oec_MJ"] > 0
     loaded = []
     real_load = ems.cycles.load
     monkeypatch.setattr(ems.cycles, "load", lambda name, *a, **k: loaded.append(str(name)) or real_load(name, *a, **k))
     hostile = edited_copy(src, tmp_path / "p.pt", lambda s: [c.update(cycle="/etc/passwd") for c in s["configs"]])
-    assert main(["simulate", "--json", "--cycle", "tow2", "--controller", f"policy:{hostile}@1"]) == 0
+    assert main(["simulate", "--json", "--cycle", other, "--controller", f"policy:{hostile}@1"]) == 0
     assert json.loads(capsys.readouterr().out)["oec_MJ"] == before["oec_MJ"]
-    assert loaded == ["tow2"]  # the --cycle, never the path inside the file
+    assert loaded == [other]  # the --cycle, never the path inside the file
 
 
 def test_a_policy_records_its_vehicle(policies):
