@@ -37,6 +37,13 @@ def cycle(tmp_path_factory):
     return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 240)
 
 
+@pytest.fixture(scope="module")
+def one_minute(tmp_path_factory):
+    """The first minute of ``cycle``: an update every 4 steps once 10 are in the replay (a dozen or more an
+    episode), for checks of what an episode sets (its learning rate), not of what a long replay holds."""
+    return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 60)
+
+
 def _trainer(config, seeds, cycle, engine):
     return Trainer(RunBatch.build([replace(config, cycle=cycle)] * len(seeds), seeds), engine=engine)
 
@@ -72,13 +79,13 @@ def test_fused_dqn_follows_the_general_pipeline(name, cycle):
 
 
 @pytest.mark.parametrize("engine", ["general", "fused"])
-def test_linear_learning_rate_reaches_its_end_and_changes_the_training(engine, cycle):
+def test_linear_learning_rate_reaches_its_end_and_changes_the_training(engine, one_minute):
     """Under ``dqn_lr_schedule=linear`` the optimizers hold ``lr_at(episode)``: the first episode's rate, then
     ``dqn_lr_end`` at the last; the weights differ from a constant rate's from the second episode on."""
     decay = replace(BASE, episodes=3, dqn_lr=1e-2, dqn_lr_schedule="linear", dqn_lr_end=1e-4)
     trainers = {}
     for name, config in (("constant", replace(decay, dqn_lr_schedule="constant")), ("linear", decay)):
-        tr = _trainer(config, [3], cycle, engine)
+        tr = _trainer(config, [3], one_minute, engine)
         group = _dqn_groups(tr)[0]
         rates = []
         for _ in range(3):
