@@ -25,6 +25,13 @@ def short_cycle(tmp_path_factory):
     return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 300)
 
 
+@pytest.fixture(scope="module")
+def two_minutes(tmp_path_factory):
+    """The first two minutes of ``short_cycle``, for the general pipeline (its cost is per step): two episodes of
+    it replay 240 steps and make some 50 gradient steps per run after the first 10-20."""
+    return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 120)
+
+
 def _state(index):
     zeros = torch.zeros(index.shape)
     return AgentState(index, zeros, zeros)
@@ -68,8 +75,8 @@ def _dqn_config(cycle, **kw):
     return TrainConfig(**base)
 
 
-def test_a_dqn_run_is_the_same_alone_or_inside_a_batch(short_cycle):
-    cfg = _dqn_config(short_cycle)
+def test_a_dqn_run_is_the_same_alone_or_inside_a_batch(two_minutes):
+    cfg = _dqn_config(two_minutes)
     alone = Trainer(RunBatch.build([cfg], [5]), engine="general")
     batch = Trainer(RunBatch.build([cfg] * 3, [4, 5, 6]), engine="general")
     ha = [alone.train_episode() for _ in range(2)]
@@ -165,13 +172,13 @@ def test_dqn_checkpoint_resume_continues_identically(tmp_path, short_cycle):
 
 
 @pytest.mark.parametrize("engine", ["general", "fused"])
-def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(short_cycle, tmp_path, engine):
+def test_study_shards_of_dqn_runs_write_the_policy_a_local_batch_writes(two_minutes, tmp_path, engine):
     # Ray shards merge back into one batch folder: for DQN and mixed ensembles, a policy.pt of the learners'
     # weights equal to the local batch's (runs own their streams, so a shard's runs match the batch's)
     from agents.policy import safe_load
     from experiments import sharding
 
-    cfg = TrainConfig(learners=("exd", "dqn"), episodes=2, cycle=short_cycle, dqn_hidden=(8,), dqn_learning_starts=10,
+    cfg = TrainConfig(learners=("exd", "dqn"), episodes=2, cycle=two_minutes, dqn_hidden=(8,), dqn_learning_starts=10,
                       dqn_batch=4, dqn_buffer=200)
     seeds = [0, 1, 2]
     train([cfg] * 3, seeds, tmp_path / "local", progress=False, tensorboard=False, engine=engine)
