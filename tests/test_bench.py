@@ -13,7 +13,10 @@ from experiments.cli import main
 from experiments.training import RunBatch, Trainer, TrainConfig
 
 
-def test_bench_json_has_every_path_and_figure(capsys):
+def test_bench_json_has_every_path_and_figure(capsys, monkeypatch):
+    # 200 env steps per run and timed DQN episode, not 1000: the DQN figures are timed at 1, 32 and 256 runs
+    # whatever --runs says, and at 1000 steps they took two thirds of this test
+    monkeypatch.setattr(bench, "DQN_STEPS", 200)
     assert main(["bench", "--json", "--runs", "1", "2", "--repeats", "1", "--no-weight-study"]) == 0
     res = json.loads(capsys.readouterr().out)
     rates = res["env_steps_per_s"]

@@ -35,11 +35,14 @@ def test_fused_kernel_equals_general_pipeline_under_every_reward_mode(short_spee
 
 @pytest.fixture(scope="module")
 def short_speed_cycle(tmp_path_factory):
-    """Seven minutes of tow1 as a speed-based cycle (so that the distance reference has a speed trace)."""
+    """Three and a half minutes of tow1 as a speed-based cycle (so that the distance reference has a speed trace:
+    it moves three quarters of the time, 1 km in all). The general pipeline's cost is per step, and these modes
+    change what every step computes, not what happens late in a cycle: the time bins and both references are
+    fractions of the cycle, whatever its length."""
     from importlib import resources
 
     lines = resources.files("ems.cycles").joinpath("data", "tow1.csv").read_text().splitlines()
-    header, rows = lines[0], lines[1 + 1600:1 + 2020]
+    header, rows = lines[0], lines[1 + 1600:1 + 1810]
     out = [header] + [",".join([str(t)] + r.split(",")[1:]) for t, r in enumerate(rows)]
     path = tmp_path_factory.mktemp("cycles") / "speed.csv"
     path.write_text("\n".join(out) + "\n")
