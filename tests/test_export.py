@@ -47,12 +47,13 @@ def folder(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def tabular_pt(folder):
-    """Two runs of exd + sbd with the random LAM, trained on five busy minutes of tow1 (by the general engine,
-    which gives the fused kernel's numbers without waiting for the kernel to compile)."""
+    """Two runs of exd + sbd with the random LAM, trained on five busy minutes of tow1 (by the fused kernel, which
+    ``make test`` compiles ahead and which gives the general engine's tables bit for bit, tests/test_train.py:
+    15 episodes of the general engine took half a minute)."""
     cycle = write_cycle_slice(folder, 300)
     assert main(["train", "--learner", "exd", "--learner", "sbd", "--lam", "random", "--episodes", "15", "--runs",
                  "2", "--cycle", cycle, "--out", str(folder / "tab"), "--no-tensorboard", "--quiet",
-                 "--engine", "general"]) == 0
+                 "--engine", "fused"]) == 0
     return folder / "tab" / "policy.pt"
 
 
