@@ -22,8 +22,10 @@ install: $(STAMP)
 reproduce: $(STAMP)
 	$(BIN)/ems reproduce --out runs/reproduce
 
+# pytest-xdist workers, given whole test files (a module's trained fixtures are made once); 0: in one process
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 cycles: $(STAMP)
 	$(BIN)/python -m ems.cycles.generate

@@ -1,8 +1,19 @@
 import os
 from pathlib import Path
 
-import pytest
-import torch
+# Read once, when torch and Numba load, so set before they are imported (a user's own choice is kept):
+# OpenMP threads that sleep instead of spinning at the end of each parallel region, as the ems command sets them
+# (experiments/__init__.py); torch loads here first, before experiments could.
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+# Under pytest-xdist (`make test`: -n 2) the workers already share out the cores: one thread each, so that no
+# worker's torch or Numba threads wait at a barrier for a thread descheduled in favour of another worker. The
+# variables reach the commands the tests start in subprocesses, and Ray's nodes, too.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
