@@ -16,6 +16,13 @@ def short_cycle(tmp_path_factory):
     return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 300)
 
 
+@pytest.fixture(scope="module")
+def two_minutes(tmp_path_factory):
+    """The first two minutes of ``short_cycle``, for the slow engines (the general pipeline's and the DQN's cost is
+    per step): a start is drawn per episode, and one drawn wrong shows in the episode's end SoC at any length."""
+    return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 120)
+
+
 def _train_json(capsys, *args):
     assert main(["train", "--json", "--no-tensorboard", *args]) == 0
     return json.loads(capsys.readouterr().out)
@@ -45,8 +52,8 @@ def test_a_single_start_draws_nothing_and_old_configurations_are_unchanged():
 
 
 @pytest.mark.parametrize("engine", ["fused", "general"])
-def test_a_drawn_start_run_is_the_same_alone_or_inside_a_batch(capsys, tmp_path, short_cycle, engine):
-    common = ["--learner", "exd", "--episodes", "4", "--cycle", short_cycle, "--engine", engine, "--soc0",
+def test_a_drawn_start_run_is_the_same_alone_or_inside_a_batch(capsys, tmp_path, two_minutes, engine):
+    common = ["--learner", "exd", "--episodes", "4", "--cycle", two_minutes, "--engine", engine, "--soc0",
               "0.3,0.5,0.7"]
     alone = _train_json(capsys, *common, "--seed", "2", "--runs", "1", "--out", str(tmp_path / "a"))
     batch = _train_json(capsys, *common, "--seed", "0", "--runs", "4", "--out", str(tmp_path / "b"))
@@ -71,8 +78,8 @@ def test_fused_and_general_engines_train_the_same_over_drawn_starts(short_cycle)
     assert len(torch.unique(hf["oec_MJ"][:, 0])) == cfg.episodes
 
 
-def test_the_dqn_kernel_follows_the_drawn_starts(short_cycle):
-    cfg = TrainConfig(learners=("dqn",), episodes=3, cycle=short_cycle, soc0_draw="0.3,0.7", soc0=0.5,
+def test_the_dqn_kernel_follows_the_drawn_starts(two_minutes):
+    cfg = TrainConfig(learners=("dqn",), episodes=3, cycle=two_minutes, soc0_draw="0.3,0.7", soc0=0.5,
                       dqn_hidden=(8,), dqn_learning_starts=10, dqn_buffer=200)
     out = {}
     for engine in ("fused", "general"):
