@@ -23,9 +23,9 @@ def short_cycle(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def five_minutes(tmp_path_factory):
-    """The first half of ``short_cycle``: enough for per-step checks in the general pipeline, whose cost is per step
-    (some 10 ms whatever the batch), where ten minutes add steps of the same kind (demand left unmet on the
-    peaks, the SoC falling from 0.5 towards 0.44; neither slice reaches the SoC guard)."""
+    """The first half of ``short_cycle``, for step-by-step checks of the general pipeline, whose cost is per step
+    whatever the batch: the second five minutes add steps of the same kind (demand left unmet on the peaks, the
+    SoC falling from 0.5 to 0.44 over the first half, to 0.39 over both; neither reaches the SoC guard)."""
     return write_cycle_slice(tmp_path_factory.mktemp("cycles"), 300)
 
 
