@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from agents.learner_kinds import LearnerKind
+
 DQN_INPUTS = ("features", "one_hot")
 DQN_EXTRA_INPUTS = ("deviation", "progress")
 
@@ -42,7 +44,7 @@ def network_input(state, input_kind: str, n_states: int, soc_range, demand_scale
 class FrozenTabular:
     """``q [R, l, S, A]``: ``l`` greedy tabular learners of ``R`` runs."""
 
-    kind = "tabular"
+    kind = LearnerKind.TABULAR
 
     def __init__(self, q: Tensor):
         self.q = q
@@ -74,7 +76,7 @@ class FrozenDQN:
         reward_scale: the networks learn ``Q * reward_scale``; :meth:`q_values` are unscaled.
     """
 
-    kind = "dqn"
+    kind = LearnerKind.DQN
 
     def __init__(self, members: list[list[tuple[Tensor, Tensor | None]]], *, input: str, n_states: int,
                  demand_scale_kw: float, soc_range: tuple[float, float], extra_inputs: tuple[str, ...],

@@ -19,6 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from agents.learner_kinds import LearnerKind
 from agents.schedules import BatchedSchedule
 
 UPDATES = ("executed", "literal")
@@ -45,7 +46,7 @@ class TabularLearners:
             ``[R, L, S, A]`` view in either layout.
     """
 
-    kind = "tabular"
+    kind = LearnerKind.TABULAR
 
     def __init__(self, schedule: BatchedSchedule, n_states: int, n_actions: int, *, lane_offset: int = 0,
                  update: str = "executed", layout: str = "run", device=None, dtype=torch.float32):

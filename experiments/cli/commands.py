@@ -181,7 +181,8 @@ def cmd_cycles(args) -> int:
 def train_config(args):
     """The configuration of ``ems train``: the ``--config`` file's fields, then the flags given (each field
     declared once in :mod:`experiments.training.config`, its flag generated from the declaration)."""
-    from experiments.training.config import DECLARED, TrainConfig, learner_kind
+    from agents.learner_kinds import LearnerKind, parse_learners
+    from experiments.training.config import DECLARED, TrainConfig
     from experiments.training.fields import flag_of, given
 
     fields = {}
@@ -196,8 +197,9 @@ def train_config(args):
     if len(learners) == 1 and ("lam" in flags or "mu" in flags):
         raise InputError("--lam and --mu combine two or more learners; give a second --learner", field="--lam")
     declared = {f.name: f for f in DECLARED}
+    specs = parse_learners(n for n in learners if isinstance(n, str))  # anything else: TrainConfig says why below
     for name in flags:
-        if name.startswith("dqn_") and "dqn" not in map(learner_kind, learners):
+        if name.startswith("dqn_") and all(spec.kind is not LearnerKind.DQN for spec in specs):
             raise InputError("applies to DQN learners only; add --learner dqn", field=flag_of(declared[name]))
     fields.update(flags)
     try:

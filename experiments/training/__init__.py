@@ -22,7 +22,7 @@ line's parser does, for ``ems train``'s flags) loads neither torch nor the learn
 _LAZY = {
     "RunBatch": "batch",
     **dict.fromkeys(("CHECKPOINT_FORMAT", "RNG_SCHEME", "save_checkpoint"), "checkpoint"),
-    **dict.fromkeys(("BATCH_KEYS", "DTYPES", "ENGINES", "MAX_SEED", "TrainConfig", "config_labels", "learner_kind"),
+    **dict.fromkeys(("BATCH_KEYS", "DTYPES", "ENGINES", "MAX_SEED", "TrainConfig", "config_labels"),
                     "config"),
     "train": "loop",
     **dict.fromkeys(("learner_weights", "load_policy_file", "save_ensemble_policy", "save_policy",
@@ -35,7 +35,7 @@ _LAZY = {
 
 __all__ = ["BATCH_KEYS", "CHECKPOINT_FORMAT", "DTYPES", "ENGINES", "EPISODE_KEYS", "MAX_SEED", "RNG_SCHEME",
            "RUN_MARKER", "RunBatch", "RunLock", "TensorBoardLog", "TrainConfig", "TrainResult", "Trainer",
-           "config_labels", "dump_json", "environment_info", "frozen_trainer", "learner_kind", "learner_weights",
+           "config_labels", "dump_json", "environment_info", "frozen_trainer", "learner_weights",
            "load_policy_file", "save_ensemble_policy",
            "save_checkpoint", "save_policy", "save_tabular_policy", "state_grid", "summary_lines", "tabular_policy",
            "tractor_params", "train"]

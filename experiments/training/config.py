@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import TYPE_CHECKING
 
 from agents.dqn_settings import DQNSettings
+from agents.learner_kinds import Learner, LearnerKind, parse_learners
 from ems.errors import InputError
 from experiments.training.fields import (CYCLE_DRAW, GENERATED, PROBABILITY, SOC0_DRAW, OneOf, Range, at_least,
                                          check_field, setting, split_cycles, split_soc0)
@@ -40,18 +41,6 @@ LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant
                 "(a DQN exploring by that schedule; dqn explores by exd)")
 
 
-def learner_kind(name: str) -> str:
-    """``dqn`` for a DQN learner name (``dqn`` or ``dqn:SCHEDULE``), ``tabular`` otherwise."""
-    return "dqn" if name == "dqn" or name.startswith("dqn:") else "tabular"
-
-
-def learner_schedule(name: str) -> str:
-    """The exploration schedule of a learner name: ``dqn`` explores with exd, ``dqn:sbd`` with sbd, ..."""
-    if learner_kind(name) != "dqn":
-        return name
-    return name[len("dqn:"):] if name.startswith("dqn:") else "exd"
-
-
 def _unused_at_defaults(cls):
     """Puts ``cls``'s generated ``__init__`` behind one step: the settings a configuration does not use (every
     ``dqn_*`` one of a configuration without a DQN learner, ``dqn_lr_end`` under the constant DQN learning rate) are
@@ -65,7 +54,7 @@ def _unused_at_defaults(cls):
     def __init__(self, **given):
         learners = given.get("learners", default["learners"])
         names = learners if isinstance(learners, tuple) else ()
-        if not any(isinstance(n, str) and learner_kind(n) == "dqn" for n in names):
+        if not any(isinstance(n, str) and Learner.parse(n).kind is LearnerKind.DQN for n in names):
             given = {k: v for k, v in given.items() if not k.startswith("dqn_")}
         if given.get("dqn_lr_schedule", default["dqn_lr_schedule"]) == "constant":
             given.pop("dqn_lr_end", None)
@@ -207,13 +196,18 @@ class TrainConfig:
     def learners_count(self) -> int:
         return len(self.learners)
 
+    @functools.cached_property
+    def learner_specs(self) -> tuple[Learner, ...]:
+        """``learners`` parsed, once (the names stay the field's value, as they are written on disk)."""
+        return parse_learners(self.learners)
+
     @property
-    def learner_kinds(self) -> tuple[str, ...]:
-        return tuple(learner_kind(n) for n in self.learners)
+    def learner_kinds(self) -> tuple[LearnerKind, ...]:
+        return tuple(spec.kind for spec in self.learner_specs)
 
     @property
     def has_dqn(self) -> bool:
-        return "dqn" in self.learner_kinds
+        return LearnerKind.DQN in self.learner_kinds
 
     def schedule_specs(self) -> list[ScheduleSpec]:
         from agents.schedules import ScheduleSpec
@@ -221,8 +215,8 @@ class TrainConfig:
         extra = dict(alpha1=self.alpha1, step_factor=self.sbd_factor, step_episodes=self.sbd_episodes,
                      reciprocal_decay=self.rbd_decay)
         out = []
-        for name in self.learners:
-            spec = ScheduleSpec.parse(learner_schedule(name))
+        for learner in self.learner_specs:
+            spec = ScheduleSpec.parse(learner.schedule)
             out.append(spec if spec.kind == "constant" else replace(spec, **extra))
         return out
 
@@ -342,7 +336,7 @@ def _check_learners(names: tuple[str, ...]) -> str | None:
         return "at least one learner is needed"
     for name in names:
         try:
-            ScheduleSpec.parse(learner_schedule(name))
+            ScheduleSpec.parse(Learner.parse(name).schedule)
         except InputError as exc:
             why = "unknown learner" if exc.message.startswith("unknown schedule") else exc.message
             return f"{name!r}: {why}; expected exd, sbd, rbd, constant:EPS, dqn or dqn:SCHEDULE"

@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 from agents.dqn_settings import dqn_extra_inputs
+from agents.learner_kinds import LearnerKind, stretches
 from agents.policy_data import policy_state
 from experiments.training.batch import RunBatch
 from experiments.training.config import DTYPES
@@ -34,17 +35,6 @@ def learner_weights(trainer) -> dict:
     replay memories and optimizer moments stay in the checkpoint."""
     return {k: {kk: vv.detach().cpu().clone() for kk, vv in v.items() if "/rb/" not in kk and "/opt/" not in kk}
             for k, v in trainer.agent.state_dict().items()}
-
-
-def _stretches(kinds: tuple[str, ...]) -> list[tuple[str, int]]:
-    """``(kind, learners)`` of each group: one per stretch of learners of one kind, as the trainer builds them."""
-    out: list[tuple[str, int]] = []
-    for k in kinds:
-        if out and out[-1][0] == k:
-            out[-1] = (k, out[-1][1] + 1)
-        else:
-            out.append((k, 1))
-    return out
 
 
 def _dqn_group(state: dict, batch: RunBatch, n_learners: int) -> dict:
@@ -73,9 +63,10 @@ def policy_file_state(batch: RunBatch, weights: dict) -> dict:
     dtype = DTYPES[cfg.dtype]
     params = tractor_params(cfg)
     groups = []
-    for i, (kind, n) in enumerate(_stretches(cfg.learner_kinds)):
+    for i, (kind, start, stop) in enumerate(stretches(cfg.learner_kinds)):
         state = weights[f"group{i}"]
-        groups.append({"kind": "tabular", "q": state["q"]} if kind == "tabular" else _dqn_group(state, batch, n))
+        groups.append({"kind": "tabular", "q": state["q"]} if kind is LearnerKind.TABULAR
+                      else _dqn_group(state, batch, stop - start))
     levels = egu_levels_kw(cfg.n_levels, params.egu.max_power_kw, dtype=dtype)
     return policy_state(levels, state_grid(cfg), batch.lam_method, batch.weights.to(dtype), batch.threshold,
                         batch.seeds, groups, cfg.learners, [c.to_dict() for c in batch.configs], params,

@@ -8,7 +8,8 @@ multiple of its default, so the refusal points at what the user changed.
 
 from __future__ import annotations
 
-from experiments.training.config import TrainConfig, learner_kind
+from agents.learner_kinds import LearnerKind
+from experiments.training.config import TrainConfig
 from ems.resources import Need, require
 
 PER_RUN_BYTES = 500  # [decision] the Python side of one run (its seed, schedule rows, tensors): a floor
@@ -28,8 +29,8 @@ def training_needs(config: TrainConfig, runs: int, *, runs_flag: str = "--runs",
     """The large arrays of ``runs`` runs of ``config`` (one batch)."""
     item = 8 if config.dtype == "float64" else 4
     states = config.power_bins * config.soc_bins * config.time_bins
-    kinds = [learner_kind(n) for n in config.learners]
-    n_tab, n_dqn = kinds.count("tabular"), kinds.count("dqn")
+    kinds = config.learner_kinds
+    n_tab, n_dqn = kinds.count(LearnerKind.TABULAR), kinds.count(LearnerKind.DQN)
     needs = [Need("the per-run settings", runs * PER_RUN_BYTES, f"{runs_flag} {runs}")]
     if n_tab:
         needs.append(Need("the Q-tables", float(runs) * n_tab * states * config.n_levels * item,

@@ -18,6 +18,7 @@ from dataclasses import replace
 import torch
 
 from agents.ensemble import AgentState, EnsembleAgent
+from agents.learner_kinds import LearnerKind, stretches
 from agents.policy import EnsembleController, TabularEnsemblePolicy
 from agents.tabular import TabularLearners
 from ems.errors import InputError, NumericalError
@@ -98,14 +99,10 @@ class Trainer:
     def _learner_groups(self, batch: RunBatch) -> list:
         """One group per stretch of learners of one kind: tabular learners share a table, DQN learners a loss."""
         cfg = batch.base
-        kinds = cfg.learner_kinds
-        groups, start = [], 0
-        while start < len(kinds):
-            stop = start
-            while stop < len(kinds) and kinds[stop] == kinds[start]:
-                stop += 1
+        groups = []
+        for kind, start, stop in stretches(cfg.learner_kinds):
             schedule = batch.schedule.select(start, stop)
-            if kinds[start] == "tabular":
+            if kind is LearnerKind.TABULAR:
                 # the fused kernel walks one run at a time, the general pipeline one step of all runs
                 layout = "run" if self.engine == "fused" else "state"
                 groups.append(TabularLearners(schedule, self.grid.n_states, self.stepper.n_actions, lane_offset=start,
@@ -120,7 +117,6 @@ class Trainer:
                                           extra_inputs=dqn_extra_inputs(self.grid),
                                           deviation_range=self.grid.deviation_range, episodes=cfg.episodes,
                                           device=self.device))
-            start = stop
         return groups
 
     def _choose_engine(self, engine: str) -> str:
@@ -142,12 +138,11 @@ class Trainer:
 
         cfg = self.batch.base
         kinds = cfg.learner_kinds
-        ok, why = fused.supported(self.device, self.dtype, [k for k in kinds if k == "tabular"])
-        if ok and "dqn" in kinds:
+        ok, why = fused.supported(self.device, self.dtype, [k for k in kinds if k is LearnerKind.TABULAR])
+        if ok and LearnerKind.DQN in kinds:
             from agents import dqn_fused
 
-            stretches = [k for i, k in enumerate(kinds) if i == 0 or kinds[i - 1] != k]
-            ok, why = dqn_fused.supported(stretches, cfg.dqn_settings())
+            ok, why = dqn_fused.supported([kind for kind, _, _ in stretches(kinds)], cfg.dqn_settings())
         return ok, why
 
     def kernel_batch(self, episode0: int, n_episodes: int = 1, cycles=None):
