@@ -2,7 +2,7 @@
 shortfall as E7 charges it (``experiments.paper.e7``), mean and 95 % CI over seeds.
 
 Run: ``.venv/bin/python benchmarks/dqn_frozen.py [--episodes 30] [--seeds 25] [--soc0 0.5] [--hidden 64 64]
-[--constant-lr] [--soc-ref linear] [--s0 2.85] [--k 5] [--json]`` (about 2 minutes on 2 cores: training in the
+[--constant-lr] [--soc-reference linear] [--s0 2.85] [--k 5] [--json]`` (about 2 minutes on 2 cores: training in the
 fused DQN kernel, the frozen passes through ``ems.simulate``). The configuration is E7's priced DQN: E7's best
 tabular set-up (``PRICED_TABULAR``: the priced reward, gamma 0, the SoC seen as its deviation from the target, a
 continuous input for the DQN) with a DQN learner whose learning rate falls from 1e-3 to 1e-4 (``DQN_LEARNING``;
@@ -37,7 +37,7 @@ def main() -> None:
     parser.add_argument("--soc0", type=float, default=0.5)
     parser.add_argument("--dp-step", type=float, default=1e-4, help="DP's SoC grid step")
     parser.add_argument("--hidden", type=int, nargs="*", default=None, help="hidden widths (default: 64 64)")
-    parser.add_argument("--soc-ref", choices=SOC_REFERENCES, default=None,
+    parser.add_argument("--soc-reference", choices=SOC_REFERENCES, default=None,
                         help="the reward's SoC reference (default: PRICED_TABULAR's)")
     parser.add_argument("--s0", type=float, default=None,
                         help="the reward's base factor, kJ of fuel per kJ of battery energy (default: PRICED_TABULAR's)")
@@ -51,8 +51,8 @@ def main() -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     config = replace(TrainConfig(episodes=args.episodes, cycle=LEARN_CYCLE, soc0=args.soc0), **PRICED_TABULAR,
                      learners=("dqn",), **({} if args.constant_lr else DQN_LEARNING))
-    if args.soc_ref is not None:
-        config = replace(config, soc_ref=args.soc_ref)
+    if args.soc_reference is not None:
+        config = replace(config, soc_reference=args.soc_reference)
     if args.s0 is not None:
         config = replace(config, equivalence_s0=args.s0)
     if args.k is not None:

@@ -114,3 +114,14 @@ def test_unused_settings_are_stored_at_their_defaults_and_the_config_is_never_mu
         TrainConfig(("sbd",))  # keywords only: a 40-field configuration is never built by position
     with pytest.raises(AttributeError):
         tabular.dqn_lr = 0.5  # frozen
+
+
+def test_the_priced_targets_shape_is_soc_reference_and_files_naming_it_soc_ref_still_load():
+    """One name per idea: ``soc_ref`` is the SoC guard's threshold (``SupervisorParams.soc_ref``); the shape of
+    the priced reward's target is ``soc_reference`` from the flag to ``RewardParams``. Files written before the
+    rename (config.json of old run folders, study files) still load, to the same configuration."""
+    new = TrainConfig(reward="equivalent-fuel", soc_reference="distance")
+    assert TrainConfig.from_dict({"reward": "equivalent-fuel", "soc_ref": "distance"}) == new
+    assert new.to_dict()["soc_reference"] == "distance" and "soc_ref" not in new.to_dict()
+    assert not hasattr(new, "soc_ref")
+    assert train_config(_args("--reward", "equivalent-fuel", "--soc-reference", "distance")) == new

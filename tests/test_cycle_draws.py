@@ -65,7 +65,7 @@ def test_a_run_over_drawn_cycles_is_the_same_alone_or_inside_a_batch(capsys, tmp
 
 @pytest.mark.parametrize("setup", [dict(learners=("sbd", "exd")), dict(learners=("exd",), update="literal"),
                                    dict(learners=("exd",), reward="equivalent-fuel", gamma=0.0, time_bins=3,
-                                        soc_feature="deviation", soc_ref="distance")], ids=["ensemble", "literal",
+                                        soc_feature="deviation", soc_reference="distance")], ids=["ensemble", "literal",
                                                                                              "priced"])
 def test_fused_and_general_engines_train_the_same_over_drawn_cycles(cycles, setup):
     a, b, c = cycles

@@ -28,7 +28,7 @@ def test_the_energy_clock_counts_the_demand_delivered_before_each_step(demand_cy
 def test_fused_and_general_engines_agree_under_the_energy_reference(tmp_path):
     path = write_cycle_slice(tmp_path, 300)
     cfg = TrainConfig(learners=("exd",), episodes=3, cycle=path, reward="equivalent-fuel", gamma=0.0,
-                      soc_ref="energy", soc_feature="deviation")
+                      soc_reference="energy", soc_feature="deviation")
     out = {}
     for engine in ("fused", "general"):
         tr = Trainer(RunBatch.build([cfg] * 2, [0, 1]), engine=engine)

@@ -7,8 +7,8 @@ from experiments.training import RunBatch, TrainConfig, Trainer
 
 PRICED = [
     dict(reward="equivalent-fuel"),
-    dict(reward="equivalent-fuel", soc_ref="constant", equivalence_k=8.0),
-    dict(reward="equivalent-fuel", soc_ref="distance", soc_feature="deviation", time_bins=3, gamma=0.0),
+    dict(reward="equivalent-fuel", soc_reference="constant", equivalence_k=8.0),
+    dict(reward="equivalent-fuel", soc_reference="distance", soc_feature="deviation", time_bins=3, gamma=0.0),
     dict(reward="paper", soc_feature="deviation", time_bins=2),
 ]
 

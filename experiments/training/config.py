@@ -35,7 +35,7 @@ DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # fields beyond the paper's set-up: left out of to_dict() at their defaults, so that the paper's configurations,
 # their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
 # schedule existed)
-REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_ref", "soc_feature", "deviation_range", "time_bins")
+REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_reference", "soc_feature", "deviation_range", "time_bins")
 LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw", "vehicle", "cycle_draw")
 LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
                 "(a DQN exploring by that schedule; dqn explores by exd)")
@@ -142,10 +142,10 @@ class TrainConfig:
                                     section="reward", check=Range(0.0), flag="--s0", batch=True)
     equivalence_k: float = setting(5.0, "equivalent-fuel: SoC feedback gain k (per unit of SoC)", section="reward",
                                    flag="--k", batch=True)
-    soc_ref: str = setting("linear", "SoC_target(t): linear (SoC0 to SoC_ref with time), distance (with distance "
-                           "where the cycle has speed), energy (with the demand energy delivered over the shift's "
-                           "expected demand) or constant (SoC_ref)", section="reward",
-                           check=OneOf("linear", "distance", "constant", "energy"), batch=True)
+    soc_reference: str = setting("linear", "SoC_target(t): linear (SoC0 to SoC_ref with time), distance (with "
+                                 "distance where the cycle has speed), energy (with the demand energy delivered "
+                                 "over the shift's expected demand) or constant (SoC_ref)", section="reward",
+                                 check=OneOf("linear", "distance", "constant", "energy"), batch=True)
     # --- numerics ---
     dtype: str = setting("float32", "float dtype of the physics and the Q-tables", section="numerics",
                          check=OneOf(*DTYPE_NAMES), batch=True)
@@ -285,11 +285,13 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict, source: str = "config") -> "TrainConfig":
         known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
+        unknown = sorted(set(data) - known - {"soc_ref"})
         if unknown:
             raise InputError(f"unknown key; expected one of {', '.join(sorted(known))}", source=source,
                              field=unknown[0])
         data = dict(data)
+        if "soc_ref" in data:  # the name of soc_reference in files written before 2026-12-18 (one name per idea:
+            data.setdefault("soc_reference", data.pop("soc_ref"))  # soc_ref is the SoC guard's threshold)
         if isinstance(data.get("soc0"), (str, list)):  # a study file's soc0 = "0.3,0.5,0.7", "0.3:0.7" or a list
             text = ",".join(map(str, data["soc0"])) if isinstance(data["soc0"], list) else data["soc0"]
             try:
