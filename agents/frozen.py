@@ -22,7 +22,9 @@ def network_input(state, input_kind: str, n_states: int, soc_range, demand_scale
                   deviation_range: float) -> Tensor:
     """A DQN's input ``[R, in]`` at an :class:`~agents.ensemble.AgentState`: the state's one-hot index, or the
     demand and SoC scaled to about [0, 1] and the ``extra_inputs`` (``deviation``: SoC minus its reference over
-    ``deviation_range``; ``progress``: the fraction of the cycle done). The live learners and frozen policies share it."""
+    ``deviation_range``; ``progress``: the fraction of the cycle done). The live learners and frozen policies share it.
+    Copies: the DQN kernel's ``agents.dqn_kernel._features`` and the ONNX graph of
+    ``experiments.export.policy.dqn_onnx``."""
     if input_kind == "one_hot":
         return nn.functional.one_hot(state.index, n_states).to(torch.float32)
     lo, hi = soc_range

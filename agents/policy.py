@@ -234,12 +234,12 @@ class SingleVehiclePolicy:
         :meth:`StateGrid.index` and the exported C header's ``ems_bin`` put them: the level is then the one the
         policy chose for that bin (the vehicle's SoC guard, downstream, still forces full power below its
         reference)."""
-        # StateGrid.index of the paper's grid in float32 scalars (a twin: tests/test_twins.py checks it); calling
+        # StateGrid.index of the paper's grid in float32 scalars (a copy: tests/test_copies.py checks it); calling
         # envs.spaces.state_index_scalar instead gives the same states at three to four times the latency
         state = self._bin(power_demand_kw, self._p) * self._soc_bins + self._bin(soc, self._s)
         if not self._random:
             return self._table[state]
-        y = (rng.hash_int(self._seed, GREEDY_EPISODE, step, rng.Purpose.LAM, 0) >> 8) * (1.0 / 16777216.0)
+        y = float(rng.uniform_scalar(rng.hash_int(self._seed, GREEDY_EPISODE, step, rng.Purpose.LAM, 0)))
         props = self._greedy[state]
         if len(props) == 2:
             return props[0] if y >= self._threshold else props[1]

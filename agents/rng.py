@@ -5,10 +5,13 @@ CPU or GPU, and a resumed run continues exactly where it stopped. The hash is Ch
 ``lowbias32`` applied in a chain. Tensors carry the 32-bit values as ``int32`` bit patterns: int32
 products and sums wrap modulo 2**32 on every backend (two's complement), and logical right shifts are an
 arithmetic shift plus a mask. That is about six times cheaper than emulating the arithmetic in int64.
-:func:`as_uint32` turns patterns into the plain values (int64) and :func:`hash_int` is the same hash in
-Python ints, the reference the tests check the tensors against. The ``*_scalar`` functions are the same
+:func:`as_uint32` turns patterns into the plain values (int64). The ``*_scalar`` functions are the same
 hash on one value held in a NumPy ``uint64``, in plain Python that Numba compiles: the fused kernel's twin
 (``agents.fused`` compiles them; ``tests/test_twins.py`` checks them against the tensor versions).
+:func:`hash_int` is the chain in plain Python ints, several times faster than the ``uint64`` twins for
+one key (the single-vehicle policy's per-step draw). It, the exported C header's hash and the C reference's
+(``benchmarks/c_reference/tabular_step.c``) are copies, each named in its original's docstring and
+checked against it in ``tests/test_copies.py``.
 """
 
 from __future__ import annotations
@@ -63,7 +66,8 @@ def as_uint32(h: Tensor) -> Tensor:
 
 
 def mix32(x: Tensor) -> Tensor:
-    """lowbias32 finalizer on int32 bit patterns, in place on ``x`` (which it returns). Twin: :func:`mix32_scalar`."""
+    """lowbias32 finalizer on int32 bit patterns, in place on ``x`` (which it returns). Twin: :func:`mix32_scalar`.
+    Copies: :func:`_mix32_int`, ``ems_mix32`` of the exported C header, ``mix32`` of ``tabular_step.c``."""
     for shift, mult in ((16, _C1_S), (15, _C2_S), (16, None)):
         t = x >> shift
         x.bitwise_xor_(t.bitwise_and_((1 << (32 - shift)) - 1))  # a logical shift: arithmetic, then a mask
@@ -73,19 +77,22 @@ def mix32(x: Tensor) -> Tensor:
 
 
 def _absorb(h: Tensor, value) -> Tensor:
-    """The next link of the chain: ``mix32((h ^ value) + golden)``. Twin: :func:`absorb_scalar`."""
+    """The next link of the chain: ``mix32((h ^ value) + golden)``. Twin: :func:`absorb_scalar`. Copy: ``absorb``
+    of ``tabular_step.c``."""
     if isinstance(value, int):
         return mix32((h ^ _signed(value)).add_(_GOLDEN_S))
     return mix32((h ^ as_pattern(value, h.device)).add_(_GOLDEN_S))
 
 
 def seed_hash(seed: Tensor) -> Tensor:
-    """First link of the chain, from the run seeds (any integer tensor). Twin: :func:`seed_hash_scalar`."""
+    """First link of the chain, from the run seeds (any integer tensor). Twin: :func:`seed_hash_scalar`. Copy:
+    ``seed_hash`` of ``tabular_step.c``."""
     return mix32(as_pattern(seed).add(_GOLDEN_S))
 
 
 def hash_keys(seed: Tensor, episode, step, purpose: int, lane=0) -> Tensor:
-    """32-bit hash (int32 pattern) of the key; all arguments broadcast (``seed`` is an integer tensor)."""
+    """32-bit hash (int32 pattern) of the key; all arguments broadcast (``seed`` is an integer tensor).
+    Copy: :func:`hash_int` (plain Python ints)."""
     h = seed_hash(seed)
     for v in (episode, step, int(purpose), lane):
         h = _absorb(h, v)
@@ -94,7 +101,7 @@ def hash_keys(seed: Tensor, episode, step, purpose: int, lane=0) -> Tensor:
 
 def to_uniform(h: Tensor, dtype=torch.float32) -> Tensor:
     """Hashes to uniform draws in [0, 1) with 24 bits of resolution (exact in float32 and float64).
-    Twin: :func:`uniform_scalar`."""
+    Twin: :func:`uniform_scalar`. Copy: ``uniform`` of ``tabular_step.c``."""
     return ((h >> 8) & 0xFFFFFF).to(dtype) * (1.0 / 16777216.0)
 
 
@@ -108,6 +115,7 @@ def to_index(h: Tensor, n: int, dtype=torch.int64) -> Tensor:
     CPU and is several times slower. CUDA (and inductor off the CPU) divides by a scalar as a multiply by
     its reciprocal, which can put an exact multiple of ``n`` just below the integer; the remainder is then
     ``n`` and one subtraction corrects it, so every device gives the same integers. Twin: :func:`index_scalar`.
+    Copy: ``draw_index`` of ``tabular_step.c`` (``h % n`` in uint32_t).
     """
     if n > 1 << 20:
         return (as_uint32(h) % n).to(dtype)
@@ -119,7 +127,8 @@ def to_index(h: Tensor, n: int, dtype=torch.int64) -> Tensor:
 
 
 def uniform(seed: Tensor, episode, step, purpose: int, lane=0, dtype=torch.float32) -> Tensor:
-    """Uniform draws in [0, 1) keyed by (seed, episode, step, purpose, lane)."""
+    """Uniform draws in [0, 1) keyed by (seed, episode, step, purpose, lane). Copy: ``ems_lam_y`` of the exported
+    C header (the random LAM's ``Y``, episode ``GREEDY_EPISODE``, lane 0)."""
     return to_uniform(hash_keys(seed, episode, step, purpose, lane), dtype)
 
 
@@ -198,6 +207,7 @@ def index_scalar(h, n_f):
 
 
 def _mix32_int(x: int) -> int:
+    """:func:`mix32` of the low 32 bits of a Python int, as the plain value."""
     x &= MASK32
     x ^= x >> 16
     x = (x * _C1) & MASK32
@@ -207,7 +217,8 @@ def _mix32_int(x: int) -> int:
 
 
 def hash_int(seed: int, episode: int, step: int, purpose: int, lane: int = 0) -> int:
-    """:func:`hash_keys` for one key in plain Python ints (the plain value, not the pattern)."""
+    """:func:`hash_keys` for one key in plain Python ints (the plain value, not the pattern): a copy of the chain,
+    kept for the single-vehicle policy's latency (``tests/test_copies.py`` checks it)."""
     h = _mix32_int(seed + _GOLDEN)
     for v in (episode, step, int(purpose), lane):
         h = _mix32_int(((h ^ (v & MASK32)) + _GOLDEN))

@@ -37,8 +37,8 @@ class StateGrid:
     [decision]). With ``soc_feature="deviation"`` the SoC axis bins the deviation from the reward's SoC
     reference over ``[-deviation_range, +deviation_range]`` instead (the priced reward's own signal).
 
-    Twins of :meth:`index`: :func:`state_index_scalar` with :meth:`scalar_constants` (the fused kernel's index), and
-    for the paper's grid ``agents.policy.SingleVehiclePolicy.action`` (plain Python for real-time decisions).
+    Twin of :meth:`index`: :func:`state_index_scalar` with :meth:`scalar_constants` (the fused kernel's index). Its
+    copies are listed in its docstring and checked in ``tests/test_copies.py``.
     """
 
     power_bins: int = 20
@@ -84,7 +84,10 @@ class StateGrid:
     def index(self, power_demand_kw: Tensor, soc: Tensor, soc_reference: Tensor | None = None,
               progress: Tensor | None = None) -> Tensor:
         """Tabular state index (int64), same shape as the inputs; ``soc_reference`` is needed for the deviation
-        feature and ``progress`` (the cycle's time fraction) for time bins. Twin: :func:`state_index_scalar`."""
+        feature and ``progress`` (the cycle's time fraction) for time bins. Twin: :func:`state_index_scalar`.
+        Copies: ``agents.policy.SingleVehiclePolicy.action`` (the paper's grid, plain Python for real-time
+        decisions), ``table_csv`` (the state of each row) and ``ems_policy_level`` (the C header) of
+        ``experiments.export.policy``, ``state_index`` of ``benchmarks/c_reference/tabular_step.c``."""
         lo, hi = self.soc_axis
         x = soc if self.soc_feature == "soc" else soc - soc_reference
         pb = ((power_demand_kw - self.power_min_kw) * (self.power_bins / (self.power_max_kw - self.power_min_kw)))

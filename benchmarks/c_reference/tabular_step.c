@@ -83,6 +83,10 @@ typedef struct {
 static inline float min_f(float a, float b) { return b < a ? b : a; } /* Python's min(a, b) */
 static inline float max_f(float a, float b) { return b > a ? b : a; } /* Python's max(a, b) */
 
+/* Copies of the hash of agents.rng and of the state index, each named with its original; tests/test_copies.py
+ * compiles this file into a harness and checks each against its original. */
+
+/* agents.rng.mix32 */
 static inline uint32_t mix32(uint32_t x) {
     x ^= x >> 16;
     x *= 0x7FEB352Du;
@@ -91,10 +95,19 @@ static inline uint32_t mix32(uint32_t x) {
     return x ^ (x >> 16);
 }
 
+/* agents.rng._absorb */
 static inline uint32_t absorb(uint32_t h, int64_t v) { return mix32((h ^ (uint32_t)v) + 0x9E3779B9u); }
 
+/* agents.rng.seed_hash */
+static inline uint32_t seed_hash(int64_t seed) { return mix32((uint32_t)seed + 0x9E3779B9u); }
+
+/* agents.rng.to_index */
+static inline int64_t draw_index(uint32_t h, int64_t n) { return h % (uint32_t)n; }
+
+/* agents.rng.to_uniform */
 static inline double uniform(uint32_t h) { return (double)(h >> 8) * (1.0 / 16777216.0); }
 
+/* envs.spaces.StateGrid.index (as its twin envs.spaces.state_index_scalar, on the same grid constants) */
 static inline int64_t state_index(float p_dem, float soc, float ref, float prog, const float *g, int64_t power_bins,
                                   int64_t soc_bins) {
     float x = g[G_DEVIATION] == 1.0f ? soc - ref : soc;
@@ -189,7 +202,7 @@ static void run_one(const Batch *b, int64_t r) {
     float pq[MAX_LEARNERS];
     double s[N_SUMS] = {0};
     double reward_sum = 0.0;
-    uint32_t h_ep = absorb(mix32((uint32_t)b->seeds[r] + 0x9E3779B9u), b->episode);
+    uint32_t h_ep = absorb(seed_hash(b->seeds[r]), b->episode);
     float soc = b->soc0[r];
     const float lr = b->lr[r], gamma = b->gamma[r];
     const int ref_const = k[K_REF_CONSTANT] == 1.0f;
@@ -202,7 +215,7 @@ static void run_one(const Batch *b, int64_t r) {
             int64_t a = greedy[l];
             if (b->explore) {
                 double u = uniform(absorb(absorb(h_t, PURPOSE_EXPLORE), l));
-                int64_t a_rand = absorb(absorb(h_t, PURPOSE_RANDOM_ACTION), l) % (uint32_t)A;
+                int64_t a_rand = draw_index(absorb(absorb(h_t, PURPOSE_RANDOM_ACTION), l), A);
                 a = u < theta[l] ? a_rand : a;
             }
             props[l] = a;

@@ -82,7 +82,8 @@ def _edges(lo: float, hi: float, n: int) -> list[float]:
 def table_csv(t: PolicyTable) -> str:
     """One row per state: its bins and their nominal ranges (units in the names), the executed EGU level
     (index and kW) and, for an ensemble, each learner's greedy level; a random LAM's rows carry its
-    threshold and seed instead of an executed level."""
+    threshold and seed instead of an executed level. A row's bins undo the state's layout in
+    :meth:`StateGrid.index` (a copy of it, checked in ``tests/test_copies.py``)."""
     g = t.grid
     soc_name = "soc" if g.soc_feature == "soc" else "soc_deviation"
     p_edges, s_edges, t_edges = (_edges(g.power_min_kw, g.power_max_kw, g.power_bins), _edges(*g.soc_axis, g.soc_bins),
@@ -122,7 +123,11 @@ def _c_array(values, indent: int = 1) -> str:
 
 
 def table_c_header(t: PolicyTable, guard: str) -> str:
-    """A self-contained C99 header: the bins, the table(s), ``ems_policy_level`` (and the random LAM's draw)."""
+    """A self-contained C99 header: the bins, the table(s), ``ems_policy_level`` (and the random LAM's draw).
+
+    Copies in C (each comment names its original; ``tests/test_copies.py`` compiles and checks them):
+    ``ems_policy_level`` of :meth:`StateGrid.index`, ``ems_mix32`` of ``agents.rng.mix32``, ``ems_lam_y`` of
+    ``agents.rng.uniform``."""
     g, dt = t.grid, t.dtype
     if not 0.0 <= t.threshold <= 1.0:  # a policy file's check refuses it first; a NaN would print as `nan`
         raise InputError(f"the random LAM's threshold must be a number in [0, 1], got {t.threshold!r}",
@@ -177,6 +182,7 @@ static const {int_type} egu_level_by_learner[EMS_N_LEARNERS]{dims} = {by_learner
 #define EMS_LAM_THRESHOLD {float(t.threshold).hex()} /* T = {t.threshold:.9g}: learner A when Y >= T */
 #define EMS_LAM_SEED {t.seed & rng.MASK32}u
 
+/* agents.rng.mix32 (lowbias32) in uint32_t arithmetic */
 static inline uint32_t ems_mix32(uint32_t x) {{
     x ^= x >> 16;
     x *= 0x{rng._C1:08x}u;
@@ -185,7 +191,7 @@ static inline uint32_t ems_mix32(uint32_t x) {{
     return x ^ (x >> 16);
 }}
 
-/* the LAM's comparing variable Y in [0, 1) at step `step` of the cycle */
+/* the LAM's comparing variable Y in [0, 1) at step `step` of the cycle: agents.rng.uniform of the key above */
 static inline double ems_lam_y(uint32_t step) {{
     const uint32_t golden = 0x{rng._GOLDEN:08x}u, key[4] = {{{GREEDY_EPISODE}u, step, {int(rng.Purpose.LAM)}u, 0u}};
     uint32_t h = ems_mix32(EMS_LAM_SEED + golden);
@@ -212,8 +218,9 @@ static inline double ems_lam_y(uint32_t step) {{
     return b > (ems_real)(n - 1) ? n - 1 : (int)b;
 }}
 
-/* The executed EGU level (an index into ems_egu_kw) at step `step` (from 0) of a cycle. soc_reference is
- * read only with the deviation axis, progress only with time bins, step only by the random LAM. */
+/* The executed EGU level (an index into ems_egu_kw) at step `step` (from 0) of a cycle, in the state of
+ * envs.spaces.StateGrid.index. soc_reference is read only with the deviation axis, progress only with time
+ * bins, step only by the random LAM. */
 static inline int ems_policy_level(double power_demand_kw, double soc, double soc_reference, double progress,
                                    uint32_t step) {{
     int p = ems_bin((ems_real)power_demand_kw, EMS_POWER_LOW_KW, EMS_POWER_SCALE, EMS_POWER_BINS);
@@ -230,7 +237,8 @@ static inline int ems_policy_level(double power_demand_kw, double soc, double so
 def dqn_onnx(ctl, run: int, source: str = "policy") -> bytes:
     """Run ``run``'s greedy DQN ensemble as an ONNX model. Input ``state`` ``[N, F]`` float32, raw:
     ``power_demand_kw``, ``soc``, then ``soc_reference`` (deviation input) and ``progress`` (time input) where
-    the policy has them; the graph normalises them as :meth:`~agents.dqn.DQNLearners.features` does. Outputs:
+    the policy has them; the graph normalises them as :meth:`~agents.dqn.DQNLearners.features` does (a copy of
+    :func:`agents.frozen.network_input`, checked in ``tests/test_copies.py``). Outputs:
     ``q_values`` ``[N, L, A]`` (unscaled), ``proposals`` ``[N, L]`` (each learner's greedy level),
     ``egu_level`` ``[N]`` (the LAM's choice) and ``egu_power_kw`` ``[N]``."""
     try:
