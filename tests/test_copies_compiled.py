@@ -23,7 +23,7 @@ from experiments.export.policy import table_c_header
 
 needs_cc = pytest.mark.skipif(CC is None, reason="no C compiler (cc) on PATH")
 
-# ---- the exported C header -------------------------------------------------------------------------------------------------
+# ---- the exported C header ----------------------------------------------------------------------------------
 
 HARNESS = """#include <stddef.h>
 #include "policy.h"

@@ -107,7 +107,8 @@ static inline int64_t draw_index(uint32_t h, int64_t n) { return h % (uint32_t)n
 /* agents.rng.to_uniform */
 static inline double uniform(uint32_t h) { return (double)(h >> 8) * (1.0 / 16777216.0); }
 
-/* envs.spaces.StateGrid.index (as its twin envs.spaces.state_index_scalar, on the same grid constants) */
+/* as the twin envs.spaces.state_index_scalar, on the same grid constants */
+/* envs.spaces.StateGrid.index */
 static inline int64_t state_index(float p_dem, float soc, float ref, float prog, const float *g, int64_t power_bins,
                                   int64_t soc_bins) {
     float x = g[G_DEVIATION] == 1.0f ? soc - ref : soc;
