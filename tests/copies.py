@@ -143,7 +143,10 @@ def keys(n: int = 3000) -> tuple[np.ndarray, ...]:
 GRIDS = [StateGrid(), StateGrid(power_bins=7, soc_bins=5, power_min_kw=10.0, power_max_kw=190.0,
                                 soc_feature="deviation", deviation_range=0.07, time_bins=3),
          StateGrid(power_bins=1, soc_bins=1), StateGrid(power_bins=30, soc_bins=25, power_min_kw=-12.5, time_bins=4),
-         StateGrid(power_bins=13, soc_bins=9, power_max_kw=86.2, soc_min=0.28, soc_max=0.71)]
+         StateGrid(power_bins=13, soc_bins=9, power_max_kw=86.2, soc_min=0.28, soc_max=0.71),
+         StateGrid(power_bins=29, soc_bins=23, power_min_kw=30.0, power_max_kw=47.3),
+         StateGrid(power_bins=11, soc_bins=2, power_min_kw=-12.5, power_max_kw=240.5, soc_feature="deviation",
+                   deviation_range=0.37, time_bins=6)]
 PAPER_GRIDS = [g for g in GRIDS if not g.needs_reference]
 grid_ids = lambda g: f"{g.power_bins}x{g.soc_bins}x{g.time_bins}-{g.soc_feature}"  # noqa: E731
 

@@ -124,23 +124,6 @@ def test_state_index(case):
     assert got == expected
 
 
-@SETTINGS
-@given(grid=st.builds(StateGrid, power_bins=st.integers(1, 30), soc_bins=st.integers(1, 25)), data=st.data())
-def test_the_single_vehicle_policys_index(grid, data):
-    from agents.policy import SingleVehiclePolicy, TabularEnsemblePolicy
-
-    edge = lambda a, b, n: st.integers(-1, n + 1).map(lambda i: a + i * (b - a) / n)  # noqa: E731 - bin edges
-    rows = data.draw(st.lists(st.tuples(st.one_of(edge(0.0, grid.power_max_kw, grid.power_bins), st.floats(-50, 400)),
-                                        st.one_of(edge(0.2, 0.8, grid.soc_bins), st.floats(0, 1))), min_size=1,
-                              max_size=16))
-    n = max(2, grid.n_states)  # one action per state, each state's greedy action its own index
-    q = torch.eye(grid.n_states, n).reshape(1, 1, grid.n_states, n)
-    pol = SingleVehiclePolicy(TabularEnsemblePolicy(q, egu_levels_kw(n), grid, torch.tensor([0]), torch.ones(1, 1),
-                                                    torch.tensor([0.5]), torch.tensor([0])))
-    p, soc = (torch.tensor(c, dtype=torch.float32) for c in zip(*rows))
-    assert [pol.action(a, b) for a, b in rows] == grid.index(p, soc).tolist()
-
-
 # ---- physics -------------------------------------------------------------------------------------------------------
 
 def _powertrain(mode: str, soc_reference: str, r_ini: float, k_eq: float) -> Powertrain:
