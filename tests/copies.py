@@ -34,7 +34,7 @@ HEADER = "experiments.export.policy.table_c_header"
 
 def _header_text() -> str:
     """A random-LAM header, which holds all three of the header's copies."""
-    return table_c_header(_table(StateGrid(), torch.float32, 2), "EMS_TEST_H")
+    return table_c_header(identity_table(StateGrid(), torch.float32, 2), "EMS_TEST_H")
 
 
 class Copy(NamedTuple):
@@ -125,6 +125,8 @@ def seeded(request):
     """Each test's draws from its own seed (its name), whatever ran before it."""
     global GEN
     GEN = np.random.default_rng(zlib.crc32(request.node.name.encode()))
+
+
 U32_EDGES = np.array([0, 1, 2**31 - 1, 2**31, 2**32 - 2, 2**32 - 1], dtype=np.int64)
 
 
@@ -192,7 +194,8 @@ def chain(seed, episode, step, purpose, lane) -> np.ndarray:
     return out
 
 
-def _table(grid: StateGrid, dtype: torch.dtype, n_learners: int, seed: int = 5, threshold: float = 0.3) -> PolicyTable:
+def identity_table(grid: StateGrid, dtype: torch.dtype, n_learners: int, seed: int = 5,
+                   threshold: float = 0.3) -> PolicyTable:
     """A table whose level is the state (one learner), or ``state + learner * n_states`` (a random LAM)."""
     s = grid.n_states
     learner = torch.arange(s) + s * torch.arange(n_learners).unsqueeze(-1)  # [L, S]

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 import copies
-from copies import (COPIES, GRIDS, PAPER_GRIDS, ROOT, TESTED, _table, chain, checks, grid_ids, index_of, keys, resolve,
-                    states, u32)
+from copies import (COPIES, GRIDS, PAPER_GRIDS, ROOT, TESTED, chain, checks, grid_ids, identity_table, index_of, keys,
+                    resolve, states, u32)
 from copies import seeded  # noqa: F401 - the autouse fixture that seeds each test's draws
 
 from agents import rng
@@ -104,7 +104,7 @@ def test_the_single_vehicle_policys_random_lam_draw(n_learners, threshold):
 @pytest.mark.parametrize("grid", GRIDS, ids=grid_ids)
 def test_csv_rows_are_in_the_state_order(grid):
     """Each row's bin centres index back to the row's state, which is its executed level."""
-    rows = [line.split(",") for line in table_csv(_table(grid, torch.float32, 1)).splitlines()]
+    rows = [line.split(",") for line in table_csv(identity_table(grid, torch.float32, 1)).splitlines()]
     head, rows = rows[0], rows[1:]
     col = lambda name: np.array([float(r[head.index(name)]) for r in rows])  # noqa: E731
     centre = lambda name, unit="": (col(f"{name}_from{unit}") + col(f"{name}_to{unit}")) / 2  # noqa: E731

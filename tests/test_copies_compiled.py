@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 import copies
-from copies import (C_REFERENCE, CC, GRIDS, HEADER, U32_EDGES, _table, call, chain, checks, compile_library, grid_ids,
-                    index_of, keys, states, u32)
+from copies import (C_REFERENCE, CC, GRIDS, HEADER, U32_EDGES, call, chain, checks, compile_library, grid_ids,
+                    identity_table, index_of, keys, states, u32)
 from copies import seeded  # noqa: F401 - the autouse fixture that seeds each test's draws
 
 from agents import rng
@@ -47,7 +47,7 @@ void lam_y(size_t n, const uint32_t *step, double *out) { for (size_t i = 0; i <
 def test_the_c_header(tmp_path, grid, dtype, n_learners):
     """The state of every input (NaN and infinite ones too), the random LAM's Y at 32-bit steps and the hash."""
     seed = 2**32 - 7
-    table = _table(grid, dtype, n_learners, seed=seed)
+    table = identity_table(grid, dtype, n_learners, seed=seed)
     (tmp_path / "policy.h").write_text(table_c_header(table, "EMS_TEST_H"))
     lib = compile_library(tmp_path, HARNESS, tmp_path, "harness")
     s = states(grid, 4000, odd=True)
