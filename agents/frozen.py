@@ -4,8 +4,8 @@
 ``(weight, bias)`` pairs. Both have the greedy part of the ensemble's group interface (``n_learners``,
 ``propose(state)``, ``nonfinite_runs()``), so :class:`~agents.ensemble.EnsembleAgent` combines them as it
 combines the live learners. Twins: the greedy ``propose`` of :class:`~agents.tabular.TabularLearners` and of
-:class:`~agents.dqn.DQNLearners` (``features`` and ``q_values`` are the same float32 operations as the
-TorchRL MLP of :class:`~agents.dqn_modules.StackedLinear` layers; tests compare their decisions).
+:class:`~agents.dqn.learners.DQNLearners` (``features`` and ``q_values`` are the same float32 operations as the
+TorchRL MLP of :class:`~agents.dqn.network.StackedLinear` layers; tests compare their decisions).
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ def network_input(state, input_kind: str, n_states: int, soc_range, demand_scale
                   deviation_range: float) -> Tensor:
     """A DQN's input ``[R, in]`` at an :class:`~agents.ensemble.AgentState`: the state's one-hot index, or the
     demand and SoC scaled to about [0, 1] and the ``extra_inputs`` (``deviation``: SoC minus its reference over
-    ``deviation_range``; ``progress``: the fraction of the cycle done). The live learners and frozen policies share it."""
+    ``deviation_range``; ``progress``: the fraction of the cycle done). The live learners and frozen policies share it;
+    its twin in the fused DQN kernel is ``agents.dqn.kernel._features``."""
     if input_kind == "one_hot":
         return nn.functional.one_hot(state.index, n_states).to(torch.float32)
     lo, hi = soc_range
@@ -61,7 +62,7 @@ class FrozenTabular:
 
 class FrozenDQN:
     """``l`` greedy DQN learners of ``R`` runs: per member a list of layers ``(weight [R, out, in], bias [R, out]
-    or None)``, ReLU between them, and the input normalisation of :meth:`agents.dqn.DQNLearners.features`.
+    or None)``, ReLU between them, and the input normalisation of :meth:`agents.dqn.learners.DQNLearners.features`.
 
     Args:
         members: the online network of each learner.

@@ -6,7 +6,7 @@ live beside their tensor originals and are compiled here (:data:`TWINS`), in the
 the same counter-based random numbers (``agents.rng``), so on the same seeds its Q-tables and metrics equal
 the general pipeline's bit for bit (tested, and each twin against its original in ``tests/test_twins.py``).
 Its inputs are one :class:`KernelBatch` of plain arrays. DQN learners run in its sibling,
-:mod:`agents.dqn_kernel`; anything neither covers (a GPU device, float64 Q-tables) goes through the general
+:mod:`agents.dqn.kernel`; anything neither covers (a GPU device, float64 Q-tables) goes through the general
 pipeline.
 """
 
@@ -71,7 +71,7 @@ def vehicle_step(b, k, levels, demand, progress, method, weights, threshold, tab
                  ref, soc0, soc_drop, s0, s1, s2, s3, s4, s5, s6, s7, s8):
     """One step of a run once its learners have proposed (``props``, values ``pq``): the LAM's choice, the physics,
     the reward, the step's metric terms, and what the learners see next. Shared by this kernel and the DQN kernel
-    (``agents.dqn_kernel``). ``k`` .. ``progress`` are ``b``'s physics constants and levels and the episode's cycle's
+    (``agents.dqn.kernel``). ``k`` .. ``progress`` are ``b``'s physics constants and levels and the episode's cycle's
     demand and progress, and
     ``method`` .. ``table`` the run's LAM parameters, all taken out of ``b`` once per call or run by the caller
     (a per-step array view costs a reference-count pair, about 5 % of the step). ``s0..s8`` are the episode's metric sums so far (scalars, so that they
@@ -181,7 +181,7 @@ def kernel_batch(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0
 def batch_arrays(agent, stepper, grid, seeds, soc0, gamma, lr_schedule, episode0: int, n_episodes: int, q: np.ndarray,
                  literal: bool, cycles=None) -> KernelBatch:
     """:func:`kernel_batch` around given tabular tables ``q`` ``[R, Lt, S, A]`` (``Lt`` may be 0 or fewer than the
-    agent's learners: the DQN kernel, :mod:`agents.dqn_kernel`, takes the other members from elsewhere)."""
+    agent's learners: the DQN kernel, :mod:`agents.dqn.kernel`, takes the other members from elsewhere)."""
     pt = stepper.powertrain
     if cycles is None:  # the stepper's one cycle (the same arrays as before cycles could be drawn)
         demand, progress = stepper.demand_kw.numpy(), stepper.progress.numpy()

@@ -5,7 +5,7 @@ from dataclasses import MISSING, fields
 
 import pytest
 
-from agents.dqn_settings import DQNSettings
+from agents.dqn.settings import DQNSettings
 from ems.errors import InputError
 from experiments.cli import build_parser, train_config
 from experiments.training.config import BATCH_KEYS, DECLARED, TrainConfig

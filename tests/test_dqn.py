@@ -7,7 +7,9 @@ import pytest
 import torch
 from conftest import same_data, write_cycle_slice
 
-from agents.dqn import DQNLearners, DQNSettings, StackedLinear
+from agents.dqn.learners import DQNLearners
+from agents.dqn.network import StackedLinear
+from agents.dqn.settings import DQNSettings
 from agents.ensemble import AgentState
 from agents.schedules import BatchedSchedule, ScheduleSpec
 from agents.tabular import TabularLearners
@@ -131,6 +133,47 @@ def test_dqn_alone_from_the_cli_and_bad_settings_exit_2(capsys, tmp_path, short_
     assert main(["train", "--learner", "exd", "--dqn-lr", "0.1", "--out", str(tmp_path / "w")]) == 2
     err = capsys.readouterr().err
     assert "dqn:warm" in err and "double DQN" in err and "--dqn-lr" in err and err.count("error:") == 4
+
+
+def _dqnloss_step(learners, m, episode, step):
+    """The update with TorchRL's ``DQNLoss`` computing target and loss in one call (what gradient_step writes out)."""
+    R, B = learners.n_runs, learners.settings.batch_size
+    m["sampler"].key = (episode, step)
+    batch = m["buffer"].sample().reshape(R, B)
+    loss = m["loss"](batch)["loss"].reshape(R, B)
+    m["opt"].zero_grad(set_to_none=True)
+    (0.5 * loss.mean(-1).sum()).backward()
+    learners._record_update(loss.detach(), m["opt"], len(learners.members))
+    m["opt"].step()
+    if m["updater"] is not None:
+        m["updater"].step()
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(target="hard", target_every=3, double_dqn=True), dict(target="none"),
+                                dict(optimizer="sgd", lr=0.05, hidden=(8, 5), bias=False)])
+def test_the_written_out_update_is_dqnloss_bit_for_bit(kw):
+    """gradient_step's TD target and loss against DQNLoss's: the same weights, target, moments and log figures."""
+    R = 3
+    settings = DQNSettings(hidden=kw.pop("hidden", (16,)), batch_size=5, buffer_size=37, learning_starts=8,
+                           train_every=2, **kw)
+    sched = BatchedSchedule([ScheduleSpec("exd")] * (2 * R), shape=(R, 2))
+    made = [DQNLearners(sched, torch.arange(R) + 11, S, A, torch.tensor([0.9, 0.5, 0.0]), settings,
+                        extra_inputs=("deviation",)) for _ in range(2)]
+    made[1].gradient_step = lambda m, episode, step: _dqnloss_step(made[1], m, episode, step)
+    g = torch.Generator().manual_seed(1)
+    rand = lambda: AgentState(torch.zeros(R, dtype=torch.long), torch.rand(R, generator=g) * 250,  # noqa: E731
+                              torch.rand(R, generator=g), torch.rand(R, generator=g))
+    for t in range(60):
+        s0, s1, a, r = rand(), rand(), torch.randint(0, A, (R,), generator=g), -torch.rand(R, generator=g) * 100
+        for learners in made:
+            learners.learn(s0, a, r, s1, None, None, None, episode=1 + t // 30, step=t % 30)
+    assert made[0].updates == 27
+    ours, theirs = made[0].state_dict(), made[1].state_dict()
+    assert ours.keys() == theirs.keys()
+    for k in ours:
+        assert torch.equal(ours[k], theirs[k]), k
+    stats = made[0].take_episode_stats(), made[1].take_episode_stats()
+    assert all(torch.equal(stats[0][k], stats[1][k]) for k in stats[0]) and stats[0].keys() == stats[1].keys()
 
 
 @pytest.mark.parametrize("optimizer, starts", [("sgd", 1), ("adam", 10_000)])

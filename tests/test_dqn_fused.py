@@ -1,4 +1,4 @@
-"""The fused DQN engine (agents/dqn_kernel.py, agents/dqn_fused.py) against the general TorchRL pipeline."""
+"""The fused DQN engine (agents/dqn/kernel.py, agents/dqn/engine.py) against the general TorchRL pipeline."""
 
 import math
 import warnings
@@ -8,8 +8,8 @@ import pytest
 import torch
 from conftest import write_cycle_slice
 
-from agents import dqn_fused
-from agents.dqn import DQNSettings
+from agents.dqn import engine as dqn_engine
+from agents.dqn.settings import DQNSettings
 from experiments.training import RunBatch, TrainConfig, Trainer
 
 warnings.filterwarnings("ignore", message="To copy construct from a tensor")
@@ -152,7 +152,7 @@ def test_what_the_kernel_does_not_take_goes_to_the_general_pipeline(cycle):
     one_hot = _trainer(replace(BASE, dqn_input="one_hot"), [0], cycle, "auto")
     assert interleaved.engine == one_hot.engine == "general"
     assert _trainer(BASE, [0], cycle, "auto").engine == "fused"
-    ok, why = dqn_fused.supported(["dqn"], DQNSettings(buffer_size=dqn_fused.MAX_BUFFER + 1))
+    ok, why = dqn_engine.supported(["dqn"], DQNSettings(buffer_size=dqn_engine.MAX_BUFFER + 1))
     assert not ok and "replay" in why
 
 
@@ -213,7 +213,7 @@ def test_the_kernels_relu_keeps_a_nan_as_torch_does():
     give inf where others give NaN), so that case asserts non-finite only."""
     import numpy as np
 
-    from agents import dqn_kernel
+    from agents.dqn import kernel as dqn_kernel
 
     sizes = np.array([2, 1, 1], dtype=np.int64)
     acts = np.zeros((3, 2), dtype=np.float32)

@@ -155,7 +155,7 @@ def test_both_envs_step_under_the_priced_reward_with_the_episode_reference(short
 
 
 def test_dqn_sees_the_deviation_and_the_progress_as_continuous_inputs(short_speed_cycle):
-    from agents.dqn import DQNLearners
+    from agents.dqn.learners import DQNLearners
     from agents.ensemble import AgentState
 
     cfg = TrainConfig(learners=("dqn",), episodes=1, cycle=short_speed_cycle, soc0=0.45, reward="equivalent-fuel",

@@ -230,7 +230,7 @@ static inline int ems_policy_level(double power_demand_kw, double soc, double so
 def dqn_onnx(ctl, run: int, source: str = "policy") -> bytes:
     """Run ``run``'s greedy DQN ensemble as an ONNX model. Input ``state`` ``[N, F]`` float32, raw:
     ``power_demand_kw``, ``soc``, then ``soc_reference`` (deviation input) and ``progress`` (time input) where
-    the policy has them; the graph normalises them as :meth:`~agents.dqn.DQNLearners.features` does. Outputs:
+    the policy has them; the graph normalises them as :meth:`~agents.dqn.learners.DQNLearners.features` does. Outputs:
     ``q_values`` ``[N, L, A]`` (unscaled), ``proposals`` ``[N, L]`` (each learner's greedy level),
     ``egu_level`` ``[N]`` (the LAM's choice) and ``egu_power_kw`` ``[N]``."""
     try:

@@ -48,7 +48,7 @@ def _compile(part: str) -> str:
         simulate(cycle, ThermostatController(), torch.full((10,), 0.5, dtype=torch.float64), record_traces=False,
                  engine="scalar")
     elif part == "dqn":  # a mixed ensemble: the same machine code serves every DQN set-up
-        from agents import dqn_kernel
+        from agents.dqn import kernel as dqn_kernel
 
         was = is_compiled(dqn_kernel.episodes)
         Trainer(RunBatch.build([TrainConfig(learners=("sbd", "dqn"), episodes=1, cycle="tow1", dqn_hidden=(8,))],

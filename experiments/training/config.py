@@ -16,7 +16,7 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import TYPE_CHECKING
 
-from agents.dqn_settings import DQNSettings
+from agents.dqn.settings import DQNSettings
 from ems.errors import InputError
 from experiments.training.fields import (CYCLE_DRAW, GENERATED, PROBABILITY, SOC0_DRAW, OneOf, Range, at_least,
                                          check_field, setting, split_cycles, split_soc0)
@@ -160,7 +160,7 @@ class TrainConfig:
     # --- numerics ---
     dtype: str = setting("float32", "float dtype of the physics and the Q-tables", section="numerics",
                          check=OneOf(*DTYPE_NAMES), batch=True)
-    # --- DQN learners (the settings of agents.dqn.DQNSettings, whose defaults these are) ---
+    # --- DQN learners (the settings of agents.dqn.settings.DQNSettings, whose defaults these are) ---
     dqn_hidden: tuple[int, ...] = setting(DQN.hidden, "hidden layer widths of the Q-network (none: linear)",
                                           section="dqn", dqn="hidden", batch=True)
     dqn_input: str = setting(DQN.input, "features (normalized demand, SoC and the priced reward's inputs) or "

@@ -25,7 +25,7 @@ SECTIONS = {
 def setting(default, help: str, *, section: str, check=None, flag: str | None = None, batch: bool = False,
             dqn: str | None = None, cli: bool = True):
     """A declared field. ``batch``: every run of one batch must share it (it fixes shapes or the loop);
-    ``dqn``: the name of the :class:`agents.dqn.DQNSettings` field it sets; ``flag``: the command-line name
+    ``dqn``: the name of the :class:`agents.dqn.settings.DQNSettings` field it sets; ``flag``: the command-line name
     when it is not ``--`` plus the field's name with dashes; ``cli=False``: set by a study file only."""
     if section not in SECTIONS:
         raise ValueError(f"unknown section {section!r}")

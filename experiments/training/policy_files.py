@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from agents.dqn_settings import dqn_extra_inputs
+from agents.dqn.settings import dqn_extra_inputs
 from agents.policy_data import policy_state
 from experiments.training.batch import RunBatch
 from experiments.training.config import DTYPES

@@ -12,7 +12,7 @@ from experiments.training.config import TrainConfig, learner_kind
 from ems.resources import Need, require
 
 PER_RUN_BYTES = 500  # [decision] the Python side of one run (its seed, schedule rows, tensors): a floor
-DQN_FEATURES = 4  # demand, SoC, SoC deviation, cycle progress (agents.dqn's `features` input)
+DQN_FEATURES = 4  # demand, SoC, SoC deviation, cycle progress (DQNLearners.features, agents.dqn.learners)
 DEFAULTS = TrainConfig()
 
 
@@ -52,7 +52,7 @@ def training_needs(config: TrainConfig, runs: int, *, runs_flag: str = "--runs",
         needs.append(Need("the DQN replay buffers", float(runs) * n_dqn * config.dqn_buffer * transition,
                           _culprit({runs_flag: (runs, 1), "--dqn-buffer": (config.dqn_buffer,
                                                                            DEFAULTS.dqn_buffer)})))
-        if config.dqn_input == "features":  # the fused DQN kernel's packed copy (agents.dqn_fused): one replay
+        if config.dqn_input == "features":  # the fused DQN kernel's packed copy (agents.dqn.engine): one replay
             needs.append(Need("the fused DQN kernel's copies", float(runs) * (config.dqn_buffer * (transition - 2)
                                                                              + n_dqn * params * 4 * 4),
                               _culprit({runs_flag: (runs, 1), "--dqn-buffer": (config.dqn_buffer,

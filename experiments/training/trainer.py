@@ -1,7 +1,7 @@
 """The batch engine: the agent, the physics and the per-episode history of one batch of runs.
 
 A :class:`Trainer` runs one episode of every run at a time, on one of three engines: a fused Numba kernel
-(``agents.fused`` for tabular ensembles, ``agents.dqn_fused`` with DQN learners), the general step-major tensor
+(``agents.fused`` for tabular ensembles, ``agents.dqn.engine`` with DQN learners), the general step-major tensor
 pipeline, or that pipeline under ``torch.compile``. The
 loop around it (checkpoints, logs, Ctrl-C) is :func:`experiments.training.loop.train`.
 
@@ -111,8 +111,8 @@ class Trainer:
                 groups.append(TabularLearners(schedule, self.grid.n_states, self.stepper.n_actions, lane_offset=start,
                                               update=cfg.update, layout=layout, device=self.device, dtype=self.dtype))
             else:
-                from agents.dqn import DQNLearners
-                from agents.dqn_settings import dqn_extra_inputs
+                from agents.dqn.learners import DQNLearners
+                from agents.dqn.settings import dqn_extra_inputs
 
                 groups.append(DQNLearners(schedule, batch.seeds, self.grid.n_states, self.stepper.n_actions,
                                           batch.gamma, cfg.dqn_settings(), lane_offset=start,
@@ -137,17 +137,17 @@ class Trainer:
 
     def _fused_support(self) -> tuple[bool, str]:
         """Whether a fused kernel runs this batch: the tabular one (:mod:`agents.fused`) or, with DQN learners, the
-        DQN one (:mod:`agents.dqn_fused`); and why not."""
+        DQN one (:mod:`agents.dqn.engine`); and why not."""
         from agents import fused
 
         cfg = self.batch.base
         kinds = cfg.learner_kinds
         ok, why = fused.supported(self.device, self.dtype, [k for k in kinds if k == "tabular"])
         if ok and "dqn" in kinds:
-            from agents import dqn_fused
+            from agents.dqn import engine as dqn_engine
 
             stretches = [k for i, k in enumerate(kinds) if i == 0 or kinds[i - 1] != k]
-            ok, why = dqn_fused.supported(stretches, cfg.dqn_settings())
+            ok, why = dqn_engine.supported(stretches, cfg.dqn_settings())
         return ok, why
 
     def kernel_batch(self, episode0: int, n_episodes: int = 1, cycles=None):
@@ -243,9 +243,9 @@ class Trainer:
             from agents import fused
 
             if self.learners is None:  # DQN learners among them
-                from agents import dqn_fused
+                from agents.dqn import engine as dqn_engine
 
-                sums, soc_end, reward = dqn_fused.run_episodes(self, episode)
+                sums, soc_end, reward = dqn_engine.run_episodes(self, episode)
             else:
                 sums, soc_end, reward = fused.run_episodes(self.kernel_batch(episode, cycles=self.episode_cycles))
             metrics = self._metrics_from_sums(sums[0], soc_end[0], reward[0])
@@ -294,9 +294,9 @@ class Trainer:
 
                 sums, soc_end, _ = fused.run_episodes(self.kernel_batch(GREEDY_EPISODE), explore=False, learn=False)
             else:
-                from agents import dqn_fused
+                from agents.dqn import engine as dqn_engine
 
-                sums, soc_end, _ = dqn_fused.run_episodes(self, GREEDY_EPISODE, explore=False, learn=False)
+                sums, soc_end, _ = dqn_engine.run_episodes(self, GREEDY_EPISODE, explore=False, learn=False)
             return self._metrics_of(sums[0], soc_end[0]).rows()
         res = simulate(self.stepper.cycle, self.policy(), self.batch.soc0, params=self.params, device=self.device,
                        dtype=self.dtype, record_traces=False)

@@ -8,12 +8,13 @@ TD target of :class:`torchrl.objectives.DQNLoss`, the backward pass of the MLP, 
 :mod:`torch.optim`, the soft or hard target update of TorchRL). Tabular members of a mixed ensemble are
 updated as in the tabular kernel.
 
-Its arithmetic is the general pipeline's (:mod:`agents.dqn`) in float32, in another summation order: the
-matrix products are loops over the output units, so the numbers agree to float rounding, not bit for bit
-(tested on the weights after training, and on the actions taken). Runs never interact, so a run gives the
-same numbers alone or inside any batch (tested bit for bit). The network helpers are compiled with the
-reassociation and contraction flags, which let the compiler vectorize their sums; the physics and the LAM are
-the tabular kernel's twins, compiled without them.
+Its arithmetic is the general pipeline's (:mod:`agents.dqn.learners`) in float32, in another summation order,
+so the numbers agree to float rounding, not bit for bit (tested on the weights after training, and on the
+actions taken); its own numeric pieces are twins (:data:`TWINS`, each checked against its original on random
+inputs in ``tests/test_dqn_twins.py``). Runs never interact, so a run gives the same numbers alone or inside
+any batch (tested bit for bit). The network helpers are compiled with the reassociation and contraction flags,
+which let the compiler vectorize their sums; the physics and the LAM are the tabular kernel's twins, compiled
+without them.
 
 Weights are held flat per run and member: for each layer ``k``, ``W_k`` as ``[in_k, out_k]`` row-major (the
 transpose of torch's ``[out, in]``, so that the inner loops run over contiguous outputs), then ``b_k``.
@@ -45,7 +46,8 @@ N_STATS = 4  # loss, |TD error|, gradient norm, max-Q: per-run sums for the logs
 
 @nb.njit(fastmath=_FAST, nogil=True, cache=True)
 def _dense(w, off, n_in, n_out, bias, h_in, z_out, n_rows, relu):
-    """``z = h_in @ W + b`` for ``n_rows`` rows (and ``h = relu(z)`` in place when ``relu``)."""
+    """``z = h_in @ W + b`` for ``n_rows`` rows (and ``h = relu(z)`` in place when ``relu``): one layer of
+    :meth:`StackedLinear.forward <agents.dqn.network.StackedLinear.forward>` (one run's slice)."""
     b_off = off + n_in * n_out
     for s in range(n_rows):
         z = z_out[s]
@@ -64,7 +66,8 @@ def _dense(w, off, n_in, n_out, bias, h_in, z_out, n_rows, relu):
 
 @nb.njit(nogil=True, cache=True)
 def _forward(w, sizes, bias, acts, n_rows):
-    """The MLP on ``acts[0, :n_rows]``; layer ``k``'s output in ``acts[k]`` (post-ReLU except the last)."""
+    """The MLP on ``acts[0, :n_rows]``; layer ``k``'s output in ``acts[k]`` (post-ReLU except the last): one run's
+    network of :func:`~agents.dqn.network.make_q_network`, by :func:`_dense` (the acting pass)."""
     n_layers = sizes.shape[0] - 1
     off = 0
     for k in range(n_layers):
@@ -76,7 +79,8 @@ def _forward(w, sizes, bias, acts, n_rows):
 @nb.njit(nogil=True, cache=True)
 def _forward_rows(w, sizes, bias, acts, n_rows):
     """The MLP on ``n_rows`` rows by matrix products (BLAS): ``acts[k, :n_rows * width_k]`` is layer ``k``'s
-    ``[n_rows, width_k]`` activations, row-major, ``acts[0]`` the inputs."""
+    ``[n_rows, width_k]`` activations, row-major, ``acts[0]`` the inputs (one run's network of
+    :func:`~agents.dqn.network.make_q_network` on a minibatch)."""
     n_layers = sizes.shape[0] - 1
     off = 0
     for k in range(n_layers):
@@ -100,7 +104,8 @@ def _forward_rows(w, sizes, bias, acts, n_rows):
 def _backward(w, sizes, bias, acts, delta, other, grad, n_rows):
     """Gradient of the loss into ``grad`` (overwritten) from ``delta[:n_rows * out]``, the ``[n_rows, out]``
     gradient at the output; ``acts`` holds :func:`_forward_rows`' pass. ``delta`` and ``other`` are flat scratch
-    of the widest layer's size."""
+    of the widest layer's size. What autograd's backward computes in :meth:`DQNLearners.gradient_step
+    <agents.dqn.learners.DQNLearners.gradient_step>`."""
     n_layers = sizes.shape[0] - 1
     offs = np.empty(n_layers, dtype=np.int64)
     off = 0
@@ -131,7 +136,8 @@ def _backward(w, sizes, bias, acts, delta, other, grad, n_rows):
 
 @nb.njit(nogil=True, cache=True)
 def _optimize(w, m, v, grad, adam, step, lr, beta1, beta2, eps):
-    """One step of :class:`torch.optim.Adam` (its single-tensor path) or of plain SGD on flat weights."""
+    """One step of :class:`torch.optim.Adam` (its single-tensor path) or of plain SGD on flat weights: the
+    optimizer of :func:`~agents.dqn.learners.make_optimizer`, ``step`` its step count after this step (1-based)."""
     if not adam:
         lr32 = np.float32(lr)
         for p in range(w.shape[0]):
@@ -152,7 +158,8 @@ def _optimize(w, m, v, grad, adam, step, lr, beta1, beta2, eps):
 
 @nb.njit(nogil=True, cache=True)
 def _features(x, p_dem, soc, ref, progress, sf, si):
-    """The DQN's normalized inputs (:meth:`agents.dqn.DQNLearners.features`), in float32."""
+    """The DQN's normalized inputs in float32, as :func:`agents.frozen.network_input` builds them for
+    :meth:`DQNLearners.features <agents.dqn.learners.DQNLearners.features>` (``sf``, ``si``: ``NetBatch``'s)."""
     x[0] = p_dem / np.float32(sf[F_DEMAND_SCALE])
     x[1] = (soc - np.float32(sf[F_SOC_LO])) / np.float32(sf[F_SOC_SPAN])
     c = 2
@@ -164,10 +171,18 @@ def _features(x, p_dem, soc, ref, progress, sf, si):
 
 
 @nb.njit(nogil=True, cache=True)
+def _td_target(reward, gamma, q_next, chooser, n_act):
+    """One transition's TD(0) target ``r + gamma * q_next[argmax chooser]`` (:meth:`DQNLearners.td_target
+    <agents.dqn.learners.DQNLearners.td_target>`): ``chooser`` is ``q_next``, or under double DQN the online
+    network's Q-values at the next state."""
+    return reward + gamma * q_next[_first_argmax(chooser, n_act)]
+
+
+@nb.njit(nogil=True, cache=True)
 def _update_member(r, w, target, m_adam, v_adam, n, h_t, lane, gamma, lr, counters, acts, tacts, oacts, delta, other,
                    grad, idx, stats, n_members):
-    """One minibatch gradient step of one member of run ``r`` at learning rate ``lr`` (the body of
-    :meth:`DQNLearners.learn`)."""
+    """One minibatch gradient step of one member of run ``r`` at learning rate ``lr``
+    (:meth:`DQNLearners.gradient_step <agents.dqn.learners.DQNLearners.gradient_step>`)."""
     sf, si, sizes = n.settings_f, n.settings_i, n.sizes
     bias = si[I_BIAS] != 0
     n_batch = si[I_BATCH]
@@ -197,8 +212,7 @@ def _update_member(r, w, target, m_adam, v_adam, n, h_t, lane, gamma, lr, counte
     td_sum = np.float32(0.0)
     for k in range(n_batch):
         i = idx[k]
-        a_next = _first_argmax(o_out[k] if si[I_DOUBLE] else t_out[k], n_act)
-        y = n.replay_reward[i, r] + gamma * t_out[k, a_next]
+        y = _td_target(n.replay_reward[i, r], gamma, t_out[k], o_out[k] if si[I_DOUBLE] else t_out[k], n_act)
         diff = q_out[k, n.replay_action[i, r]] - y
         loss_sum += diff * diff
         td_sum += abs(diff)
@@ -237,7 +251,7 @@ def _member_values(w, sizes, bias, x, acts, q_row, reward_scale):
 @nb.njit(parallel=True, cache=True, nogil=True)
 def episodes(b, n, explore, learn, out_sums, out_soc_end, out_reward, out_bad, out_stats, out_counters):
     """Run ``b.theta.shape[0]`` episodes of every run of a :class:`~agents.fused.KernelBatch` ``b`` (its tabular
-    members, ``b.q`` ``[R, Lt, S, A]``) with the DQN members of ``n`` (:class:`agents.dqn_fused.NetBatch`):
+    members, ``b.q`` ``[R, Lt, S, A]``) with the DQN members of ``n`` (:class:`agents.dqn.engine.NetBatch`):
     training ones, or, without ``explore`` and ``learn``, the greedy policy's pass."""
     counters0 = out_counters.copy()  # run 0 writes the counters back while other runs may still be starting
     # the parallel loop holds only the call: its analysis is slow on a large body, and an int64 index keeps the
@@ -262,9 +276,7 @@ def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, ou
     n_members = n.params.shape[1]
     n_layers = sizes.shape[0] - 1
     n_feat = sizes[0]
-    width = 0
-    for s in sizes:
-        width = max(width, s)
+    width = sizes.max()
     n_batch, n_buffer = si[I_BATCH], si[I_BUFFER]
     starts, every = max(1, si[I_STARTS]), si[I_EVERY]
     reward_scale = np.float32(sf[F_REWARD_SCALE])
@@ -276,14 +288,12 @@ def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, ou
     qv = np.empty((max(n_members, 1), n_actions), dtype=np.float32)  # DQN members' Q-values at ``state``
     row = np.empty((n_layers + 1, 1, width), dtype=np.float32)  # one input's activations (acting)
     acts = np.empty((n_layers + 1, max(n_batch, 1) * width), dtype=np.float32)  # a minibatch's, per layer
-    tacts = np.empty_like(acts)
-    oacts = np.empty_like(acts)
+    tacts, oacts = np.empty_like(acts), np.empty_like(acts)  # the next states', the online network's at them
     delta = np.empty(max(n_batch, 1) * width, dtype=np.float32)
     other = np.empty_like(delta)
     grad = np.empty(n.params.shape[2], dtype=np.float32)
     idx = np.empty(max(n_batch, 1), dtype=np.int64)
-    x = np.empty(n_feat, dtype=np.float32)
-    x_next = np.empty(n_feat, dtype=np.float32)
+    x, x_next = np.empty(n_feat, dtype=np.float32), np.empty(n_feat, dtype=np.float32)
     counters = counters0.copy()  # every run counts the same; run 0 writes them back
     stats = out_stats[r]
     qr = q[r]
@@ -379,8 +389,12 @@ def _run_episodes(r, b, n, explore, learn, out_sums, out_soc_end, out_reward, ou
             out_counters[i] = counters[i]
 
 
+TWINS = {f"{d.py_func.__module__}.{d.py_func.__name__}": d for d in (
+    _features, _dense, _forward, _forward_rows, _backward, _optimize, _td_target)}
+"""The kernel's own numeric pieces, compiled, by dotted name: each twins a piece of the general pipeline, whose
+docstring names it (``tests/test_dqn_twins.py`` checks each against its original on random inputs)."""
+
 # every function here is cached on its own, and the kernel links the cached callees: each carries the twins' stamp
-for _kernel in (_dense, _forward, _forward_rows, _backward, _optimize, _features, _update_member, _member_values,
-                _run_episodes, episodes):
+for _kernel in (*TWINS.values(), _update_member, _member_values, _run_episodes, episodes):
     fused._stamp_dependencies(_kernel, (fused.rng, fused.lam, fused.tabular, fused.physics_scalar, fused.metrics,
                                         fused.spaces, fused))

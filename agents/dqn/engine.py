@@ -1,6 +1,6 @@
-"""The fused DQN engine: a batch's DQN learners trained by the Numba kernel of :mod:`agents.dqn_kernel`.
+"""The fused DQN engine: a batch's DQN learners trained by the Numba kernel of :mod:`agents.dqn.kernel`.
 
-The learners stay :class:`~agents.dqn.DQNLearners` (TorchRL modules, a TorchRL replay buffer, a torch
+The learners stay :class:`~agents.dqn.learners.DQNLearners` (TorchRL modules, a TorchRL replay buffer, a torch
 optimizer); before each call the kernel's arrays are packed from them (:func:`pack`), and after it everything
 is put back (:func:`unpack`): weights, target weights, Adam's moments and step, the replay memory and its
 cursor, the step and update counters and the logs' sums. Checkpoints, policy files, greedy evaluation and
@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from agents import dqn_kernel as K
+from agents.dqn import kernel as K
 from agents import fused
-from agents.dqn_modules import StackedLinear
+from agents.dqn.network import StackedLinear
 from ems.jit import compile_notice
 
 MAX_BUFFER = 1 << 20  # the kernel draws replay indices with the float remainder, exact up to here (agents.rng)
@@ -34,9 +34,9 @@ class NetBatch(NamedTuple):
     adam_m: np.ndarray  # [R, M, P] float32
     adam_v: np.ndarray  # [R, M, P] float32
     sizes: np.ndarray  # [layers + 1] int64: inputs, hidden widths, actions
-    settings_f: np.ndarray  # float64, agents.dqn_kernel.F_*
+    settings_f: np.ndarray  # float64, agents.dqn.kernel.F_*
     lr: np.ndarray  # [E] float64: the optimizer's learning rate in each episode (DQNLearners.lr_at)
-    settings_i: np.ndarray  # int64, agents.dqn_kernel.I_*
+    settings_i: np.ndarray  # int64, agents.dqn.kernel.I_*
     replay_obs: np.ndarray  # [N, R, F] float32
     replay_next: np.ndarray  # [N, R, F] float32
     replay_action: np.ndarray  # [N, R] int64
@@ -104,6 +104,24 @@ def _adam_pairs(member, key: str):
     return out
 
 
+def settings_arrays(dqn) -> tuple[np.ndarray, np.ndarray]:
+    """``NetBatch.settings_f`` and ``settings_i`` of :class:`~agents.dqn.learners.DQNLearners` ``dqn``: its
+    settings, input scales and (under Adam) its optimizer's betas and eps, at the kernel's ``F_*`` / ``I_*``."""
+    s = dqn.settings
+    lo, hi = dqn.soc_range
+    settings_f = np.array([0.9, 0.999, 1e-8, 1.0 - (1.0 - s.tau), s.reward_scale, dqn.demand_scale_kw, lo, hi - lo,
+                           dqn.deviation_range], dtype=np.float64)
+    if s.optimizer == "adam":
+        group = dqn.members[0]["opt"].param_groups[0]
+        settings_f[K.F_BETA1], settings_f[K.F_BETA2] = group["betas"]
+        settings_f[K.F_EPS] = group["eps"]
+    target_mode = {"none": K.TARGET_NONE, "soft": K.TARGET_SOFT, "hard": K.TARGET_HARD}[s.target]
+    settings_i = np.array([s.optimizer == "adam", s.batch_size, s.buffer_size, s.learning_starts, s.train_every,
+                           target_mode, s.target_every, s.double_dqn, "deviation" in dqn.extra_inputs,
+                           "progress" in dqn.extra_inputs, s.bias], dtype=np.int64)
+    return settings_f, settings_i
+
+
 def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch, NetBatch, np.ndarray]:
     """The kernel's inputs for ``n_episodes`` from 1-based ``episode0`` and its counters."""
     agent, b = trainer.agent, trainer.batch
@@ -130,17 +148,7 @@ def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch
     if moments[0][0] is not None and s.optimizer == "adam":
         step = int(members[0]["opt"].state[_layers(members[0])[0].weight]["step"])
     sizes = np.array([dqn.in_features, *s.hidden, dqn.n_actions], dtype=np.int64)
-    lo, hi = dqn.soc_range
-    settings_f = np.array([0.9, 0.999, 1e-8, 1.0 - (1.0 - s.tau), s.reward_scale, dqn.demand_scale_kw, lo, hi - lo,
-                           dqn.deviation_range], dtype=np.float64)
-    if s.optimizer == "adam":
-        group = members[0]["opt"].param_groups[0]
-        settings_f[K.F_BETA1], settings_f[K.F_BETA2] = group["betas"]
-        settings_f[K.F_EPS] = group["eps"]
-    target_mode = {"none": K.TARGET_NONE, "soft": K.TARGET_SOFT, "hard": K.TARGET_HARD}[s.target]
-    settings_i = np.array([s.optimizer == "adam", s.batch_size, s.buffer_size, s.learning_starts, s.train_every,
-                           target_mode, s.target_every, s.double_dqn, "deviation" in dqn.extra_inputs,
-                           "progress" in dqn.extra_inputs, s.bias], dtype=np.int64)
+    settings_f, settings_i = settings_arrays(dqn)
     buf = members[0]["buffer"]
     filled = len(buf)
     n_feat = dqn.in_features

@@ -3,15 +3,17 @@
 Each of the ``R`` runs of a batch has its own Q-network, target network, replay buffer, optimizer state
 and exploration schedule; they are held as stacked tensors so that one call serves all runs:
 
-* the Q-network is TorchRL's :class:`~torchrl.modules.MLP` whose layers are :class:`~agents.dqn_modules.StackedLinear`
-  (weights ``[R, out, in]``, evaluated with batched matrix products), wrapped in a
-  :class:`~torchrl.modules.QValueActor`;
-* the loss is :class:`~torchrl.objectives.DQNLoss` (double DQN optional) with ``reduction="none"``: the
-  objective is ``sum over runs of mean over the run's minibatch of (Q - y)^2 / 2``, so each run's gradient
-  is exactly the gradient of its own loss, whatever else is in the batch;
+* the Q-network is TorchRL's :class:`~torchrl.modules.MLP` whose layers are
+  :class:`~agents.dqn.network.StackedLinear` (weights ``[R, out, in]``, evaluated with batched matrix products),
+  wrapped in a :class:`~torchrl.modules.QValueActor`;
+* the update is :meth:`DQNLearners.gradient_step`, CleanRL's step written out: the TD target as
+  :class:`~torchrl.objectives.DQNLoss` computes it (double DQN optional; the ``DQNLoss`` holds the online and
+  target parameters), and the objective ``sum over runs of mean over the run's minibatch of (Q - y)^2 / 2``, so
+  each run's gradient is exactly the gradient of its own loss, whatever else is in the batch;
 * the replay memory is a :class:`~torchrl.data.ReplayBuffer` on a
-  :class:`~torchrl.data.LazyTensorStorage` of time slots, each holding every run's transition ``[R]``; :class:`RunSampler` draws each run's minibatch
-  from its own column with the counter-based random numbers of :mod:`agents.rng` (purpose ``REPLAY``);
+  :class:`~torchrl.data.LazyTensorStorage` of time slots, each holding every run's transition ``[R]``;
+  :class:`~agents.dqn.replay.RunSampler` draws each run's minibatch from its own column with the counter-based
+  random numbers of :mod:`agents.rng` (purpose ``REPLAY``);
 * the target network follows :class:`~torchrl.objectives.SoftUpdate` or
   :class:`~torchrl.objectives.HardUpdate` (or is absent);
 * exploration is epsilon-greedy with epsilon from the same :class:`~agents.schedules.BatchedSchedule` as
@@ -32,16 +34,19 @@ import logging
 import warnings
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torch import Tensor, nn
+from torch import Tensor
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.modules import MLP, QValueActor
+from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from agents import rng
-from agents.dqn_modules import RunSampler, StackedLinear
-from agents.dqn_settings import DQNSettings
+from agents.dqn import checkpoint
+from agents.dqn.network import StackedLinear, make_q_network
+from agents.dqn.replay import RunSampler
+from agents.dqn.settings import DQNSettings
 from agents.frozen import network_input
 from agents.schedules import BatchedSchedule
 
@@ -49,12 +54,12 @@ from agents.schedules import BatchedSchedule
 logging.getLogger("torchrl").setLevel(max(logging.WARNING, logging.getLogger("torchrl").level))
 
 
-def make_q_network(n_runs: int, in_features: int, n_actions: int, settings: DQNSettings, device=None) -> MLP:
-    """TorchRL's MLP with stacked layers: ``[R, B, in] -> [R, B, A]``."""
-    return MLP(in_features=in_features, out_features=n_actions, num_cells=list(settings.hidden),
-               activation_class=nn.ReLU, layer_class=StackedLinear,
-               layer_kwargs={"n_runs": n_runs, "bias": settings.bias}, bias_last_layer=settings.bias,
-               device=device)
+def make_optimizer(params, settings: DQNSettings) -> torch.optim.Optimizer:
+    """The members' optimizer at ``settings.lr``: :class:`torch.optim.Adam` at its default betas and eps, or plain
+    :class:`torch.optim.SGD`. Its twin in the fused kernel is ``agents.dqn.kernel._optimize``."""
+    if settings.optimizer == "adam":
+        return torch.optim.Adam(params, lr=settings.lr)
+    return torch.optim.SGD(params, lr=settings.lr)
 
 
 class DQNLearners:
@@ -104,10 +109,11 @@ class DQNLearners:
         self.env_steps = 0
         self.updates = 0
         self._reset_stats()
-        self.members = [self._make_member(l, gamma) for l in range(self.n_learners)]
+        self.gamma = gamma.to(self.device, torch.float32).view(self.n_runs, 1, 1)  # [R, 1, 1], per run
+        self.members = [self._make_member(l) for l in range(self.n_learners)]
 
     # --- construction ------------------------------------------------------------------------------------
-    def _make_member(self, l: int, gamma: Tensor) -> dict:
+    def _make_member(self, l: int) -> dict:
         s, R = self.settings, self.n_runs
         net = make_q_network(R, self.in_features, self.n_actions, s, device=self.device)
         lane = self.lane_offset + l
@@ -128,9 +134,9 @@ class DQNLearners:
                        action_space="categorical", reduction="none")
         with warnings.catch_warnings():  # TorchRL copies the per-run gamma tensor with torch.tensor()
             warnings.simplefilter("ignore", UserWarning)
-            loss.make_value_estimator(gamma=gamma.to(self.device, torch.float32).view(R, 1, 1))
+            loss.make_value_estimator(gamma=self.gamma)
         params = list(loss.value_network_params.values(True, True))
-        opt = (torch.optim.Adam(params, lr=s.lr) if s.optimizer == "adam" else torch.optim.SGD(params, lr=s.lr))
+        opt = make_optimizer(params, s)
         updater = None
         if s.target == "soft":
             with warnings.catch_warnings():  # TorchRL warns about any tau > 0.5, which is valid here
@@ -218,21 +224,51 @@ class DQNLearners:
         ready = self.env_steps >= max(1, s.learning_starts) and self.env_steps % s.train_every == 0
         for m in self.members:
             m["buffer"].extend(td.unsqueeze(0))
-            if not ready:
-                continue
-            m["sampler"].key = (episode, step)
-            batch = m["buffer"].sample().reshape(R, s.batch_size)
-            loss = m["loss"](batch)["loss"].reshape(R, s.batch_size)
-            objective = 0.5 * loss.mean(-1).sum()
-            m["opt"].zero_grad(set_to_none=True)
-            objective.backward()
-            self._record_update(loss.detach(), m["opt"], len(self.members))
-            m["opt"].step()
-            if m["updater"] is not None:
-                m["updater"].step()
+            if ready:
+                self.gradient_step(m, episode, step)
         if ready:
             self.updates += 1
             self._stat_updates += 1
+
+    # --- the update ----------------------------------------------------------------------------------------
+    def gradient_step(self, m: dict, episode: int, step: int) -> None:
+        """One DQN update of member ``m`` in every run at once: CleanRL's ``dqn.py`` update, batched over runs.
+
+        The objective is the sum over runs of each run's mean over its minibatch of ``(Q(s, a) - y)^2 / 2``, so a
+        run's gradient is that of its own loss whatever else is in the batch. The fused kernel's twin of this step
+        is ``agents.dqn.kernel._update_member``, of its backward pass ``_backward``."""
+        # a minibatch per run, from the run's own column of the replay memory: [R, B] transitions
+        m["sampler"].key = (episode, step)
+        batch = m["buffer"].sample().reshape(self.n_runs, self.settings.batch_size)
+        # the TD target y = r + gamma * Q_target(s', a'), held fixed
+        y = self.td_target(m, batch)
+        # the loss: the squared TD error at the action taken (TorchRL's "l2" distance), [R, B]
+        q = m["net"](batch["observation"])
+        td_loss = F.mse_loss(q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1), y, reduction="none")
+        objective = 0.5 * td_loss.mean(-1).sum()
+        # backward; the logs read the gradients before the optimizer moves the weights
+        m["opt"].zero_grad(set_to_none=True)
+        objective.backward()
+        self._record_update(td_loss.detach(), m["opt"], len(self.members))
+        m["opt"].step()
+        # the target network follows: soft, target += tau * (online - target); hard, a copy every target_every
+        if m["updater"] is not None:
+            m["updater"].step()
+
+    def td_target(self, m: dict, batch: TensorDict) -> Tensor:
+        """``[R, B]`` TD(0) targets of a minibatch, as TorchRL's ``DQNLoss`` computes them (tested bit for bit):
+        ``y = r + gamma * not_terminated * Q_target(s', a')``, ``a'`` the target network's greedy action at ``s'``
+        (the online network's under double DQN; without a target network the online network is the target). A
+        drive cycle's end is a truncation, not a termination: every stored transition bootstraps. The fused kernel's
+        twin (one transition): ``agents.dqn.kernel._td_target``."""
+        x_next = batch["next", "observation"]
+        with torch.no_grad():
+            with m["loss"].target_value_network_params.to_module(m["actor"]):
+                q_next = m["net"](x_next)
+            chooser = m["net"](x_next) if self.settings.double_dqn else q_next
+            v_next = q_next.gather(-1, chooser.argmax(-1, keepdim=True))
+            not_terminated = (~batch["next", "terminated"]).int()
+            return (batch["next", "reward"] + self.gamma * not_terminated * v_next).squeeze(-1)
 
     # --- what the logs show: per-run means over an episode's updates (read-only: no number changes) ---------
     def _reset_stats(self) -> None:
@@ -281,7 +317,7 @@ class DQNLearners:
         for l, m in enumerate(self.members):
             for k, v in m["loss"].state_dict().items():
                 out[f"m{l}/loss/{k}"] = v.detach().clone()
-            _flatten_into(out, f"m{l}/opt", m["opt"].state_dict())
+            checkpoint.flatten_into(out, f"m{l}/opt", m["opt"].state_dict())
             buf = m["buffer"]
             out[f"m{l}/rb/cursor"] = torch.tensor(int(buf._writer._cursor))
             out[f"m{l}/rb/len"] = torch.tensor(len(buf))
@@ -308,7 +344,7 @@ class DQNLearners:
         for l, m in enumerate(self.members):
             prefix = f"m{l}/loss/"
             m["loss"].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
-            m["opt"].load_state_dict(_unflatten(state, f"m{l}/opt"))
+            m["opt"].load_state_dict(checkpoint.unflatten(state, f"m{l}/opt"))
             buf = m["buffer"]
             n = int(state[f"m{l}/rb/len"])
             buf.empty()
@@ -321,52 +357,3 @@ class DQNLearners:
             buf._writer._cursor = int(state[f"m{l}/rb/cursor"])
             if isinstance(m["updater"], HardUpdate) and f"m{l}/hard_counter" in state:
                 m["updater"].counter = int(state[f"m{l}/hard_counter"])
-
-
-def _flatten_into(out: dict, prefix: str, value) -> None:
-    """Nested dicts/lists of tensors and numbers into ``out`` as ``prefix/key`` tensors."""
-    if isinstance(value, dict):
-        out[f"{prefix}/dict"] = torch.tensor(len(value))  # marks the dict, so an empty one comes back too
-        for k, v in value.items():
-            _flatten_into(out, f"{prefix}/d:{k}", v)
-    elif isinstance(value, (list, tuple)):
-        out[f"{prefix}/n"] = torch.tensor(len(value))
-        for i, v in enumerate(value):
-            _flatten_into(out, f"{prefix}/l:{i}", v)
-    elif isinstance(value, Tensor):
-        out[prefix] = value.detach().clone()
-    elif isinstance(value, bool) or value is None:
-        out[prefix + "/b"] = torch.tensor(-1 if value is None else int(value))
-    elif isinstance(value, int):
-        out[prefix + "/i"] = torch.tensor(value)
-    elif isinstance(value, float):
-        out[prefix + "/f"] = torch.tensor(value, dtype=torch.float64)
-    else:
-        raise TypeError(f"cannot store {type(value).__name__} at {prefix}")
-
-
-def _unflatten(state: dict, prefix: str):
-    keys = [k for k in state if k == prefix or k.startswith(prefix + "/")]
-    if prefix in state:
-        return state[prefix]
-    for suffix, cast in (("/i", int), ("/f", float)):
-        if prefix + suffix in state:
-            return cast(state[prefix + suffix])
-    if prefix + "/b" in state:
-        v = int(state[prefix + "/b"])
-        return None if v < 0 else bool(v)
-    if prefix + "/n" in state:
-        return [_unflatten(state, f"{prefix}/l:{i}") for i in range(int(state[prefix + "/n"]))]
-    if prefix + "/dict" not in state:
-        raise KeyError(f"{prefix} is missing from the checkpoint")
-    out = {}
-    for k in keys:
-        rest = k[len(prefix) + 1:]
-        head = rest.split("/", 1)[0]
-        if not head.startswith("d:"):
-            continue
-        name = head[2:]
-        key = int(name) if name.lstrip("-").isdigit() else name
-        if key not in out:
-            out[key] = _unflatten(state, f"{prefix}/{head}")
-    return out
