@@ -240,11 +240,11 @@ class DQNLearners:
         # a minibatch per run, from the run's own column of the replay memory: [R, B] transitions
         m["sampler"].key = (episode, step)
         batch = m["buffer"].sample().reshape(self.n_runs, self.settings.batch_size)
-        # the TD target y = r + gamma * Q_target(s', a'), held fixed
+        # the TD target y = r + gamma * Q_target(s', a'), no gradient through it
         y = self.td_target(m, batch)
         # the loss: the squared TD error at the action taken (TorchRL's "l2" distance), [R, B]
-        q = m["net"](batch["observation"])
-        td_loss = F.mse_loss(q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1), y, reduction="none")
+        q_taken = m["net"](batch["observation"]).gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)  # Q(s, a)
+        td_loss = F.mse_loss(q_taken, y, reduction="none")
         objective = 0.5 * td_loss.mean(-1).sum()
         # backward; the logs read the gradients before the optimizer moves the weights
         m["opt"].zero_grad(set_to_none=True)
