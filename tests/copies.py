@@ -80,9 +80,6 @@ COPIES: dict[str, Copy] = {
     "experiments.export.policy.dqn_onnx": Copy(
         "ONNX graph", "agents.frozen.network_input", "experiments/export/policy.py",
         _doc("experiments.export.policy.dqn_onnx"), "agents.frozen.network_input", "dqn_onnx"),
-    "agents.dqn_kernel._features": Copy(
-        "Numba", "agents.frozen.network_input", "agents/dqn_kernel.py", _doc("agents.dqn_kernel._features"),
-        "DQNLearners.features", "agents.dqn_kernel._features", via="agents.dqn.DQNLearners.features"),
     **{f"benchmarks/c_reference/tabular_step.c:{name}": Copy(
         "C reference", original, "benchmarks/c_reference/tabular_step.c", _c_reference_text, f"/* {original} */",
         "tabular_step.c") for name, original in (

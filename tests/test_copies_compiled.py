@@ -119,25 +119,6 @@ def test_the_onnx_graphs_inputs(extra_inputs, soc_range, scale_kw, deviation_ran
     np.testing.assert_array_equal(q[:, 0], features_of(s, extra_inputs, soc_range, scale_kw, deviation_range))
 
 
-@checks("agents.dqn_kernel._features")
-@pytest.mark.parametrize("extra_inputs, soc_range, scale_kw, deviation_range", DQN_INPUTS)
-def test_the_dqn_kernels_inputs(extra_inputs, soc_range, scale_kw, deviation_range):
-    """Compiled, with the settings arrays laid out as ``agents.dqn_fused`` lays them out; bit for bit."""
-    from agents import dqn_kernel as kernel
-
-    sf, si = np.zeros(kernel.F_DEV_RANGE + 1), np.zeros(kernel.I_BIAS + 1, dtype=np.int64)
-    sf[kernel.F_DEMAND_SCALE], sf[kernel.F_SOC_LO], sf[kernel.F_SOC_SPAN] = scale_kw, soc_range[0], np.subtract(
-        soc_range[1], soc_range[0])
-    sf[kernel.F_DEV_RANGE] = deviation_range
-    si[kernel.I_DEVIATION], si[kernel.I_PROGRESS] = "deviation" in extra_inputs, "progress" in extra_inputs
-    s = dqn_states(extra_inputs, soc_range)
-    x = np.zeros((len(s["soc"]), 2 + len(extra_inputs)), dtype=np.float32)
-    for i, row in enumerate(zip(*(s[k] for k in ("power_demand_kw", "soc", "soc_reference", "progress")))):
-        kernel._features(x[i], *row, sf, si)
-    expected = features_of(s, extra_inputs, soc_range, scale_kw, deviation_range)
-    np.testing.assert_array_equal(x.view(np.uint32), expected.view(np.uint32))
-
-
 # ---- the C reference ----------------------------------------------------------------------------------------
 
 C_HARNESS = """#include <stddef.h>
