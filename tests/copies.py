@@ -40,8 +40,7 @@ def _header_text() -> str:
 class Copy(NamedTuple):
     """One copy: its language, its original (a dotted name) and the file that holds its code. ``text()`` is the
     copy's docstring or source, which names the original as ``names_original``; the original's docstring names
-    the copy as ``named_as``. ``via``: the original's one-line wrapper that the copy names instead (its
-    docstring names the original)."""
+    the copy as ``named_as``."""
 
     language: str
     original: str
@@ -49,7 +48,6 @@ class Copy(NamedTuple):
     text: Callable[[], str]
     names_original: str
     named_as: str
-    via: str | None = None
 
 
 def _doc(dotted: str) -> Callable[[], str]:

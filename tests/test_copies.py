@@ -29,10 +29,8 @@ def test_every_copy_is_tested_here_and_it_and_its_original_name_each_other():
     for name, c in COPIES.items():
         original = resolve(c.original)
         assert c.named_as in original.__doc__, f"{c.original}'s docstring does not name {name}"
-        assert (c.via or c.original).endswith(c.names_original.strip("/* ")), f"{name}: {c.names_original}?"
+        assert c.original.endswith(c.names_original.strip("/* ")), f"{name}: {c.names_original}?"
         assert c.names_original in c.text(), f"{name} does not name its original {c.original}"
-        if c.via is not None:
-            assert c.original.rsplit(".", 1)[1] in resolve(c.via).__doc__, f"{c.via} does not name {c.original}"
 
 
 def test_every_file_that_spells_the_hash_holds_a_listed_copy():
