@@ -53,6 +53,11 @@ DP_ENGINES = ("auto", "fused", "torch")
 TERMINAL_MODES = ("charged", "at_least", "equal")
 
 
+VALUE_GAP_PCT = 0.5  # [decision] the most a charged replay may cost above DP's own value (:meth:`DPResult.require_consistent`):
+# the interpolation's part is below 0.02 % on the tractor's yardstick grid (2.5e-5) and on the car's E8 cells at 1e-4;
+# the runaway it catches costs 10 % (the car on trip5 at 2e-4)
+
+
 @dataclass
 class DPResult:
     """Optimal cost and policy of one cycle."""
@@ -93,6 +98,32 @@ class DPResult:
                              f"{cycle_name} (the grid's floor is {self.soc_min:g}, and its feasible edge rises by up to "
                              f"one step per stage where the SoC must fall); solve on a finer grid, e.g. "
                              f"dp:{self.soc_step / 4:g}", field="dp")
+
+    def require_consistent(self, soc0, cycle_name: str = "the cycle") -> dict[str, np.ndarray]:
+        """The ``charged`` mode's replay from each start in ``soc0`` (:meth:`replay`), after checking that none costs
+        more than :data:`VALUE_GAP_PCT` % above the optimum the cost-to-go promises (:meth:`optimal_oec_MJ`); raise
+        :class:`~ems.errors.InputError` where one does.
+
+        The two are the same function (the charged OEC), so they differ by the grid's interpolation alone, unless
+        the split grid's extrapolated read below SoC_ref feeds itself: where the guard's charge from the last grid
+        point below SoC_ref ends short of SoC_ref, that point reads the cost-to-go of its own cell extrapolated with
+        a factor above 1, the error grows stage after stage up to the extrapolation's bound, and the cost-to-go
+        falls below any real cost. A small pack (the car's 21 kWh: its guard's charge at highway demand moves the
+        SoC about 1e-4 a step) meets this at grid steps the tractor's 74 kWh pack does not (the car on trip5
+        from SoC0 50 % at the step 2e-4: a value of 233.2 MJ, a replay of 257.6 MJ; at 1e-4: 254.53 and 254.55)."""
+        self.require_feasible(soc0, cycle_name)
+        out = self.replay(soc0)
+        starts = [float(s) for s in torch.as_tensor(soc0, dtype=torch.float64).reshape(-1)]
+        for start, charged in zip(starts, out["charged_oec_MJ"]):
+            value = self.optimal_oec_MJ(start)
+            gap_pct = 100.0 * (float(charged) - value) / value
+            if gap_pct > VALUE_GAP_PCT:
+                raise InputError(f"DP at SoC step {self.soc_step:g} on {cycle_name}: its replay from SoC0 {start:g} "
+                                 f"costs {float(charged):.3f} MJ, {gap_pct:.2f} % above the optimum its cost-to-go "
+                                 f"promises ({value:.3f} MJ), so the cost-to-go is not a real cost on this grid (the "
+                                 f"guard's charge moves the SoC less than one step); solve on a finer grid, e.g. "
+                                 f"dp:{self.soc_step / 2:g}", field="dp")
+        return out
 
     def controller(self) -> DPController:
         """A :class:`~ems.dp_replay.DPController` replaying this solution."""

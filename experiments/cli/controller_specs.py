@@ -33,7 +33,7 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         step = _float_arg(arg, 1e-4, "dp:GRID_STEP")
         result = dp.solve(cycle, params=params, soc_step=step, progress=sys.stderr.isatty())
         if soc0 is not None:
-            result.require_feasible(soc0, cycle.name)
+            result.require_consistent(soc0, cycle.name)
         return result.controller()
     if name == "ecms":
         from ems import ecms

@@ -18,6 +18,12 @@ def e7_lines(e7: dict) -> list[str]:
 
     return report_lines(e7)
 
+
+def e8_lines(e8: dict) -> list[str]:
+    from experiments.paper.e8 import report_lines
+
+    return report_lines(e8)
+
 PAPER = {
     "e1_sbd_minus_exd": 1.69, "e1_sbd_minus_rbd": 0.72, "e1_sbd_improvement": 6.21,
     "e2_w_minus_max": 1.06, "e2_w_minus_random": 5.06, "e3_best_mu": 0.9, "e3_best_eff": 36.98,
@@ -243,6 +249,7 @@ def write_report(out: Path, data: dict, results) -> None:
                   for r in rob]),
         "",
         *(e7_lines(data["e7"]) if "e7" in data else []),
+        *(e8_lines(data["e8"]) if "e8" in data else []),
         "## DP optimum",
         "",
         "### Table DP",

@@ -1,9 +1,10 @@
-"""``ems reproduce``: the paper's experiments E1-E6 (SPEC 5), E7 beyond the paper, the DP optimum, and the report.
+"""``ems reproduce``: the paper's experiments E1-E6 (SPEC 5), E7 beyond the paper, E8 on a second vehicle, the DP
+optimum, and the report.
 
 Full size: 25 seeds x 125 episodes per configuration, DP (charged mode) at 0.0025 % SoC with 0.01 % and
 0.005 % beside it to show the grid's convergence. ``--quick``: 5 seeds x 30 episodes, DP at 0.1 % (and 0.2 %)
-SoC, the same report. Every number in the report is computed here and saved in
-``results.json`` beside it.
+SoC, the same report; its E8 trains 2 seeds x 3 episodes and judges them on US06 and trip1 alone. Every number in
+the report is computed here and saved in ``results.json`` beside it.
 """
 
 from __future__ import annotations
@@ -42,12 +43,13 @@ class Budget:
     paper_dqn: bool = True
     ecms_rounds: int = 2  # E7's ECMS tuning: rounds of the factor grid (each a whole-cycle simulation per cycle)
     dp_refinement: tuple[float, ...] = ()  # coarser DP grids solved beside the yardstick's, to show convergence
+    quick: bool = False  # E8 takes its own budget from this (experiments.paper.e8.budget)
 
     @classmethod
     def of(cls, quick: bool) -> "Budget":
         if quick:
             return cls(episodes=30, seeds=5, dp_step=1e-3, dqn_episodes=2, dqn_seeds=2, ecms_rounds=1,
-                       dp_refinement=(2e-3,))
+                       dp_refinement=(2e-3,), quick=True)
         return cls(episodes=125, seeds=25, dp_step=2.5e-5, dp_refinement=(1e-4, 5e-5))
 
 
@@ -155,6 +157,11 @@ def reproduce(out_dir: Path, *, quick: bool = False, progress: bool = True, engi
                             dqn_seeds=budget.dqn_seeds, paper_dqn=budget.paper_dqn, ecms_rounds=budget.ecms_rounds,
                             progress=progress)
         data["e7"]["wall_s"] = time.perf_counter() - t_e7
+        from experiments.paper import e8
+
+        t_e8 = time.perf_counter()
+        data["e8"] = e8.run_e8(**e8.budget(budget.quick), progress=progress)
+        data["e8"]["wall_s"] = time.perf_counter() - t_e8
         data["timing_s"] = {"training": t_train, "total": time.perf_counter() - t0}
         data["budget"] = {"episodes": budget.episodes, "seeds": budget.seeds, "dp_soc_step": budget.dp_step,
                           "dp_refinement": list(budget.dp_refinement),
