@@ -22,9 +22,9 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from ems.controllers import ControlInput
+from ems.controllers import ControlInput, ScalarTwin, plain
 from ems.cycles import Cycle
-from ems.ecms import ECMSController
+from ems.ecms import UNMET_PENALTY, ECMSController
 from ems.params import TractorParams
 from ems.physics import Powertrain
 
@@ -68,8 +68,15 @@ class BudgetECMSController(ECMSController):
         self._demand_kJ = self._demand_kJ + obs.power_demand_kw * dt
         return super().__call__(obs)
 
-    def scalar_twin(self):
-        return None  # no compiled twin yet: it runs on the torch path
+    def scalar_twin(self) -> ScalarTwin | None:
+        """Its decision for :mod:`ems.simulate_scalar` (:func:`ems.scalar_loop._budget_factor`), the calibration
+        table in ``source``."""
+        if not plain(self, BudgetECMSController):
+            return None
+        p = self.params
+        return ScalarTwin("ecms-budget", (self.duration_s, self.prior_kw, self.tau_s, self.safety, UNMET_PENALTY,
+                                          p.supervisor.soc_ref, float(p.battery.n_cells), p.battery.cell_capacity_Ah),
+                          self.levels_kw, p, source=(self._share, self._factor))
 
 
 def usable_energy_kJ(soc: Tensor, powertrain: Powertrain) -> Tensor:

@@ -10,8 +10,10 @@ from ems.jit import stamp_dependencies, with_globals
 _flow64 = nb.njit(inline="always")(physics_scalar64.flow64)
 _point_tables64 = nb.njit(inline="always")(physics_scalar64.point_tables64)
 
+_budget_factor = nb.njit(inline="always")(with_globals(scalar_loop._budget_factor, point_tables64=_point_tables64))
+
 run_cycles = nb.njit(cache=True, nogil=True)(with_globals(
     scalar_loop.run_cycles, flow64=_flow64, point_tables64=_point_tables64,
-    lookahead_choice=dp_replay.lookahead_choice))
+    lookahead_choice=dp_replay.lookahead_choice, _budget_factor=_budget_factor))
 
 stamp_dependencies((run_cycles,), (scalar_loop, physics_scalar64, dp, dp_replay))

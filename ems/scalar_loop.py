@@ -12,7 +12,7 @@ import math
 
 from ems.physics_scalar64 import flow64, point_tables64
 
-KINDS = ("constant", "thermostat", "follower", "ecms", "ecms-adaptive", "dp")
+KINDS = ("constant", "thermostat", "follower", "ecms", "ecms-adaptive", "dp", "ecms-budget")
 TRACE_COLUMNS = ("soc", "power_demand_kw", "egu_command_kw", "egu_power_kw", "batt_power_kw", "engine_loss_kw",
                  "batt_loss_kw", "fuel_power_kw", "unmet_demand_kw", "guard_active", "batt_chem_power_kw",
                  "batt_cell_current_a", "egu_surplus_kw", "flagged")
@@ -25,6 +25,28 @@ def lookahead_choice(soc, d, row, levels, ocv_pts, res_pts, cell, c, tab):
     raise NotImplementedError("the DP replay runs compiled (ems.scalar_kernel)")
 
 
+def _budget_factor(q, table, soc, t_s, dt, demand_kJ, ocv_pts, res_pts, cell, c, tab):
+    """The budget ECMS's factor at ``soc`` and time ``t_s`` (s), ``demand_kJ`` driven so far: twin of
+    :meth:`ems.ecms_budget.BudgetECMSController.__call__` (``q``: duration, prior, tau, safety, penalty, SoC_ref, cells,
+    cell Ah) with :func:`ems.ecms_budget.usable_energy_kJ` and its table's interpolation, operation for operation."""
+    rate = (q[1] * q[2] + demand_kJ) / (q[2] + t_s)
+    left = rate * max(q[0] - t_s, dt)
+    ref = q[5]
+    point_tables64((soc + ref) / 2, ocv_pts, res_pts, cell, c, tab)
+    usable = (soc - ref) * q[6] * q[7] * 3.6 * tab[1]
+    share = q[3] * usable / left
+    xs, ys = table[0], table[1]
+    n = len(xs)
+    x = min(max(share, xs[0]), xs[n - 1])
+    i = 0
+    while i < n and xs[i] < x:  # searchsorted, left side
+        i += 1
+    i = min(max(i, 1), n - 1)
+    x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
+    w = min(max((x - x0) / max(x1 - x0, 1e-12), 0.0), 1.0)
+    return y0 + w * (y1 - y0)
+
+
 def run_cycles(kind, cp, levels, history, demand, progress, ref_constant, soc0, ocv_pts, res_pts, cell, c, sums,
                soc_end, trace, record, bad, tab, scratch):
     """The cycle ``demand`` (kW per step) for each vehicle ``b`` from ``soc0[b]``: the decision of controller
@@ -33,8 +55,9 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_constant, soc0, 
     order, the end SoC, the first non-finite ``(step, WATCHED index)`` into ``bad[b]`` and, when ``record``, the
     step's :data:`TRACE_COLUMNS` into ``trace[t][b]``. The decisions are the twins of the ``__call__`` of
     :mod:`ems.controllers`' rules, :class:`ems.ecms.ECMSController`, its adaptive form (SoC reference from
-    ``progress``, or SoC_ref throughout with ``ref_constant``) and :class:`ems.dp_replay.DPController`. ``tab`` and
-    ``scratch`` are two work sequences of 6 floats."""
+    ``progress``, or SoC_ref throughout with ``ref_constant``), :class:`ems.dp_replay.DPController` (``history``: its
+    cost-to-go) and :class:`ems.ecms_budget.BudgetECMSController` (``history``: its calibration table, the shares
+    ascending and their factors). ``tab`` and ``scratch`` are two work sequences of 6 floats."""
     n_steps = len(demand)
     dt, target = c[4], c[15]
     last = len(history) - 2
@@ -42,6 +65,7 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_constant, soc0, 
         q = cp[b] if len(cp) > 1 else cp[0]
         soc = soc0[b]
         on = False
+        demand_kJ = 0.0  # the budget ECMS's demand so far
         row = sums[b]
         for t in range(n_steps):
             d = demand[t]
@@ -67,6 +91,10 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_constant, soc0, 
             else:  # ECMS: the first level minimizing fuel + s * chemical power + a penalty on unmet demand
                 if kind == 3:
                     s, penalty = q[0], q[1]
+                elif kind == 6:  # budget: the factor at which the pack's share of the demand left is the usable one
+                    s, penalty = _budget_factor(q, history, soc, t * dt, dt, demand_kJ, ocv_pts, res_pts, cell, c,
+                                                scratch), q[4]
+                    demand_kJ += d * dt
                 else:
                     ref = target if ref_constant else soc0[b] + (target - soc0[b]) * progress[t]
                     s, penalty = q[0] + q[1] * (ref - soc), q[2]

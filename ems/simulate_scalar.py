@@ -65,7 +65,8 @@ def run(twin: ScalarTwin, powertrain: Powertrain, demand_kw: np.ndarray, progres
 
         history, levels, ocv_pts, res_pts, cell, c = lookahead_args(twin.source)
     else:
-        history = np.zeros((2, 1))
+        history = (np.stack([t.detach().cpu().double().numpy() for t in twin.source]) if twin.kind == "ecms-budget"
+                   else np.zeros((2, 1)))
         levels = np.zeros(1) if twin.levels_kw is None else twin.levels_kw.detach().to("cpu", torch.float64).numpy()
         ocv, res = powertrain.cell_table_points()
         ocv_pts, res_pts, cell, c = ocv.cpu().numpy(), res.cpu().numpy(), cell_limits64(p), constants64(powertrain)

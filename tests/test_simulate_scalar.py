@@ -48,7 +48,7 @@ def assert_same_run(fast, ref):
 @pytest.mark.parametrize("spec,cycle", [("thermostat", "tow1"), ("thermostat", "tow2"), ("thermostat", "tow3"),
                                         ("thermostat", "tow4"), ("follower", "tow2"), ("constant:40", "tow3"),
                                         ("ecms-fixed:2.5", "tow4"), ("ecms-adaptive", "tow1"),
-                                        ("ecms-adaptive", "tow3")])
+                                        ("ecms-adaptive", "tow3"), ("ecms-budget", "tow2")])
 def test_the_scalar_engine_equals_the_torch_engine(spec, cycle):
     c = cycles.load(cycle)
     ctl = resolve_controller(spec, c, SOCS)
@@ -105,7 +105,8 @@ def test_a_non_finite_command_is_reported_as_the_torch_path_reports_it(demand_cy
     assert errors[0] == errors[1] and "EGU command" in errors[0]
 
 
-@pytest.mark.parametrize("spec", ["thermostat", "follower", "constant:40", "ecms-fixed:2.5", "ecms-adaptive"])
+@pytest.mark.parametrize("spec", ["thermostat", "follower", "constant:40", "ecms-fixed:2.5", "ecms-adaptive",
+                                  "ecms-budget"])
 def test_the_interpreted_loop_equals_the_compiled_one(spec):
     c = cycles.load("tow4")
     pt = Powertrain(dtype=torch.float64)
@@ -118,3 +119,17 @@ def test_the_interpreted_loop_equals_the_compiled_one(spec):
     for a, b in zip(slow[:4], fast[:4]):
         assert np.array_equal(a, b)
     assert simulate_scalar.TRACE_COLUMNS == TRACE_FIELDS
+
+
+def test_the_budget_ecms_twin_follows_the_car():
+    """The budget ECMS's twin reads the car's pack (cells, capacity, SoC_ref) and its calibration on udds."""
+    import ems.vehicles
+    from ems.ecms_budget import BudgetECMSController
+
+    car, _ = ems.vehicles.load("car")
+    c = cycles.load("us06", vehicle=car)
+    ctl = BudgetECMSController(len(c) * car.vehicle.dt_s, params=car)
+    socs = torch.tensor([0.8, 0.5, 0.3], dtype=torch.float64)
+    fast, ref = simulate(c, ctl, socs, params=car, engine="scalar"), simulate(c, ctl, socs, params=car, engine="torch")
+    assert_same_run(fast, ref)
+    assert len(set(fast.traces["egu_command_kw"].reshape(-1).tolist())) > 1  # the EGU ran at some point
