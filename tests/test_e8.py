@@ -44,11 +44,11 @@ def test_a_runaway_cost_to_go_is_refused(trip5):
 def test_the_study_trains_on_standard_cycles_only_with_e7s_priced_set():
     study = builtin_study(e8.STUDY)
     e7 = builtin_study("e7_priced")
-    assert study.sets["priced"] == e7.sets["priced"] and study.sets["dqn"] == e7.sets["dqn"]
+    assert study.sets["priced"] == e7.sets["priced"]
     held_out = set(e8.HELD_OUT_CYCLES)
     for config in study.configs:
         assert config.vehicle == "car" and config.soc0_draw == "0.5,0.8"
         assert not held_out & set(config.cycle_draw)
     # day_mixed would hold two held-out cycles (docs/cycles.md): the day trips of the mix are built from UDDS and HWFET
     assert set(study.configs[0].cycle_draw) == {"udds", "hwfet", "day_city", "day_highway"}
-    assert [key for key, *_ in e8.entries()] == ["priced_exd"]  # the DQN cannot train on cycles of unequal length
+    assert [key for key, *_ in e8.entries()] == ["priced_exd"]

@@ -73,6 +73,27 @@ def test_report_tables_parse_and_every_number_comes_from_the_run(quick_report):
     assert re.search(r"E1: SBD ends above EXD", (quick_report / "report.md").read_text())
 
 
+def test_the_e8_table_comes_from_the_run(quick_report):
+    """E8 in the quick report: the car's cells (US06 and trip1 from SoC0 80 % and 50 %), DP's charged OEC, the learner
+    and both ECMS as % of DP, each figure from results.json, and the target's verdict."""
+    report = (quick_report / "report.md").read_text()
+    e8 = json.loads((quick_report / "results.json").read_text())["e8"]
+    rows = parse_tables(report)["Table E8"]
+    assert [(r["cycle"], r["SoC0"]) for r in rows] == [("us06", "80 %"), ("us06", "50 %"), ("trip1", "80 %"),
+                                                       ("trip1", "50 %")]
+    (key, entry), = e8["entries"].items()
+    for row in rows:
+        cell, soc = f"{row['cycle']}@{int(row['SoC0'].rstrip(' %')) / 100:g}", f"{int(row['SoC0'].rstrip(' %')) / 100:g}"
+        assert float(row["DP charged OEC (MJ)"]) == pytest.approx(e8["dp"][row["cycle"]][soc]["charged_oec_MJ"], abs=6e-4)
+        learned = row[f"{entry['label']} (2 x 3)"].split(" ")[0]
+        assert float(learned) == pytest.approx(entry["cells"][cell]["charged_pct_of_dp"]["mean"], abs=6e-3)
+        for name in ("ecms-adaptive", "ecms-budget"):
+            assert float(row[name]) == pytest.approx(e8["ecms"][name][cell]["charged_pct_of_dp"], abs=6e-3)
+            assert e8["ecms"][name][cell]["charged_pct_of_dp"] >= 100.0 - 1e-9  # none below DP
+    assert "## E8: a second vehicle" in report and "python -m experiments.paper.e8" in report
+    assert re.search(r"within 2 % of DP \(mean\) in every cell: \*\*(met|not met)\*\*", report)
+
+
 def test_report_names_the_metric_behind_each_choice_of_mu(quick_report):
     report = (quick_report / "report.md").read_text()
     results = json.loads((quick_report / "results.json").read_text())

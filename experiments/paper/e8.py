@@ -49,13 +49,13 @@ def budget(quick: bool) -> dict:
 
 
 def entries(episodes: int | None = None, seeds: int | None = None) -> list[tuple[str, str, TrainConfig, int]]:
-    """The study's configurations that can train on its drawn cycles, ``(key, label, config, seeds)``, at a budget
-    (``None``: the file's). Its DQN is left out: DQN learners need drawn cycles of one length (their replay
-    memories fill step for step across a batch), and the mix's cycles run 766 to 17130 steps."""
+    """The study's configurations, ``(key, label, config, seeds)``, at a budget (``None``: the file's). It holds no DQN:
+    DQN learners need drawn cycles of one length (their replay memories fill step for step across a batch), and the
+    mix's cycles run 766 to 17130 steps."""
     study = builtin_study(STUDY)
     n_seeds = len(study.seeds) if seeds is None else seeds
     return [(key, label, replace(c, episodes=c.episodes if episodes is None else episodes), n_seeds)
-            for key, label, c in zip(study.names, study.labels, study.configs) if not c.has_dqn]
+            for key, label, c in zip(study.names, study.labels, study.configs)]
 
 
 def dp_cells(cycles: tuple[str, ...] = HELD_OUT_CYCLES, step: float = DP_STEP) -> dict:
