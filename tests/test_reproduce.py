@@ -83,8 +83,9 @@ def test_the_e8_table_comes_from_the_run(quick_report):
                                                        ("trip1", "50 %")]
     (key, entry), = e8["entries"].items()
     for row in rows:
-        cell, soc = f"{row['cycle']}@{int(row['SoC0'].rstrip(' %')) / 100:g}", f"{int(row['SoC0'].rstrip(' %')) / 100:g}"
-        assert float(row["DP charged OEC (MJ)"]) == pytest.approx(e8["dp"][row["cycle"]][soc]["charged_oec_MJ"], abs=6e-4)
+        soc = f"{int(row['SoC0'].rstrip(' %')) / 100:g}"
+        cell, dp_row = f"{row['cycle']}@{soc}", e8["dp"][row["cycle"]][soc]
+        assert float(row["DP charged OEC (MJ)"]) == pytest.approx(dp_row["charged_oec_MJ"], abs=6e-4)
         learned = row[f"{entry['label']} (2 x 3)"].split(" ")[0]
         assert float(learned) == pytest.approx(entry["cells"][cell]["charged_pct_of_dp"]["mean"], abs=6e-3)
         for name in ("ecms-adaptive", "ecms-budget"):

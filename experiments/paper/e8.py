@@ -160,11 +160,14 @@ def _cells_in_words(e8: dict) -> str:
     standard = [c for c in e8["cycles"] if not c.startswith("trip")]
     trips = [c for c in e8["cycles"] if c.startswith("trip")]
     words = {"us06": "US06", "wltc3b": "WLTC class 3b"}
-    parts = [" and ".join(words.get(c, c) for c in standard)] if standard else []
+    parts = []
+    if standard:
+        parts.append(f"the standard cycle{'s' if len(standard) > 1 else ''} "
+                     + " and ".join(words.get(c, c) for c in standard))
     if trips:
         parts.append(f"the recorded trip{'s' if len(trips) > 1 else ''} {', '.join(trips)}")
     socs = " and ".join(f"{100 * s:.0f} %" for s in e8["socs"])
-    return f"{' and '.join(parts)}, each from SoC0 {socs}: {len(cell_names(e8))} cells"
+    return f"{', and '.join(parts)}, each from SoC0 {socs}: {len(cell_names(e8))} cells"
 
 
 def report_lines(e8: dict) -> list[str]:
@@ -185,12 +188,13 @@ def report_lines(e8: dict) -> list[str]:
     pct, label, cell = lowest(e8)
     config = TrainConfig.from_dict(e["config"])
     draw = ", ".join(config.cycle_draw)
+    socs0 = ", ".join(f"{100 * float(x):g} %" for x in config.soc0_draw.split(","))
     return [
         "## E8: a second vehicle",
         "",
         f"The {e8['vehicle']} (`ems/vehicles/car.toml`, a 1.4 t BMW i3 REx-like plug-in series hybrid: 21 kWh pack, "
         f"26 kW range extender; docs/vehicles.md). Learners trained on {draw} (each episode of each run draws one "
-        f"cycle and its SoC0 in {{{', '.join(f'{100 * float(x):g} %' for x in config.soc0_draw.split(','))}}}; study file "
+        f"cycle and its SoC0 in {{{socs0}}}; study file "
         "`experiments/paper/studies/e8_car.toml`, every seed in one batch), then judged frozen (greedy) on cycles none "
         f"of them trained on: {_cells_in_words(e8)}. Cells: the charged OEC as % of DP's (DP at SoC step "
         f"{100 * e8['dp_step']:g} %, minimizing that same charged OEC, as in E7), mean and 95 % CI over seeds; the "
