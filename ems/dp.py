@@ -116,10 +116,11 @@ class DPResult:
         starts = [float(s) for s in torch.as_tensor(soc0, dtype=torch.float64).reshape(-1)]
         for start, charged in zip(starts, out["charged_oec_MJ"]):
             value = self.optimal_oec_MJ(start)
-            gap_pct = 100.0 * (float(charged) - value) / value
-            if gap_pct > VALUE_GAP_PCT:
+            gap_MJ = float(charged) - value
+            if gap_MJ > VALUE_GAP_PCT / 100.0 * abs(value) + 1e-9:  # 1e-9 MJ of rounding where the value is 0
+                gap = f"{100.0 * gap_MJ / abs(value):.2f} %" if value else f"{gap_MJ:.3g} MJ"
                 raise InputError(f"DP at SoC step {self.soc_step:g} on {cycle_name}: its replay from SoC0 {start:g} "
-                                 f"costs {float(charged):.3f} MJ, {gap_pct:.2f} % above the optimum its cost-to-go "
+                                 f"costs {float(charged):.3f} MJ, {gap} above the optimum its cost-to-go "
                                  f"promises ({value:.3f} MJ), so the cost-to-go is not a real cost on this grid (the "
                                  f"guard's charge moves the SoC less than one step); solve on a finer grid, e.g. "
                                  f"dp:{self.soc_step / 2:g}", field="dp")
