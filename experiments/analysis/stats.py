@@ -1,4 +1,5 @@
-"""Statistics over seeds: mean, spread, 95 % confidence intervals and paired comparisons on common seeds."""
+"""Statistics over seeds: mean, spread, 95 % confidence intervals, paired comparisons on common seeds and
+seeds against one deterministic figure."""
 
 from __future__ import annotations
 
@@ -88,3 +89,13 @@ def paired(a, b, confidence: float = 0.95) -> Paired:
     except ValueError:
         p_w = float("nan")
     return Paired(s.mean, s.ci_low, s.ci_high, p_t, p_w, int(d.size))
+
+
+def against_reference(values, reference: float, confidence: float = 0.95) -> Paired:
+    """Seeds of a learner against a deterministic controller's one figure on the same cell (``values - reference``):
+    a one-sample test of the differences, which is :func:`paired` with the reference on every seed (the t-test
+    is then Student's one-sample test, the Wilcoxon test the signed-rank test of the differences about zero)."""
+    a = np.asarray(values, dtype=np.float64).ravel()
+    if not np.isfinite(reference):
+        raise ValueError(f"the reference must be a finite number, got {reference!r}")
+    return paired(a, np.full_like(a, float(reference)), confidence)
