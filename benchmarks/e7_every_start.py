@@ -1,0 +1,335 @@
+"""E7 over every start and unseen cycles (issue 25): priced learners trained over starts and cycles, then frozen.
+
+E7 (:mod:`experiments.paper.e7`) trains its priced learners on tow1 from SoC0 50 % only. This study trains E7's
+priced tabular configuration (EXD, gamma 0, the SoC's deviation from the reference, 80 demand bins) and its priced
+DQN, each as one batch of ``--seeds`` seeds, under
+
+* ``e7``: E7's default, tow1 from SoC0 50 % every episode;
+* ``every``: each episode draws its SoC0 uniformly in [0.3, 0.7] and its cycle from tow1 and fresh generated
+  shifts (``generated:RECIPE``, every recipe for the table; the DQN's replay needs one cycle length, so it draws
+  the 3600 s recipes only);
+* ``every_gN`` (tabular, ``--gamma``): ``every`` with the discount N instead of 0;
+
+freezes them, and judges the greedy policies on tow1..tow4 and on the held-out held0..held9 (never drawn in
+training: their seeds lie below 2**32, every generated training cycle's above) from SoC0 30/50/70 % by the charged
+OEC (``charged_oec_MJ``) in % of DP minimising that same objective at ``--dp-step``, beside the causal rules
+``ecms-budget`` and ``ecms-adaptive``. Per cell: the mean % of DP over seeds with its Student-t 95 % CI, and each
+learner's seeds against ``ecms-budget`` on that cell (a deterministic figure, so a one-sample test of the
+differences, :func:`experiments.analysis.stats.against_reference`). DP's convergence is checked on ``--dp-check``
+cycles at twice and half the step.
+
+    python benchmarks/e7_every_start.py --seeds 25 --json docs/e7_every_start.json --md docs/e7_every_start.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import ems.cycles as cycles
+from ems import dp, ecms
+from ems.ecms_budget import BudgetECMSController
+from ems.errors import InputError
+from ems.params import TractorParams
+from ems.simulate import simulate
+from experiments.analysis.stats import against_reference, summarize
+from experiments.analysis.tables import md_table
+from experiments.paper import e7
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
+
+SOCS = (0.3, 0.5, 0.7)
+GROUPS = (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES))
+JUDGED = cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES
+START_DRAW = "0.3:0.7"
+TABLE_DRAW = ("tow1", "generated:tow1", "generated:tow2", "generated:tow3", "generated:tow4")
+DQN_DRAW = ("tow1", "generated:tow1", "generated:tow3", "generated:tow4")  # one length, 3600 s
+RULE, OTHER_RULE = "ecms-budget", "ecms-adaptive"
+GOAL_PCT, P_GOAL = 101.0, 0.01  # issue 25: within 1 % of DP; below the causal rule at paired p < 0.01
+
+
+def cell(name: str, soc: float) -> str:
+    return f"{name}@{soc:g}"
+
+
+def drawn(config: TrainConfig, draw: tuple[str, ...], **fields) -> TrainConfig:
+    """``config`` trained over :data:`START_DRAW` and the cycles ``draw`` (each episode of each run draws one)."""
+    return TrainConfig.from_dict({**config.to_dict(), "soc0": START_DRAW, "cycle": list(draw), **fields})
+
+
+def variants(args) -> list[dict]:
+    """The configurations of the study: key, label, config and episodes of each."""
+    e7_configs = {e.key: e for e in e7.entries(args.episodes, args.seeds, args.dqn_episodes, args.seeds)}
+    table, net = e7_configs["priced_exd"].config, e7_configs["priced_dqn"].config
+    out = [{"key": "table_e7", "label": "EXD priced, E7 default (tow1, SoC0 50 %)", "config": table},
+           {"key": "table_every", "label": "EXD priced, over starts and cycles", "config": drawn(table, TABLE_DRAW)}]
+    for g in args.gamma:
+        out.append({"key": f"table_every_g{g:g}", "label": f"EXD priced, over starts and cycles, gamma {g:g}",
+                    "config": drawn(table, TABLE_DRAW, gamma=g)})
+    if args.dqn:
+        out += [{"key": "dqn_e7", "label": "DQN priced, E7 default (tow1, SoC0 50 %)", "config": net},
+                {"key": "dqn_every", "label": "DQN priced, over starts and cycles", "config": drawn(net, DQN_DRAW)}]
+    keep = set(args.only or [v["key"] for v in out])
+    unknown = keep - {v["key"] for v in out}
+    if unknown:
+        raise SystemExit(f"unknown --only {sorted(unknown)}; expected some of {[v['key'] for v in out]}")
+    return [{**v, "episodes": v["config"].episodes} for v in out if v["key"] in keep]
+
+
+def train(config: TrainConfig, seeds: int, label: str) -> tuple[Trainer, float]:
+    """One batch of ``seeds`` runs of ``config``, trained for its episodes; returns it and its wall time (s)."""
+    t0 = time.perf_counter()
+    tr = Trainer(RunBatch.build([config] * seeds, list(range(seeds))))
+    step = max(1, config.episodes // 5)
+    for episode in range(1, config.episodes + 1):
+        tr.train_episode()
+        if episode % step == 0 or episode == config.episodes:
+            print(f"  {label}: episode {episode}/{config.episodes}, {time.perf_counter() - t0:.0f} s", flush=True)
+    return tr, time.perf_counter() - t0
+
+
+def frozen_charged(tr: Trainer, config: TrainConfig, name: str) -> np.ndarray:
+    """``[socs, seeds]``: the trained runs' greedy charged OEC (MJ) on cycle ``name`` from each of :data:`SOCS`,
+    frozen (the draws are training's only: the greedy pass starts where it is told on the cycle it is given)."""
+    fixed = replace(config, soc0_draw="", cycle_draw=())
+    seeds = tr.batch.seeds.tolist()
+    if tr.learners is not None:
+        rows = frozen_trainer(fixed, seeds, tr.learners.q, name, SOCS).evaluate_greedy()
+    elif tr.engine == "fused":
+        rows = frozen_trainer(fixed, seeds, None, name, SOCS, agent_state=learner_weights(tr)).evaluate_greedy(
+            kernel=True)
+    else:
+        raise SystemExit(f"{config.learners}: the frozen evaluation needs the fused engine, got {tr.engine}")
+    return e7.charged_oec(rows).reshape(len(SOCS), len(seeds))
+
+
+def dp_charged(name: str, step: float) -> list[float] | None:
+    """DP's charged OEC (MJ) on ``name`` from each of :data:`SOCS` at SoC step ``step``; ``None`` where the grid
+    calls a start infeasible (:meth:`ems.dp.DPResult.require_feasible`)."""
+    sol = dp.solve(cycles.load(name), soc_step=step)
+    try:
+        sol.require_feasible(SOCS, name)
+    except InputError:
+        return None
+    return [float(x) for x in sol.replay(list(SOCS))["charged_oec_MJ"]]
+
+
+def yardstick(step: float, check: list[str], cache: Path | None) -> dict:
+    """DP on every judged cycle at ``step``, and on the ``check`` cycles at twice and half of it too."""
+    if cache and cache.exists():
+        saved = json.loads(cache.read_text())
+        if saved["step"] == step and set(saved["charged_MJ"]) >= set(JUDGED) and set(saved["check"]) >= set(check):
+            print(f"DP: read from {cache}", flush=True)
+            return saved
+    t0 = time.perf_counter()
+    out = {"step": step, "charged_MJ": {}, "check": {}}
+    for name in JUDGED:
+        found = dp_charged(name, step)
+        if found is None:
+            raise SystemExit(f"DP at {step:g} calls a start on {name} infeasible: give a finer --dp-step")
+        out["charged_MJ"][name] = found
+        print(f"DP {name} at {step:g}: {time.perf_counter() - t0:.0f} s", flush=True)
+    for name in check:
+        out["check"][name] = {f"{s:g}": (out["charged_MJ"][name] if s == step else dp_charged(name, s))
+                              for s in (2 * step, step, step / 2)}
+        print(f"DP check {name}: {time.perf_counter() - t0:.0f} s", flush=True)
+    out["wall_s"] = time.perf_counter() - t0
+    if cache:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps(out, indent=1))
+    return out
+
+
+def rules(dp_MJ: dict) -> dict:
+    """``{rule: {cell: % of DP}}`` of the two causal rules (deterministic: one figure per cell)."""
+    params = TractorParams()
+    soc = torch.tensor(SOCS, dtype=torch.float64)
+    out: dict = {RULE: {}, OTHER_RULE: {}}
+    for name in JUDGED:
+        c = cycles.load(name)
+        for rule, ctl in ((RULE, BudgetECMSController(c.duration_s, params=params)),
+                          (OTHER_RULE, ecms.AdaptiveECMSController(params=params))):
+            m = simulate(c, ctl, soc, params=params, dtype=torch.float64, record_traces=False).metrics
+            for i, s in enumerate(SOCS):
+                out[rule][cell(name, s)] = 100.0 * float(m.charged_oec_MJ[i]) / dp_MJ[name][i]
+    return out
+
+
+def p_of(test: dict) -> float:
+    """The t-test's p, or the exact sign test's where every seed gave the same figure (no t statistic)."""
+    return test["p_value"] if math.isfinite(test["p_value"]) else test["p_wilcoxon"]
+
+
+def below_rule(c: dict) -> bool:
+    t = c["vs_rule"]
+    return t["mean_diff"] < 0 and p_of(t) < P_GOAL
+
+
+def judge(charged: np.ndarray, name: str, dp_MJ: dict, rule_pct: dict) -> dict:
+    """Per start: the % of DP over seeds and the test against the rule on that cell."""
+    out = {}
+    for i, s in enumerate(SOCS):
+        pct = 100.0 * charged[i] / dp_MJ[name][i]
+        out[cell(name, s)] = {"pct_of_dp": summarize(pct).to_dict(), "pct_per_seed": pct.tolist(),
+                              "vs_rule": against_reference(pct, rule_pct[cell(name, s)]).to_dict()}
+    return out
+
+
+def summary(cells: dict) -> dict:
+    """Per group and start: mean and worst of the cells' means, cells within the goal, cells below the rule."""
+    out = {}
+    for group, members in GROUPS:
+        for s in SOCS:
+            here = {n: cells[cell(n, s)] for n in members}
+            means = {n: c["pct_of_dp"]["mean"] for n, c in here.items()}
+            worst = max(means, key=means.get)
+            out[f"{group}@{s:g}"] = {"mean": float(np.mean(list(means.values()))), "worst": means[worst],
+                                     "worst_cell": cell(worst, s), "cells": len(members),
+                                     "within_goal": sum(m <= GOAL_PCT for m in means.values()),
+                                     "below_rule": sum(below_rule(c) for c in here.values())}
+    return out
+
+
+def goals(cells: dict) -> dict:
+    """Issue 25's must-show (held-out cells at 50/70 % below the rule, every cell at 30/50 % within the goal) and
+    its moonshot (every cell within the goal), with the cells that miss each."""
+    held = [cell(n, s) for n in cycles.HELDOUT_CYCLES for s in (0.5, 0.7)]
+    low = [cell(n, s) for n in JUDGED for s in (0.3, 0.5)]
+    every = [cell(n, s) for n in JUDGED for s in SOCS]
+    over = [c for c in every if cells[c]["pct_of_dp"]["mean"] > GOAL_PCT]
+    out = {"held_50_70_not_below_rule": [c for c in held if not below_rule(cells[c])],
+           "over_goal_at_30_50": [c for c in low if c in over], "over_goal": over}
+    out["must_show_met"] = not out["held_50_70_not_below_rule"] and not out["over_goal_at_30_50"]
+    out["moonshot_met"] = not over
+    return out
+
+
+def run(args) -> dict:
+    t0 = time.perf_counter()
+    ys = yardstick(args.dp_step, args.dp_check, args.dp_cache)
+    dp_MJ = ys["charged_MJ"]
+    rule_pct = rules(dp_MJ)
+    rule_summary = {r: {f"{g}@{s:g}": {"mean": float(np.mean([v[cell(n, s)] for n in m])),
+                                        "worst": max(v[cell(n, s)] for n in m)} for g, m in GROUPS for s in SOCS}
+                    for r, v in rule_pct.items()}
+    out = {"command": "python benchmarks/e7_every_start.py " + " ".join(args.argv), "soc0": SOCS,
+           "seeds": args.seeds, "dp": ys, "rules": rule_pct, "rule_summary": rule_summary, "configs": {}}
+    print(f"DP and rules: {time.perf_counter() - t0:.0f} s", flush=True)
+    for v in variants(args):
+        print(f"{v['key']}: {v['label']}, {args.seeds} seeds x {v['episodes']} episodes", flush=True)
+        tr, train_s = train(v["config"], args.seeds, v["key"])
+        t1 = time.perf_counter()
+        cells = {}
+        for name in JUDGED:
+            cells.update(judge(frozen_charged(tr, v["config"], name), name, dp_MJ, rule_pct[RULE]))
+        out["configs"][v["key"]] = {"label": v["label"], "config": v["config"].to_dict(), "engine": tr.engine,
+                                    "episodes": v["episodes"], "train_s": train_s,
+                                    "eval_s": time.perf_counter() - t1, "cells": cells,
+                                    "summary": summary(cells), "goals": goals(cells)}
+        print(f"  frozen on {len(JUDGED)} cycles x {len(SOCS)} starts: {time.perf_counter() - t1:.0f} s", flush=True)
+        if args.json:  # written after every configuration, so that a long run keeps what it finished
+            write(args.json, json.dumps(out, indent=1))
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def fmt_cell(c: dict) -> str:
+    s, t = c["pct_of_dp"], c["vs_rule"]
+    ci = f" ({s['ci_low']:.2f}..{s['ci_high']:.2f})" if math.isfinite(s["ci_low"]) else ""
+    return f"{s['mean']:.2f}{ci}, {t['mean_diff']:+.2f} p {p_of(t):.1g}"
+
+
+def summary_lines(out: dict) -> list[str]:
+    """The summary table: per configuration and rule, the mean and worst cell of each group and start."""
+    head = ["method", "cells"] + [f"SoC0 {s:g}: mean / worst" for s in SOCS] + ["below rule (p<0.01), per start"]
+    rows = []
+    for v in out["configs"].values():
+        for g, _ in GROUPS:
+            d = [v["summary"][f"{g}@{s:g}"] for s in SOCS]
+            rows.append([v["label"], g] + [f"{x['mean']:.2f} / {x['worst']:.2f} ({x['worst_cell']})" for x in d]
+                        + ["/".join(f"{x['below_rule']}" for x in d) + f" of {d[0]['cells']}"])
+    for r, d in out["rule_summary"].items():
+        for g, _ in GROUPS:
+            rows.append([r, g] + [f"{d[f'{g}@{s:g}']['mean']:.2f} / {d[f'{g}@{s:g}']['worst']:.2f}" for s in SOCS]
+                        + ["-"])
+    lines = [md_table(head, rows), ""]
+    for v in out["configs"].values():
+        g = v["goals"]
+        lines.append(f"* {v['label']}: must-show {'met' if g['must_show_met'] else 'not met'} (held 50/70 % not "
+                     f"below the rule: {len(g['held_50_70_not_below_rule'])} of 20; over {GOAL_PCT:g} % at 30/50 %: "
+                     f"{len(g['over_goal_at_30_50'])} of 28); moonshot {'met' if g['moonshot_met'] else 'not met'} "
+                     f"({len(g['over_goal'])} of 42 cells over {GOAL_PCT:g} %)")
+    return lines
+
+
+def full_page(out: dict) -> str:
+    """The docs page: every cell of every configuration and rule."""
+    lines = ["# E7 over every start and unseen cycles: every cell", "",
+             "Written by `benchmarks/e7_every_start.py` (module docstring: what is trained and how it is judged). "
+             f"Command: `{out['command']}`. Cells: charged OEC in % of DP at SoC step {out['dp']['step']:g}, mean "
+             f"over {out['seeds']} seeds (95 % CI), then the mean difference from `{RULE}` on the same cell in points "
+             "of % of DP and the two-sided p of the one-sample t-test of the differences (the exact sign test's "
+             "where every seed gave the same figure). The summary and what it says: docs/results.md.", ""]
+    for v in out["configs"].values():
+        lines += [f"## {v['label']} ({out['seeds']} seeds x {v['episodes']} episodes, `{v['engine']}` engine, "
+                  f"trained in {v['train_s']:.0f} s)", "",
+                  md_table(["cycle"] + [f"SoC0 {s:g}" for s in SOCS],
+                           [[n] + [fmt_cell(v["cells"][cell(n, s)]) for s in SOCS] for n in JUDGED]), ""]
+    lines += ["## The causal rules (% of DP)", "",
+              md_table(["cycle"] + [f"{r} SoC0 {s:g}" for r in out["rules"] for s in SOCS],
+                       [[n] + [f"{out['rules'][r][cell(n, s)]:.2f}" for r in out["rules"] for s in SOCS]
+                        for n in JUDGED]), "",
+              "## DP's convergence (charged OEC, MJ, SoC0 30/50/70 %)", "",
+              md_table(["cycle", "SoC step", "charged OEC (MJ)"],
+                       [[n, step, "infeasible start" if v is None else " / ".join(f"{x:.3f}" for x in v)]
+                        for n, by in out["dp"]["check"].items() for step, v in by.items()]), ""]
+    return "\n".join(lines)
+
+
+def write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=25, help="seeds per configuration, one batch")
+    parser.add_argument("--episodes", type=int, default=125, help="training episodes of the tabular learners")
+    parser.add_argument("--dqn-episodes", type=int, default=30, help="training episodes of the DQN learners")
+    parser.add_argument("--no-dqn", dest="dqn", action="store_false", help="leave the DQN configurations out")
+    parser.add_argument("--gamma", type=float, action="append", default=[],
+                        help="also the tabular learner over starts and cycles with this discount (repeatable)")
+    parser.add_argument("--only", action="append", help="only this configuration key (repeatable)")
+    parser.add_argument("--dp-step", type=float, default=5e-5, help="DP's SoC step for the yardstick")
+    parser.add_argument("--dp-check", nargs="*", default=["held7", "tow4", "held3"],
+                        help="cycles also solved at twice and half the step")
+    parser.add_argument("--dp-cache", type=Path, help="DP's figures read from (or written to) this JSON")
+    parser.add_argument("--json", type=Path, help="every figure, written after each configuration")
+    parser.add_argument("--md", type=Path, help="the per-cell tables as a Markdown page")
+    args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    if args.seeds < 2:
+        parser.error("--seeds must be at least 2 (a CI and a test need two seeds)")
+    if any(not 0.0 <= g <= 1.0 for g in args.gamma):
+        parser.error("--gamma must lie in [0, 1]")
+    torch.set_num_threads(1)
+    out = run(args)
+    print("\n" + "\n".join(summary_lines(out)))
+    print(f"\nwall {out['wall_s']:.0f} s")
+    if args.json:
+        write(args.json, json.dumps(out, indent=1))
+    if args.md:
+        write(args.md, full_page(out) + "\n")
+
+
+if __name__ == "__main__":
+    main()
