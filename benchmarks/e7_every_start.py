@@ -6,8 +6,8 @@ DQN, each as one batch of ``--seeds`` seeds, under
 
 * ``e7``: E7's default, tow1 from SoC0 50 % every episode;
 * ``every``: each episode draws its SoC0 uniformly in [0.3, 0.7] and its cycle from tow1 and fresh generated
-  shifts (``generated:RECIPE``, every recipe for the table; the DQN's replay needs one cycle length, so it draws
-  the 3600 s recipes only);
+  shifts (``generated:RECIPE``, recipes tow1..tow3 for the table; the DQN's replay needs one cycle length, so it
+  draws the 3600 s recipes tow1 and tow3 only);
 * ``every_gN`` (tabular, ``--gamma``): ``every`` with the discount N instead of 0;
 
 freezes them, and judges the greedy policies on tow1..tow4 and on the held-out held0..held9 (never drawn in
@@ -18,7 +18,7 @@ learner's seeds against ``ecms-budget`` on that cell (a deterministic figure, so
 differences, :func:`experiments.analysis.stats.against_reference`). DP's convergence is checked on ``--dp-check``
 cycles at twice and half the step.
 
-    python benchmarks/e7_every_start.py --seeds 25 --json docs/e7_every_start.json --md docs/e7_every_start.md
+    python benchmarks/e7_every_start.py --gamma 0.99 --dp-cache runs/e7es_dp.json --json docs/e7_every_start.json
 """
 
 from __future__ import annotations
@@ -37,7 +37,6 @@ import torch
 import ems.cycles as cycles
 from ems import dp, ecms
 from ems.ecms_budget import BudgetECMSController
-from ems.errors import InputError
 from ems.params import TractorParams
 from ems.simulate import simulate
 from experiments.analysis.stats import against_reference, summarize
@@ -49,8 +48,10 @@ SOCS = (0.3, 0.5, 0.7)
 GROUPS = (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES))
 JUDGED = cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES
 START_DRAW = "0.3:0.7"
-TABLE_DRAW = ("tow1", "generated:tow1", "generated:tow2", "generated:tow3", "generated:tow4")
-DQN_DRAW = ("tow1", "generated:tow1", "generated:tow3", "generated:tow4")  # one length, 3600 s
+# generated:tow4 is left out: for some keys (run seed 4, episode 6: key 680850571) ems.cycles.generate cannot bring
+# a heavy tow up a ramp under the demand cap (its softening only shortens speed steps) and raises
+TABLE_DRAW = ("tow1", "generated:tow1", "generated:tow2", "generated:tow3")
+DQN_DRAW = ("tow1", "generated:tow1", "generated:tow3")  # one length, 3600 s
 RULE, OTHER_RULE = "ecms-budget", "ecms-adaptive"
 GOAL_PCT, P_GOAL = 101.0, 0.01  # issue 25: within 1 % of DP; below the causal rule at paired p < 0.01
 
@@ -110,40 +111,53 @@ def frozen_charged(tr: Trainer, config: TrainConfig, name: str) -> np.ndarray:
     return e7.charged_oec(rows).reshape(len(SOCS), len(seeds))
 
 
-def dp_charged(name: str, step: float) -> list[float] | None:
-    """DP's charged OEC (MJ) on ``name`` from each of :data:`SOCS` at SoC step ``step``; ``None`` where the grid
-    calls a start infeasible (:meth:`ems.dp.DPResult.require_feasible`)."""
+def dp_charged(name: str, step: float) -> tuple[list[float], list[float]]:
+    """DP's charged OEC (MJ) on ``name`` from each of :data:`SOCS` at SoC step ``step`` (its replay's), and the
+    starts from which the grid finds no feasible path (:meth:`ems.dp.DPResult.require_feasible`): there the replay
+    ends below the grid or leaves demand unmet, and is not a proven optimum."""
     sol = dp.solve(cycles.load(name), soc_step=step)
-    try:
-        sol.require_feasible(SOCS, name)
-    except InputError:
-        return None
-    return [float(x) for x in sol.replay(list(SOCS))["charged_oec_MJ"]]
+    infeasible = [s for s in SOCS if math.isinf(sol.optimal_oec_MJ(s))]
+    return [float(x) for x in sol.replay(list(SOCS))["charged_oec_MJ"]], infeasible
 
 
 def yardstick(step: float, check: list[str], cache: Path | None) -> dict:
-    """DP on every judged cycle at ``step``, and on the ``check`` cycles at twice and half of it too."""
+    """DP on every judged cycle at ``step``; where the grid calls a start infeasible, at half the step
+    (``step_used``); a start still infeasible there is kept, listed in ``infeasible``, its figure DP's replay.
+    The ``check`` cycles also at twice and half their step. Kept in ``cache`` after every cycle, and read back."""
+    out = {"step": step, "charged_MJ": {}, "step_used": {}, "infeasible": {}, "check": {}}
     if cache and cache.exists():
         saved = json.loads(cache.read_text())
-        if saved["step"] == step and set(saved["charged_MJ"]) >= set(JUDGED) and set(saved["check"]) >= set(check):
-            print(f"DP: read from {cache}", flush=True)
-            return saved
+        if saved["step"] == step:
+            out = saved
+            print(f"DP: {len(out['charged_MJ'])} cycles read from {cache}", flush=True)
     t0 = time.perf_counter()
-    out = {"step": step, "charged_MJ": {}, "check": {}}
+
+    def keep() -> None:
+        if cache:
+            write(cache, json.dumps(out, indent=1))
+
     for name in JUDGED:
-        found = dp_charged(name, step)
-        if found is None:
-            raise SystemExit(f"DP at {step:g} calls a start on {name} infeasible: give a finer --dp-step")
-        out["charged_MJ"][name] = found
-        print(f"DP {name} at {step:g}: {time.perf_counter() - t0:.0f} s", flush=True)
+        if name in out["charged_MJ"]:
+            continue
+        s = step
+        found, infeasible = dp_charged(name, s)
+        if infeasible:
+            s /= 2
+            print(f"DP {name}: no feasible path from {infeasible} at {step:g}, refining to {s:g}", flush=True)
+            found, infeasible = dp_charged(name, s)
+        out["charged_MJ"][name], out["step_used"][name] = found, s
+        if infeasible:
+            out["infeasible"][name] = infeasible
+        keep()
+        print(f"DP {name} at {s:g}: {time.perf_counter() - t0:.0f} s", flush=True)
     for name in check:
-        out["check"][name] = {f"{s:g}": (out["charged_MJ"][name] if s == step else dp_charged(name, s))
-                              for s in (2 * step, step, step / 2)}
+        if name in out["check"]:
+            continue
+        used = out["step_used"][name]
+        out["check"][name] = {f"{s:g}": (out["charged_MJ"][name] if s == used else dp_charged(name, s)[0])
+                              for s in (2 * used, used, used / 2)}
+        keep()
         print(f"DP check {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    out["wall_s"] = time.perf_counter() - t0
-    if cache:
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        cache.write_text(json.dumps(out, indent=1))
     return out
 
 
@@ -215,7 +229,11 @@ def run(args) -> dict:
     t0 = time.perf_counter()
     ys = yardstick(args.dp_step, args.dp_check, args.dp_cache)
     dp_MJ = ys["charged_MJ"]
-    rule_pct = rules(dp_MJ)
+    if "rules" not in ys:  # deterministic, so kept beside DP's figures
+        ys["rules"] = rules(dp_MJ)
+        if args.dp_cache:
+            write(args.dp_cache, json.dumps(ys, indent=1))
+    rule_pct = ys["rules"]
     rule_summary = {r: {f"{g}@{s:g}": {"mean": float(np.mean([v[cell(n, s)] for n in m])),
                                         "worst": max(v[cell(n, s)] for n in m)} for g, m in GROUPS for s in SOCS}
                     for r, v in rule_pct.items()}
@@ -270,13 +288,18 @@ def summary_lines(out: dict) -> list[str]:
 
 
 def full_page(out: dict) -> str:
-    """The docs page: every cell of every configuration and rule."""
+    """The Markdown page: every cell of every configuration and rule."""
+    refined = ", ".join(f"{n} at {s:g}" for n, s in out["dp"]["step_used"].items() if s != out["dp"]["step"])
     lines = ["# E7 over every start and unseen cycles: every cell", "",
              "Written by `benchmarks/e7_every_start.py` (module docstring: what is trained and how it is judged). "
-             f"Command: `{out['command']}`. Cells: charged OEC in % of DP at SoC step {out['dp']['step']:g}, mean "
+             f"Command: `{out['command']}`. Cells: charged OEC in % of DP at SoC step {out['dp']['step']:g} (finer where "
+             f"a start was infeasible on that grid: {refined or 'none'}), mean "
              f"over {out['seeds']} seeds (95 % CI), then the mean difference from `{RULE}` on the same cell in points "
              "of % of DP and the two-sided p of the one-sample t-test of the differences (the exact sign test's "
-             "where every seed gave the same figure). The summary and what it says: docs/results.md.", ""]
+             "where every seed gave the same figure). The summary and what it says: docs/results.md.", "",
+             "DP finds no feasible path (every path leaves demand unmet or leaves the grid; the figure is its replay's, "
+             "not a proven optimum) from: " + (", ".join(cell(n, s) for n, v in out["dp"]["infeasible"].items()
+                                                         for s in v) or "no cell") + ".", ""]
     for v in out["configs"].values():
         lines += [f"## {v['label']} ({out['seeds']} seeds x {v['episodes']} episodes, `{v['engine']}` engine, "
                   f"trained in {v['train_s']:.0f} s)", "",
@@ -310,7 +333,7 @@ def main(argv=None) -> None:
                         help="also the tabular learner over starts and cycles with this discount (repeatable)")
     parser.add_argument("--only", action="append", help="only this configuration key (repeatable)")
     parser.add_argument("--dp-step", type=float, default=5e-5, help="DP's SoC step for the yardstick")
-    parser.add_argument("--dp-check", nargs="*", default=["held7", "tow4", "held3"],
+    parser.add_argument("--dp-check", nargs="*", default=["held7", "held4", "tow4"],
                         help="cycles also solved at twice and half the step")
     parser.add_argument("--dp-cache", type=Path, help="DP's figures read from (or written to) this JSON")
     parser.add_argument("--json", type=Path, help="every figure, written after each configuration")
