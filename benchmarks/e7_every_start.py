@@ -28,7 +28,6 @@ import json
 import math
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -98,13 +97,13 @@ def train(config: TrainConfig, seeds: int, label: str) -> tuple[Trainer, float]:
 
 def frozen_charged(tr: Trainer, config: TrainConfig, name: str) -> np.ndarray:
     """``[socs, seeds]``: the trained runs' greedy charged OEC (MJ) on cycle ``name`` from each of :data:`SOCS`,
-    frozen (the draws are training's only: the greedy pass starts where it is told on the cycle it is given)."""
-    fixed = replace(config, soc0_draw="", cycle_draw=())
+    frozen (the draws are training's only: the frozen trainer starts its greedy pass where it is told, on the cycle
+    it is given; tests/test_e7_every_start.py)."""
     seeds = tr.batch.seeds.tolist()
     if tr.learners is not None:
-        rows = frozen_trainer(fixed, seeds, tr.learners.q, name, SOCS).evaluate_greedy()
+        rows = frozen_trainer(config, seeds, tr.learners.q, name, SOCS).evaluate_greedy()
     elif tr.engine == "fused":
-        rows = frozen_trainer(fixed, seeds, None, name, SOCS, agent_state=learner_weights(tr)).evaluate_greedy(
+        rows = frozen_trainer(config, seeds, None, name, SOCS, agent_state=learner_weights(tr)).evaluate_greedy(
             kernel=True)
     else:
         raise SystemExit(f"{config.learners}: the frozen evaluation needs the fused engine, got {tr.engine}")
@@ -290,16 +289,16 @@ def summary_lines(out: dict) -> list[str]:
 def full_page(out: dict) -> str:
     """The Markdown page: every cell of every configuration and rule."""
     refined = ", ".join(f"{n} at {s:g}" for n, s in out["dp"]["step_used"].items() if s != out["dp"]["step"])
+    infeasible = ", ".join(cell(n, s) for n, starts in out["dp"]["infeasible"].items() for s in starts)
     lines = ["# E7 over every start and unseen cycles: every cell", "",
              "Written by `benchmarks/e7_every_start.py` (module docstring: what is trained and how it is judged). "
-             f"Command: `{out['command']}`. Cells: charged OEC in % of DP at SoC step {out['dp']['step']:g} (finer where "
-             f"a start was infeasible on that grid: {refined or 'none'}), mean "
-             f"over {out['seeds']} seeds (95 % CI), then the mean difference from `{RULE}` on the same cell in points "
-             "of % of DP and the two-sided p of the one-sample t-test of the differences (the exact sign test's "
-             "where every seed gave the same figure). The summary and what it says: docs/results.md.", "",
-             "DP finds no feasible path (every path leaves demand unmet or leaves the grid; the figure is its replay's, "
-             "not a proven optimum) from: " + (", ".join(cell(n, s) for n, v in out["dp"]["infeasible"].items()
-                                                         for s in v) or "no cell") + ".", ""]
+             f"Command: `{out['command']}`. Cells: charged OEC in % of DP at SoC step {out['dp']['step']:g} "
+             f"(finer where a start was infeasible on that grid: {refined or 'none'}), mean over {out['seeds']} "
+             f"seeds (95 % CI), then the mean difference from `{RULE}` on the same cell in points of % of DP and the "
+             "two-sided p of the one-sample t-test of the differences (the exact sign test's where every seed gave "
+             "the same figure). The summary and what it says: docs/results.md.", "",
+             "DP finds no feasible path (every path leaves demand unmet or leaves the grid; the figure is its "
+             f"replay's, not a proven optimum) from: {infeasible or 'no cell'}.", ""]
     for v in out["configs"].values():
         lines += [f"## {v['label']} ({out['seeds']} seeds x {v['episodes']} episodes, `{v['engine']}` engine, "
                   f"trained in {v['train_s']:.0f} s)", "",

@@ -1,0 +1,71 @@
+"""benchmarks/e7_every_start.py: its verdicts on the issue's goals, and that training's draws stay out of the frozen
+evaluation (the tables judged are the tables trained; the greedy pass starts where it is told)."""
+
+import argparse
+import importlib.util
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.training import TrainConfig, frozen_trainer
+
+PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "e7_every_start.py"
+
+
+@pytest.fixture(scope="module")
+def study():
+    spec = importlib.util.spec_from_file_location("e7_every_start", PATH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _cells(study, pct: float, diff: float, p: float) -> dict:
+    return {study.cell(n, s): {"pct_of_dp": {"mean": pct}, "vs_rule": {"mean_diff": diff, "p_value": p,
+                                                                       "p_wilcoxon": 1.0}}
+            for n in study.JUDGED for s in study.SOCS}
+
+
+def test_goals_need_every_held_cell_below_the_rule_and_every_low_start_within_one_percent(study):
+    cells = _cells(study, 100.5, -0.3, 1e-4)
+    cells["tow2@0.7"]["pct_of_dp"]["mean"] = 103.0  # 70 % counts for the moonshot only
+    g = study.goals(cells)
+    assert g["must_show_met"] and not g["moonshot_met"] and g["over_goal"] == ["tow2@0.7"]
+    cells["held3@0.7"]["vs_rule"]["p_value"] = 0.02  # below, but not at p < 0.01
+    cells["held5@0.5"]["vs_rule"]["mean_diff"] = 0.1  # above the rule, however small the p
+    cells["tow4@0.3"]["pct_of_dp"]["mean"] = 101.2
+    g = study.goals(cells)
+    assert not g["must_show_met"]
+    assert sorted(g["held_50_70_not_below_rule"]) == ["held3@0.7", "held5@0.5"]
+    assert g["over_goal_at_30_50"] == ["tow4@0.3"]
+
+
+def test_identical_seeds_are_judged_by_the_sign_test(study):
+    cells = _cells(study, 100.5, -0.3, float("nan"))
+    assert study.goals(cells)["held_50_70_not_below_rule"]  # p_wilcoxon 1.0: not shown below
+    for c in cells.values():
+        c["vs_rule"]["p_wilcoxon"] = 2 * 0.5**25
+    assert not study.goals(cells)["held_50_70_not_below_rule"]
+
+
+def test_every_configuration_draws_starts_and_cycles_and_none_draws_the_failing_recipe(study):
+    args = argparse.Namespace(episodes=3, dqn_episodes=2, seeds=2, gamma=[0.99], dqn=True, only=None)
+    by_key = {v["key"]: v["config"] for v in study.variants(args)}
+    assert by_key["table_e7"].soc0 == 0.5 and not by_key["table_e7"].soc0_draw and not by_key["table_e7"].cycle_draw
+    for key in ("table_every", "table_every_g0.99", "dqn_every"):
+        assert by_key[key].soc0_draw == study.START_DRAW and "generated:tow4" not in by_key[key].cycle_draw
+    assert by_key["table_every_g0.99"].gamma == 0.99 and by_key["table_every"].gamma == 0.0
+
+
+def test_frozen_evaluation_ignores_training_draws(study):
+    args = argparse.Namespace(episodes=2, dqn_episodes=1, seeds=2, gamma=[], dqn=False, only=["table_every"])
+    config: TrainConfig = study.variants(args)[0]["config"]
+    tr, _ = study.train(config, 2, "test")
+    got = study.frozen_charged(tr, config, "held0")
+    plain = replace(config, soc0_draw="", cycle_draw=())
+    want = frozen_trainer(plain, [0, 1], tr.learners.q, "held0", study.SOCS).evaluate_greedy()
+    assert got.shape == (3, 2)
+    np.testing.assert_array_equal(got.reshape(-1), [r["charged_oec_MJ"] for r in want])
+    assert not np.allclose(got[0], got[2])  # the starts differ: 30 % and 70 % are not the same pass
