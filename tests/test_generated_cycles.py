@@ -55,6 +55,16 @@ def test_a_generated_cycle_is_made_as_the_shipped_files_are_and_is_none_of_them(
         assert len(other) != len(drawn) or not np.array_equal(other.speed_mps, drawn.speed_mps), name
 
 
+def test_a_heavy_tow_up_a_ramp_over_the_cap_at_any_steady_speed_is_held_at_the_fastest_one_under_it():
+    """generated:tow4 key 680850571 (run seed 4, episode 6) tows 227 t up a 1.34 % ramp, where the driver's wobble
+    asks more than the cap at a speed held before: smaller steps alone could not soften it, so the generator raised
+    and the training run stopped. The climb is now held under the cap, and every shipped cycle (tests/test_cycles.py)
+    still comes out as its file."""
+    cycle = generate.training_cycle("tow4", 680850571)
+    assert len(cycle) == 3600 and float(cycle.power_demand_kw.max()) <= generate.DEMAND_CAP_KW
+    assert float(cycle.speed_mps.max()) > 0.0
+
+
 def test_each_run_and_episode_gets_a_fresh_cycle_and_runs_of_one_seed_share_it():
     cfg = TrainConfig(cycle="tow1", cycle_draw=("generated:tow1", "tow3"))
     draws = CycleDraws(cfg.cycle_draw, Trainer(RunBatch.build([cfg], [0])).params)

@@ -14,6 +14,7 @@ output is a pure function of the seeds below, and a test checks that the shipped
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -169,7 +170,13 @@ def generate(recipe: CycleRecipe, vehicle: VehicleParams = VehicleParams()) -> n
 
 
 def _soften_peaks(rows: np.ndarray, vehicle: VehicleParams) -> None:
-    """Where the exact traction chain asks more than the cap, take a smaller speed step (in place)."""
+    """Where the exact traction chain asks more than the cap, take a smaller speed step (in place).
+
+    The first step over the cap is shrunk towards the speed before it until it is under (read on that step alone,
+    :func:`_demand_kw`), then the whole cycle is read again. Where no smaller step can help, because holding the
+    speed before is itself over the cap (a heavy tow up a ramp, its driver's wobble on top), the rest of that drive
+    (same load and ramp) is held at the fastest steady speed the cap allows. Only cycles that the smaller steps alone
+    cannot bring under the cap take that branch."""
     speed, towed, grade = (torch.from_numpy(rows[:, k].copy()) for k in (1, 2, 3))
     for _ in range(10_000):
         demand = traction_demand(speed, towed, grade, vehicle).power_demand_kw
@@ -178,8 +185,35 @@ def _soften_peaks(rows: np.ndarray, vehicle: VehicleParams) -> None:
             rows[:, 1] = speed.numpy()
             return
         k = int(over[0])
-        speed[k] = round(float(speed[k - 1] + 0.8 * (speed[k] - speed[k - 1])), 3)
+        before, load, ramp = float(speed[k - 1]), float(towed[k]), float(grade[k])
+        if _demand_kw(before, before, load, ramp, vehicle) > DEMAND_CAP_KW:
+            end = k
+            while end < len(speed) and towed[end] == towed[k] and grade[end] == grade[k] and speed[end] > 0.0:
+                end += 1
+            speed[k:end] = torch.clamp(speed[k:end], max=_steady_speed_mps(before, load, ramp, vehicle))
+            continue
+        v = float(speed[k])
+        while _demand_kw(before, v, load, ramp, vehicle) > DEMAND_CAP_KW:
+            smaller = round(before + 0.8 * (v - before), 3)
+            v = smaller if smaller != v else before  # a step at the speed's 1 mm/s resolution: hold the speed before
+        speed[k] = v
     raise RuntimeError("could not bring the cycle under the demand cap")
+
+
+def _demand_kw(v_before_mps: float, v_mps: float, towed_kg: float, grade_pct: float, vehicle: VehicleParams) -> float:
+    """The DC-link demand of one step from ``v_before_mps`` to ``v_mps`` (:func:`ems.physics.traction_demand`)."""
+    two = torch.tensor([v_before_mps, v_mps], dtype=torch.float64)
+    return float(traction_demand(two, torch.full((2,), towed_kg, dtype=torch.float64),
+                                 torch.full((2,), grade_pct, dtype=torch.float64), vehicle).power_demand_kw[1])
+
+
+def _steady_speed_mps(v_mps: float, towed_kg: float, grade_pct: float, vehicle: VehicleParams) -> float:
+    """The fastest speed below ``v_mps`` (in 1 mm/s, 0.1 % under the cap) held with that load on that ramp."""
+    lo, hi = 0.0, v_mps
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _demand_kw(mid, mid, towed_kg, grade_pct, vehicle) <= 0.999 * DEMAND_CAP_KW else (lo, mid)
+    return math.floor(lo * 1000.0) / 1000.0
 
 
 def write(recipe: CycleRecipe, directory: Path = DATA_DIR) -> Path:
