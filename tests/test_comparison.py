@@ -153,15 +153,16 @@ def test_table_has_a_row_per_method_and_the_thermostat():
 
 def test_from_results_reads_training_results():
     history = torch.tensor(_curve(4, 3))
-    result = SimpleNamespace(history={"energy_efficiency": history}, wall_s=2.5,
+    result = SimpleNamespace(history={"energy_efficiency": history}, wall_s=2.5, engine="fused",
                              greedy=[{"oec_MJ": 210.0 + i, "end_soc": 0.3} for i in range(3)])
     c = Comparison.from_results({"EXD": result, "DQN": result}, {"DQN"}, DP_MJ,
                                 {"oec_MJ": 230.0, "end_soc": 0.29, "energy_efficiency": 0.4}, 3600, 0.5)
     assert (c.seeds, c.episodes) == (3, 4)
     assert c.methods["DQN"].neural and not c.methods["EXD"].neural
     np.testing.assert_array_equal(c.methods["EXD"].greedy_oec_MJ, [210.0, 211.0, 212.0])
+    assert c.methods["DQN"].engine == "fused"  # the conclusion names the engine that trained each side
     with pytest.raises(ValueError, match="greedy"):
-        Comparison.from_results({"EXD": SimpleNamespace(history={}, wall_s=1.0, greedy=[])}, set(), DP_MJ,
+        Comparison.from_results({"EXD": SimpleNamespace(history={}, wall_s=1.0, greedy=[], engine="fused")}, set(), DP_MJ,
                                 {"oec_MJ": 1.0, "end_soc": 0.3, "energy_efficiency": 0.4}, 10, 0.5)
 
 

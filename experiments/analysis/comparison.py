@@ -53,7 +53,7 @@ class MethodRuns:
         return cls(efficiency=result.history["energy_efficiency"].numpy(),
                    greedy_oec_MJ=np.array([g["oec_MJ"] for g in result.greedy]),
                    greedy_end_soc=np.array([g["end_soc"] for g in result.greedy]),
-                   wall_s=float(result.wall_s), neural=neural, engine=str(getattr(result, "backend", "") or ""))
+                   wall_s=float(result.wall_s), neural=neural, engine=result.engine)
 
 
 @dataclass(frozen=True)
