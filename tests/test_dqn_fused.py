@@ -187,6 +187,28 @@ def test_the_kernels_greedy_pass_reads_the_learners_without_changing_them(cycle)
         assert torch.equal(value, before[key]), key
 
 
+def test_the_kernel_reads_and_writes_the_members_one_replay_memory_in_place(cycle):
+    """No call copies the replay memory: the kernel's replay arrays are the shared storage's own memory, which
+    every member samples, and a greedy pass of an untrained batch allocates none."""
+    import numpy as np
+
+    tr = _trainer(VARIANTS["two DQNs then tabular, maximum LAM"], [0, 1], cycle, "fused")
+    dqn = _dqn_groups(tr)[0]
+    tr.evaluate_greedy(kernel=True)
+    assert not dqn.storage.initialized  # acting alone leaves the replay memory unallocated
+    tr.train_episode()
+    assert all(m["buffer"].storage is dqn.storage for m in dqn.members) and len(dqn.writer) == 240
+    _, n, _ = dqn_engine.pack(tr, 2)
+    held = dqn.storage._storage
+    for name, view in (("observation", n.replay_obs), (("next", "observation"), n.replay_next),
+                       ("action", n.replay_action), (("next", "reward"), n.replay_reward)):
+        assert np.shares_memory(view, held[name].numpy()), name
+    tr.train_episode()  # the 400-slot memory wraps: what the kernel wrote is what the buffer holds
+    assert len(dqn.writer) == 400 and int(dqn.writer._writer._cursor) == 80
+    assert torch.equal(dqn.members[1]["buffer"].storage[:]["observation"][:5], torch.from_numpy(n.replay_obs[:5]))
+    assert not held["next", "done"].any()
+
+
 def test_a_frozen_dqn_trainer_drives_the_trained_networks_elsewhere(tmp_path, cycle):
     from experiments.training import frozen_trainer
     from ems.simulate import simulate

@@ -1,12 +1,12 @@
 """The fused DQN engine: a batch's DQN learners trained by the Numba kernel of :mod:`agents.dqn.kernel`.
 
 The learners stay :class:`~agents.dqn.learners.DQNLearners` (TorchRL modules, a TorchRL replay buffer, a torch
-optimizer); before each call the kernel's arrays are packed from them (:func:`pack`), and after it everything
-is put back (:func:`unpack`): weights, target weights, Adam's moments and step, the replay memory and its
-cursor, the step and update counters and the logs' sums. Checkpoints, policy files, greedy evaluation and
-``ems simulate`` therefore see the same objects whichever engine trained them, and a run can resume on the
-other engine. The kernel keeps one replay memory per run for all its DQN members (they store the same
-transitions); :func:`unpack` gives each member's buffer its copy.
+optimizer). The kernel reads and writes their replay memory in place: the members' one shared storage, as NumPy
+views (:func:`agents.dqn.replay.kernel_views`), so no call copies it. The networks and optimizer state are small:
+before each call they are packed into the kernel's arrays (:func:`pack`), and after it they are put back
+(:func:`unpack`) with the replay's fill and cursor, the step and update counters and the logs' sums.
+Checkpoints, policy files, greedy evaluation and ``ems simulate`` therefore see the same objects whichever engine
+trained them, and a run can resume on the other engine.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
 from agents.dqn import kernel as K
+from agents.dqn import replay
 from agents import fused
 from agents.dqn.network import StackedLinear
 from ems.jit import compile_notice
@@ -122,8 +122,10 @@ def settings_arrays(dqn) -> tuple[np.ndarray, np.ndarray]:
     return settings_f, settings_i
 
 
-def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch, NetBatch, np.ndarray]:
-    """The kernel's inputs for ``n_episodes`` from 1-based ``episode0`` and its counters."""
+def pack(trainer, episode0: int, n_episodes: int = 1, learn: bool = True
+         ) -> tuple[fused.KernelBatch, NetBatch, np.ndarray]:
+    """The kernel's inputs for ``n_episodes`` from 1-based ``episode0`` and its counters. Without ``learn`` the
+    kernel does not touch the replay memory, and an empty one is not allocated for it."""
     agent, b = trainer.agent, trainer.batch
     tab = [g for g in agent.groups if g.kind == "tabular"]
     dqn = next(g for g in agent.groups if g.kind == "dqn")
@@ -149,20 +151,14 @@ def pack(trainer, episode0: int, n_episodes: int = 1) -> tuple[fused.KernelBatch
         step = int(members[0]["opt"].state[_layers(members[0])[0].weight]["step"])
     sizes = np.array([dqn.in_features, *s.hidden, dqn.n_actions], dtype=np.int64)
     settings_f, settings_i = settings_arrays(dqn)
-    buf = members[0]["buffer"]
-    filled = len(buf)
-    n_feat = dqn.in_features
-    obs = np.zeros((s.buffer_size, n_runs, n_feat), dtype=np.float32)
-    nxt, act = np.zeros_like(obs), np.zeros((s.buffer_size, n_runs), dtype=np.int64)
-    rew = np.zeros((s.buffer_size, n_runs), dtype=np.float32)
-    if filled:
-        data = buf.storage._storage[:filled]
-        obs[:filled] = data["observation"].numpy()
-        nxt[:filled] = data["next", "observation"].numpy()
-        act[:filled] = data["action"].numpy()
-        rew[:filled] = data["next", "reward"].squeeze(-1).numpy()
+    if learn or dqn.storage.initialized:
+        obs, nxt, act, rew = replay.kernel_views(dqn.writer, n_runs, dqn.in_features)  # the kernel writes them
+    else:
+        obs = nxt = np.zeros((0, n_runs, dqn.in_features), dtype=np.float32)
+        act, rew = np.zeros((0, n_runs), dtype=np.int64), np.zeros((0, n_runs), dtype=np.float32)
     hard = members[0]["updater"].counter if s.target == "hard" else 0
-    counters = np.array([dqn.env_steps, dqn.updates, int(buf._writer._cursor), filled, step, hard, 0, 0], dtype=np.int64)
+    counters = np.array([dqn.env_steps, dqn.updates, replay.cursor(dqn.writer), len(dqn.writer), step, hard, 0, 0],
+                        dtype=np.int64)
     kinds, slots, seen = [], [], {"tabular": 0, "dqn": 0}
     for g in agent.groups:
         for _ in range(g.n_learners):
@@ -181,17 +177,9 @@ def unpack(trainer, n: NetBatch, counters: np.ndarray, stats: np.ndarray, last_e
     """Put the kernel's results back into the trainer's DQN learners (see the module's docstring), their
     optimizers at ``last_episode``'s learning rate, as :meth:`DQNLearners.learn` leaves them."""
     dqn = next(g for g in trainer.agent.groups if g.kind == "dqn")
-    s, n_runs = dqn.settings, trainer.n_runs
+    s = dqn.settings
     adam_step = int(counters[K.C_ADAM_STEP])
-    filled = int(counters[K.C_FILLED])
-    data = None
-    if filled:
-        obs = torch.from_numpy(n.replay_obs[:filled])
-        no = torch.zeros(filled, n_runs, 1, dtype=torch.bool)
-        data = TensorDict({"observation": obs, "action": torch.from_numpy(n.replay_action[:filled]),
-                           "next": {"observation": torch.from_numpy(n.replay_next[:filled]),
-                                    "reward": torch.from_numpy(n.replay_reward[:filled]).unsqueeze(-1),
-                                    "done": no, "terminated": no.clone()}}, batch_size=[filled, n_runs])
+    replay.adopt_kernel_writes(dqn.writer, int(counters[K.C_FILLED]), int(counters[K.C_CURSOR]))
     for i, m in enumerate(dqn.members):
         layers = _layers(m)
         _unflat(n.params[:, i], [(l.weight, l.bias) for l in layers])
@@ -210,11 +198,6 @@ def unpack(trainer, n: NetBatch, counters: np.ndarray, stats: np.ndarray, last_e
                 for p in (layer.weight, layer.bias):
                     if p is not None:
                         opt.state[p]["step"].fill_(float(adam_step))
-        buf = m["buffer"]
-        buf.empty()
-        if data is not None:
-            buf.extend(data)
-        buf._writer._cursor = int(counters[K.C_CURSOR])
         if s.target == "hard":
             m["updater"].counter = int(counters[K.C_HARD])
     dqn.env_steps, dqn.updates = int(counters[K.C_ENV_STEPS]), int(counters[K.C_UPDATES])
@@ -231,7 +214,7 @@ def run_episodes(trainer, episode0: int, n_episodes: int = 1, explore: bool = Tr
     greedy policy; nothing is written back then); returns the tabular kernel's
     ``(sums [E, R, N_SUMS], soc_end [E, R], reward_sum [E, R])`` and raises
     :class:`~ems.errors.NumericalError` at the first run whose SoC or reward stopped being finite."""
-    kb, n, counters = pack(trainer, episode0, n_episodes)
+    kb, n, counters = pack(trainer, episode0, n_episodes, learn)
     fused.check_cycles(kb)
     steps = np.diff(kb.cycle_start)[kb.cycle_of]  # [E, R]
     if (steps != steps[:, :1]).any():

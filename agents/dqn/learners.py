@@ -10,8 +10,9 @@ and exploration schedule; they are held as stacked tensors so that one call serv
   :class:`~torchrl.objectives.DQNLoss` computes it (double DQN optional; the ``DQNLoss`` holds the online and
   target parameters), and the objective ``sum over runs of mean over the run's minibatch of (Q - y)^2 / 2``, so
   each run's gradient is exactly the gradient of its own loss, whatever else is in the batch;
-* the replay memory is a :class:`~torchrl.data.ReplayBuffer` on a
-  :class:`~torchrl.data.LazyTensorStorage` of time slots, each holding every run's transition ``[R]``;
+* the replay memory is one :class:`~torchrl.data.LazyTensorStorage` of time slots, each holding every run's
+  transition ``[R]``, shared by the members (they store the same transitions; :mod:`agents.dqn.replay`); each
+  member samples it through its own :class:`~torchrl.data.ReplayBuffer`, whose
   :class:`~agents.dqn.replay.RunSampler` draws each run's minibatch from its own column with the counter-based
   random numbers of :mod:`agents.rng` (purpose ``REPLAY``);
 * the target network follows :class:`~torchrl.objectives.SoftUpdate` or
@@ -38,13 +39,14 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import Tensor
-from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data import ReplayBuffer
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from agents import rng
 from agents.dqn import checkpoint
 from agents.dqn.network import StackedLinear, make_q_network
+from agents.dqn import replay
 from agents.dqn.replay import RunSampler
 from agents.dqn.settings import DQNSettings
 from agents.frozen import network_input
@@ -110,7 +112,9 @@ class DQNLearners:
         self.updates = 0
         self._reset_stats()
         self.gamma = gamma.to(self.device, torch.float32).view(self.n_runs, 1, 1)  # [R, 1, 1], per run
+        self.storage = replay.shared_storage(s.buffer_size, self.device)  # [time] slots of [R] runs, every member's
         self.members = [self._make_member(l) for l in range(self.n_learners)]
+        self.writer = self.members[0]["buffer"]  # the buffer that writes the shared storage
 
     # --- construction ------------------------------------------------------------------------------------
     def _make_member(self, l: int) -> dict:
@@ -144,9 +148,8 @@ class DQNLearners:
                 updater = SoftUpdate(loss, tau=s.tau)
         elif s.target == "hard":
             updater = HardUpdate(loss, value_network_update_interval=s.target_every)
-        storage = LazyTensorStorage(s.buffer_size, device=self.device)  # [time] slots of [R] runs
         sampler = RunSampler(self.seeds, s.batch_size, lane_base=lane * s.batch_size)
-        buffer = ReplayBuffer(storage=storage, sampler=sampler, batch_size=R * s.batch_size)
+        buffer = ReplayBuffer(storage=self.storage, sampler=sampler, batch_size=R * s.batch_size)
         return {"net": net, "actor": actor, "loss": loss, "opt": opt, "updater": updater, "buffer": buffer,
                 "sampler": sampler}
 
@@ -215,16 +218,13 @@ class DQNLearners:
         if episode != self._lr_episode:
             self.set_episode_lr(episode)
         x, x_next = self.features(state), self.features(next_state)
-        r = (reward.to(torch.float32) * s.reward_scale).view(R, 1)
-        no = torch.zeros(R, 1, dtype=torch.bool, device=self.device)
-        td = TensorDict({"observation": x, "action": executed.long(),
-                         "next": {"observation": x_next, "reward": r, "done": no, "terminated": no}},
-                        batch_size=[R], device=self.device)
+        if not self.storage.initialized:
+            replay.allocate(self.writer, R, self.in_features, self.device)
+        self.writer.extend(replay.transition(x, executed, reward.to(torch.float32) * s.reward_scale, x_next))
         self.env_steps += 1
         ready = self.env_steps >= max(1, s.learning_starts) and self.env_steps % s.train_every == 0
-        for m in self.members:
-            m["buffer"].extend(td.unsqueeze(0))
-            if ready:
+        if ready:
+            for m in self.members:
                 self.gradient_step(m, episode, step)
         if ready:
             self.updates += 1
@@ -318,12 +318,11 @@ class DQNLearners:
             for k, v in m["loss"].state_dict().items():
                 out[f"m{l}/loss/{k}"] = v.detach().clone()
             checkpoint.flatten_into(out, f"m{l}/opt", m["opt"].state_dict())
-            buf = m["buffer"]
-            out[f"m{l}/rb/cursor"] = torch.tensor(int(buf._writer._cursor))
-            out[f"m{l}/rb/len"] = torch.tensor(len(buf))
-            if len(buf):
-                data = buf.storage._storage[: len(buf)]
-                for k, v in data.flatten_keys("/").items():
+            # the shared replay memory under every member's keys, as when each member held its own copy
+            out[f"m{l}/rb/cursor"] = torch.tensor(replay.cursor(self.writer))
+            out[f"m{l}/rb/len"] = torch.tensor(len(self.writer))
+            if len(self.writer):
+                for k, v in replay.held(self.writer).flatten_keys("/").items():
                     out[f"m{l}/rb/data/{k}"] = v.clone()
             if isinstance(m["updater"], HardUpdate):
                 out[f"m{l}/hard_counter"] = torch.tensor(int(m["updater"].counter))
@@ -345,15 +344,15 @@ class DQNLearners:
             prefix = f"m{l}/loss/"
             m["loss"].load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
             m["opt"].load_state_dict(checkpoint.unflatten(state, f"m{l}/opt"))
-            buf = m["buffer"]
-            n = int(state[f"m{l}/rb/len"])
-            buf.empty()
-            if n:
-                prefix = f"m{l}/rb/data/"
-                data = TensorDict({k[len(prefix):]: v.to(self.device) for k, v in state.items()
-                                   if k.startswith(prefix)}).unflatten_keys("/")
-                data.batch_size = [n, self.n_runs]
-                buf.extend(data)
-            buf._writer._cursor = int(state[f"m{l}/rb/cursor"])
             if isinstance(m["updater"], HardUpdate) and f"m{l}/hard_counter" in state:
                 m["updater"].counter = int(state[f"m{l}/hard_counter"])
+        # the members' replay memories were saved alike (one shared storage): the first member's is loaded
+        n = int(state["m0/rb/len"])
+        self.writer.empty()
+        if n:
+            replay.allocate(self.writer, self.n_runs, self.in_features, self.device)
+            data = TensorDict({k[len("m0/rb/data/"):]: v.to(self.device) for k, v in state.items()
+                               if k.startswith("m0/rb/data/")}).unflatten_keys("/")
+            data.batch_size = [n, self.n_runs]
+            self.writer.extend(data)
+        replay.set_cursor(self.writer, int(state["m0/rb/cursor"]))
