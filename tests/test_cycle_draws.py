@@ -108,7 +108,29 @@ def test_dqn_learners_refuse_drawn_cycles_of_different_lengths(capsys, cycles):
     a, b, _ = cycles
     assert main(["train", "--learner", "dqn", "--cycle", a, "--cycle", b, "--episodes", "1", "--no-tensorboard",
                  "--dqn-hidden", "8"]) == 2
-    one_error_line(capsys, "--cycle", "one length")
+    one_error_line(capsys, "--cycle", "--cycle-draw-by episode")
+
+
+def test_drawn_by_the_episode_every_run_drives_one_cycle_and_dqn_learners_take_unequal_lengths(cycles):
+    """``cycle_draw_by = "episode"``: an episode's cycle is the draw of seed 0, the same in every run and alone;
+    DQN learners then train over cycles of 120 and 80 steps, on both engines, and a run is the same alone."""
+    a, b, _ = cycles
+    cfg = TrainConfig(learners=("dqn",), episodes=4, cycle=a, cycle_draw=(a, b), cycle_draw_by="episode",
+                      dqn_hidden=(8,), dqn_learning_starts=10, dqn_buffer=150, soc0_draw="0.3:0.7")
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert "cycle_draw_by" not in TrainConfig(cycle=a, cycle_draw=(a, b)).to_dict()  # the default: files as before
+    out = {engine: _trained(cfg, [1, 2, 3], engine) for engine in ("fused", "general")}
+    assert out["fused"].engine == "fused" and out["general"].engine == "general"
+    of = torch.cat([out["fused"].cycles.episodes(torch.tensor([1, 2, 3]), e).of for e in range(1, 5)])
+    assert (of == of[:, :1]).all()  # one cycle per episode in every run
+    assert of[:, 0].tolist() == [int(drawn_entries(torch.tensor([0]), e, 2)) for e in range(1, 5)]
+    steps = out["fused"].cycles._named_stack.steps[of[:, 0]]
+    assert set(steps.tolist()) == {80, 120}, "the draw should give both lengths in four episodes"
+    hf, hg = (out[e].history_tensors() for e in ("fused", "general"))
+    assert torch.allclose(hf["end_soc"], hg["end_soc"], atol=1e-4)
+    alone = _trained(cfg, [3], "fused").history_tensors()
+    assert torch.equal(alone["end_soc"][:, 0], hf["end_soc"][:, 2])
+    assert not torch.equal(hf["end_soc"][:, 0], hf["end_soc"][:, 1])  # the runs still draw their own SoC0
 
 
 @pytest.mark.parametrize("engine, generated", [("fused", False), ("general", False), ("fused", True)])

@@ -36,7 +36,7 @@ DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
 # schedule existed)
 REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_reference", "soc_feature", "deviation_range", "time_bins")
-LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw", "vehicle", "cycle_draw")
+LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw", "vehicle", "cycle_draw", "cycle_draw_by")
 LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
                 "(a DQN exploring by that schedule; dqn explores by exd)")
 
@@ -93,6 +93,10 @@ class TrainConfig:
                                           "generated:RECIPE (empty: cycle every episode); `--cycle` repeated or "
                                           "generated sets it", section="learning", check=CYCLE_DRAW, batch=True,
                                           cli=False, flag="--cycle")
+    cycle_draw_by: str = setting("run", "whose draw picks a training episode's cycle: run (each run's own, from its "
+                                 "seed) or episode (every run of the batch drives the same cycle, drawn from the "
+                                 "episode alone; DQN learners need it where the drawn cycles differ in length)",
+                                 section="learning", check=OneOf("run", "episode"), batch=True)
     vehicle: str = setting("tractor", "vehicle: a shipped name (tractor, car) or a vehicle file's path "
                            "(docs/vehicles.md); the cycle's demand comes from its chassis", section="learning",
                            batch=True)

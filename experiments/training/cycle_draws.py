@@ -2,6 +2,8 @@
 run draws one) and ``--cycle generated[:RECIPE]`` (a fresh cycle from :mod:`ems.cycles.generate` every episode).
 
 A run's cycle in episode ``e`` is a pure function of (run seed, episode) on the counter RNG's stream ``CYCLE``
+(with ``cycle_draw_by = "episode"``, of the episode alone, as if every run had seed 0: a batch's runs then drive one
+cycle in each episode, which DQN learners need when the drawn cycles differ in length)
 (:mod:`agents.rng`): lane 0 picks the entry, uniformly; lane 1 is the 32-bit key of a generated cycle, whose recipe
 then has the seed ``2**32 + key``, above every shipped cycle's (:data:`ems.cycles.generate.TRAINING_SEED_BASE`).
 So a run drives the same cycles alone or in any batch, on every engine, and after a resume. Every engine reads an
@@ -37,10 +39,13 @@ class CycleDraws:
     through the runs' vehicle ``params``; a generated one made for each (seed, episode) that draws it, runs of one
     seed sharing it."""
 
-    def __init__(self, entries: tuple[str, ...], params: TractorParams, device=None, dtype=torch.float32):
+    def __init__(self, entries: tuple[str, ...], params: TractorParams, device=None, dtype=torch.float32,
+                 by: str = "run"):
         from ems.cycles.generate import TRAINING_RECIPES
 
-        self.entries, self.params, self.device, self.dtype = tuple(entries), params, device, dtype
+        if by not in ("run", "episode"):
+            raise ValueError(f"cycle_draw_by must be run or episode, got {by!r}")
+        self.entries, self.params, self.device, self.dtype, self.by = tuple(entries), params, device, dtype, by
         self.recipes = [generated_recipe(e) for e in self.entries]
         named = list(dict.fromkeys(e for e, r in zip(self.entries, self.recipes) if r is None))
         cycles = [ems.cycles.load(e, vehicle=params) for e in named]
@@ -55,7 +60,7 @@ class CycleDraws:
         the named cycles, then each generated one drawn (so memory grows with the runs and episodes asked for)."""
         from ems.cycles.generate import training_cycle
 
-        seeds = seeds.cpu()
+        seeds = seeds.cpu() if self.by == "run" else torch.zeros_like(seeds, device="cpu")  # whose draw
         of = torch.empty(n_episodes, seeds.numel(), dtype=torch.int64)
         pairs, made = list(self._named), {}
         for e in range(n_episodes):

@@ -73,12 +73,15 @@ class Trainer:
         self.grid = state_grid(cfg, self.params)
         # the cycles training episodes draw (cycle_draw), and a training episode's own while it trains (None: the
         # stepper's cycle, which the greedy evaluation drives)
-        self.cycles = CycleDraws(cfg.cycle_draw, self.params, self.device, self.dtype) if cfg.cycle_draw else None
+        self.cycles = (CycleDraws(cfg.cycle_draw, self.params, self.device, self.dtype, by=cfg.cycle_draw_by)
+                       if cfg.cycle_draw else None)
         self.episode_cycles = None
-        if self.cycles is not None and cfg.has_dqn and len(set(self.cycles.steps.values())) > 1:
+        if (self.cycles is not None and cfg.has_dqn and cfg.cycle_draw_by == "run"
+                and len(set(self.cycles.steps.values())) > 1):
             raise InputError("DQN learners need drawn cycles of one length (a batch's runs fill their replay memories "
                              f"step for step); got {', '.join(f'{k} {v}' for k, v in self.cycles.steps.items())} "
-                             "steps", field="--cycle")
+                             "steps; give --cycle-draw-by episode to drive one drawn cycle in all runs of each "
+                             "episode", field="--cycle")
         self.engine = self._choose_engine(engine)
         groups = self._learner_groups(batch)
         # the one stacked table of an all-tabular ensemble (the fused kernel and policy files use it)
