@@ -51,4 +51,21 @@ def test_the_study_trains_on_standard_cycles_only_with_e7s_priced_set():
         assert not held_out & set(config.cycle_draw)
     # day_mixed would hold two held-out cycles (docs/cycles.md): the day trips of the mix are built from UDDS and HWFET
     assert set(study.configs[0].cycle_draw) == {"udds", "hwfet", "day_city", "day_highway"}
-    assert [key for key, *_ in e8.entries()] == ["priced_exd"]
+    assert [key for key, *_ in e8.entries()] == ["priced_exd"]  # ems reproduce leaves the DQN out
+    (_, _, exd, _), (_, _, dqn, _) = e8.entries(dqn=True)
+    assert study.sets["dqn"] == e7.sets["dqn"]
+    e7_dqn = e7.configs[e7.names.index("priced_dqn")]
+    assert dqn.cycle_draw_by == "episode" and dqn.cycle_draw == exd.cycle_draw and dqn.episodes == e7_dqn.episodes
+
+
+def test_the_dqn_trains_over_the_mix_and_is_judged_frozen_on_the_car():
+    """``python -m experiments.paper.e8 --dqn`` on a tiny budget: the DQN trains over cycles of 766 to 17130 steps
+    (one drawn cycle per episode in all runs) in the fused DQN kernel and is judged frozen from both SoC0."""
+    out = e8.run_e8(episodes=1, seeds=2, cycles=("trip1",), dqn=True)
+    entry = out["entries"]["priced_dqn"]
+    assert entry["engine"] == "fused" and entry["episodes"] == 1
+    for soc in e8.SOCS:
+        cell = entry["cells"][f"trip1@{soc:g}"]
+        assert len(cell["charged_MJ"]) == 2
+        assert min(cell["charged_MJ"]) >= out["dp"]["trip1"][f"{soc:g}"]["charged_oec_MJ"]  # none below DP
+    assert "The priced DQN is left out" not in "\n".join(e8.report_lines(out))

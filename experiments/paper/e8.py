@@ -28,7 +28,7 @@ from ems.simulate import simulate
 from experiments.analysis.stats import summarize
 from experiments.analysis.tables import md_table
 from experiments.paper.studies import builtin_study
-from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
 
 STUDY = "e8_car"
 VEHICLE = "car"
@@ -48,14 +48,15 @@ def budget(quick: bool) -> dict:
     return {"episodes": 3, "seeds": 2, "cycles": ("us06", "trip1")} if quick else {}
 
 
-def entries(episodes: int | None = None, seeds: int | None = None) -> list[tuple[str, str, TrainConfig, int]]:
-    """The study's configurations, ``(key, label, config, seeds)``, at a budget (``None``: the file's). It holds no DQN:
-    DQN learners need drawn cycles of one length (their replay memories fill step for step across a batch), and the
-    mix's cycles run 766 to 17130 steps."""
+def entries(episodes: int | None = None, seeds: int | None = None, dqn: bool = False
+            ) -> list[tuple[str, str, TrainConfig, int]]:
+    """The study's configurations, ``(key, label, config, seeds)``, at a budget (``None``: the file's). Its DQN only
+    with ``dqn``: it drives one drawn cycle per episode in all runs (``cycle_draw_by = "episode"``, since the mix's
+    cycles run 766 to 17130 steps), and it would take ``ems reproduce`` past its 5-minute budget."""
     study = builtin_study(STUDY)
     n_seeds = len(study.seeds) if seeds is None else seeds
     return [(key, label, replace(c, episodes=c.episodes if episodes is None else episodes), n_seeds)
-            for key, label, c in zip(study.names, study.labels, study.configs)]
+            for key, label, c in zip(study.names, study.labels, study.configs) if dqn or not c.has_dqn]
 
 
 def dp_cells(cycles: tuple[str, ...] = HELD_OUT_CYCLES, step: float = DP_STEP) -> dict:
@@ -86,7 +87,7 @@ def _ecms_rows(name: str, cycle, params) -> list[dict]:
 
 
 def run_e8(*, episodes: int | None = None, seeds: int | None = None, cycles: tuple[str, ...] = HELD_OUT_CYCLES,
-           dp_step: float = DP_STEP, progress: bool = False) -> dict:
+           dp_step: float = DP_STEP, progress: bool = False, dqn: bool = False) -> dict:
     """Train every entry as one batch of seeds, judge it frozen in every cell, and set DP and both ECMS beside."""
     from tqdm.auto import tqdm
 
@@ -95,14 +96,18 @@ def run_e8(*, episodes: int | None = None, seeds: int | None = None, cycles: tup
     dp_results = dp_cells(cycles, dp_step)
     out: dict = {"vehicle": info.name, "dp_step": dp_step, "cycles": list(cycles), "socs": list(SOCS), "dp": dp_results,
                  "entries": {}, "ecms": {}, "timing_s": {"dp": time.perf_counter() - t0}}
-    for key, label, config, n_seeds in tqdm(entries(episodes, seeds), desc="E8", disable=not progress, leave=False):
+    for key, label, config, n_seeds in tqdm(entries(episodes, seeds, dqn), desc="E8", disable=not progress,
+                                            leave=False):
         tr = Trainer(RunBatch.build([config] * n_seeds, list(range(n_seeds))))
         for _ in range(config.episodes):
             tr.train_episode()
-        frozen_config = replace(config, cycle_draw=(), soc0_draw="")  # one cycle, one SoC0 per frozen run
+        frozen_config = replace(config, cycle_draw=(), soc0_draw="", cycle_draw_by="run")  # one cycle and SoC0 a run
+        weights = None if tr.learners is not None else learner_weights(tr)  # DQN learners: their weights
         cells = {}
         for cycle in cycles:
-            rows = frozen_trainer(frozen_config, list(range(n_seeds)), tr.learners.q, cycle, SOCS).evaluate_greedy()
+            frozen = frozen_trainer(frozen_config, list(range(n_seeds)), None if weights else tr.learners.q, cycle,
+                                    SOCS, agent_state=weights)
+            rows = frozen.evaluate_greedy(kernel=weights is not None and frozen.engine == "fused")
             charged = np.array([r["charged_oec_MJ"] for r in rows]).reshape(len(SOCS), n_seeds)
             end = np.array([r["end_soc"] for r in rows]).reshape(len(SOCS), n_seeds)
             for i, s in enumerate(SOCS):
@@ -199,8 +204,11 @@ def report_lines(e8: dict) -> list[str]:
         f"of them trained on: {_cells_in_words(e8)}. Cells: the charged OEC as % of DP's (DP at SoC step "
         f"{100 * e8['dp_step']:g} %, minimizing that same charged OEC, as in E7), mean and 95 % CI over seeds; the "
         "adaptive ECMS (SoC feedback, no hindsight) and the budget ECMS (it knows the trip's duration) beside. "
-        "Made by `ems reproduce` (this section alone: `python -m experiments.paper.e8`). The priced DQN is not "
-        "trained here: DQN learners need drawn cycles of one length, and the mix's run 766 to 17130 steps.",
+        "Made by `ems reproduce` (this section alone: `python -m experiments.paper.e8`). "
+        + ("" if any(TrainConfig.from_dict(x["config"]).has_dqn for x in e8["entries"].values()) else
+           "The priced DQN is left out of `ems reproduce`, which is at its 5-minute budget without it: "
+           "`python -m experiments.paper.e8 --dqn` adds it (every run driving the episode's one drawn cycle, "
+           "`cycle_draw_by = \"episode\"`, since DQN learners need one cycle length per episode)."),
         "",
         "### Table E8",
         "",
@@ -226,10 +234,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="E8 alone: " + __doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="the quick reproduction's E8 budget and cells")
     parser.add_argument("--json", action="store_true", help="print the results as JSON, not the report section")
+    parser.add_argument("--dqn", action="store_true", help="also train and judge the study's priced DQN")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="To copy construct from a tensor")
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    e8 = run_e8(**budget(args.quick), progress=True)
+    e8 = run_e8(**budget(args.quick), progress=True, dqn=args.dqn)
     print(json.dumps(e8) if args.json else "\n".join(report_lines(e8)))
 
 
