@@ -43,3 +43,20 @@ def test_against_reference_identical_seeds_fall_back_on_the_sign_test():
 def test_against_reference_refuses_a_missing_reference():
     with pytest.raises(ValueError, match="finite"):
         against_reference([1.0, 2.0], float("nan"))
+
+
+def test_differences_of_float_rounding_are_ties_not_evidence():
+    """A float32 learner that acts as a float64 rule does differs from it by ~4e-8 of the figure (E8's DQN against
+    the adaptive ECMS on US06): those seeds are ties, so 20 of them beside 5 real differences do not make a test
+    significant, and 25 of them are a tie throughout."""
+    ref = 8.9
+    rounding = ref * (1 + np.linspace(1e-8, 4e-8, 20))  # the float32 runs read a hair high
+    x = np.concatenate([rounding, ref + np.array([1.9, 0.18, 0.03, 0.87, 0.3])])
+    raw = sps.wilcoxon(x - ref).pvalue  # what the signed-rank test reads without the ties
+    r = against_reference(x, ref)
+    assert raw < 1e-3 < 0.01 < r.p_wilcoxon
+    assert r.p_wilcoxon == pytest.approx(sps.wilcoxon(np.r_[np.zeros(20), x[20:] - ref]).pvalue)
+    assert r.p_value == pytest.approx(sps.ttest_1samp(np.r_[np.zeros(20), x[20:] - ref], 0.0).pvalue)
+    assert r.mean_diff == pytest.approx(float(np.mean(x - ref)))  # the interval keeps the differences as they are
+    tie = against_reference(rounding, ref)
+    assert np.isnan(tie.p_value) and tie.p_wilcoxon == 1.0

@@ -69,13 +69,21 @@ class Paired:
         return asdict(self)
 
 
+# [decision] differences within this fraction of the figures are ties: a float32 run and a float64 rule that take the
+# same actions differ by up to 4e-8 of their charged OEC (E8's DQN against the adaptive ECMS), and the signed-rank
+# test would otherwise rank that rounding as evidence; every figure the reports print is 100x coarser
+TIE_RELATIVE = 1e-6
+
+
 def paired(a, b, confidence: float = 0.95) -> Paired:
+    """Mean difference ``a - b`` with its CI (from the differences as they are), the paired t-test and the signed-rank
+    test (both on the differences with ties to rounding, :data:`TIE_RELATIVE`, set to zero)."""
     a = np.asarray(a, dtype=np.float64).ravel()
     b = np.asarray(b, dtype=np.float64).ravel()
     if a.shape != b.shape:
         raise ValueError("paired comparisons need the same seeds on both sides")
-    d = a - b
-    s = summarize(d, confidence)
+    s = summarize(a - b, confidence)
+    d = np.where(np.abs(a - b) <= TIE_RELATIVE * np.maximum(np.abs(a), np.abs(b)), 0.0, a - b)
     if d.size < 2:
         nan = float("nan")
         return Paired(s.mean, s.ci_low, s.ci_high, nan, nan, int(d.size))
@@ -83,9 +91,9 @@ def paired(a, b, confidence: float = 0.95) -> Paired:
         # identical differences: the t statistic is undefined; the exact sign test still bounds the evidence
         p_exact = 1.0 if d[0] == 0 else min(1.0, 2.0 * 0.5 ** d.size)
         return Paired(s.mean, s.ci_low, s.ci_high, float("nan"), p_exact, int(d.size))
-    p_t = float(sps.ttest_rel(a, b).pvalue)
+    p_t = float(sps.ttest_1samp(d, 0.0).pvalue)
     try:
-        p_w = float(sps.wilcoxon(a, b).pvalue)
+        p_w = float(sps.wilcoxon(d).pvalue)
     except ValueError:
         p_w = float("nan")
     return Paired(s.mean, s.ci_low, s.ci_high, p_t, p_w, int(d.size))
