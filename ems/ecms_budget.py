@@ -31,6 +31,14 @@ from ems.physics import Powertrain
 CALIBRATION_FACTORS = 101  # factors on the calibration grid
 CALIBRATION_CYCLES = ("tow1", "udds")  # [decision] the tractor's shift, else a car's standard urban cycle
 CALIBRATION_SOC = 0.97  # the calibration runs start here: the guard never acts on a one-hour tow
+CALIBRATION_SPAN = (-0.65, 0.35)  # the calibration grid's factors: s0 plus this range
+# [decision] the factor at which the pack covers the whole calibration cycle (its share's top plateau): ``highest``
+# (the default), the highest factor of the plateau, where the calibration cycle first runs on the pack alone; or
+# ``lowest``, the grid's lowest factor. Every factor of the plateau covers the calibration cycle, but a cycle of
+# higher power needs a lower one: on the car (calibrated on UDDS) ``highest`` is 3.40, at which US06 from SoC0 50 %
+# still runs the EGU (139.8 % of DP), while any factor up to 3.0 drives it on the pack (100.0 %); see
+# docs/causal_rule.md ("The pack's whole share")
+FULL_PACK = ("highest", "lowest")
 
 
 class BudgetECMSController(ECMSController):
@@ -38,7 +46,7 @@ class BudgetECMSController(ECMSController):
 
     def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = 1200.0,
                  safety: float = 1.5, calibration: Cycle | str | None = None, params: TractorParams = TractorParams(),
-                 n_levels: int = 11):
+                 n_levels: int = 11, full_pack: str = "highest"):
         if not duration_s > 0:
             raise ValueError(f"the budget ECMS needs the shift's duration (s) > 0, got {duration_s!r}")
         if not (tau_s > 0 and safety > 0):
@@ -46,11 +54,17 @@ class BudgetECMSController(ECMSController):
         prior = params.reward.expected_demand_kw if prior_kw is None else float(prior_kw)
         if not prior > 0:
             raise ValueError(f"the budget ECMS needs a prior demand rate > 0 kW, got {prior!r}")
+        if full_pack not in FULL_PACK:
+            raise ValueError(f"full_pack must be one of {FULL_PACK}, got {full_pack!r}")
         super().__init__(params.reward.equivalence_s0, params=params, n_levels=n_levels,
-                         name=f"ecms-budget:prior={prior:g},safety={safety:g}")
+                         name=f"ecms-budget:prior={prior:g},safety={safety:g}"
+                              + (f",full={full_pack}" if full_pack != "highest" else ""))
         self.duration_s, self.prior_kw, self.tau_s, self.safety = float(duration_s), prior, float(tau_s), float(safety)
+        self.full_pack = full_pack
         share, factor = calibration_table(default_calibration(params) if calibration is None else calibration,
                                           params, n_levels)
+        if full_pack == "lowest":  # the pack's whole share at the calibration grid's lowest factor (FULL_PACK)
+            factor = torch.cat((factor[:-1], factor.new_tensor([params.reward.equivalence_s0 + CALIBRATION_SPAN[0]])))
         self._share, self._factor = share, factor  # share ascending, factor descending
         self._demand_kJ: Tensor | None = None
 
@@ -132,7 +146,8 @@ def _table(cycle: Cycle, params: TractorParams, n_levels: int) -> tuple[Tensor, 
     from ems.simulate import simulate
 
     s0 = params.reward.equivalence_s0
-    factors = torch.linspace(s0 - 0.65, s0 + 0.35, CALIBRATION_FACTORS, dtype=torch.float64)
+    factors = torch.linspace(s0 + CALIBRATION_SPAN[0], s0 + CALIBRATION_SPAN[1], CALIBRATION_FACTORS,
+                             dtype=torch.float64)
     soc0 = torch.full((CALIBRATION_FACTORS,), CALIBRATION_SOC, dtype=torch.float64)
     m = simulate(cycle, ECMSController(factors, params=params, n_levels=n_levels), soc0, params=params,
                  dtype=torch.float64, record_traces=False).metrics

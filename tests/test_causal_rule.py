@@ -71,6 +71,32 @@ def test_the_command_line_runs_it_and_refuses_bad_arguments(capsys):
         assert err.startswith("error: ") and err.count("\n") == 1
 
 
+def test_the_lowest_full_pack_factor_drives_a_high_power_cycle_on_the_pack(capsys):
+    """``ecms-budget:PRIOR,SAFETY,lowest``: where the pack covers the whole calibration cycle the factor is the grid's
+    lowest (s0 - 0.65), not the plateau's highest. On the car (calibrated on UDDS) from SoC0 50 %, US06's shorter,
+    harder drive then runs on the pack (the default runs the EGU at 3.40); the rest of the table is the default's."""
+    import ems.vehicles
+
+    car, _ = ems.vehicles.load("car")
+    c = ems.cycles.load("us06", vehicle=car)
+    high = BudgetECMSController(len(c) * car.vehicle.dt_s, params=car)
+    low = BudgetECMSController(len(c) * car.vehicle.dt_s, params=car, full_pack="lowest")
+    assert torch.equal(low._share, high._share) and torch.equal(low._factor[:-1], high._factor[:-1])
+    assert float(high._factor[-1]) == pytest.approx(3.40) and float(low._factor[-1]) == pytest.approx(3.40 - 0.65)
+    soc0 = torch.tensor([0.5], dtype=torch.float64)
+    runs = {k: simulate(c, ctl, soc0, params=car, dtype=torch.float64, record_traces=True)
+            for k, ctl in (("high", high), ("low", low))}
+    assert float(runs["low"].traces["egu_power_kw"].sum()) < 0.2 * float(runs["high"].traces["egu_power_kw"].sum())
+    assert float(runs["low"].metrics.charged_oec_MJ[0]) < 0.75 * float(runs["high"].metrics.charged_oec_MJ[0])
+    assert main(["simulate", "--vehicle", "car", "--cycle", "us06", "--soc0", "0.5", "--controller",
+                 "ecms-budget:4.88,1.5,lowest", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ecms_full_pack"] == "lowest"
+    assert out["charged_oec_MJ"] == pytest.approx(float(runs["low"].metrics.charged_oec_MJ[0]), rel=1e-9)
+    with pytest.raises(ValueError, match="full_pack"):
+        BudgetECMSController(10.0, full_pack="middle")
+
+
 @pytest.mark.parametrize("kwargs", [dict(duration_s=0.0), dict(duration_s=10.0, safety=0.0),
                                     dict(duration_s=10.0, prior_kw=-1.0), dict(duration_s=10.0, tau_s=float("nan"))])
 def test_impossible_settings_are_refused(kwargs):

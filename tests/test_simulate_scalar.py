@@ -128,8 +128,10 @@ def test_the_budget_ecms_twin_follows_the_car():
 
     car, _ = ems.vehicles.load("car")
     c = cycles.load("us06", vehicle=car)
-    ctl = BudgetECMSController(len(c) * car.vehicle.dt_s, params=car)
     socs = torch.tensor([0.8, 0.5, 0.3], dtype=torch.float64)
-    fast, ref = simulate(c, ctl, socs, params=car, engine="scalar"), simulate(c, ctl, socs, params=car, engine="torch")
-    assert_same_run(fast, ref)
+    for full in ("highest", "lowest"):
+        ctl = BudgetECMSController(len(c) * car.vehicle.dt_s, params=car, full_pack=full)
+        fast = simulate(c, ctl, socs, params=car, engine="scalar")
+        ref = simulate(c, ctl, socs, params=car, engine="torch")
+        assert_same_run(fast, ref)
     assert len(set(fast.traces["egu_command_kw"].reshape(-1).tolist())) > 1  # the EGU ran at some point

@@ -19,8 +19,8 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     ``thermostat[:LOW,HIGH[,KW]]``, ``follower[:LOW,HIGH]``, ``constant:KW``, ``policy:PATH[@RUN]``,
     ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
     ``soc0``), ``ecms-fixed:S`` (a given factor), ``ecms-adaptive[:S0,K]`` (SoC feedback, no hindsight) and
-    ``ecms-budget[:PRIOR_KW,SAFETY]`` (the pack's share of the shift left, no hindsight: it knows the shift's
-    duration, here ``cycle``'s, and a prior demand rate).
+    ``ecms-budget[:PRIOR_KW,SAFETY[,lowest]]`` (the pack's share of the shift left, no hindsight: it knows the
+    shift's duration, here ``cycle``'s, and a prior demand rate; ``lowest``: :data:`ems.ecms_budget.FULL_PACK`).
     """
     name, _, arg = spec.partition(":")
     if name == "policy":
@@ -65,14 +65,16 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         from ems import ecms_budget
 
         parts = arg.split(",") if arg else [params.reward.expected_demand_kw, 1.5]
+        full = parts.pop() if len(parts) == 3 and parts[2] in ecms_budget.FULL_PACK else "highest"
         try:
             prior, safety = (float(x) for x in parts)
         except ValueError:
-            raise InputError(f"cannot read {arg!r}; expected ecms-budget[:PRIOR_KW,SAFETY]", field="--controller") from None
+            raise InputError(f"cannot read {arg!r}; expected ecms-budget[:PRIOR_KW,SAFETY[,lowest]]",
+                             field="--controller") from None
         if not (0.0 < prior <= 1e4 and 0.0 < safety <= 100.0):
             raise InputError(f"expected PRIOR_KW in (0, 1e4] and SAFETY in (0, 100], got {arg!r}", field="--controller")
         return ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, prior_kw=prior, safety=safety,
-                                                params=params)
+                                                params=params, full_pack=full)
     return parse_rule_controller(spec, params.egu)
 
 
@@ -83,7 +85,8 @@ def equivalence_info(controller) -> dict:
     from ems import ecms_budget
 
     if isinstance(controller, ecms_budget.BudgetECMSController):
-        return {"ecms_prior_kw": controller.prior_kw, "ecms_safety": controller.safety}
+        return {"ecms_prior_kw": controller.prior_kw, "ecms_safety": controller.safety,
+                "ecms_full_pack": controller.full_pack}
     if isinstance(controller, ecms.AdaptiveECMSController):
         return {"ecms_s0": controller.s0, "ecms_k": controller.k}
     if isinstance(controller, ecms.ECMSController):
