@@ -83,7 +83,6 @@ def held(writer: ReplayBuffer) -> TensorDict:
     return writer.storage._storage[: len(writer)]
 
 
-
 class RunSampler(Sampler):
     """Minibatch indices for a ``[time, run]`` storage: each run samples its own column with its own seed.
 
