@@ -111,6 +111,17 @@ def test_dqn_learners_refuse_drawn_cycles_of_different_lengths(capsys, cycles):
     one_error_line(capsys, "--cycle", "--cycle-draw-by episode")
 
 
+def test_the_command_line_takes_cycle_draw_by_for_dqn_learners(capsys, tmp_path, cycles):
+    a, b, _ = cycles
+    out = _train_json(capsys, "--learner", "dqn", "--cycle", a, "--cycle", b, "--cycle-draw-by", "episode",
+                      "--episodes", "2", "--runs", "2", "--dqn-hidden", "8", "--dqn-learning-starts", "10",
+                      "--out", str(tmp_path / "run"))
+    assert out["config"]["cycle_draw_by"] == "episode" and out["config"]["cycle_draw"] == [a, b]
+    assert len(out["runs"]) == 2
+    assert main(["train", "--learner", "dqn", "--cycle", a, "--cycle-draw-by", "season", "--no-tensorboard"]) == 2
+    one_error_line(capsys, "--cycle-draw-by", "season")
+
+
 def test_drawn_by_the_episode_every_run_drives_one_cycle_and_dqn_learners_take_unequal_lengths(cycles):
     """``cycle_draw_by = "episode"``: an episode's cycle is the draw of seed 0, the same in every run and alone;
     DQN learners then train over cycles of 120 and 80 steps, on both engines, and a run is the same alone."""
