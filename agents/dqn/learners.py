@@ -218,15 +218,13 @@ class DQNLearners:
         if episode != self._lr_episode:
             self.set_episode_lr(episode)
         x, x_next = self.features(state), self.features(next_state)
-        if not self.storage.initialized:
-            replay.allocate(self.writer, R, self.in_features, self.device)
+        replay.allocate(self.writer, R, self.in_features, self.device)  # once: a no-op after the first write
         self.writer.extend(replay.transition(x, executed, reward.to(torch.float32) * s.reward_scale, x_next))
         self.env_steps += 1
         ready = self.env_steps >= max(1, s.learning_starts) and self.env_steps % s.train_every == 0
         if ready:
             for m in self.members:
                 self.gradient_step(m, episode, step)
-        if ready:
             self.updates += 1
             self._stat_updates += 1
 

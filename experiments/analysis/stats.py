@@ -82,8 +82,9 @@ def paired(a, b, confidence: float = 0.95) -> Paired:
     b = np.asarray(b, dtype=np.float64).ravel()
     if a.shape != b.shape:
         raise ValueError("paired comparisons need the same seeds on both sides")
-    s = summarize(a - b, confidence)
-    d = np.where(np.abs(a - b) <= TIE_RELATIVE * np.maximum(np.abs(a), np.abs(b)), 0.0, a - b)
+    diff = a - b
+    s = summarize(diff, confidence)
+    d = np.where(np.abs(diff) <= TIE_RELATIVE * np.maximum(np.abs(a), np.abs(b)), 0.0, diff)
     if d.size < 2:
         nan = float("nan")
         return Paired(s.mean, s.ci_low, s.ci_high, nan, nan, int(d.size))

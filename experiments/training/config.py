@@ -19,8 +19,8 @@ from typing import TYPE_CHECKING
 from agents.dqn.settings import DQNSettings
 from agents.learner_kinds import Learner, LearnerKind, parse_learners
 from ems.errors import InputError
-from experiments.training.fields import (CYCLE_DRAW, GENERATED, PROBABILITY, SOC0_DRAW, OneOf, Range, at_least,
-                                         check_field, setting, split_cycles, split_soc0)
+from experiments.training.fields import (CYCLE_DRAW, CYCLE_DRAW_BY, GENERATED, PROBABILITY, SOC0_DRAW, OneOf, Range,
+                                         at_least, check_field, setting, split_cycles, split_soc0)
 
 if TYPE_CHECKING:
     from agents.schedules import ScheduleSpec
@@ -96,7 +96,7 @@ class TrainConfig:
     cycle_draw_by: str = setting("run", "whose draw picks a training episode's cycle: run (each run's own, from its "
                                  "seed) or episode (every run of the batch drives the same cycle, drawn from the "
                                  "episode alone; DQN learners need it where the drawn cycles differ in length)",
-                                 section="learning", check=OneOf("run", "episode"), batch=True)
+                                 section="learning", check=OneOf(*CYCLE_DRAW_BY), batch=True)
     vehicle: str = setting("tractor", "vehicle: a shipped name (tractor, car) or a vehicle file's path "
                            "(docs/vehicles.md); the cycle's demand comes from its chassis", section="learning",
                            batch=True)

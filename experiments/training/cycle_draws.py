@@ -2,10 +2,10 @@
 run draws one) and ``--cycle generated[:RECIPE]`` (a fresh cycle from :mod:`ems.cycles.generate` every episode).
 
 A run's cycle in episode ``e`` is a pure function of (run seed, episode) on the counter RNG's stream ``CYCLE``
-(with ``cycle_draw_by = "episode"``, of the episode alone, as if every run had seed 0: a batch's runs then drive one
-cycle in each episode, which DQN learners need when the drawn cycles differ in length)
 (:mod:`agents.rng`): lane 0 picks the entry, uniformly; lane 1 is the 32-bit key of a generated cycle, whose recipe
 then has the seed ``2**32 + key``, above every shipped cycle's (:data:`ems.cycles.generate.TRAINING_SEED_BASE`).
+With ``cycle_draw_by = "episode"`` it is a function of the episode alone, the draw seed 0 would make: a batch's runs
+then drive one cycle in each episode, which DQN learners need when the drawn cycles differ in length.
 So a run drives the same cycles alone or in any batch, on every engine, and after a resume. Every engine reads an
 episode's cycles as one :class:`envs.core.EpisodeCycles`: the cycles end to end and each run's index into them.
 """
@@ -19,7 +19,7 @@ import ems.cycles
 from agents import rng
 from ems.params import TractorParams
 from envs.core import CycleStack, EpisodeCycles, cycle_tensors
-from experiments.training.fields import generated_recipe
+from experiments.training.fields import CYCLE_DRAW_BY, generated_recipe
 
 
 def drawn_entries(seeds: Tensor, episode: int, n_entries: int) -> Tensor:
@@ -43,8 +43,8 @@ class CycleDraws:
                  by: str = "run"):
         from ems.cycles.generate import TRAINING_RECIPES
 
-        if by not in ("run", "episode"):
-            raise ValueError(f"cycle_draw_by must be run or episode, got {by!r}")
+        if by not in CYCLE_DRAW_BY:
+            raise ValueError(f"cycle_draw_by must be one of {CYCLE_DRAW_BY}, got {by!r}")
         self.entries, self.params, self.device, self.dtype, self.by = tuple(entries), params, device, dtype, by
         self.recipes = [generated_recipe(e) for e in self.entries]
         named = list(dict.fromkeys(e for e, r in zip(self.entries, self.recipes) if r is None))

@@ -114,6 +114,7 @@ class Soc0Draw:
 SOC0_DRAW = Soc0Draw()
 
 GENERATED = "generated"
+CYCLE_DRAW_BY = ("run", "episode")  # whose draw picks a training episode's cycle (TrainConfig.cycle_draw_by)
 # the recipes of ems.cycles.generate.TRAINING_RECIPES, named here without importing it (it loads torch; the
 # command line's errors must not wait for it); a test keeps the two equal
 GENERATED_RECIPES = ("tow1", "tow2", "tow3", "tow4")
