@@ -2,47 +2,32 @@
 separately, on E8's held-out cycles, from SoC0 80 % and 50 % (docs/results.md, "E7's priced DQN on the car").
 
 It says whether the held-out hole (trip4 from 50 %) could be found on the training cycles: pick by the first
-column only. DP at E8's step; its charged replays are cached in ``--dp-cache``.
+column only. DP is E8's own (:func:`experiments.paper.e8.dp_cells`, at its step).
 
-    python benchmarks/car_ecms_scan.py        # about a minute of DP the first time, then seconds
+    python benchmarks/car_ecms_scan.py        # about a minute of DP, then seconds
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
-import json
-from pathlib import Path
 
 import torch
 
 import ems.cycles
 import ems.vehicles
-from ems import dp, ecms
+from ems import ecms
 from experiments.paper import e8
 from ems.simulate import simulate
 
 TRAIN = ("udds", "hwfet", "day_city", "day_highway")  # studies/e8_car.toml's mix
 
 
-def dp_charged(params, names, cache: Path) -> dict:
-    out = json.loads(cache.read_text()) if cache.exists() else {}
-    for name in names:
-        if name not in out:
-            sol = dp.solve(ems.cycles.load(name, vehicle=params), params=params, soc_step=e8.DP_STEP)
-            out[name] = [float(x) for x in sol.require_consistent(list(e8.SOCS), name)["charged_oec_MJ"]]
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps(out))
-    return out
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dp-cache", type=Path, default=Path("runs/car_dp.json"))
-    args = parser.parse_args()
+    argparse.ArgumentParser(description=__doc__.split("\n")[0]).parse_args()
     params, _ = ems.vehicles.load(e8.VEHICLE)
     names = TRAIN + e8.HELD_OUT_CYCLES
-    dp_oec = dp_charged(params, names, args.dp_cache)
+    dp_oec = {n: [cell["charged_oec_MJ"] for cell in by_soc.values()] for n, by_soc in e8.dp_cells(names).items()}
     cycles = {n: ems.cycles.load(n, vehicle=params) for n in names}
     print("s0 k | training worst | held-out worst (cell)")
     for s0, k in itertools.product((2.6, 3.0, 3.4, 3.8), (2.0, 5.0, 10.0, 20.0, 40.0)):

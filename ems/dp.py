@@ -53,9 +53,10 @@ DP_ENGINES = ("auto", "fused", "torch")
 TERMINAL_MODES = ("charged", "at_least", "equal")
 
 
-VALUE_GAP_PCT = 0.5  # [decision] the most a charged replay may cost above DP's own value
-# (:meth:`DPResult.require_consistent`): the interpolation's part is below 0.02 % on the tractor's yardstick grid (2.5e-5) and on the car's E8 cells at 1e-4;
-# the runaway it catches costs 10 % (the car on trip5 at 2e-4)
+# [decision] the most a charged replay may cost above DP's own value (:meth:`DPResult.require_consistent`): the
+# interpolation's part is below 0.02 % on the tractor's yardstick grid (2.5e-5) and on the car's E8 cells at 1e-4; the
+# runaway it catches costs 10 % (the car on trip5 at 2e-4)
+VALUE_GAP_PCT = 0.5
 
 
 @dataclass
