@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 from ems.controllers import ControlInput, ScalarTwin, plain
-from ems.cycles import Cycle
+from ems.cycles import DEMAND_PRIOR_S, Cycle
 from ems.ecms import UNMET_PENALTY, ECMSController
 from ems.params import TractorParams
 from ems.physics import Powertrain
@@ -44,7 +44,7 @@ FULL_PACK = ("highest", "lowest")
 class BudgetECMSController(ECMSController):
     """ECMS whose factor each step is ``g^-1(safety * E_usable / expected remaining demand)`` (module docstring)."""
 
-    def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = 1200.0,
+    def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = DEMAND_PRIOR_S,
                  safety: float = 1.5, calibration: Cycle | str | None = None, params: TractorParams = TractorParams(),
                  n_levels: int = 11, full_pack: str = "highest"):
         if not duration_s > 0:

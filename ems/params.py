@@ -159,7 +159,7 @@ class SupervisorParams:
 
 
 REWARD_MODES = ("paper", "equivalent-fuel")
-SOC_REFERENCES = ("linear", "distance", "constant", "energy")
+SOC_REFERENCES = ("linear", "distance", "constant", "energy", "budget")
 
 
 @dataclass(frozen=True)
@@ -179,7 +179,10 @@ class RewardParams:
     cycle, ``distance`` with the distance fraction (time where the cycle has no speed trace), ``energy`` with the
     demand energy delivered so far over the shift's expected demand (``expected_demand_kw`` times the shift's
     duration: causal, it assumes the duration and the vehicle's typical demand known, and stops at SoC_ref once
-    that much is delivered), ``constant`` stays at SoC_ref.
+    that much is delivered), ``constant`` stays at SoC_ref, and ``budget`` holds above SoC_ref the pack charge of
+    ``budget_share`` of the demand expected over the rest of the shift (the expected demand rate, a blend of
+    ``expected_demand_kw`` with the mean seen so far, times the time left: :meth:`ems.cycles.Cycle.expected_demand_left_kJ`;
+    it assumes what ``energy`` does, does not depend on SoC0, and falls to SoC_ref at the shift's end).
 
     ``unmet_penalty`` (kW of reward per kW of unmet demand) is an addition of ours in both modes [decision]:
     without it the reward would prefer leaving demand unmet.
@@ -195,18 +198,23 @@ class RewardParams:
     # [decision] the ``energy`` reference's expected DC-link demand rate: 0.8 x tow1's mean demand (30.5 kW), the
     # factor chosen on tow1..tow4 from SoC0 30/50/70 % with the adaptive ECMS (docs/causal_rule.md)
     expected_demand_kw: float = 24.4
+    # [decision] the ``budget`` reference's share of the expected remaining demand held in the pack, chosen on the
+    # car's E8 training cycles (docs/causal_rule.md, "A budget reference")
+    budget_share: float = 0.3
 
     def __post_init__(self):
         if self.mode not in REWARD_MODES:
             raise ValueError(f"reward mode must be one of {REWARD_MODES}, got {self.mode!r}")
         if self.soc_reference not in SOC_REFERENCES:
             raise ValueError(f"SoC reference must be one of {SOC_REFERENCES}, got {self.soc_reference!r}")
+        if not self.budget_share > 0.0:
+            raise ValueError(f"the budget reference's share must be > 0, got {self.budget_share!r}")
 
     @property
     def progress_axis(self) -> str:
-        """The clock of the SoC reference, for :meth:`ems.cycles.Cycle.progress`: ``distance``, ``energy`` or
-        ``time``."""
-        return self.soc_reference if self.soc_reference in ("distance", "energy") else "time"
+        """The clock of the SoC reference, for :meth:`ems.cycles.Cycle.progress`: ``distance``, ``energy``,
+        ``budget`` (not a fraction: the SoC above SoC_ref that the reference holds) or ``time``."""
+        return self.soc_reference if self.soc_reference in ("distance", "energy", "budget") else "time"
 
     @property
     def priced(self) -> bool:

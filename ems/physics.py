@@ -324,10 +324,15 @@ class Powertrain:
     def soc_reference(self, soc0: Tensor, progress: Tensor | float) -> Tensor:
         """The SoC reference trajectory of the equivalent-fuel reward at a fraction ``progress`` of the cycle
         (time or distance, see :meth:`ems.cycles.Cycle.progress`): from ``soc0`` down to SoC_ref, linearly,
-        or SoC_ref throughout (``constant``). Twin: :func:`ems.physics_scalar.soc_reference_scalar`."""
+        or SoC_ref throughout (``constant``), or SoC_ref plus the clock whatever SoC0 (``budget``, whose clock,
+        :meth:`ems.cycles.Cycle.reference_progress`, is the SoC it holds). Twin:
+        :func:`ems.physics_scalar.soc_reference_scalar`."""
         target = self.params.supervisor.soc_ref
         if self.params.reward.soc_reference == "constant":
             return torch.full_like(soc0, target)
+        if self.params.reward.soc_reference == "budget":  # its clock is the SoC it holds above SoC_ref
+            held = torch.as_tensor(progress, dtype=soc0.dtype, device=soc0.device) + target
+            return held.expand_as(soc0).contiguous()
         return soc0 + (target - soc0) * progress
 
     def fuel_L(self, fuel_power_kw: Tensor) -> Tensor:

@@ -25,8 +25,12 @@ import numpy as np
 
 # indices into the float32 vector of step_constants
 (K_SOC_REF, K_GUARD_KW, K_EGU_MAX_KW, K_IDIS_MAX_A, K_ICHG_MAX_A, K_CAP_AS, K_DT_S, K_SCALE, K_INV_SCALE, K_B2, K_B1,
- K_B0_KW, K_R_INI_KW, K_MU_SOC_KW, K_UNMET_PENALTY, K_GRID_N, K_PRICED, K_EQ_S0, K_EQ_K, K_REF_CONSTANT) = range(20)
+ K_B0_KW, K_R_INI_KW, K_MU_SOC_KW, K_UNMET_PENALTY, K_GRID_N, K_PRICED, K_EQ_S0, K_EQ_K, K_REF_MODE) = range(20)
 N_CONSTANTS = 20
+# K_REF_MODE: the SoC reference's formula: SoC0 towards SoC_ref along its clock (linear, distance, energy), SoC_ref
+# throughout (constant), or SoC_ref plus the clock (budget, whose clock is the SoC it holds)
+REF_CLOCK, REF_CONSTANT, REF_BUDGET = 0.0, 1.0, 2.0
+REF_MODES = {"constant": REF_CONSTANT, "budget": REF_BUDGET}
 
 
 def step_constants(powertrain) -> np.ndarray:
@@ -46,7 +50,7 @@ def step_constants(powertrain) -> np.ndarray:
     values[K_GRID_N] = len(bat.ocv_V) - 1
     values[K_PRICED] = 1.0 if rew.priced else 0.0
     values[K_EQ_S0], values[K_EQ_K] = rew.equivalence_s0, rew.equivalence_k
-    values[K_REF_CONSTANT] = 1.0 if rew.soc_reference == "constant" else 0.0
+    values[K_REF_MODE] = REF_MODES.get(rew.soc_reference, REF_CLOCK)
     return np.array(values, dtype=np.float32)
 
 
@@ -126,4 +130,9 @@ def reward_scalar(soc, soc_reference, fuel_kw, chem_kw, engine_loss_kw, batt_los
 def soc_reference_scalar(soc0, soc_drop, progress, k):
     """The SoC reference at ``progress`` (``Powertrain.soc_reference``), with ``soc_drop = SoC_ref - soc0``
     computed once in float32 as the original computes it."""
-    return k[K_SOC_REF] if k[K_REF_CONSTANT] == 1.0 else soc0 + soc_drop * progress
+    mode = k[K_REF_MODE]
+    if mode == 1.0:
+        return k[K_SOC_REF]
+    if mode == 2.0:
+        return k[K_SOC_REF] + progress
+    return soc0 + soc_drop * progress

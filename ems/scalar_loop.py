@@ -47,7 +47,7 @@ def _budget_factor(q, table, soc, t_s, dt, demand_kJ, ocv_pts, res_pts, cell, c,
     return y0 + w * (y1 - y0)
 
 
-def run_cycles(kind, cp, levels, history, demand, progress, ref_constant, soc0, ocv_pts, res_pts, cell, c, sums,
+def run_cycles(kind, cp, levels, history, demand, progress, ref_mode, soc0, ocv_pts, res_pts, cell, c, sums,
                soc_end, trace, record, bad, tab, scratch):
     """The cycle ``demand`` (kW per step) for each vehicle ``b`` from ``soc0[b]``: the decision of controller
     ``kind`` (index into :data:`KINDS`; parameters ``cp[b]``, or ``cp[0]`` for all), the step
@@ -55,7 +55,7 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_constant, soc0, 
     order, the end SoC, the first non-finite ``(step, WATCHED index)`` into ``bad[b]`` and, when ``record``, the
     step's :data:`TRACE_COLUMNS` into ``trace[t][b]``. The decisions are the twins of the ``__call__`` of
     :mod:`ems.controllers`' rules, :class:`ems.ecms.ECMSController`, its adaptive form (SoC reference from
-    ``progress``, or SoC_ref throughout with ``ref_constant``), :class:`ems.dp_replay.DPController` (``history``: its
+    ``progress`` by ``ref_mode``, :data:`ems.physics_scalar.REF_MODES`), :class:`ems.dp_replay.DPController` (``history``: its
     cost-to-go) and :class:`ems.ecms_budget.BudgetECMSController` (``history``: its calibration table, the shares
     ascending and their factors). ``tab`` and ``scratch`` are two work sequences of 6 floats."""
     n_steps = len(demand)
@@ -96,7 +96,12 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_constant, soc0, 
                                                 scratch), q[4]
                     demand_kJ += d * dt
                 else:
-                    ref = target if ref_constant else soc0[b] + (target - soc0[b]) * progress[t]
+                    if ref_mode == 1.0:
+                        ref = target
+                    elif ref_mode == 2.0:
+                        ref = target + progress[t]
+                    else:
+                        ref = soc0[b] + (target - soc0[b]) * progress[t]
                     s, penalty = q[0] + q[1] * (ref - soc), q[2]
                 point_tables64(soc, ocv_pts, res_pts, cell, c, tab)
                 best = math.inf

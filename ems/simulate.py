@@ -59,7 +59,7 @@ def simulate(cycle: Cycle, controller: Controller, soc0: float | Tensor, *,
     traces: dict[str, list[Tensor]] = {k: [] for k in TRACE_FIELDS} if record_traces else {}
     watch = FiniteWatch(("the controller's EGU command", "soc", "fuel power"), batch, powertrain.device)
     soc0_t = soc.clone()
-    progress = torch.as_tensor(cycle.reference_progress(params.reward), dtype=dtype, device=powertrain.device)
+    progress = torch.as_tensor(cycle.reference_progress(params.reward, params), dtype=dtype, device=powertrain.device)
     for t in range(len(cycle)):
         p_dem = demand[t].expand(batch)
         step = torch.full((batch,), t, dtype=torch.long, device=powertrain.device)
@@ -90,7 +90,7 @@ def _simulate_scalar(cycle: Cycle, controller: Controller, soc: Tensor, demand: 
     if twin is None:
         return None
     params = powertrain.params
-    progress = torch.as_tensor(cycle.reference_progress(params.reward), dtype=torch.float64).numpy()
+    progress = torch.as_tensor(cycle.reference_progress(params.reward, params), dtype=torch.float64).numpy()
     out = simulate_scalar.run(twin, powertrain, demand.numpy(), progress, soc.numpy(), record_traces)
     bad = np.nonzero(out.bad[:, 0] >= 0)[0]
     if bad.size:

@@ -20,6 +20,7 @@ from ems import scalar_loop
 from ems.controllers import ScalarTwin
 from ems.metrics import N_SUMS
 from ems.physics import Powertrain
+from ems.physics_scalar import REF_CLOCK, REF_MODES
 from ems.physics_scalar64 import cell_limits64, constants64
 from ems.scalar_loop import KINDS, TRACE_COLUMNS, WATCHED
 
@@ -78,7 +79,7 @@ def run(twin: ScalarTwin, powertrain: Powertrain, demand_kw: np.ndarray, progres
         raise ValueError("the DP replay runs compiled only")
     width = len(TRACE_COLUMNS)
     inputs = (KINDS.index(twin.kind), cp, levels, history, demand_kw, progress,
-              p.reward.soc_reference == "constant", soc0, ocv_pts, res_pts, cell, c)
+              REF_MODES.get(p.reward.soc_reference, REF_CLOCK), soc0, ocv_pts, res_pts, cell, c)
     if compiled:
         from ems import scalar_kernel
         from ems.jit import compile_notice

@@ -36,7 +36,7 @@ def cycle_tensors(cycle: Cycle, params: TractorParams, device=None, dtype=torch.
     """A cycle's demand (kW) and progress (the SoC reference's clock: the fraction done at the start of each step),
     both ``[T]``, as :class:`CycleStepper` holds them."""
     demand = cycle.demand_tensor(device=device, dtype=dtype)
-    return demand, torch.as_tensor(cycle.reference_progress(params.reward), device=device, dtype=dtype)
+    return demand, torch.as_tensor(cycle.reference_progress(params.reward, params), device=device, dtype=dtype)
 
 
 class CycleStack(NamedTuple):
@@ -121,6 +121,11 @@ class CycleStepper:
             (off + step_count) % self.cycle_steps
         now = self.progress[idx]
         if isinstance(cycle_offset, int) and cycle_offset == 0:
+            return now
+        if self.params.reward.progress_axis == "budget":
+            if bool((off != 0).any()):  # its clock is the demand expected from the cycle's start on
+                raise InputError("the budget SoC reference needs episodes that start at the cycle's start",
+                                 field="cycle_offset")
             return now
         return (now - self.progress[off]).remainder(1.0)
 

@@ -136,7 +136,7 @@ socs = st.one_of(st.sampled_from([0.0, 1.0, 0.28, float(np.nextafter(f32(0.28), 
 
 
 @SETTINGS
-@given(mode=st.sampled_from(["paper", "equivalent-fuel"]), reference=st.sampled_from(["linear", "constant"]),
+@given(mode=st.sampled_from(["paper", "equivalent-fuel"]), reference=st.sampled_from(["linear", "constant", "budget"]),
        r_ini=st.sampled_from([0.0, 40.0]), k_eq=st.sampled_from([5.0, 8.0]),
        rows=st.lists(st.tuples(socs, st.one_of(st.floats(-20.0, 300.0), st.sampled_from([0.0, 253.0])),
                                st.one_of(st.floats(-10.0, 100.0), st.sampled_from([0.0, 43.1, 86.2])),

@@ -27,7 +27,7 @@ N_SUMS = 9
 # the constants' names in the order of the C enums; checked against the modules that define the layouts
 PHYSICS_NAMES = ("K_SOC_REF", "K_GUARD_KW", "K_EGU_MAX_KW", "K_IDIS_MAX_A", "K_ICHG_MAX_A", "K_CAP_AS", "K_DT_S",
                  "K_SCALE", "K_INV_SCALE", "K_B2", "K_B1", "K_B0_KW", "K_R_INI_KW", "K_MU_SOC_KW", "K_UNMET_PENALTY",
-                 "K_GRID_N", "K_PRICED", "K_EQ_S0", "K_EQ_K", "K_REF_CONSTANT")
+                 "K_GRID_N", "K_PRICED", "K_EQ_S0", "K_EQ_K", "K_REF_MODE")
 GRID_NAMES = ("G_P_MIN", "G_P_SCALE", "G_S_MIN", "G_S_SCALE", "G_DEVIATION", "G_TIME_BINS")
 MAX_LEARNERS = 8
 

@@ -39,7 +39,7 @@
  * (envs.spaces.StateGrid.scalar_constants); reference.py checks them against those modules */
 enum {
     K_SOC_REF, K_GUARD_KW, K_EGU_MAX_KW, K_IDIS_MAX_A, K_ICHG_MAX_A, K_CAP_AS, K_DT_S, K_SCALE, K_INV_SCALE, K_B2,
-    K_B1, K_B0_KW, K_R_INI_KW, K_MU_SOC_KW, K_UNMET_PENALTY, K_GRID_N, K_PRICED, K_EQ_S0, K_EQ_K, K_REF_CONSTANT,
+    K_B1, K_B0_KW, K_R_INI_KW, K_MU_SOC_KW, K_UNMET_PENALTY, K_GRID_N, K_PRICED, K_EQ_S0, K_EQ_K, K_REF_MODE,
     N_PHYSICS
 };
 enum { G_P_MIN, G_P_SCALE, G_S_MIN, G_S_SCALE, G_DEVIATION, G_TIME_BINS, N_GRID };
@@ -109,6 +109,13 @@ static inline double uniform(uint32_t h) { return (double)(h >> 8) * (1.0 / 1677
 
 /* as the twin envs.spaces.state_index_scalar, on the same grid constants */
 /* envs.spaces.StateGrid.index */
+/* soc_reference_scalar: the reward's SoC reference by its mode (K_REF_MODE) */
+static inline float soc_reference(float mode, float soc_ref, float soc0, float soc_drop, float prog) {
+    if (mode == 1.0f) return soc_ref;
+    if (mode == 2.0f) return soc_ref + prog;
+    return soc0 + soc_drop * prog;
+}
+
 static inline int64_t state_index(float p_dem, float soc, float ref, float prog, const float *g, int64_t power_bins,
                                   int64_t soc_bins) {
     float x = g[G_DEVIATION] == 1.0f ? soc - ref : soc;
@@ -206,8 +213,8 @@ static void run_one(const Batch *b, int64_t r) {
     uint32_t h_ep = absorb(seed_hash(b->seeds[r]), b->episode);
     float soc = b->soc0[r];
     const float lr = b->lr[r], gamma = b->gamma[r];
-    const int ref_const = k[K_REF_CONSTANT] == 1.0f;
-    float ref = ref_const ? k[K_SOC_REF] : b->soc0[r] + b->soc_drop[r] * b->progress[0];
+    const float ref_mode = k[K_REF_MODE];  /* 0: SoC0 along the clock, 1: SoC_ref, 2: SoC_ref plus the clock */
+    float ref = soc_reference(ref_mode, k[K_SOC_REF], b->soc0[r], b->soc_drop[r], b->progress[0]);
     int64_t state = state_index(b->demand_kw[0], soc, ref, b->progress[0], g, b->power_bins, b->soc_bins);
     for (int64_t l = 0; l < L; l++) greedy[l] = first_argmax(qr + (l * S + state) * A, A);
     for (int64_t t = 0; t < T; t++) {
@@ -253,7 +260,7 @@ static void run_one(const Batch *b, int64_t r) {
         }
         int64_t executed = st.guard ? b->guard_action : action;
         int64_t t_next = t + 1 < T ? t + 1 : 0;
-        float ref_next = ref_const ? k[K_SOC_REF] : b->soc0[r] + b->soc_drop[r] * b->progress[t_next];
+        float ref_next = soc_reference(ref_mode, k[K_SOC_REF], b->soc0[r], b->soc_drop[r], b->progress[t_next]);
         int64_t next_state = state_index(b->demand_kw[t_next], st.soc_next, ref_next, b->progress[t_next], g,
                                          b->power_bins, b->soc_bins);
         for (int64_t l = 0; l < L; l++) {

@@ -37,6 +37,7 @@ HELDOUT_CYCLES = tuple(f"held{i}" for i in range(10))  # generated like tow1..4 
 ROAD_CYCLES = ("udds", "hwfet", "us06", "wltc3b", "trip1", "trip2", "trip3", "trip4", "trip5",
                "day_city", "day_mixed", "day_highway")
 NAMED_CYCLES = BUILTIN_CYCLES + HELDOUT_CYCLES + ROAD_CYCLES
+DEMAND_PRIOR_S = 1200.0  # [decision] the weight (s) of the prior demand rate in a causal estimate of the demand ahead
 SPEED_COLUMNS = ("time_s", "speed_mps", "towed_mass_kg", "grade_pct")
 DEMAND_COLUMNS = ("time_s", "power_demand_kw")
 
@@ -89,9 +90,31 @@ class Cycle:
             return done / float(step_m.sum())
         return np.arange(n, dtype=np.float64) / n
 
-    def reference_progress(self, reward) -> np.ndarray:
-        """:meth:`progress` on the clock of a :class:`~ems.params.RewardParams`' SoC reference."""
-        return self.progress(reward.progress_axis, reward.expected_demand_kw)
+    def expected_demand_left_kJ(self, prior_kw: float, tau_s: float = DEMAND_PRIOR_S) -> np.ndarray:
+        """``[T]`` the demand (kJ) a causal estimate expects over the rest of the cycle at the start of each step:
+        the rate ``(prior_kw * tau_s + demand so far) / (tau_s + t)`` (the prior blended with the mean seen so far)
+        times the time left, at least one step. It reads no demand ahead: the budget ECMS's estimate
+        (:class:`ems.ecms_budget.BudgetECMSController`, which accumulates the same sums as it goes)."""
+        if not (prior_kw > 0.0 and tau_s > 0.0):
+            raise ValueError(f"the demand estimate needs a prior rate and a weight > 0, got {prior_kw!r}, {tau_s!r}")
+        n, dt = len(self), self.dt_s
+        done_kJ = np.concatenate([[0.0], np.cumsum(np.asarray(self.power_demand_kw, dtype=np.float64))[:-1]]) * dt
+        t_s = np.arange(n, dtype=np.float64) * dt
+        rate_kw = (prior_kw * tau_s + done_kJ) / (tau_s + t_s)
+        return rate_kw * np.maximum(n * dt - t_s, dt)
+
+    def reference_progress(self, reward, params: TractorParams | None = None) -> np.ndarray:
+        """:meth:`progress` on the clock of a :class:`~ems.params.RewardParams`' SoC reference. The ``budget``
+        reference's clock is no fraction but the SoC it holds above SoC_ref: ``budget_share`` of
+        :meth:`expected_demand_left_kJ` over the pack's chemical energy per unit of SoC at SoC_ref; it needs the
+        vehicle, ``params``."""
+        if reward.progress_axis != "budget":
+            return self.progress(reward.progress_axis, reward.expected_demand_kw)
+        if params is None:
+            raise ValueError("the budget reference needs the vehicle's parameters (its pack)")
+        bat = params.battery
+        kJ_per_soc = bat.n_cells * bat.cell_capacity_Ah * 3.6 * bat.ocv_at(params.supervisor.soc_ref)
+        return reward.budget_share * self.expected_demand_left_kJ(reward.expected_demand_kw) / kJ_per_soc
 
     def demand_tensor(self, device=None, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(self.power_demand_kw, dtype=dtype, device=device)

@@ -43,7 +43,7 @@ def _shorten(tr, steps: int) -> None:
     st.cycle = _short_cycle(steps)
     st.demand_kw = st.cycle.demand_tensor(device=tr.device, dtype=tr.dtype)
     st.cycle_steps = steps
-    st.progress = torch.as_tensor(st.cycle.reference_progress(st.params.reward), device=tr.device, dtype=tr.dtype)
+    st.progress = torch.as_tensor(st.cycle.reference_progress(st.params.reward, st.params), device=tr.device, dtype=tr.dtype)
 
 
 def _short_cycle(steps: int):

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 from agents.dqn.settings import DQNSettings
 from agents.learner_kinds import Learner, LearnerKind, parse_learners
 from ems.errors import InputError
+from ems.params import SOC_REFERENCES, RewardParams
 from experiments.training.fields import (CYCLE_DRAW, CYCLE_DRAW_BY, GENERATED, PROBABILITY, SOC0_DRAW, OneOf, Range,
                                          at_least, check_field, setting, split_cycles, split_soc0)
 
@@ -35,7 +36,8 @@ DQN = DQNSettings()  # the DQN's defaults are declared once, there
 # fields beyond the paper's set-up: left out of to_dict() at their defaults, so that the paper's configurations,
 # their files, checkpoints and study folders stay as they were (and those of DQNs trained before the learning-rate
 # schedule existed)
-REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_reference", "soc_feature", "deviation_range", "time_bins")
+REWARD_FIELDS = ("reward", "equivalence_s0", "equivalence_k", "soc_reference", "budget_share", "soc_feature",
+                 "deviation_range", "time_bins")
 LATER_FIELDS = REWARD_FIELDS + ("dqn_lr_schedule", "dqn_lr_end", "soc0_draw", "vehicle", "cycle_draw", "cycle_draw_by")
 LEARNER_HELP = ("repeatable, learner A first: tabular exd | sbd | rbd | constant:EPS, or neural dqn | dqn:SCHEDULE "
                 "(a DQN exploring by that schedule; dqn explores by exd)")
@@ -148,8 +150,12 @@ class TrainConfig:
                                    flag="--k", batch=True)
     soc_reference: str = setting("linear", "SoC_target(t): linear (SoC0 to SoC_ref with time), distance (with "
                                  "distance where the cycle has speed), energy (with the demand energy delivered "
-                                 "over the shift's expected demand) or constant (SoC_ref)", section="reward",
-                                 check=OneOf("linear", "distance", "constant", "energy"), batch=True)
+                                 "over the shift's expected demand), constant (SoC_ref) or budget (SoC_ref plus "
+                                 "the pack charge of a share of the demand expected over the shift's rest)",
+                                 section="reward", check=OneOf(*SOC_REFERENCES), batch=True)
+    budget_share: float = setting(RewardParams.budget_share, "the budget SoC reference's share of the expected "
+                                  "remaining demand held in the pack above SoC_ref", section="reward",
+                                  check=Range(0.0, None, low_open=True), batch=True)
     # --- numerics ---
     dtype: str = setting("float32", "float dtype of the physics and the Q-tables", section="numerics",
                          check=OneOf(*DTYPE_NAMES), batch=True)
@@ -270,6 +276,9 @@ class TrainConfig:
             bad("dtype", "DQN learners run in float32")
         if self.dqn_double and self.dqn_target == "none":
             bad("dqn_double", "double DQN needs a target network (dqn_target soft or hard)")
+        if self.time_bins > 1 and self.soc_reference == "budget":
+            bad("time_bins", "time bins read the cycle's time fraction, which the budget SoC reference's clock "
+                "replaces (the SoC it holds); use one time bin")
         if self.has_dqn and self.update != "executed":
             bad("update", "DQN learners learn at the executed action; the literal update is for tabular ensembles")
 

@@ -46,7 +46,8 @@ def tractor_params(config: TrainConfig, vehicle: TractorParams | None = None) ->
     s0 = vehicle.reward.equivalence_s0 if config.equivalence_s0 is None else config.equivalence_s0
     return replace(vehicle, reward=replace(vehicle.reward, r_ini_kw=config.r_ini_kw, mu_soc_kw=config.mu_soc_kw,
                                            mode=config.reward, equivalence_s0=s0,
-                                           equivalence_k=config.equivalence_k, soc_reference=config.soc_reference))
+                                           equivalence_k=config.equivalence_k, soc_reference=config.soc_reference,
+                                           budget_share=config.budget_share))
 
 
 def state_grid(config: TrainConfig, params: TractorParams | None = None) -> StateGrid:

@@ -1,0 +1,123 @@
+"""The ``budget`` SoC reference: SoC_ref plus the pack charge of a share of the demand expected over the rest."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from conftest import write_cycle_slice
+
+import ems.cycles as cycles
+from ems.ecms_budget import BudgetECMSController
+from ems.errors import InputError
+from ems.params import RewardParams, TractorParams
+from ems.physics import Powertrain
+from ems.simulate import simulate
+from experiments.training import RunBatch, TrainConfig, Trainer
+
+BUDGET = TractorParams(reward=RewardParams(mode="equivalent-fuel", soc_reference="budget", budget_share=0.5))
+
+
+def test_the_demand_estimate_blends_the_prior_with_the_demand_seen_and_reads_nothing_ahead(demand_cycle):
+    c = demand_cycle([10.0, 0.0, 30.0, 20.0])
+    left = c.expected_demand_left_kJ(prior_kw=5.0, tau_s=2.0)
+    # rate (5 * 2 + demand so far) / (2 + t) times the time left (4 - t s, at least one step)
+    want = [10.0 / 2.0 * 4.0, 20.0 / 3.0 * 3.0, 20.0 / 4.0 * 2.0, 50.0 / 5.0 * 1.0]
+    assert left.tolist() == pytest.approx(want, rel=1e-15)
+    changed = demand_cycle([10.0, 0.0, 30.0, 99.0])  # only the last step differs: no estimate sees it coming
+    assert changed.expected_demand_left_kJ(prior_kw=5.0, tau_s=2.0).tolist() == left.tolist()
+    with pytest.raises(ValueError):
+        c.expected_demand_left_kJ(prior_kw=0.0)
+
+
+def test_the_reference_holds_the_share_of_the_expected_demand_above_soc_ref_whatever_the_start():
+    c = cycles.load("tow2")
+    bat, ref = BUDGET.battery, BUDGET.supervisor.soc_ref
+    held = c.reference_progress(BUDGET.reward, BUDGET)
+    kJ_per_soc = bat.n_cells * bat.cell_capacity_Ah * 3.6 * bat.ocv_at(ref)
+    want = 0.5 * c.expected_demand_left_kJ(BUDGET.reward.expected_demand_kw) / kJ_per_soc
+    np.testing.assert_allclose(held, want, rtol=1e-15)
+    assert held[0] > 0.1 and held[-1] < 1e-3  # tow2's expected hour of demand at the start, a second at the end
+    pt = Powertrain(BUDGET, dtype=torch.float64)
+    soc0 = torch.tensor([0.3, 0.5, 0.7], dtype=torch.float64)
+    target = pt.soc_reference(soc0, torch.tensor(held[100], dtype=torch.float64))
+    assert torch.equal(target, torch.full((3,), ref + held[100], dtype=torch.float64))
+    with pytest.raises(ValueError, match="pack"):
+        c.reference_progress(BUDGET.reward)  # it needs the vehicle
+
+
+def test_the_budget_ecms_expects_the_same_demand_as_the_cycles_estimate():
+    """One estimate, two implementations: the rule accumulates the demand as it drives, the cycle sums it ahead."""
+    c = cycles.load("tow3")
+    params = TractorParams()
+    ctl = BudgetECMSController(c.duration_s, params=params)
+    seen = []
+    share_of = ctl.__class__.__call__
+
+    def spy(self, obs):  # the rule's expected remaining demand, from its share and the usable energy
+        out = share_of(self, obs)
+        seen.append(float(self._demand_kJ[0]))
+        return out
+
+    ctl.__class__ = type("Spy", (BudgetECMSController,), {"__call__": spy})
+    simulate(c, ctl, torch.tensor([0.6], dtype=torch.float64), params=params, dtype=torch.float64,
+             record_traces=False, engine="torch")
+    done = np.cumsum(np.asarray(c.power_demand_kw, dtype=np.float64)) * c.dt_s  # demand through each step
+    np.testing.assert_allclose(seen, done, rtol=1e-12)
+    prior, tau = params.reward.expected_demand_kw, cycles.DEMAND_PRIOR_S
+    t = np.arange(len(c)) * c.dt_s
+    rate = (prior * tau + np.concatenate([[0.0], done[:-1]])) / (tau + t)
+    np.testing.assert_allclose(c.expected_demand_left_kJ(prior), rate * np.maximum(c.duration_s - t, c.dt_s),
+                               rtol=1e-12)
+
+
+def test_the_scalar_simulator_follows_the_budget_reference_as_the_torch_path():
+    from ems import ecms
+
+    c = cycles.load("tow2")
+    socs = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    rows = {engine: simulate(c, ecms.AdaptiveECMSController(k=10.0, params=BUDGET), socs, params=BUDGET,
+                             engine=engine, record_traces=False).metrics.rows() for engine in ("scalar", "torch")}
+    for a, b in zip(rows["scalar"], rows["torch"]):
+        assert a == pytest.approx(b, rel=1e-12)
+    linear = replace(BUDGET, reward=replace(BUDGET.reward, soc_reference="linear"))
+    other = simulate(c, ecms.AdaptiveECMSController(k=10.0, params=linear), socs, params=linear,
+                     record_traces=False).metrics.rows()
+    assert other != rows["torch"]  # the reference reaches the rule
+
+
+@pytest.mark.parametrize("learners", [("exd",), ("dqn",)])
+def test_fused_and_general_engines_agree_under_the_budget_reference(tmp_path, learners):
+    path = write_cycle_slice(tmp_path, 240)
+    cfg = TrainConfig(learners=learners, episodes=2, cycle=path, reward="equivalent-fuel", gamma=0.0,
+                      soc_reference="budget", budget_share=0.4, soc_feature="deviation", dqn_hidden=(8,),
+                      dqn_learning_starts=10, dqn_buffer=400)
+    out = {}
+    for engine in ("fused", "general"):
+        tr = Trainer(RunBatch.build([cfg] * 2, [0, 1]), engine=engine)
+        assert tr.engine == engine
+        out[engine] = [tr.train_episode() for _ in range(cfg.episodes)]
+    for a, b in zip(out["general"], out["fused"]):
+        for key in ("oec_MJ", "reward_sum", "end_soc"):
+            torch.testing.assert_close(b[key], a[key], rtol=1e-12, atol=0)
+    shifted = replace(cfg, budget_share=0.1)
+    tr = Trainer(RunBatch.build([shifted] * 2, [0, 1]), engine="fused")
+    other = [tr.train_episode() for _ in range(cfg.episodes)]
+    assert not torch.equal(other[-1]["reward_sum"], out["fused"][-1]["reward_sum"])  # the share reaches the reward
+
+
+def test_what_the_budget_reference_cannot_serve_is_refused_in_one_line():
+    with pytest.raises(InputError, match="time bins"):
+        TrainConfig(soc_reference="budget", time_bins=4)
+    with pytest.raises(InputError, match="budget_share"):
+        TrainConfig(soc_reference="budget", budget_share=0.0)
+    with pytest.raises(ValueError, match="share"):
+        RewardParams(soc_reference="budget", budget_share=-1.0)
+    from envs.gym_env import SeriesHEVGymEnv
+
+    env = SeriesHEVGymEnv("tow1", params=BUDGET)
+    env.reset(options={"cycle_offset": 0})
+    env.step(0)
+    with pytest.raises(InputError, match="cycle's start"):
+        env.reset(options={"cycle_offset": 60})
+        env.step(0)
