@@ -63,17 +63,24 @@ def vehicle_record(plain: dict, name: str = "tractor") -> dict:
     return {"name": name, "sha256": hashlib.sha256(canonical_json(plain).encode()).hexdigest()}
 
 
+# parameters added after policy files were first written: a file without one was written before it existed and
+# ran at its default (the hash of its vehicle record is of the parameters as written)
+ADDED_PARAMS = frozenset({"RewardParams.budget_share"})
+
+
 def params_from_plain(cls, data, where: str = "vehicle_params"):
-    """A frozen parameter dataclass from plain data: every field present, of its default's kind, finite."""
+    """A frozen parameter dataclass from plain data: every field present (but those of :data:`ADDED_PARAMS`), of
+    its default's kind, finite."""
     if not isinstance(data, dict):
         raise ValueError(f"{where} must be a table")
     default = cls()
     names = [f.name for f in fields(cls)]
-    extra, missing = sorted(set(data) - set(names)), [n for n in names if n not in data]
+    extra = sorted(set(data) - set(names))
+    missing = [n for n in names if n not in data and f"{cls.__name__}.{n}" not in ADDED_PARAMS]
     if extra or missing:
         raise ValueError(f"{where}: " + (f"unknown {extra[0]!r}" if extra else f"missing {missing[0]!r}"))
     out = {}
-    for name in names:
+    for name in (n for n in names if n in data):
         d, v, at = getattr(default, name), data[name], f"{where}.{name}"
         if is_dataclass(d):
             out[name] = params_from_plain(type(d), v, at)
@@ -212,7 +219,7 @@ def check_policy_state(state, device=None) -> PolicyData:
     params = params_from_plain(TractorParams, state["vehicle_params"])
     record = state["vehicle"]
     name = record.get("name") if isinstance(record, dict) else None
-    if not isinstance(name, str) or not 0 < len(name) <= 256 or record != vehicle_record(vehicle_plain(params), name):
+    if not isinstance(name, str) or not 0 < len(name) <= 256 or record != vehicle_record(state["vehicle_params"], name):
         raise ValueError("the vehicle record must be {name, sha256} with the sha256 of the vehicle's parameters")
     top = params.egu.max_power_kw
     if not bool(torch.isfinite(levels).all()) or bool((levels < 0).any()) or bool((levels > top + 1e-6).any()):

@@ -54,6 +54,18 @@ def test_a_policy_records_its_vehicle(policies):
     assert dqn.vehicle == pol.vehicle
 
 
+def test_a_policy_written_before_a_parameter_was_added_loads_at_its_default(policies, tmp_path):
+    def older(state):  # as a writer before RewardParams.budget_share: without it, its record hashing that
+        del state["vehicle_params"]["reward"]["budget_share"]
+        state["vehicle"] = vehicle_record(state["vehicle_params"], state["vehicle"]["name"])
+
+    path = edited_copy(policies / "tab" / "policy.pt", tmp_path / "old.pt", older)
+    assert load_policy_file(f"{path}@1").vehicle_params == TractorParams()
+    forged = edited_copy(path, tmp_path / "forged.pt", lambda s: s["vehicle_params"]["battery"].update(n_cells=9000))
+    with pytest.raises(ValueError, match="sha256"):
+        load_policy_file(f"{forged}@1")
+
+
 def _old_ensemble(state):
     state.clear()
     config = {"learners": ["dqn"], "dqn_hidden": [60000, 60000], "cycle": "/etc/passwd"}
