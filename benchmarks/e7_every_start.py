@@ -9,6 +9,8 @@ DQN, each as one batch of ``--seeds`` seeds, under
   shifts (``generated:RECIPE``, recipes tow1..tow3 for the table; the DQN's replay needs one cycle length, so it
   draws the 3600 s recipes tow1 and tow3 only);
 * ``every_gN`` (tabular, ``--gamma``): ``every`` with the discount N instead of 0;
+* ``every_budget``: ``every`` with the reward priced around the budget SoC reference (``--budget-share``,
+  ``--budget-k``) instead of the time-linear one;
 
 freezes them, and judges the greedy policies on tow1..tow4 and on the held-out held0..held9 (never drawn in
 training: their seeds lie below 2**32, every generated training cycle's above) from SoC0 30/50/70 % by the charged
@@ -73,9 +75,14 @@ def variants(args) -> list[dict]:
     for g in args.gamma:
         out.append({"key": f"table_every_g{g:g}", "label": f"EXD priced, over starts and cycles, gamma {g:g}",
                     "config": drawn(table, TABLE_DRAW, gamma=g)})
+    budget = {"soc_reference": "budget", "budget_share": args.budget_share, "equivalence_k": args.budget_k}
+    out.append({"key": "table_every_budget", "label": "EXD priced on the budget reference, over starts and cycles",
+                "config": drawn(table, TABLE_DRAW, **budget)})
     if args.dqn:
         out += [{"key": "dqn_e7", "label": "DQN priced, E7 default (tow1, SoC0 50 %)", "config": net},
-                {"key": "dqn_every", "label": "DQN priced, over starts and cycles", "config": drawn(net, DQN_DRAW)}]
+                {"key": "dqn_every", "label": "DQN priced, over starts and cycles", "config": drawn(net, DQN_DRAW)},
+                {"key": "dqn_every_budget", "label": "DQN priced on the budget reference, over starts and cycles",
+                 "config": drawn(net, DQN_DRAW, **budget)}]
     keep = set(args.only or [v["key"] for v in out])
     unknown = keep - {v["key"] for v in out}
     if unknown:
@@ -331,6 +338,10 @@ def main(argv=None) -> None:
     parser.add_argument("--gamma", type=float, action="append", default=[],
                         help="also the tabular learner over starts and cycles with this discount (repeatable)")
     parser.add_argument("--only", action="append", help="only this configuration key (repeatable)")
+    parser.add_argument("--budget-share", type=float, default=0.35,
+                        help="the *_budget configurations' budget_share (the tractor's: the lowest mean %% of DP "
+                             "of the adaptive ECMS on tow1..tow4, benchmarks/budget_reference.py)")
+    parser.add_argument("--budget-k", type=float, default=10.0, help="their equivalence_k")
     parser.add_argument("--dp-step", type=float, default=5e-5, help="DP's SoC step for the yardstick")
     parser.add_argument("--dp-check", nargs="*", default=["held7", "held4", "tow4"],
                         help="cycles also solved at twice and half the step")

@@ -83,6 +83,12 @@ class AdaptiveECMSController(ECMSController):
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
         self._pt = Powertrain(self.params, device=device, dtype=dtype)
 
+    @property
+    def reference_reward(self):
+        """The reward parameters whose SoC reference it follows: a simulation of it fills each step's reference
+        from them (``ems simulate``, ``compare``)."""
+        return self.params.reward
+
     def __call__(self, obs: ControlInput) -> Tensor:
         if obs.soc_reference is None:
             raise ValueError("the adaptive ECMS needs the step's SoC reference (run it through ems.simulate)")

@@ -121,3 +121,23 @@ def test_what_the_budget_reference_cannot_serve_is_refused_in_one_line():
     with pytest.raises(InputError, match="cycle's start"):
         env.reset(options={"cycle_offset": 60})
         env.step(0)
+
+
+def test_ems_simulate_runs_the_adaptive_ecms_on_the_budget_reference(capsys):
+    import json
+
+    from ems import ecms
+    from experiments.cli import main
+
+    assert main(["simulate", "--json", "--cycle", "tow3", "--soc0", "0.7", "--controller",
+                 "ecms-adaptive:2.85,10,budget=0.5"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    want = simulate(cycles.load("tow3"), ecms.AdaptiveECMSController(2.85, 10.0, params=BUDGET), 0.7,
+                    params=BUDGET, record_traces=False).metrics.row(0)
+    assert got["charged_oec_MJ"] == pytest.approx(want["charged_oec_MJ"], rel=1e-12)
+    assert main(["simulate", "--json", "--cycle", "tow3", "--soc0", "0.7", "--controller", "ecms-adaptive:2.85,10"]) == 0
+    assert json.loads(capsys.readouterr().out)["charged_oec_MJ"] != got["charged_oec_MJ"]  # the time-linear target
+    for bad in ("ecms-adaptive:2.85,10,budgets", "ecms-adaptive:2.85,10,budget=-1", "ecms-adaptive:2.85,10,budget=x"):
+        assert main(["simulate", "--cycle", "tow3", "--controller", bad]) != 0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "ecms-adaptive[:S0,K[,budget[=SHARE]]]" in err[0]

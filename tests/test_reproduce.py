@@ -81,14 +81,15 @@ def test_the_e8_table_comes_from_the_run(quick_report):
     rows = parse_tables(report)["Table E8"]
     assert [(r["cycle"], r["SoC0"]) for r in rows] == [("us06", "80 %"), ("us06", "50 %"), ("trip1", "80 %"),
                                                        ("trip1", "50 %")]
-    (key, entry), = e8["entries"].items()
+    assert sorted(e8["entries"]) == ["budget_exd", "priced_exd"]
     for row in rows:
         soc = f"{int(row['SoC0'].rstrip(' %')) / 100:g}"
         cell, dp_row = f"{row['cycle']}@{soc}", e8["dp"][row["cycle"]][soc]
         assert float(row["DP charged OEC (MJ)"]) == pytest.approx(dp_row["charged_oec_MJ"], abs=6e-4)
-        learned = row[f"{entry['label']} (2 x 3)"].split(" ")[0]
-        assert float(learned) == pytest.approx(entry["cells"][cell]["charged_pct_of_dp"]["mean"], abs=6e-3)
-        for name in ("ecms-adaptive", "ecms-budget"):
+        for entry in e8["entries"].values():
+            learned = row[f"{entry['label']} (2 x 3)"].split(" ")[0]
+            assert float(learned) == pytest.approx(entry["cells"][cell]["charged_pct_of_dp"]["mean"], abs=6e-3)
+        for name in ("ecms-adaptive", "ecms-adaptive-budget", "ecms-budget"):
             assert float(row[name]) == pytest.approx(e8["ecms"][name][cell]["charged_pct_of_dp"], abs=6e-3)
             assert e8["ecms"][name][cell]["charged_pct_of_dp"] >= 100.0 - 1e-9  # none below DP
     assert "## E8: a second vehicle" in report and "python -m experiments.paper.e8" in report

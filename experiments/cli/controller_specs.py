@@ -18,7 +18,8 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
 
     ``thermostat[:LOW,HIGH[,KW]]``, ``follower[:LOW,HIGH]``, ``constant:KW``, ``policy:PATH[@RUN]``,
     ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
-    ``soc0``), ``ecms-fixed:S`` (a given factor), ``ecms-adaptive[:S0,K]`` (SoC feedback, no hindsight) and
+    ``soc0``), ``ecms-fixed:S`` (a given factor), ``ecms-adaptive[:S0,K[,budget[=SHARE]]]`` (SoC feedback on the
+    vehicle's time-linear SoC target, or with ``budget`` on the budget reference, no hindsight) and
     ``ecms-budget[:PRIOR_KW,SAFETY[,lowest]]`` (the pack's share of the shift left, no hindsight: it knows the
     shift's duration, here ``cycle``'s, and a prior demand rate; ``lowest``: :data:`ems.ecms_budget.FULL_PACK`).
     """
@@ -54,10 +55,14 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         from ems import ecms
 
         parts = arg.split(",") if arg else [params.reward.equivalence_s0, params.reward.equivalence_k]
+        reference = parts.pop() if len(parts) == 3 else None
         try:
             s0, k = (float(x) for x in parts)
+            if reference is not None:
+                params = _budget_reference(params, reference)
         except ValueError:
-            raise InputError(f"cannot read {arg!r}; expected ecms-adaptive[:S0,K]", field="--controller") from None
+            raise InputError(f"cannot read {arg!r}; expected ecms-adaptive[:S0,K[,budget[=SHARE]]]",
+                             field="--controller") from None
         if not (0.0 <= s0 <= 100.0 and abs(k) <= 1000.0):
             raise InputError(f"expected S0 in [0, 100] and |K| <= 1000, got {arg!r}", field="--controller")
         return ecms.AdaptiveECMSController(s0, k, params=params)
@@ -101,3 +106,14 @@ def _float_arg(arg: str, default: float, form: str) -> float:
         return float(arg)
     except ValueError:
         raise InputError(f"cannot read {arg!r}; expected {form}", field="--controller") from None
+
+
+def _budget_reference(params: TractorParams, text: str) -> TractorParams:
+    """``params`` with the budget SoC reference, from ``budget`` or ``budget=SHARE`` (ValueError otherwise)."""
+    from dataclasses import replace
+
+    name, eq, share = text.partition("=")
+    if name != "budget" or (eq and not 0.0 < float(share) <= 10.0):
+        raise ValueError(text)
+    reward = replace(params.reward, soc_reference="budget")
+    return replace(params, reward=replace(reward, budget_share=float(share)) if eq else reward)

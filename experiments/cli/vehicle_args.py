@@ -30,13 +30,15 @@ def run_vehicle(args):
 
 def check_policy_vehicle(controller, params, info, allow: bool):
     """The parameters to run ``controller`` with on the run's vehicle ``params`` (named ``info.name``): for a trained
-    policy, the run's vehicle with the policy's reward (its SoC reference, as in training). A policy trained on a
+    policy, the run's vehicle with the policy's reward (its SoC reference, as in training); for a rule that follows
+    a SoC reference (``reference_reward``: ``ecms-adaptive``), with the rule's. A policy trained on a
     vehicle whose parameters differ from the run's is refused unless ``allow`` (``--allow-other-vehicle``)."""
     from dataclasses import replace
 
     trained = getattr(controller, "vehicle_params", None)
-    if trained is None:
-        return params
+    if trained is None:  # a rule that follows a SoC reference runs on its own (ems-adaptive's budget reference)
+        own = getattr(controller, "reference_reward", None)
+        return params if own is None else replace(params, reward=own)
     if not allow and replace(trained, reward=params.reward) != params:
         record = getattr(controller, "vehicle", None) or {}
         raise InputError(f"this policy was trained on vehicle {record.get('name')!r}, whose parameters differ from "

@@ -39,7 +39,8 @@ SOCS = (0.8, 0.5)
 # at 2e-4 the cost-to-go runs away below its own replay on trip5 (ems.dp.DPResult.require_consistent)
 DP_STEP = 1e-4
 GOAL_PCT = 102.0  # issue 26: the best learned configuration frozen within 2 % of DP in every cell
-ECMS = ("ecms-adaptive", "ecms-budget")
+ECMS = ("ecms-adaptive", "ecms-adaptive-budget", "ecms-budget")  # the second: ecms-adaptive on the budget reference
+BUDGET_K = 10.0  # its gain, as the budget configurations' (studies/e8_car.toml, [sets.budget])
 
 
 def budget(quick: bool) -> dict:
@@ -78,6 +79,9 @@ def _ecms_rows(name: str, cycle, params) -> list[dict]:
     """The metric rows of one ECMS on ``cycle`` from each SoC0, with the highest SoC it reached."""
     if name == "ecms-adaptive":
         ctl = ecms.AdaptiveECMSController(params.reward.equivalence_s0, params.reward.equivalence_k, params=params)
+    elif name == "ecms-adaptive-budget":
+        params = replace(params, reward=replace(params.reward, soc_reference="budget", equivalence_k=BUDGET_K))
+        ctl = ecms.AdaptiveECMSController(params.reward.equivalence_s0, BUDGET_K, params=params)
     else:
         ctl = ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, params=params)
     res = simulate(cycle, ctl, torch.tensor(SOCS, dtype=torch.float64), params=params, dtype=torch.float64,
@@ -203,7 +207,9 @@ def report_lines(e8: dict) -> list[str]:
         "`experiments/paper/studies/e8_car.toml`, every seed in one batch), then judged frozen (greedy) on cycles none "
         f"of them trained on: {_cells_in_words(e8)}. Cells: the charged OEC as % of DP's (DP at SoC step "
         f"{100 * e8['dp_step']:g} %, minimizing that same charged OEC, as in E7), mean and 95 % CI over seeds; the "
-        "adaptive ECMS (SoC feedback, no hindsight) and the budget ECMS (it knows the trip's duration) beside. "
+        "adaptive ECMS (SoC feedback on a time-linear target, no hindsight), the same on the budget reference "
+        "(`ecms-adaptive-budget`: SoC_ref plus the pack charge of a share of the demand expected over the trip's "
+        f"rest, gain k = {BUDGET_K:g}) and the budget ECMS beside (the last two know the trip's duration). "
         "Made by `ems reproduce` (this section alone: `python -m experiments.paper.e8`). "
         + ("" if any(TrainConfig.from_dict(x["config"]).has_dqn for x in e8["entries"].values()) else
            "The priced DQN is left out of `ems reproduce`, which is at its 5-minute budget without it: "
