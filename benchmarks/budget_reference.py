@@ -2,7 +2,7 @@
 beside the time-linear adaptive ECMS and ``ecms-budget``: the tractor's 42 cells (tow1..tow4 and held0..held9 from
 SoC0 30/50/70 %, DP at 5e-5) and the car's E8 cells (its training cycles and the held-out ones from SoC0 80/50 %,
 DP at E8's step). Charged OEC in % of DP, the worst and mean cell of each group; the share and gain are chosen on
-the car's training cycles alone (the lowest mean). DP's charged replays are shared with
+the car's training cycles alone and on the tractor's tow1..tow4 (the lowest mean over their cells). DP's charged replays are shared with
 ``benchmarks/budget_full_pack.py`` (``--dp-cache``).
 
     python benchmarks/budget_reference.py      # about 4 minutes on 2 cores once DP is cached
@@ -26,7 +26,7 @@ from ems.ecms_budget import BudgetECMSController
 from ems.simulate import simulate
 from experiments.paper import e8
 
-SHARES = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
+SHARES = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 GAINS = (5.0, 10.0)
 
 
@@ -75,14 +75,16 @@ def main() -> None:
               ("tractor", "tow1..tow4", cycles.BUILTIN_CYCLES, TRACTOR_SOCS, TRACTOR_STEP),
               ("tractor", "held0..held9", cycles.HELDOUT_CYCLES, TRACTOR_SOCS, TRACTOR_STEP))
     results = {f"{v} {label}": percent(v, names, socs, step, args.dp_cache) for v, label, names, socs, step in groups}
-    chosen = min((r for r in results["car E8 training"] if r.startswith("budget")),
-                 key=lambda r: summary(results["car E8 training"][r], len(e8.SOCS))[2])
-    print(f"chosen on the car's training cycles (lowest mean): {chosen}\n")
+    chosen = {group: min((r for r in results[group] if r.startswith("budget")),
+                         key=lambda r: summary(results[group][r], n)[2])
+              for group, n in (("car E8 training", len(e8.SOCS)), ("tractor tow1..tow4", len(TRACTOR_SOCS)))}
+    print(f"chosen on the car's training cycles (lowest mean): {chosen['car E8 training']}; on the tractor's "
+          f"tow1..tow4: {chosen['tractor tow1..tow4']}\n")
     print("| vehicle, cells | rule | worst per SoC0 | mean per SoC0 |\n|---|---|---|---|")
-    for (vehicle, label, _, socs, _), (key, pct) in zip(groups, results.items()):
+    for (vehicle, label, _, socs, _), pct in zip(groups, results.values()):
         for rule, by_cycle in pct.items():
             worst, mean, _ = summary(by_cycle, len(socs))
-            mark = " (chosen)" if rule == chosen else ""
+            mark = " (chosen)" if rule == chosen["car E8 training" if vehicle == "car" else "tractor tow1..tow4"] else ""
             print(f"| {vehicle}, {label} (SoC0 {'/'.join(f'{100 * s:.0f}' for s in socs)} %) | {rule}{mark} | "
                   + " / ".join(f"{w:.2f}" for w in worst) + " | " + " / ".join(f"{m:.2f}" for m in mean) + " |")
     if args.out:

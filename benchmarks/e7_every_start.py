@@ -338,7 +338,7 @@ def main(argv=None) -> None:
     parser.add_argument("--gamma", type=float, action="append", default=[],
                         help="also the tabular learner over starts and cycles with this discount (repeatable)")
     parser.add_argument("--only", action="append", help="only this configuration key (repeatable)")
-    parser.add_argument("--budget-share", type=float, default=0.35,
+    parser.add_argument("--budget-share", type=float, default=0.4,
                         help="the *_budget configurations' budget_share (the tractor's: the lowest mean %% of DP "
                              "of the adaptive ECMS on tow1..tow4, benchmarks/budget_reference.py)")
     parser.add_argument("--budget-k", type=float, default=10.0, help="their equivalence_k")

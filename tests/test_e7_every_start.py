@@ -52,7 +52,7 @@ def test_identical_seeds_are_judged_by_the_sign_test(study):
 
 def test_every_configuration_draws_starts_and_cycles_and_none_draws_the_failing_recipe(study):
     args = argparse.Namespace(episodes=3, dqn_episodes=2, seeds=2, gamma=[0.99], dqn=True, only=None,
-                              budget_share=0.35, budget_k=10.0)
+                              budget_share=0.4, budget_k=10.0)
     by_key = {v["key"]: v["config"] for v in study.variants(args)}
     assert by_key["table_e7"].soc0 == 0.5 and not by_key["table_e7"].soc0_draw and not by_key["table_e7"].cycle_draw
     for key in ("table_every", "table_every_g0.99", "dqn_every", "table_every_budget", "dqn_every_budget"):
@@ -60,13 +60,13 @@ def test_every_configuration_draws_starts_and_cycles_and_none_draws_the_failing_
     assert by_key["table_every_g0.99"].gamma == 0.99 and by_key["table_every"].gamma == 0.0
     for key in ("table_every_budget", "dqn_every_budget"):
         c = by_key[key]
-        assert (c.soc_reference, c.budget_share, c.equivalence_k) == ("budget", 0.35, 10.0)
+        assert (c.soc_reference, c.budget_share, c.equivalence_k) == ("budget", 0.4, 10.0)
     assert by_key["table_every"].soc_reference == "linear"
 
 
 def test_frozen_evaluation_ignores_training_draws(study):
     args = argparse.Namespace(episodes=2, dqn_episodes=1, seeds=2, gamma=[], dqn=False, only=["table_every"],
-                              budget_share=0.35, budget_k=10.0)
+                              budget_share=0.4, budget_k=10.0)
     config: TrainConfig = study.variants(args)[0]["config"]
     tr, _ = study.train(config, 2, "test")
     got = study.frozen_charged(tr, config, "held0")

@@ -53,14 +53,15 @@ def test_the_study_trains_on_standard_cycles_only_with_e7s_priced_set():
         assert not held_out & set(config.cycle_draw)
     # day_mixed would hold two held-out cycles (docs/cycles.md): the day trips of the mix are built from UDDS and HWFET
     assert set(study.configs[0].cycle_draw) == {"udds", "hwfet", "day_city", "day_highway"}
-    assert [key for key, *_ in e8.entries()] == ["priced_exd", "budget_exd"]  # ems reproduce leaves the DQNs out
+    assert [key for key, *_ in e8.entries()] == ["priced_exd", "budget_exd", "budget_dqn"]  # reproduce: not priced_dqn
     (_, _, exd, _), (_, _, dqn, _), (_, _, budget_exd, _), (_, _, budget_dqn, _) = e8.entries(dqn=True)
     assert study.sets["dqn"] == e7.sets["dqn"]
     e7_dqn = e7.configs[e7.names.index("priced_dqn")]
     assert dqn.cycle_draw_by == "episode" and dqn.cycle_draw == exd.cycle_draw and dqn.episodes == e7_dqn.episodes
     # the budget pair: the same learners, their reward priced around the budget reference that E8's rule row follows
     for plain, budget in ((exd, budget_exd), (dqn, budget_dqn)):
-        assert replace(budget, soc_reference="linear", budget_share=plain.budget_share, equivalence_k=5.0) == plain
+        assert replace(budget, soc_reference="linear", budget_share=plain.budget_share, equivalence_k=5.0,
+                       episodes=plain.episodes) == plain
         assert (budget.soc_reference, budget.equivalence_k) == ("budget", e8.BUDGET_K)
 
 

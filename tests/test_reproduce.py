@@ -81,7 +81,7 @@ def test_the_e8_table_comes_from_the_run(quick_report):
     rows = parse_tables(report)["Table E8"]
     assert [(r["cycle"], r["SoC0"]) for r in rows] == [("us06", "80 %"), ("us06", "50 %"), ("trip1", "80 %"),
                                                        ("trip1", "50 %")]
-    assert sorted(e8["entries"]) == ["budget_exd", "priced_exd"]
+    assert sorted(e8["entries"]) == ["budget_dqn", "budget_exd", "priced_exd"]
     for row in rows:
         soc = f"{int(row['SoC0'].rstrip(' %')) / 100:g}"
         cell, dp_row = f"{row['cycle']}@{soc}", e8["dp"][row["cycle"]][soc]

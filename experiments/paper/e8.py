@@ -39,6 +39,7 @@ SOCS = (0.8, 0.5)
 # at 2e-4 the cost-to-go runs away below its own replay on trip5 (ems.dp.DPResult.require_consistent)
 DP_STEP = 1e-4
 GOAL_PCT = 102.0  # issue 26: the best learned configuration frozen within 2 % of DP in every cell
+OPT_IN = ("priced_dqn",)  # configurations E8 trains only when asked (--dqn), not in ems reproduce
 ECMS = ("ecms-adaptive", "ecms-adaptive-budget", "ecms-budget")  # the second: ecms-adaptive on the budget reference
 BUDGET_K = 10.0  # its gain, as the budget configurations' (studies/e8_car.toml, [sets.budget])
 
@@ -51,13 +52,14 @@ def budget(quick: bool) -> dict:
 
 def entries(episodes: int | None = None, seeds: int | None = None, dqn: bool = False
             ) -> list[tuple[str, str, TrainConfig, int]]:
-    """The study's configurations, ``(key, label, config, seeds)``, at a budget (``None``: the file's). Its DQN only
-    with ``dqn``: it drives one drawn cycle per episode in all runs (``cycle_draw_by = "episode"``, since the mix's
-    cycles run 766 to 17130 steps), and it would take ``ems reproduce`` past its 5-minute budget."""
+    """The study's configurations, ``(key, label, config, seeds)``, at a budget (``None``: the file's). Its DQNs
+    drive one drawn cycle per episode in all runs (``cycle_draw_by = "episode"``, since the mix's cycles run 766 to
+    17130 steps); the one on the time-linear reference (:data:`OPT_IN`) only with ``dqn``: it would take
+    ``ems reproduce`` past its 5-minute budget."""
     study = builtin_study(STUDY)
     n_seeds = len(study.seeds) if seeds is None else seeds
     return [(key, label, replace(c, episodes=c.episodes if episodes is None else episodes), n_seeds)
-            for key, label, c in zip(study.names, study.labels, study.configs) if dqn or not c.has_dqn]
+            for key, label, c in zip(study.names, study.labels, study.configs) if dqn or key not in OPT_IN]
 
 
 def dp_cells(cycles: tuple[str, ...] = HELD_OUT_CYCLES, step: float = DP_STEP) -> dict:
@@ -211,10 +213,11 @@ def report_lines(e8: dict) -> list[str]:
         "(`ecms-adaptive-budget`: SoC_ref plus the pack charge of a share of the demand expected over the trip's "
         f"rest, gain k = {BUDGET_K:g}) and the budget ECMS beside (the last two know the trip's duration). "
         "Made by `ems reproduce` (this section alone: `python -m experiments.paper.e8`). "
-        + ("" if any(TrainConfig.from_dict(x["config"]).has_dqn for x in e8["entries"].values()) else
-           "The priced DQN is left out of `ems reproduce`, which is at its 5-minute budget without it: "
-           "`python -m experiments.paper.e8 --dqn` adds it (every run driving the episode's one drawn cycle, "
-           "`cycle_draw_by = \"episode\"`, since DQN learners need one cycle length per episode)."),
+        + "The DQNs drive the episode's one drawn cycle in every run (`cycle_draw_by = \"episode\"`: DQN learners "
+        "need one cycle length per episode). "
+        + ("" if all(k in e8["entries"] for k in OPT_IN) else
+           "The DQN on the time-linear reference is left out of `ems reproduce`, which is at its 5-minute budget "
+           "without it: `python -m experiments.paper.e8 --dqn` adds it."),
         "",
         "### Table E8",
         "",
