@@ -77,6 +77,8 @@ def params_from_plain(cls, data, where: str = "vehicle_params"):
     names = [f.name for f in fields(cls)]
     extra = sorted(set(data) - set(names))
     missing = [n for n in names if n not in data and f"{cls.__name__}.{n}" not in ADDED_PARAMS]
+    if cls.__name__ == "RewardParams" and data.get("soc_reference") == "budget" and "budget_share" not in data:
+        missing = ["budget_share"]  # no file written before the share existed used the budget reference
     if extra or missing:
         raise ValueError(f"{where}: " + (f"unknown {extra[0]!r}" if extra else f"missing {missing[0]!r}"))
     out = {}

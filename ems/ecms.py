@@ -76,8 +76,10 @@ class AdaptiveECMSController(ECMSController):
 
     def __init__(self, s0: float = 2.85, k: float = 5.0, *, params: TractorParams = TractorParams(),
                  levels_kw: Tensor | None = None, n_levels: int = 11):
+        reward = params.reward
+        budget = f",budget={reward.budget_share:g}" if reward.soc_reference == "budget" else ""
         super().__init__(s0, params=params, levels_kw=levels_kw, n_levels=n_levels,
-                         name=f"ecms-adaptive:s0={s0:g},k={k:g}")
+                         name=f"ecms-adaptive:s0={s0:g},k={k:g}{budget}")
         self.s0, self.k = float(s0), float(k)
 
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:

@@ -35,6 +35,13 @@ class SimulationResult:
     time_s: Tensor | None = None
 
 
+def reference_of(reward) -> tuple:
+    """What fixes a SoC reference of :class:`~ems.params.RewardParams`: its kind and the settings that kind reads."""
+    kind = reward.soc_reference
+    return (kind, reward.expected_demand_kw if kind in ("energy", "budget") else None,
+            reward.budget_share if kind == "budget" else None)
+
+
 def simulate(cycle: Cycle, controller: Controller, soc0: float | Tensor, *,
              params: TractorParams = TractorParams(), device=None, dtype=torch.float64,
              record_traces: bool = True, soc_reference: float | None = None, engine: str = "auto") -> SimulationResult:
@@ -42,6 +49,10 @@ def simulate(cycle: Cycle, controller: Controller, soc0: float | Tensor, *,
     the ``engine`` of :data:`SIMULATE_ENGINES` (module docstring; ``scalar`` raises where it does not apply)."""
     if engine not in SIMULATE_ENGINES:
         raise ValueError(f"simulate engine must be one of {', '.join(SIMULATE_ENGINES)}, got {engine!r}")
+    own = getattr(controller, "reference_reward", None)  # a rule that follows a SoC reference (ems-adaptive)
+    if own is not None and reference_of(own) != reference_of(params.reward):
+        raise ValueError(f"{controller.name} follows the SoC reference {reference_of(own)}, but simulate was given "
+                         f"{reference_of(params.reward)}: pass the controller's params (its .params)")
     powertrain = Powertrain(params, device=device, dtype=dtype)
     soc = torch.as_tensor(soc0, dtype=dtype, device=powertrain.device).reshape(-1).clone()
     batch = soc.numel()

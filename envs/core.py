@@ -122,12 +122,18 @@ class CycleStepper:
         now = self.progress[idx]
         if isinstance(cycle_offset, int) and cycle_offset == 0:
             return now
-        if self.params.reward.progress_axis == "budget":
-            if bool((off != 0).any()):  # its clock is the demand expected from the cycle's start on
-                raise InputError("the budget SoC reference needs episodes that start at the cycle's start",
-                                 field="cycle_offset")
+        if self.params.reward.progress_axis == "budget":  # no offset but 0 gets here (require_start)
             return now
         return (now - self.progress[off]).remainder(1.0)
+
+    def require_start(self, cycle_offset):
+        """``cycle_offset`` (an int, array or tensor of them), refused where the reward's SoC reference cannot start
+        an episode there: the budget reference's clock is the demand expected from the cycle's start on."""
+        if self.priced and self.params.reward.progress_axis == "budget" and bool(
+                (torch.as_tensor(cycle_offset) % self.cycle_steps != 0).any()):
+            raise InputError("the budget SoC reference needs episodes that start at the cycle's start (offset 0)",
+                             field="cycle_offset")
+        return cycle_offset
 
     def soc_reference(self, soc0: Tensor, progress: Tensor) -> Tensor | None:
         """The reward's SoC reference (:meth:`ems.physics.Powertrain.soc_reference`); ``None`` under the paper's

@@ -30,7 +30,7 @@ class SeriesHEVGymEnv(gym.Env):
         self.params = params
         self.demand_kw = self.stepper.demand_kw
         self.default_soc0 = float(checks.soc0_values(soc0)[0])
-        self.default_offset = int(checks.offset_values(cycle_offset)[0])
+        self.default_offset = int(self.stepper.require_start(checks.offset_values(cycle_offset))[0])
         high = np.array([params.supervisor.max_demand_kw, 1.0], dtype=np.float32)
         self.observation_space = gym.spaces.Box(low=np.zeros(2, dtype=np.float32), high=high, dtype=np.float32)
         self.action_space = gym.spaces.Discrete(n_levels)
@@ -49,7 +49,8 @@ class SeriesHEVGymEnv(gym.Env):
         super().reset(seed=seed)
         options = checks.reset_options(options)
         soc0 = checks.soc0_values(options["soc0"])[0] if "soc0" in options else self.default_soc0
-        offset = checks.offset_values(options["cycle_offset"])[0] if "cycle_offset" in options else self.default_offset
+        offset = (self.stepper.require_start(checks.offset_values(options["cycle_offset"]))[0]
+                  if "cycle_offset" in options else self.default_offset)
         self._soc = torch.tensor([float(soc0)], dtype=torch.float64)
         self._soc0 = self._soc.clone()  # the start of the priced reward's SoC reference
         self._offset = int(offset) % len(self.cycle)

@@ -48,7 +48,7 @@ class SeriesHEVVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, n)
         self.action_space = batch_space(self.single_action_space, n)
         self.default_soc0 = torch.from_numpy(checks.soc0_values(soc0, n))
-        self.default_offset = torch.from_numpy(checks.offset_values(cycle_offset, n))
+        self.default_offset = torch.from_numpy(self.stepper.require_start(checks.offset_values(cycle_offset, n)))
         self._soc = self.default_soc0.clone()
         self._soc0 = self._soc.clone()
         self._offset = self.default_offset % len(self.cycle)
@@ -70,8 +70,8 @@ class SeriesHEVVectorEnv(VectorEnv):
     def _reset_where(self, mask: torch.Tensor, options: dict) -> None:
         n = self.num_envs
         soc0 = torch.from_numpy(checks.soc0_values(options["soc0"], n)) if "soc0" in options else self.default_soc0
-        offset = (torch.from_numpy(checks.offset_values(options["cycle_offset"], n)) if "cycle_offset" in options
-                  else self.default_offset) % len(self.cycle)
+        offset = (torch.from_numpy(self.stepper.require_start(checks.offset_values(options["cycle_offset"], n)))
+                  if "cycle_offset" in options else self.default_offset) % len(self.cycle)
         self._soc = torch.where(mask, soc0, self._soc)
         self._soc0 = torch.where(mask, soc0, self._soc0)  # the start of the priced reward's SoC reference
         self._offset = torch.where(mask, offset, self._offset)

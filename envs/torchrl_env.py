@@ -86,7 +86,8 @@ class SeriesHEVEnv(EnvBase):
         return torch.as_tensor(checks.soc0_values(soc0, self.num_envs), dtype=self.state_dtype, device=self.device)
 
     def _offset_tensor(self, cycle_offset) -> torch.Tensor:
-        off = torch.as_tensor(checks.offset_values(cycle_offset, self.num_envs), device=self.device)
+        off = torch.as_tensor(self.stepper.require_start(checks.offset_values(cycle_offset, self.num_envs)),
+                              device=self.device)
         return off % self.cycle_steps
 
     def _make_spec(self) -> None:

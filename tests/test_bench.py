@@ -72,6 +72,8 @@ CONFIGS = {
         learners=("sbd", "exd", "rbd"), lam="random", reward="equivalent-fuel", gamma=0.0, soc_feature="deviation",
         time_bins=4),
     "one learner": dict(learners=("exd",)),
+    "priced on the budget reference": dict(learners=("exd",), reward="equivalent-fuel", gamma=0.0,
+                                           soc_feature="deviation", soc_reference="budget", budget_share=0.4),
 }
 
 

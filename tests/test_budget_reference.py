@@ -115,12 +115,20 @@ def test_what_the_budget_reference_cannot_serve_is_refused_in_one_line():
         RewardParams(soc_reference="budget", budget_share=-1.0)
     from envs.gym_env import SeriesHEVGymEnv
 
+    from envs.gym_vector import SeriesHEVVectorEnv
+    from envs.torchrl_env import SeriesHEVEnv
+
     env = SeriesHEVGymEnv("tow1", params=BUDGET)
-    env.reset(options={"cycle_offset": 0})
+    env.reset(options={"cycle_offset": 3600})  # a whole cycle: its start
     env.step(0)
     with pytest.raises(InputError, match="cycle's start"):
         env.reset(options={"cycle_offset": 60})
-        env.step(0)
+    for make in (lambda off: SeriesHEVGymEnv("tow1", params=BUDGET, cycle_offset=off),
+                 lambda off: SeriesHEVVectorEnv(2, "tow1", params=BUDGET, cycle_offset=off),
+                 lambda off: SeriesHEVEnv(2, "tow1", params=BUDGET, cycle_offset=off)):
+        make(0)
+        with pytest.raises(InputError, match="cycle's start"):
+            make(60)
 
 
 def test_ems_simulate_runs_the_adaptive_ecms_on_the_budget_reference(capsys):
@@ -141,3 +149,39 @@ def test_ems_simulate_runs_the_adaptive_ecms_on_the_budget_reference(capsys):
         assert main(["simulate", "--cycle", "tow3", "--controller", bad]) != 0
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "ecms-adaptive[:S0,K[,budget[=SHARE]]]" in err[0]
+
+
+def test_a_budget_configuration_writes_its_share_and_a_rule_runs_only_on_its_own_reference():
+    cfg = TrainConfig(reward="equivalent-fuel", soc_reference="budget")
+    assert cfg.to_dict()["budget_share"] == RewardParams().budget_share  # kept even at the default
+    assert "budget_share" not in TrainConfig(reward="equivalent-fuel").to_dict()
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    from ems import ecms
+
+    rule = ecms.AdaptiveECMSController(2.85, 10.0, params=BUDGET)
+    assert rule.name == "ecms-adaptive:s0=2.85,k=10,budget=0.5"
+    with pytest.raises(ValueError, match="SoC reference"):
+        simulate(cycles.load("tow2"), rule, 0.5, record_traces=False)  # the default params: time-linear
+
+
+def test_a_policy_on_the_budget_reference_without_its_share_is_refused(tmp_path):
+    from conftest import edited_copy
+
+    from agents.policy_data import vehicle_record
+    from experiments.cli import main
+    from experiments.training import load_policy_file
+
+    cycle = write_cycle_slice(tmp_path, 120)
+    assert main(["train", "--learner", "exd", "--reward", "equivalent-fuel", "--soc-reference", "budget",
+                 "--episodes", "1", "--runs", "1", "--cycle", cycle, "--no-tensorboard", "--quiet",
+                 "--out", str(tmp_path / "run")]) == 0
+    policy = load_policy_file(f"{tmp_path / 'run'}@0")
+    assert policy.vehicle_params.reward.soc_reference == "budget"
+
+    def drop_share(state):
+        del state["vehicle_params"]["reward"]["budget_share"]
+        state["vehicle"] = vehicle_record(state["vehicle_params"], state["vehicle"]["name"])
+
+    path = edited_copy(tmp_path / "run" / "policy.pt", tmp_path / "p.pt", drop_share)
+    with pytest.raises(ValueError, match="budget_share"):
+        load_policy_file(f"{path}@0")

@@ -62,7 +62,8 @@ def test_the_study_trains_on_standard_cycles_only_with_e7s_priced_set():
     for plain, budget in ((exd, budget_exd), (dqn, budget_dqn)):
         assert replace(budget, soc_reference="linear", budget_share=plain.budget_share, equivalence_k=5.0,
                        episodes=plain.episodes) == plain
-        assert (budget.soc_reference, budget.equivalence_k) == ("budget", e8.BUDGET_K)
+        assert (budget.soc_reference, budget.budget_share, budget.equivalence_k) == ("budget", e8.BUDGET_SHARE,
+                                                                                      e8.BUDGET_K)
 
 
 def test_the_dqn_trains_over_the_mix_and_is_judged_frozen_on_the_car():

@@ -107,15 +107,15 @@ static inline int64_t draw_index(uint32_t h, int64_t n) { return h % (uint32_t)n
 /* agents.rng.to_uniform */
 static inline double uniform(uint32_t h) { return (double)(h >> 8) * (1.0 / 16777216.0); }
 
-/* as the twin envs.spaces.state_index_scalar, on the same grid constants */
-/* envs.spaces.StateGrid.index */
-/* soc_reference_scalar: the reward's SoC reference by its mode (K_REF_MODE) */
+/* ems.physics_scalar.soc_reference_scalar: the reward's SoC reference by its mode (K_REF_MODE) */
 static inline float soc_reference(float mode, float soc_ref, float soc0, float soc_drop, float prog) {
     if (mode == 1.0f) return soc_ref;
     if (mode == 2.0f) return soc_ref + prog;
     return soc0 + soc_drop * prog;
 }
 
+/* as the twin envs.spaces.state_index_scalar, on the same grid constants */
+/* envs.spaces.StateGrid.index */
 static inline int64_t state_index(float p_dem, float soc, float ref, float prog, const float *g, int64_t power_bins,
                                   int64_t soc_bins) {
     float x = g[G_DEVIATION] == 1.0f ? soc - ref : soc;

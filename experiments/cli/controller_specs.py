@@ -61,8 +61,8 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
             if reference is not None:
                 params = _budget_reference(params, reference)
         except ValueError:
-            raise InputError(f"cannot read {arg!r}; expected ecms-adaptive[:S0,K[,budget[=SHARE]]]",
-                             field="--controller") from None
+            raise InputError(f"cannot read {arg!r}; expected ecms-adaptive[:S0,K[,budget[=SHARE]]] with SHARE in "
+                             "(0, 10]", field="--controller") from None
         if not (0.0 <= s0 <= 100.0 and abs(k) <= 1000.0):
             raise InputError(f"expected S0 in [0, 100] and |K| <= 1000, got {arg!r}", field="--controller")
         return ecms.AdaptiveECMSController(s0, k, params=params)
@@ -93,7 +93,9 @@ def equivalence_info(controller) -> dict:
         return {"ecms_prior_kw": controller.prior_kw, "ecms_safety": controller.safety,
                 "ecms_full_pack": controller.full_pack}
     if isinstance(controller, ecms.AdaptiveECMSController):
-        return {"ecms_s0": controller.s0, "ecms_k": controller.k}
+        reward = controller.params.reward
+        return {"ecms_s0": controller.s0, "ecms_k": controller.k, "ecms_reference": reward.soc_reference,
+                **({"ecms_budget_share": reward.budget_share} if reward.soc_reference == "budget" else {})}
     if isinstance(controller, ecms.ECMSController):
         return {"ecms_equivalence": [float(x) for x in controller.equivalence]}
     return {}

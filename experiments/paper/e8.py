@@ -41,7 +41,7 @@ DP_STEP = 1e-4
 GOAL_PCT = 102.0  # issue 26: the best learned configuration frozen within 2 % of DP in every cell
 OPT_IN = ("priced_dqn",)  # configurations E8 trains only when asked (--dqn), not in ems reproduce
 ECMS = ("ecms-adaptive", "ecms-adaptive-budget", "ecms-budget")  # the second: ecms-adaptive on the budget reference
-BUDGET_K = 10.0  # its gain, as the budget configurations' (studies/e8_car.toml, [sets.budget])
+BUDGET_SHARE, BUDGET_K = 0.25, 10.0  # its share and gain, as the budget configurations' (e8_car.toml [sets.budget])
 
 
 def budget(quick: bool) -> dict:
@@ -82,7 +82,8 @@ def _ecms_rows(name: str, cycle, params) -> list[dict]:
     if name == "ecms-adaptive":
         ctl = ecms.AdaptiveECMSController(params.reward.equivalence_s0, params.reward.equivalence_k, params=params)
     elif name == "ecms-adaptive-budget":
-        params = replace(params, reward=replace(params.reward, soc_reference="budget", equivalence_k=BUDGET_K))
+        params = replace(params, reward=replace(params.reward, soc_reference="budget", budget_share=BUDGET_SHARE,
+                                                equivalence_k=BUDGET_K))
         ctl = ecms.AdaptiveECMSController(params.reward.equivalence_s0, BUDGET_K, params=params)
     else:
         ctl = ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, params=params)

@@ -290,7 +290,9 @@ class TrainConfig:
         if not self.has_dqn:  # keep tabular configurations (and their files and tables) free of unused fields
             d = {k: v for k, v in d.items() if not k.startswith("dqn_")}
         defaults = {f.name: f.default for f in fields(self)}
-        out = {k: v for k, v in d.items() if k not in LATER_FIELDS or v != defaults[k]}
+        # a budget reference's share is written even at its default, so that a file keeps its meaning if it changes
+        kept = {"budget_share"} if self.soc_reference == "budget" else set()
+        out = {k: v for k, v in d.items() if k not in LATER_FIELDS or k in kept or v != defaults[k]}
         if "cycle_draw" in out:
             out["cycle_draw"] = list(out["cycle_draw"])
         return out
