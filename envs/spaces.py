@@ -107,7 +107,7 @@ class StateGrid:
 
     def _time_bin(self, progress: Tensor, like: Tensor) -> Tensor:
         tb = (torch.as_tensor(progress, dtype=like.dtype, device=like.device) * self.time_bins).floor()
-        return tb.clamp(0, self.time_bins - 1).expand_as(like)
+        return torch.nan_to_num(tb, nan=0.0).clamp(0, self.time_bins - 1).expand_as(like)  # NaN: bin 0, as the others
 
     def one_hot(self, index: Tensor, dtype=torch.float32) -> Tensor:
         return torch.nn.functional.one_hot(index, self.n_states).to(dtype)

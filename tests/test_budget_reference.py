@@ -173,6 +173,7 @@ def test_a_policy_on_the_budget_reference_without_its_share_is_refused(tmp_path)
 
     cycle = write_cycle_slice(tmp_path, 120)
     assert main(["train", "--learner", "exd", "--reward", "equivalent-fuel", "--soc-reference", "budget",
+                 "--soc-feature", "deviation",
                  "--episodes", "1", "--runs", "1", "--cycle", cycle, "--no-tensorboard", "--quiet",
                  "--out", str(tmp_path / "run")]) == 0
     policy = load_policy_file(f"{tmp_path / 'run'}@0")
@@ -185,3 +186,7 @@ def test_a_policy_on_the_budget_reference_without_its_share_is_refused(tmp_path)
     path = edited_copy(tmp_path / "run" / "policy.pt", tmp_path / "p.pt", drop_share)
     with pytest.raises(ValueError, match="budget_share"):
         load_policy_file(f"{path}@0")
+    # its C export says how a deployment computes the soc_reference input
+    assert main(["export", f"{tmp_path / 'run'}@0", "--out", str(tmp_path / "p.h")]) == 0
+    header = (tmp_path / "p.h").read_text()
+    assert "soc_reference: 0.28 + 0.25 * R(t) / " in header and "(the budget reference)" in header

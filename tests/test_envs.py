@@ -92,6 +92,12 @@ def test_tabular_transform_index_and_one_hot():
     soc_bins = (idx % grid.soc_bins).tolist()
     assert soc_bins[0] == 0 and soc_bins[3] == grid.soc_bins - 1  # out-of-range SoC clamps to the end bins
     assert grid.index(torch.tensor([253.0]), torch.tensor([0.8])).item() == grid.n_states - 1
+    # a NaN on any axis lands in that axis's first bin (as the C export bins it), never in a garbage index
+    timed = StateGrid(time_bins=4)
+    nan = torch.tensor([float("nan")])
+    got = timed.index(torch.tensor([253.0]), torch.tensor([0.8]), progress=nan)
+    assert got.item() == timed.n_states - timed.time_bins
+    assert timed.index(nan, nan, progress=nan).item() == 0
 
 
 def _vector_pair(cycle, n, **kwargs):

@@ -1,5 +1,6 @@
-"""Text that is safe in generated C: identifiers, comments, the header name an ``#include`` takes, and the
-example driver of an exported header (:mod:`experiments.export.policy`)."""
+"""Text that is safe in generated C: identifiers, comments, the header name an ``#include`` takes, the example
+driver of an exported header (:mod:`experiments.export.policy`), and the formula of a policy's SoC reference
+input that the exports state."""
 
 from __future__ import annotations
 
@@ -67,3 +68,25 @@ int main(void) {{
     return 0;
 }}
 """
+
+
+def reference_text(params) -> str:
+    """How a deployment computes a policy's ``soc_reference`` input: the formula of the SoC reference
+    (:meth:`ems.physics.Powertrain.soc_reference`) of its trained vehicle's ``params`` (a
+    :class:`~ems.params.TractorParams`, or None), with their numbers; T is the shift's duration (s), t the time
+    since its start (s), E(t) the DC-link demand energy (kJ) delivered before t."""
+    if params is None:
+        return "unknown (the policy file records no vehicle)"
+    r, ref = params.reward, params.supervisor.soc_ref
+    if r.soc_reference == "constant":
+        return f"{ref:g} throughout"
+    if r.soc_reference == "budget":
+        from ems.cycles import DEMAND_PRIOR_S
+
+        bat = params.battery
+        kJ_per_soc = bat.n_cells * bat.cell_capacity_Ah * 3.6 * bat.ocv_at(ref)
+        return (f"{ref:g} + {r.budget_share:g} * R(t) / {kJ_per_soc:.6g}, R(t) = ({r.expected_demand_kw:g} * "
+                f"{DEMAND_PRIOR_S:g} + E(t)) / ({DEMAND_PRIOR_S:g} + t) * max(T - t, dt) (the budget reference)")
+    clock = {"distance": "the distance covered before t over the shift's (t / T without a speed trace)",
+             "energy": f"min(1, E(t) / ({r.expected_demand_kw:g} * T))"}.get(r.soc_reference, "t / T")
+    return f"SoC0 + ({ref:g} - SoC0) * p(t), p(t) = {clock} (the {r.soc_reference} reference)"

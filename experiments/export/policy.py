@@ -21,7 +21,7 @@ from agents import rng
 from agents.lam import LamMethod, combine
 from agents.policy import GREEDY_EPISODE, TabularEnsemblePolicy, policy_path
 from ems.errors import InputError
-from experiments.export.c_text import c_comment, c_example, c_identifier, check_header_name
+from experiments.export.c_text import c_comment, c_example, c_identifier, check_header_name, reference_text
 from envs.spaces import StateGrid
 
 FORMATS = ("csv", "c", "onnx")
@@ -47,6 +47,7 @@ class PolicyTable:
     source: str
     run: int
     vehicle: str = "tractor"  # the vehicle it was trained for: its demand axis and EGU levels are that one's
+    reference: str = ""  # how the caller computes the soc_reference input (reference_text)
 
 
 @torch.no_grad()
@@ -65,7 +66,8 @@ def policy_table(pol: TabularEnsemblePolicy, run: int, source: str = "policy") -
     return PolicyTable(grid=pol.grid, dtype=pol.q.dtype, levels_kw=pol.levels_kw.cpu(), learner_levels=greedy.cpu(),
                        egu_level=None if executed is None else executed.cpu(), lam=LamMethod(method).name.lower(),
                        threshold=float(pol.threshold[run]), seed=int(pol.seeds[run]),
-                       learners=tuple(pol.learners), source=source, run=run, vehicle=vehicle_label(pol))
+                       learners=tuple(pol.learners), source=source, run=run, vehicle=vehicle_label(pol),
+                       reference=reference_text(pol.vehicle_params))
 
 
 def vehicle_label(pol) -> str:
@@ -147,7 +149,8 @@ def table_c_header(t: PolicyTable, guard: str) -> str:
  * Source: {source}, run {t.run} (seed {t.seed}); learners {learners or "?"}, LAM {t.lam}.
  * Vehicle: {c_comment(t.vehicle)}: the demand axis and the EGU levels are this vehicle's.
  *
- * State: demand (kW) x {soc_what}{" x the cycle's time fraction" if g.time_bins > 1 else ""}.
+ * State: demand (kW) x {soc_what}{" x the cycle's time fraction" if g.time_bins > 1 else ""}.{
+    chr(10) + " * soc_reference: " + c_comment(t.reference) if deviation else ""}
  * Each axis is binned as the Python policy bins it (envs.spaces.StateGrid.index), in the tables' float
  * type ems_real: bin = floor((x - low) * scale), a value below the range (or NaN) in bin 0, above it in
  * the last bin. The edge arrays are the nominal edges, for reading; the lookup uses the formula, so that a
@@ -322,7 +325,8 @@ def dqn_onnx(ctl, run: int, source: str = "policy") -> bytes:
     helper.set_model_props(model, {"ems.inputs": ",".join(names), "ems.run": str(run), "ems.source": source,
                                    "ems.seed": str(int(ctl.seeds[run])), "ems.lam": LamMethod(method).name.lower(),
                                    "ems.learners": "+".join(ctl.learners), "ems.vehicle": vehicle_label(ctl),
-                                   "ems.levels_kw": ",".join(repr(x) for x in agent.levels_kw.tolist())})
+                                   "ems.levels_kw": ",".join(repr(x) for x in agent.levels_kw.tolist()),
+                                   "ems.soc_reference": reference_text(ctl.vehicle_params)})
     onnx.checker.check_model(model)
     return model.SerializeToString()
 
