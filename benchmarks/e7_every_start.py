@@ -43,7 +43,7 @@ from ems.simulate import simulate
 from experiments.analysis.stats import against_reference, summarize
 from experiments.analysis.tables import md_table
 from experiments.paper import e7
-from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_greedy
 
 SOCS = (0.3, 0.5, 0.7)
 GROUPS = (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES))
@@ -104,17 +104,8 @@ def train(config: TrainConfig, seeds: int, label: str) -> tuple[Trainer, float]:
 
 def frozen_charged(tr: Trainer, config: TrainConfig, name: str) -> np.ndarray:
     """``[socs, seeds]``: the trained runs' greedy charged OEC (MJ) on cycle ``name`` from each of :data:`SOCS`,
-    frozen (the draws are training's only: the frozen trainer starts its greedy pass where it is told, on the cycle
-    it is given; tests/test_e7_every_start.py)."""
-    seeds = tr.batch.seeds.tolist()
-    if tr.learners is not None:
-        rows = frozen_trainer(config, seeds, tr.learners.q, name, SOCS).evaluate_greedy()
-    elif tr.engine == "fused":
-        rows = frozen_trainer(config, seeds, None, name, SOCS, agent_state=learner_weights(tr)).evaluate_greedy(
-            kernel=True)
-    else:
-        raise SystemExit(f"{config.learners}: the frozen evaluation needs the fused engine, got {tr.engine}")
-    return e7.charged_oec(rows).reshape(len(SOCS), len(seeds))
+    frozen (:func:`experiments.training.frozen_greedy`: training's draws dropped; tests/test_e7_every_start.py)."""
+    return e7.charged_oec(frozen_greedy(tr, config, name, SOCS)).reshape(len(SOCS), tr.batch.seeds.numel())
 
 
 def dp_charged(name: str, step: float) -> tuple[list[float], list[float]]:

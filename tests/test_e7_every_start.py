@@ -8,8 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-from experiments.training import TrainConfig, frozen_trainer
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer
 
 PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "e7_every_start.py"
 
@@ -75,3 +76,22 @@ def test_frozen_evaluation_ignores_training_draws(study):
     assert got.shape == (3, 2)
     np.testing.assert_array_equal(got.reshape(-1), [r["charged_oec_MJ"] for r in want])
     assert not np.allclose(got[0], got[2])  # the starts differ: 30 % and 70 % are not the same pass
+
+
+def test_frozen_greedy_drives_a_general_engine_ensemble_on_its_own_vehicles_cycle():
+    """The fallback of :func:`experiments.training.frozen_greedy` (an ensemble the fused kernels did not train)
+    loads the cycle for the batch's vehicle: the car's trip1, not the tractor's demand for the same speed trace."""
+    import ems.cycles
+    import ems.vehicles
+    from ems.simulate import simulate
+    from experiments.training import frozen_greedy
+
+    config = TrainConfig(vehicle="car", learners=("dqn",), cycle="trip1", episodes=1, dqn_hidden=(8,),
+                         dqn_learning_starts=10, dqn_buffer=200)
+    tr = Trainer(RunBatch.build([config] * 2, [0, 1]), engine="general")
+    tr.train_episode()
+    rows = frozen_greedy(tr, config, "trip1", (0.5,))
+    car, _ = ems.vehicles.load("car")
+    want = simulate(ems.cycles.load("trip1", vehicle=car), tr.policy(), torch.full((2,), 0.5, dtype=tr.dtype),
+                    params=car, dtype=tr.dtype, record_traces=False).metrics.rows()
+    assert [r["charged_oec_MJ"] for r in rows] == [r["charged_oec_MJ"] for r in want]

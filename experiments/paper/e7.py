@@ -22,7 +22,7 @@ from ems.simulate import simulate
 from experiments.analysis.stats import paired, summarize
 from experiments.analysis.tables import md_table
 from experiments.paper.studies import builtin_study
-from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_greedy
 
 LEARN_CYCLE = "tow1"
 UNSEEN_CYCLES = ("tow2", "tow3", "tow4")
@@ -65,20 +65,7 @@ def charged_oec(rows: list[dict]) -> np.ndarray:
 
 def _greedy_elsewhere(trainer: Trainer, entry: Entry, cycle: str, socs: tuple[float, ...]) -> list[dict]:
     """The trained runs' frozen greedy policies on ``cycle`` from each SoC0: rows ``[socs * seeds]``."""
-
-    seeds = trainer.batch.seeds.tolist()
-    if trainer.learners is not None:  # tabular: the tables in a trainer on the other cycle
-        return frozen_trainer(entry.config, seeds, trainer.learners.q, cycle, socs).evaluate_greedy()
-    if trainer.engine == "fused":  # DQN learners: their weights there, evaluated in the fused DQN kernel
-        frozen = frozen_trainer(entry.config, seeds, None, cycle, socs, agent_state=learner_weights(trainer))
-        return frozen.evaluate_greedy(kernel=True)
-    rows = []
-    for s in socs:  # neural: the live ensemble as a controller, one vehicle per run
-        cyc = ems.cycles.load(cycle)
-        res = simulate(cyc, trainer.policy(), torch.full((len(seeds),), s, dtype=trainer.dtype), params=trainer.params,
-                       dtype=trainer.dtype, record_traces=False)
-        rows += res.metrics.rows()
-    return rows
+    return frozen_greedy(trainer, entry.config, cycle, socs)
 
 
 def _dp_table(dp_results: dict, cycle: str, soc: float) -> float:

@@ -28,7 +28,7 @@ from ems.simulate import simulate
 from experiments.analysis.stats import summarize
 from experiments.analysis.tables import md_table
 from experiments.paper.studies import builtin_study
-from experiments.training import RunBatch, TrainConfig, Trainer, frozen_trainer, learner_weights
+from experiments.training import RunBatch, TrainConfig, Trainer, frozen_greedy
 
 STUDY = "e8_car"
 VEHICLE = "car"
@@ -108,13 +108,9 @@ def run_e8(*, episodes: int | None = None, seeds: int | None = None, cycles: tup
         tr = Trainer(RunBatch.build([config] * n_seeds, list(range(n_seeds))))
         for _ in range(config.episodes):
             tr.train_episode()
-        frozen_config = replace(config, cycle_draw=(), soc0_draw="", cycle_draw_by="run")  # one cycle and SoC0 a run
-        weights = None if tr.learners is not None else learner_weights(tr)  # DQN learners: their weights
         cells = {}
         for cycle in cycles:
-            frozen = frozen_trainer(frozen_config, list(range(n_seeds)), None if weights else tr.learners.q, cycle,
-                                    SOCS, agent_state=weights)
-            rows = frozen.evaluate_greedy(kernel=weights is not None and frozen.engine == "fused")
+            rows = frozen_greedy(tr, config, cycle, SOCS)
             charged = np.array([r["charged_oec_MJ"] for r in rows]).reshape(len(SOCS), n_seeds)
             end = np.array([r["end_soc"] for r in rows]).reshape(len(SOCS), n_seeds)
             for i, s in enumerate(SOCS):

@@ -30,12 +30,13 @@ _LAZY = {
     **dict.fromkeys(("EPISODE_KEYS", "TrainResult", "dump_json", "environment_info", "summary_lines"), "results"),
     **dict.fromkeys(("RUN_MARKER", "RunLock"), "run_folder"),
     "TensorBoardLog": "tensorboard_log",
-    **dict.fromkeys(("Trainer", "frozen_trainer", "state_grid", "tabular_policy", "tractor_params"), "trainer"),
+    **dict.fromkeys(("Trainer", "frozen_greedy", "frozen_trainer", "state_grid", "tabular_policy",
+                     "tractor_params"), "trainer"),
 }
 
 __all__ = ["BATCH_KEYS", "CHECKPOINT_FORMAT", "DTYPES", "ENGINES", "EPISODE_KEYS", "MAX_SEED", "RNG_SCHEME",
            "RUN_MARKER", "RunBatch", "RunLock", "TensorBoardLog", "TrainConfig", "TrainResult", "Trainer",
-           "config_labels", "dump_json", "environment_info", "frozen_trainer", "learner_weights",
+           "config_labels", "dump_json", "environment_info", "frozen_greedy", "frozen_trainer", "learner_weights",
            "load_policy_file", "save_ensemble_policy",
            "save_checkpoint", "save_policy", "save_tabular_policy", "state_grid", "summary_lines", "tabular_policy",
            "tractor_params", "train"]

@@ -343,3 +343,28 @@ def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor | None
         tr.agent.load_weights({g: {k: per_soc(v) for k, v in state.items()} for g, state in agent_state.items()})
     tr.episodes_done = config.episodes
     return tr
+
+
+def frozen_greedy(trained: Trainer, config: TrainConfig, cycle: str, socs: tuple[float, ...]) -> list[dict]:
+    """The greedy policies of ``trained`` (a batch of ``config``) frozen on ``cycle`` from each SoC0: metric rows
+    ``[socs x seeds]``, SoC-major. Tables and DQN weights trained in the fused kernels run in a
+    :func:`frozen_trainer` (its draws of cycles and starts dropped: one cycle and SoC0 a run); any other ensemble
+    drives the cycle, loaded for the batch's vehicle, as a controller."""
+    seeds = trained.batch.seeds.tolist()
+    config = replace(config, cycle_draw=(), soc0_draw="", cycle_draw_by="run")
+    if trained.learners is not None:
+        return frozen_trainer(config, seeds, trained.learners.q, cycle, socs).evaluate_greedy()
+    if trained.engine == "fused":
+        from experiments.training.policy_files import learner_weights
+
+        frozen = frozen_trainer(config, seeds, None, cycle, socs, agent_state=learner_weights(trained))
+        return frozen.evaluate_greedy(kernel=frozen.engine == "fused")
+    import ems.cycles
+
+    cyc = ems.cycles.load(cycle, vehicle=trained.params)
+    rows = []
+    for s in socs:  # the live ensemble as a controller, one vehicle per run
+        res = simulate(cyc, trained.policy(), torch.full((len(seeds),), s, dtype=trained.dtype),
+                       params=trained.params, dtype=trained.dtype, record_traces=False)
+        rows += res.metrics.rows()
+    return rows
