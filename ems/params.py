@@ -198,10 +198,10 @@ class RewardParams:
     # [decision] the ``energy`` reference's expected DC-link demand rate: 0.8 x tow1's mean demand (30.5 kW), the
     # factor chosen on tow1..tow4 from SoC0 30/50/70 % with the adaptive ECMS (docs/causal_rule.md)
     expected_demand_kw: float = 24.4
-    # [decision] the ``budget`` reference's share of the expected remaining demand held in the pack: with gain
-    # ``equivalence_k`` 10, the lowest mean % of DP of the adaptive ECMS over the car's E8 training cycles
-    # (docs/causal_rule.md, "A budget reference")
-    budget_share: float = 0.25
+    # [decision] the ``budget`` reference's share of the expected remaining demand held in the pack, the tractor's:
+    # with gain ``equivalence_k`` 10, the lowest mean % of DP of the adaptive ECMS over tow1..tow4 (a vehicle file
+    # gives its own, energy_management.budget_share; docs/causal_rule.md, "A budget reference")
+    budget_share: float = 0.4
 
     def __post_init__(self):
         if self.mode not in REWARD_MODES:

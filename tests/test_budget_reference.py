@@ -152,10 +152,16 @@ def test_ems_simulate_runs_the_adaptive_ecms_on_the_budget_reference(capsys):
 
 
 def test_a_budget_configuration_writes_its_share_and_a_rule_runs_only_on_its_own_reference():
-    cfg = TrainConfig(reward="equivalent-fuel", soc_reference="budget")
-    assert cfg.to_dict()["budget_share"] == RewardParams().budget_share  # kept even at the default
-    assert "budget_share" not in TrainConfig(reward="equivalent-fuel").to_dict()
+    cfg = TrainConfig(reward="equivalent-fuel", soc_reference="budget", budget_share=0.3)
+    assert cfg.to_dict()["budget_share"] == 0.3
+    assert "budget_share" not in TrainConfig(reward="equivalent-fuel", soc_reference="budget").to_dict()  # the vehicle's
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    from experiments.training import tractor_params
+
+    for vehicle, share in (("tractor", 0.4), ("car", 0.25)):  # each vehicle file's energy_management.budget_share
+        plain = TrainConfig(vehicle=vehicle, reward="equivalent-fuel", soc_reference="budget")
+        assert tractor_params(plain).reward.budget_share == share
+        assert tractor_params(replace(plain, budget_share=0.3)).reward.budget_share == 0.3
     from ems import ecms
 
     rule = ecms.AdaptiveECMSController(2.85, 10.0, params=BUDGET)
@@ -189,4 +195,4 @@ def test_a_policy_on_the_budget_reference_without_its_share_is_refused(tmp_path)
     # its C export says how a deployment computes the soc_reference input
     assert main(["export", f"{tmp_path / 'run'}@0", "--out", str(tmp_path / "p.h")]) == 0
     header = (tmp_path / "p.h").read_text()
-    assert "soc_reference: 0.28 + 0.25 * R(t) / " in header and "(the budget reference)" in header
+    assert "soc_reference: 0.28 + 0.4 * R(t) / " in header and "(the budget reference)" in header

@@ -112,7 +112,20 @@ BAD_FILES = {
                        "unsupported schema version"),
     "no schema version": (_edit("schema_version = 1\n", ""), "schema_version", "missing key"),
     "not finite": (_edit("value = 6.8", "value = inf"), "chassis.frontal_area_m2", "must be finite"),
+    "zero budget share": (_edit("budget_share = { value = 0.4,", "budget_share = { value = 0.0,"),
+                          "energy_management.budget_share", "must be > 0"),
 }
+
+
+def test_a_file_written_before_an_optional_key_existed_loads_at_its_default(tmp_path):
+    """``energy_management.budget_share`` came after schema 1's first files: one without it loads at 0.4."""
+    lines = [line for line in TRACTOR_TEXT.splitlines(keepends=True) if not line.startswith("budget_share")]
+    path = tmp_path / "older.toml"
+    path.write_text("".join(lines))
+    params, _ = ems.vehicles.load(path)
+    assert params == TractorParams() and params.reward.budget_share == 0.4
+    car, _ = ems.vehicles.load("car")
+    assert car.reward.budget_share == 0.25
 
 
 @pytest.mark.parametrize("case", sorted(BAD_FILES))

@@ -86,7 +86,10 @@ SUPERVISOR = {
 ENERGY_MANAGEMENT = {
     "equivalence_s0": ("float", "positive"),
     "expected_demand_kw": ("float", "positive"),
+    "budget_share": ("float", "positive"),
 }
+# keys a file may leave out (schema_version 1 files written before they existed): their RewardParams default
+OPTIONAL = {"energy_management.budget_share": RewardParams.budget_share}
 SECTIONS = {"chassis": CHASSIS, "motor": MOTOR, "egu": EGU, "battery": BATTERY, "supervisor": SUPERVISOR,
             "energy_management": ENERGY_MANAGEMENT}
 TOP_LEVEL = ("schema_version", "name", "description", *SECTIONS)
@@ -173,6 +176,9 @@ class _Reader:
         out = {}
         for key, (kind, rule) in schema.items():
             where = f"{section}.{key}"
+            if key not in table and where in OPTIONAL:
+                out[key] = OPTIONAL[where]
+                continue
             if key not in table:
                 self.fail(where, "missing key")
             out[key] = self.value(where, table[key], kind, rule)
@@ -241,7 +247,7 @@ class _Reader:
             supervisor=SupervisorParams(soc_ref=s["soc_ref"], guard_power_kw=s["guard_power_kw"],
                                         max_demand_kw=s["max_demand_kw"]),
             reward=replace(RewardParams(), equivalence_s0=r["equivalence_s0"],
-                           expected_demand_kw=r["expected_demand_kw"]),
+                           expected_demand_kw=r["expected_demand_kw"], budget_share=r["budget_share"]),
         )
 
     def check_curves(self, e: dict, b: dict, s: dict) -> None:

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 from agents.dqn.settings import DQNSettings
 from agents.learner_kinds import Learner, LearnerKind, parse_learners
 from ems.errors import InputError
-from ems.params import SOC_REFERENCES, RewardParams
+from ems.params import SOC_REFERENCES
 from experiments.training.fields import (CYCLE_DRAW, CYCLE_DRAW_BY, GENERATED, PROBABILITY, SOC0_DRAW, OneOf, Range,
                                          at_least, check_field, setting, split_cycles, split_soc0)
 
@@ -153,9 +153,10 @@ class TrainConfig:
                                  "over the shift's expected demand), constant (SoC_ref) or budget (SoC_ref plus "
                                  "the pack charge of a share of the demand expected over the shift's rest)",
                                  section="reward", check=OneOf(*SOC_REFERENCES), batch=True)
-    budget_share: float = setting(RewardParams.budget_share, "the budget SoC reference's share of the expected "
-                                  "remaining demand held in the pack above SoC_ref", section="reward",
-                                  check=Range(0.0, None, low_open=True), batch=True)
+    budget_share: float | None = setting(None, "the budget SoC reference's share of the expected remaining demand "
+                                         "held in the pack above SoC_ref; none: the vehicle's "
+                                         "energy_management.budget_share (tractor 0.4, car 0.25)", section="reward",
+                                         check=Range(0.0, None, low_open=True), batch=True)
     # --- numerics ---
     dtype: str = setting("float32", "float dtype of the physics and the Q-tables", section="numerics",
                          check=OneOf(*DTYPE_NAMES), batch=True)
@@ -290,9 +291,7 @@ class TrainConfig:
         if not self.has_dqn:  # keep tabular configurations (and their files and tables) free of unused fields
             d = {k: v for k, v in d.items() if not k.startswith("dqn_")}
         defaults = {f.name: f.default for f in fields(self)}
-        # a budget reference's share is written even at its default, so that a file keeps its meaning if it changes
-        kept = {"budget_share"} if self.soc_reference == "budget" else set()
-        out = {k: v for k, v in d.items() if k not in LATER_FIELDS or k in kept or v != defaults[k]}
+        out = {k: v for k, v in d.items() if k not in LATER_FIELDS or v != defaults[k]}
         if "cycle_draw" in out:
             out["cycle_draw"] = list(out["cycle_draw"])
         return out

@@ -47,7 +47,8 @@ def tractor_params(config: TrainConfig, vehicle: TractorParams | None = None) ->
     return replace(vehicle, reward=replace(vehicle.reward, r_ini_kw=config.r_ini_kw, mu_soc_kw=config.mu_soc_kw,
                                            mode=config.reward, equivalence_s0=s0,
                                            equivalence_k=config.equivalence_k, soc_reference=config.soc_reference,
-                                           budget_share=config.budget_share))
+                                           budget_share=vehicle.reward.budget_share if config.budget_share is None
+                                           else config.budget_share))
 
 
 def state_grid(config: TrainConfig, params: TractorParams | None = None) -> StateGrid:
