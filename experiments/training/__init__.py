@@ -25,13 +25,13 @@ _LAZY = {
     **dict.fromkeys(("BATCH_KEYS", "DTYPES", "ENGINES", "MAX_SEED", "TrainConfig", "config_labels"),
                     "config"),
     "train": "loop",
-    **dict.fromkeys(("learner_weights", "load_policy_file", "save_ensemble_policy", "save_policy",
-                     "save_tabular_policy"), "policy_files"),
+    **dict.fromkeys(("load_policy_file", "save_ensemble_policy", "save_policy", "save_tabular_policy"),
+                    "policy_files"),
     **dict.fromkeys(("EPISODE_KEYS", "TrainResult", "dump_json", "environment_info", "summary_lines"), "results"),
     **dict.fromkeys(("RUN_MARKER", "RunLock"), "run_folder"),
     "TensorBoardLog": "tensorboard_log",
-    **dict.fromkeys(("Trainer", "frozen_greedy", "frozen_trainer", "state_grid", "tabular_policy",
-                     "tractor_params"), "trainer"),
+    **dict.fromkeys(("Trainer", "frozen_greedy", "frozen_trainer", "learner_weights", "state_grid",
+                     "tabular_policy", "tractor_params"), "trainer"),
 }
 
 __all__ = ["BATCH_KEYS", "CHECKPOINT_FORMAT", "DTYPES", "ENGINES", "EPISODE_KEYS", "MAX_SEED", "RNG_SCHEME",

@@ -15,7 +15,7 @@ from agents.policy_data import policy_state
 from experiments.training.batch import RunBatch
 from experiments.training.config import DTYPES
 from experiments.training.io import atomic_write_torch
-from experiments.training.trainer import state_grid, tractor_params
+from experiments.training.trainer import learner_weights, state_grid, tractor_params
 from envs.spaces import egu_levels_kw
 
 # the online network's layers in a DQN learner's state (TorchRL's DQNLoss around the MLP): m{member}/.../{layer}
@@ -28,13 +28,6 @@ def save_policy(trainer, path: Path) -> None:
         save_tabular_policy(trainer.batch, trainer.learners.q, path)
     else:
         save_ensemble_policy(trainer.batch, learner_weights(trainer), path)
-
-
-def learner_weights(trainer) -> dict:
-    """The learners' weights of a batch (``{group: {key: tensor}}``, per-run tensors first along runs):
-    replay memories and optimizer moments stay in the checkpoint."""
-    return {k: {kk: vv.detach().cpu().clone() for kk, vv in v.items() if "/rb/" not in kk and "/opt/" not in kk}
-            for k, v in trainer.agent.state_dict().items()}
 
 
 def _dqn_group(state: dict, batch: RunBatch, n_learners: int) -> dict:

@@ -346,6 +346,13 @@ def frozen_trainer(config: TrainConfig, seeds: list[int], q: torch.Tensor | None
     return tr
 
 
+def learner_weights(trainer) -> dict:
+    """The learners' weights of a batch (``{group: {key: tensor}}``, per-run tensors first along runs):
+    replay memories and optimizer moments stay in the checkpoint."""
+    return {k: {kk: vv.detach().cpu().clone() for kk, vv in v.items() if "/rb/" not in kk and "/opt/" not in kk}
+            for k, v in trainer.agent.state_dict().items()}
+
+
 def frozen_greedy(trained: Trainer, config: TrainConfig, cycle: str, socs: tuple[float, ...]) -> list[dict]:
     """The greedy policies of ``trained`` (a batch of ``config``) frozen on ``cycle`` from each SoC0: metric rows
     ``[socs x seeds]``, SoC-major. Tables and DQN weights trained in the fused kernels run in a
@@ -356,8 +363,6 @@ def frozen_greedy(trained: Trainer, config: TrainConfig, cycle: str, socs: tuple
     if trained.learners is not None:
         return frozen_trainer(config, seeds, trained.learners.q, cycle, socs).evaluate_greedy()
     if trained.engine == "fused":
-        from experiments.training.policy_files import learner_weights
-
         frozen = frozen_trainer(config, seeds, None, cycle, socs, agent_state=learner_weights(trained))
         return frozen.evaluate_greedy(kernel=frozen.engine == "fused")
     import ems.cycles
