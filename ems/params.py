@@ -139,6 +139,10 @@ class BatteryParams:
         f = x - i
         return self.ocv_V[i] * (1 - f) + self.ocv_V[i + 1] * f
 
+    def kJ_per_soc(self, soc: float) -> float:
+        """The pack's chemical energy (kJ) per unit of SoC at the open-circuit voltage of ``soc``."""
+        return self.n_cells * self.cell_capacity_Ah * 3.6 * self.ocv_at(soc)
+
     def chemical_energy_MJ(self, soc_from: float, soc_to: float, samples: int = 200) -> float:
         """Chemical energy (MJ) released by the pack going from ``soc_from`` down to ``soc_to``."""
         total = 0.0

@@ -131,8 +131,8 @@ def soc_reference_scalar(soc0, soc_drop, progress, k):
     """The SoC reference at ``progress`` (``Powertrain.soc_reference``), with ``soc_drop = SoC_ref - soc0``
     computed once in float32 as the original computes it."""
     mode = k[K_REF_MODE]
-    if mode == 1.0:
+    if mode == REF_CONSTANT:
         return k[K_SOC_REF]
-    if mode == 2.0:
+    if mode == REF_BUDGET:
         return k[K_SOC_REF] + progress
     return soc0 + soc_drop * progress

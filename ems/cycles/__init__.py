@@ -112,8 +112,7 @@ class Cycle:
             return self.progress(reward.progress_axis, reward.expected_demand_kw)
         if params is None:
             raise ValueError("the budget reference needs the vehicle's parameters (its pack)")
-        bat = params.battery
-        kJ_per_soc = bat.n_cells * bat.cell_capacity_Ah * 3.6 * bat.ocv_at(params.supervisor.soc_ref)
+        kJ_per_soc = params.battery.kJ_per_soc(params.supervisor.soc_ref)
         return reward.budget_share * self.expected_demand_left_kJ(reward.expected_demand_kw) / kJ_per_soc
 
     def demand_tensor(self, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -83,8 +83,7 @@ def reference_text(params) -> str:
     if r.soc_reference == "budget":
         from ems.cycles import DEMAND_PRIOR_S
 
-        bat = params.battery
-        kJ_per_soc = bat.n_cells * bat.cell_capacity_Ah * 3.6 * bat.ocv_at(ref)
+        kJ_per_soc = params.battery.kJ_per_soc(ref)
         return (f"{ref:g} + {r.budget_share:g} * R(t) / {kJ_per_soc:.6g}, R(t) = ({r.expected_demand_kw:g} * "
                 f"{DEMAND_PRIOR_S:g} + E(t)) / ({DEMAND_PRIOR_S:g} + t) * max(T - t, dt) (the budget reference)")
     clock = {"distance": "the distance covered before t over the shift's (t / T without a speed trace)",

@@ -17,6 +17,7 @@ from dataclasses import replace
 
 import torch
 
+import ems.cycles
 from agents.ensemble import AgentState, EnsembleAgent
 from agents.learner_kinds import LearnerKind, stretches
 from agents.policy import EnsembleController, TabularEnsemblePolicy
@@ -365,8 +366,6 @@ def frozen_greedy(trained: Trainer, config: TrainConfig, cycle: str, socs: tuple
     if trained.engine == "fused":
         frozen = frozen_trainer(config, seeds, None, cycle, socs, agent_state=learner_weights(trained))
         return frozen.evaluate_greedy(kernel=frozen.engine == "fused")
-    import ems.cycles
-
     cyc = ems.cycles.load(cycle, vehicle=trained.params)
     rows = []
     for s in socs:  # the live ensemble as a controller, one vehicle per run
