@@ -6,7 +6,13 @@ with the energy-clock target (k = 10), the energy-budget ECMS (``ecms-budget``, 
 ECMS tuned in hindsight per cell (``ecms``). Prints a Markdown table of charged OEC in % of DP and the worst cell
 of each group, and writes every figure to ``--out`` (JSON).
 
+``--planned`` adds the planned budget rule (``ecms-budget`` told the shift's whole demand energy in advance, as a
+tow plan would give it: ``planned_demand_kJ``): at each safety of ``PLANNED_SAFETY`` with the exact total, which
+bounds what any estimate of the remaining demand can do for this rule's shape (the cells it misses need the
+demand's timing, not its amount), and at the default safety with the plan off by each factor of ``PLAN_ERRORS``.
+
     python benchmarks/causal_rules.py --out runs/causal_rules.json     # about 10 minutes on 2 cores
+    python benchmarks/causal_rules.py --planned --dp-cache runs/e7es_dp.json --out runs/causal_planned.json
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import torch
 
 import ems.cycles as cycles
 from ems import dp, ecms
+from ems.cycles import Cycle
 from ems.ecms_budget import BudgetECMSController
 from ems.params import TractorParams
 from ems.simulate import simulate
@@ -28,6 +35,23 @@ from experiments.analysis.tables import md_table
 
 SOC0 = (0.3, 0.5, 0.7)
 TARGETS = {0.3: 101.5, 0.5: 101.5, 0.7: 103.0}  # issue 25: within 1.5 % of DP at 30/50 %, 3 % at 70 %
+PLANNED_SAFETY = (1.0, 1.1, 1.25, 1.5, 1.75, 2.0)
+PLAN_ERRORS = (0.8, 0.9, 1.1, 1.2)  # the plan's total over the shift's real demand energy
+
+
+def planned_rules(cycle: Cycle, params: TractorParams) -> dict:
+    """The planned budget rule on ``cycle``: the exact plan at each safety (and at the default safety with the
+    ``lowest`` top factor), then the default safety with the plan off by each of :data:`PLAN_ERRORS`."""
+    total_kJ = float(torch.as_tensor(cycle.power_demand_kw, dtype=torch.float64).sum()) * cycle.dt_s
+    out = {f"ecms-budget planned (exact plan), safety {k:g}":
+           (BudgetECMSController(cycle.duration_s, safety=k, planned_demand_kJ=total_kJ, params=params), params)
+           for k in PLANNED_SAFETY}
+    out["ecms-budget planned (exact plan), safety 1.5, lowest"] = (
+        BudgetECMSController(cycle.duration_s, planned_demand_kJ=total_kJ, params=params, full_pack="lowest"), params)
+    out.update({f"ecms-budget planned (plan x {f:g}), safety 1.5":
+                (BudgetECMSController(cycle.duration_s, planned_demand_kJ=f * total_kJ, params=params), params)
+                for f in PLAN_ERRORS})
+    return out
 
 
 def rules(cycle, params: TractorParams):
@@ -39,11 +63,21 @@ def rules(cycle, params: TractorParams):
     }
 
 
+def misses(by_cycle: dict[str, list[float]]) -> list[str]:
+    """The cells of one rule over its target, ``name@soc0``."""
+    return [f"{n}@{s:g}" for n, v in by_cycle.items() for s, x in zip(SOC0, v) if x > TARGETS[s]]
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dp-step", type=float, default=5e-5)
+    parser.add_argument("--planned", action="store_true",
+                        help="also the planned budget rule (told the shift's demand energy): module docstring")
+    parser.add_argument("--dp-cache", type=Path,
+                        help="DP's charged OEC read from benchmarks/e7_every_start.py's yardstick JSON (its steps)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
+    cached = json.loads(args.dp_cache.read_text()) if args.dp_cache else None
     params = TractorParams()
     soc = torch.tensor(SOC0, dtype=torch.float64)
     names = cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES
@@ -51,10 +85,14 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     for name in names:
         c = cycles.load(name)
-        best = dp.solve(c, soc_step=args.dp_step).replay(list(SOC0))["charged_oec_MJ"]
-        best = [float(x) for x in best]
+        if cached is not None:
+            best = [float(x) for x in cached["charged_MJ"][name]]
+        else:
+            best = [float(x) for x in dp.solve(c, soc_step=args.dp_step).replay(list(SOC0))["charged_oec_MJ"]]
         tuned, _ = ecms.tune(c, soc)
         controllers = {"ecms (tuned per cell in hindsight)": (ecms.ECMSController(tuned), params), **rules(c, params)}
+        if args.planned:
+            controllers.update(planned_rules(c, params))
         for label, (ctl, p) in controllers.items():
             m = simulate(c, ctl, soc, params=p, dtype=torch.float64, record_traces=False).metrics
             pct.setdefault(label, {})[name] = [100.0 * float(m.charged_oec_MJ[i]) / best[i] for i in range(3)]
@@ -66,12 +104,18 @@ def main(argv=None) -> None:
             marks = ["" if w <= TARGETS[s] else " (over)" for w, s in zip(worst, SOC0)]
             rows.append([label, group, *(f"{w:.2f}{m}" for w, m in zip(worst, marks))])
     print("\n" + md_table(["rule", "cells", *(f"worst from SoC0 {s:g}" for s in SOC0)], rows))
+    print("\ncells over the target (of 42):")
+    for label, by_cycle in pct.items():
+        over = misses(by_cycle)
+        print(f"  {label}: {len(over)}" + (f" ({', '.join(over)})" if over else ""))
     print("\nper cell (% of DP from SoC0 30/50/70 %):")
     for label, by_cycle in pct.items():
         print(f"  {label}: " + ", ".join(f"{n} " + "/".join(f"{x:.1f}" for x in v) for n, v in by_cycle.items()))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"dp_step": args.dp_step, "soc0": SOC0, "pct_of_dp": pct}, indent=1))
+        steps = cached["step_used"] if cached is not None else {n: args.dp_step for n in names}
+        args.out.write_text(json.dumps({"dp_step": steps, "soc0": SOC0, "pct_of_dp": pct,
+                                        "over_target": {k: misses(v) for k, v in pct.items()}}, indent=1))
 
 
 if __name__ == "__main__":

@@ -49,8 +49,8 @@ SOCS = (0.3, 0.5, 0.7)
 GROUPS = (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES))
 JUDGED = cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES
 START_DRAW = "0.3:0.7"
-# generated:tow4 is left out: for some keys (run seed 4, episode 6: key 680850571) ems.cycles.generate cannot bring
-# a heavy tow up a ramp under the demand cap (its softening only shortens speed steps) and raises
+# generated:tow4 is left out, as in the committed runs: for some keys (run seed 4, episode 6: key 680850571)
+# ems.cycles.generate raised before cbbd482, which holds such a climb at the fastest steady speed under the cap
 TABLE_DRAW = ("tow1", "generated:tow1", "generated:tow2", "generated:tow3")
 DQN_DRAW = ("tow1", "generated:tow1", "generated:tow3")  # one length, 3600 s
 RULE, OTHER_RULE = "ecms-budget", "ecms-adaptive"

@@ -9,7 +9,13 @@ stays off; near SoC_ref ``s`` rises to the charge-sustaining factor.
 
 What it assumes known, and nothing else about the future: the shift's duration (``duration_s``) and a prior
 demand rate (``prior_kw``, the vehicle's typical DC-link demand), blended with the mean demand seen so far,
-``d_hat = (prior_kw * tau_s + sum of demand so far) / (tau_s + t)``. ``safety`` (> 1) scales ``r`` up: ending
+``d_hat = (prior_kw * tau_s + sum of demand so far) / (tau_s + t)``.
+
+With ``planned_demand_kJ`` (the *planned* budget rule) it is told one number more about the future: the shift's
+whole DC-link demand energy, as a tow plan (the aircraft, their masses and routes) would give it. It then expects
+that total less the demand delivered so far over the rest of the shift (at least one step at the prior rate, where
+the plan fell short), in place of ``d_hat`` times the time left. It still knows nothing of when that demand
+comes. ``safety`` (> 1) scales ``r`` up: ending
 with energy left in the pack wastes the fuel burnt to save it, while reaching SoC_ref early costs only the
 guard's round trip through the pack, so the rule errs towards using the pack [decision; the values were chosen
 on tow1..tow4 and ten generated cycles from SoC0 30/50/70 %, see docs/causal_rule.md].
@@ -46,7 +52,7 @@ class BudgetECMSController(ECMSController):
 
     def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = DEMAND_PRIOR_S,
                  safety: float = 1.5, calibration: Cycle | str | None = None, params: TractorParams = TractorParams(),
-                 n_levels: int = 11, full_pack: str = "highest"):
+                 n_levels: int = 11, full_pack: str = "highest", planned_demand_kJ: float | None = None):
         if not duration_s > 0:
             raise ValueError(f"the budget ECMS needs the shift's duration (s) > 0, got {duration_s!r}")
         if not (tau_s > 0 and safety > 0):
@@ -56,11 +62,16 @@ class BudgetECMSController(ECMSController):
             raise ValueError(f"the budget ECMS needs a prior demand rate > 0 kW, got {prior!r}")
         if full_pack not in FULL_PACK:
             raise ValueError(f"full_pack must be one of {FULL_PACK}, got {full_pack!r}")
+        if planned_demand_kJ is not None and not 0.0 < planned_demand_kJ < float("inf"):
+            raise ValueError(f"the planned budget ECMS needs the shift's demand energy (kJ) > 0, got "
+                             f"{planned_demand_kJ!r}")
         super().__init__(params.reward.equivalence_s0, params=params, n_levels=n_levels,
                          name=f"ecms-budget:prior={prior:g},safety={safety:g}"
-                              + (f",full={full_pack}" if full_pack != "highest" else ""))
+                              + (f",full={full_pack}" if full_pack != "highest" else "")
+                              + (f",planned={planned_demand_kJ / 3600.0:.4g}kWh" if planned_demand_kJ else ""))
         self.duration_s, self.prior_kw, self.tau_s, self.safety = float(duration_s), prior, float(tau_s), float(safety)
         self.full_pack = full_pack
+        self.planned_demand_kJ = None if planned_demand_kJ is None else float(planned_demand_kJ)
         share, factor = calibration_table(default_calibration(params) if calibration is None else calibration,
                                           params, n_levels)
         if full_pack == "lowest":  # the pack's whole share at the calibration grid's lowest factor (FULL_PACK)
@@ -74,18 +85,28 @@ class BudgetECMSController(ECMSController):
 
     def __call__(self, obs: ControlInput) -> Tensor:
         dt = self.params.vehicle.dt_s
-        t_s = obs.step.to(obs.soc.dtype) * dt
-        rate_kw = (self.prior_kw * self.tau_s + self._demand_kJ) / (self.tau_s + t_s)
-        left_kJ = rate_kw * (self.duration_s - t_s).clamp(min=dt)
-        share = self.safety * usable_energy_kJ(obs.soc, self._pt) / left_kJ
+        share = self.safety * usable_energy_kJ(obs.soc, self._pt) / self.expected_left_kJ(obs)
         self.equivalence = _interp_desc(share, self._share.to(share), self._factor.to(share))
         self._demand_kJ = self._demand_kJ + obs.power_demand_kw * dt
         return super().__call__(obs)
 
+    def expected_left_kJ(self, obs: ControlInput) -> Tensor:
+        """``[B]`` the demand (kJ) the rule expects over the rest of the shift at this step, before this step's
+        demand joins the sums: the prior rate blended with the mean seen so far, times the time left (at least one
+        step); with a plan, the planned total less the demand so far, at least one step at the prior rate. A
+        subclass that replaces it has no scalar twin (:meth:`scalar_twin`)."""
+        dt = self.params.vehicle.dt_s
+        if self.planned_demand_kJ is not None:
+            return (self.planned_demand_kJ - self._demand_kJ).clamp(min=self.prior_kw * dt)
+        t_s = obs.step.to(obs.soc.dtype) * dt
+        rate_kw = (self.prior_kw * self.tau_s + self._demand_kJ) / (self.tau_s + t_s)
+        return rate_kw * (self.duration_s - t_s).clamp(min=dt)
+
     def scalar_twin(self) -> ScalarTwin | None:
         """Its decision for :mod:`ems.simulate_scalar` (:func:`ems.scalar_loop._budget_factor`), the calibration
         table in ``source``."""
-        if not plain(self, BudgetECMSController):
+        own_estimate = type(self).expected_left_kJ is BudgetECMSController.expected_left_kJ
+        if not (plain(self, BudgetECMSController) and own_estimate) or self.planned_demand_kJ is not None:
             return None
         p = self.params
         return ScalarTwin("ecms-budget", (self.duration_s, self.prior_kw, self.tau_s, self.safety, UNMET_PENALTY,

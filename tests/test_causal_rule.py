@@ -97,8 +97,61 @@ def test_the_lowest_full_pack_factor_drives_a_high_power_cycle_on_the_pack(capsy
         BudgetECMSController(10.0, full_pack="middle")
 
 
+def test_the_planned_rule_expects_the_plan_less_the_demand_so_far():
+    """``planned_demand_kJ``: at every step the rule expects the plan's total less what it has delivered (with the
+    exact plan, the demand from this step to the end); its decisions still never read the demand ahead."""
+    base = cycles.load("tow4")
+    n = 600
+    c = replace(base, time_s=base.time_s[:n], power_demand_kw=base.power_demand_kw[-n:].copy(), speed_mps=None,
+                towed_mass_kg=None, grade_pct=None)
+    demand = torch.as_tensor(c.power_demand_kw, dtype=torch.float64)
+    total_kJ = float(demand.sum())
+    seen = []
+
+    class Spy(BudgetECMSController):
+        def expected_left_kJ(self, obs):
+            left = super().expected_left_kJ(obs)
+            seen.append(float(left[0]))
+            return left
+
+    spy = Spy(float(n), planned_demand_kJ=total_kJ)
+    assert Spy(float(n)).scalar_twin() is None  # a subclass's own estimate has no twin; nor has the plan (below)
+    simulate(c, spy, SOC0[:1], dtype=torch.float64, record_traces=False)
+    suffix = demand.flip(0).cumsum(0).flip(0)
+    assert np.allclose(seen, suffix.clamp(min=24.4).numpy(), rtol=1e-12)
+    planned = BudgetECMSController(float(n), planned_demand_kJ=total_kJ)
+    assert planned.scalar_twin() is None and BudgetECMSController(float(n)).scalar_twin() is not None
+    with pytest.raises(ValueError, match="scalar engine"):
+        simulate(c, planned, SOC0, dtype=torch.float64, engine="scalar")
+    # a plan that falls short leaves one step at the prior rate, never zero or a negative budget
+    short = BudgetECMSController(float(n), planned_demand_kJ=0.5 * total_kJ)
+    m = simulate(c, short, SOC0, dtype=torch.float64, record_traces=False).metrics
+    assert bool(torch.isfinite(m.charged_oec_MJ).all())
+
+
+def test_the_command_line_runs_the_planned_rule(capsys):
+    c = cycles.load("tow3")
+    total_kWh = float(np.sum(c.power_demand_kw)) * c.dt_s / 3600.0
+    assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller", "ecms-budget:planned", "--json"]) == 0
+    bare = json.loads(capsys.readouterr().out)
+    assert bare["ecms_planned_demand_kWh"] == pytest.approx(total_kWh, rel=1e-12)
+    assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller",
+                 f"ecms-budget:24.4,1.5,planned={total_kWh!r}", "--json"]) == 0
+    given = json.loads(capsys.readouterr().out)
+    assert given["charged_oec_MJ"] == pytest.approx(bare["charged_oec_MJ"], rel=1e-9)
+    assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller", "ecms-budget", "--json"]) == 0
+    causal = json.loads(capsys.readouterr().out)
+    assert "ecms_planned_demand_kWh" not in causal and causal["charged_oec_MJ"] != bare["charged_oec_MJ"]
+    for bad in ("ecms-budget:planned=0", "ecms-budget:planned=x", "ecms-budget:24.4,planned"):
+        assert main(["simulate", "--controller", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1
+
+
 @pytest.mark.parametrize("kwargs", [dict(duration_s=0.0), dict(duration_s=10.0, safety=0.0),
-                                    dict(duration_s=10.0, prior_kw=-1.0), dict(duration_s=10.0, tau_s=float("nan"))])
+                                    dict(duration_s=10.0, prior_kw=-1.0), dict(duration_s=10.0, tau_s=float("nan")),
+                                    dict(duration_s=10.0, planned_demand_kJ=0.0),
+                                    dict(duration_s=10.0, planned_demand_kJ=float("inf"))])
 def test_impossible_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         BudgetECMSController(**kwargs)

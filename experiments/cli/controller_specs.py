@@ -20,8 +20,10 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
     ``soc0``), ``ecms-fixed:S`` (a given factor), ``ecms-adaptive[:S0,K[,budget[=SHARE]]]`` (SoC feedback on the
     vehicle's time-linear SoC target, or with ``budget`` on the budget reference, no hindsight) and
-    ``ecms-budget[:PRIOR_KW,SAFETY[,lowest]]`` (the pack's share of the shift left, no hindsight: it knows the
-    shift's duration, here ``cycle``'s, and a prior demand rate; ``lowest``: :data:`ems.ecms_budget.FULL_PACK`).
+    ``ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH]]`` (the pack's share of the shift left, no hindsight:
+    it knows the shift's duration, here ``cycle``'s, and a prior demand rate; ``lowest``:
+    :data:`ems.ecms_budget.FULL_PACK`; ``planned``, also alone as ``ecms-budget:planned``: it is also told the
+    shift's demand energy, ``KWH`` or, bare, ``cycle``'s own total, as a tow plan would give it).
     """
     name, _, arg = spec.partition(":")
     if name == "policy":
@@ -69,17 +71,21 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     if name == "ecms-budget":
         from ems import ecms_budget
 
-        parts = arg.split(",") if arg else [params.reward.expected_demand_kw, 1.5]
+        form = "ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH]] (or ecms-budget:planned[=KWH])"
+        parts = arg.split(",") if arg else []
+        planned_kJ = None
+        if parts and parts[-1].partition("=")[0] == "planned":
+            planned_kJ = _planned_kJ(parts.pop().partition("=")[2], cycle, form)
+        parts = parts or [params.reward.expected_demand_kw, 1.5]
         full = parts.pop() if len(parts) == 3 and parts[2] in ecms_budget.FULL_PACK else "highest"
         try:
             prior, safety = (float(x) for x in parts)
         except ValueError:
-            raise InputError(f"cannot read {arg!r}; expected ecms-budget[:PRIOR_KW,SAFETY[,lowest]]",
-                             field="--controller") from None
+            raise InputError(f"cannot read {arg!r}; expected {form}", field="--controller") from None
         if not (0.0 < prior <= 1e4 and 0.0 < safety <= 100.0):
             raise InputError(f"expected PRIOR_KW in (0, 1e4] and SAFETY in (0, 100], got {arg!r}", field="--controller")
         return ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, prior_kw=prior, safety=safety,
-                                                params=params, full_pack=full)
+                                                params=params, full_pack=full, planned_demand_kJ=planned_kJ)
     return parse_rule_controller(spec, params.egu)
 
 
@@ -90,8 +96,10 @@ def equivalence_info(controller) -> dict:
     from ems import ecms_budget
 
     if isinstance(controller, ecms_budget.BudgetECMSController):
+        planned = controller.planned_demand_kJ
         return {"ecms_prior_kw": controller.prior_kw, "ecms_safety": controller.safety,
-                "ecms_full_pack": controller.full_pack}
+                "ecms_full_pack": controller.full_pack,
+                **({"ecms_planned_demand_kWh": planned / 3600.0} if planned is not None else {})}
     if isinstance(controller, ecms.AdaptiveECMSController):
         reward = controller.params.reward
         return {"ecms_s0": controller.s0, "ecms_k": controller.k, "ecms_reference": reward.soc_reference,
@@ -99,6 +107,16 @@ def equivalence_info(controller) -> dict:
     if isinstance(controller, ecms.ECMSController):
         return {"ecms_equivalence": [float(x) for x in controller.equivalence]}
     return {}
+
+
+def _planned_kJ(value: str, cycle, form: str) -> float:
+    """The planned budget rule's shift demand energy (kJ): ``value`` kWh, or ``cycle``'s own total where empty."""
+    if not value:
+        return float(sum(float(p) for p in cycle.power_demand_kw)) * cycle.dt_s
+    kwh = _float_arg(value, float("nan"), form)
+    if not 0.0 < kwh <= 1e5:
+        raise InputError(f"the planned demand energy must lie in (0, 1e5] kWh, got {value!r}", field="--controller")
+    return kwh * 3600.0
 
 
 def _float_arg(arg: str, default: float, form: str) -> float:
