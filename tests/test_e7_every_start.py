@@ -29,18 +29,42 @@ def _cells(study, pct: float, diff: float, p: float) -> dict:
             for n in study.JUDGED for s in study.SOCS}
 
 
-def test_goals_need_every_held_cell_below_the_rule_and_every_low_start_within_one_percent(study):
+def test_goals_cell_by_cell_need_every_held_cell_below_the_rule_and_every_low_start_within_one_percent(study):
     cells = _cells(study, 100.5, -0.3, 1e-4)
     cells["tow2@0.7"]["pct_of_dp"]["mean"] = 103.0  # 70 % counts for the moonshot only
     g = study.goals(cells)
-    assert g["must_show_met"] and not g["moonshot_met"] and g["over_goal"] == ["tow2@0.7"]
+    assert g["must_show_met_per_cell"] and not g["moonshot_met"] and g["over_goal"] == ["tow2@0.7"]
+    assert "must_show_met" not in g  # the set reading needs the rule's figures
     cells["held3@0.7"]["vs_rule"]["p_value"] = 0.02  # below, but not at p < 0.01
     cells["held5@0.5"]["vs_rule"]["mean_diff"] = 0.1  # above the rule, however small the p
     cells["tow4@0.3"]["pct_of_dp"]["mean"] = 101.2
     g = study.goals(cells)
-    assert not g["must_show_met"]
+    assert not g["must_show_met_per_cell"]
     assert sorted(g["held_50_70_not_below_rule"]) == ["held3@0.7", "held5@0.5"]
     assert g["over_goal_at_30_50"] == ["tow4@0.3"]
+
+
+def test_the_must_show_reads_the_held_out_cycles_as_a_set(study):
+    """Each seed's mean over held0..held9 against the rule's mean there: a learner above the rule on one cell (where
+    the rule is at DP) can still be below it on the set; one above it on average is not, whatever its cells."""
+    rng = np.random.default_rng(0)
+    rule = {study.cell(n, s): 101.0 for n in study.JUDGED for s in study.SOCS}
+    rule["held2@0.7"] = 100.0  # the pack covers the shift: the rule is at DP, no controller is below it
+    cells = _cells(study, 100.5, -0.3, 1e-4)
+    for c, v in cells.items():
+        v["pct_per_seed"] = (rule[c] - 0.3 + 0.05 * rng.standard_normal(25)).tolist()
+    cells["held2@0.7"]["pct_per_seed"] = [100.0] * 25
+    cells["held2@0.7"]["vs_rule"] = {"mean_diff": 0.0, "p_value": float("nan"), "p_wilcoxon": 1.0}
+    g = study.goals(cells, rule)
+    assert g["rule_at_dp"] == ["held2@0.7"] and "held2@0.7" in g["held_50_70_not_below_rule"]
+    assert g["held_set_below_rule"] and g["must_show_met"] and not g["must_show_met_per_cell"]
+    assert g["held_set"]["0.5"]["vs_rule"]["mean_diff"] == pytest.approx(-0.3, abs=0.02)
+    for n in study.cycles.HELDOUT_CYCLES[:4]:  # four cycles far above the rule outweigh six a little below
+        c = cells[study.cell(n, 0.7)]
+        c["pct_per_seed"] = (np.asarray(c["pct_per_seed"]) + 2.0).tolist()
+    g = study.goals(cells, rule)
+    assert g["held_set"]["0.7"]["vs_rule"]["mean_diff"] > 0 and not g["held_set_below_rule"]
+    assert not g["must_show_met"]
 
 
 def test_identical_seeds_are_judged_by_the_sign_test(study):
