@@ -106,11 +106,12 @@ class BudgetECMSController(ECMSController):
         """Its decision for :mod:`ems.simulate_scalar` (:func:`ems.scalar_loop._budget_factor`), the calibration
         table in ``source``."""
         own_estimate = type(self).expected_left_kJ is BudgetECMSController.expected_left_kJ
-        if not (plain(self, BudgetECMSController) and own_estimate) or self.planned_demand_kJ is not None:
+        if not (plain(self, BudgetECMSController) and own_estimate):
             return None
         p = self.params
         return ScalarTwin("ecms-budget", (self.duration_s, self.prior_kw, self.tau_s, self.safety, UNMET_PENALTY,
-                                          p.supervisor.soc_ref, float(p.battery.n_cells), p.battery.cell_capacity_Ah),
+                                          p.supervisor.soc_ref, float(p.battery.n_cells), p.battery.cell_capacity_Ah,
+                                          self.planned_demand_kJ or 0.0),
                           self.levels_kw, p, source=(self._share, self._factor))
 
 

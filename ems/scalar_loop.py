@@ -28,9 +28,13 @@ def lookahead_choice(soc, d, row, levels, ocv_pts, res_pts, cell, c, tab):
 def _budget_factor(q, table, soc, t_s, dt, demand_kJ, ocv_pts, res_pts, cell, c, tab):
     """The budget ECMS's factor at ``soc`` and time ``t_s`` (s), ``demand_kJ`` driven so far: twin of
     :meth:`ems.ecms_budget.BudgetECMSController.__call__` (``q``: duration, prior, tau, safety, penalty, SoC_ref, cells,
-    cell Ah) with :func:`ems.ecms_budget.usable_energy_kJ` and its table's interpolation, operation for operation."""
-    rate = (q[1] * q[2] + demand_kJ) / (q[2] + t_s)
-    left = rate * max(q[0] - t_s, dt)
+    cell Ah, planned demand in kJ or 0 for none) with :func:`ems.ecms_budget.usable_energy_kJ` and its table's
+    interpolation, operation for operation."""
+    if q[8] > 0.0:  # the planned rule: the plan less the demand so far, at least one step at the prior rate
+        left = max(q[8] - demand_kJ, q[1] * dt)
+    else:
+        rate = (q[1] * q[2] + demand_kJ) / (q[2] + t_s)
+        left = rate * max(q[0] - t_s, dt)
     ref = q[5]
     point_tables64((soc + ref) / 2, ocv_pts, res_pts, cell, c, tab)
     usable = (soc - ref) * q[6] * q[7] * 3.6 * tab[1]

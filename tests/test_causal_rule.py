@@ -115,14 +115,19 @@ def test_the_planned_rule_expects_the_plan_less_the_demand_so_far():
             return left
 
     spy = Spy(float(n), planned_demand_kJ=total_kJ)
-    assert Spy(float(n)).scalar_twin() is None  # a subclass's own estimate has no twin; nor has the plan (below)
+    assert spy.scalar_twin() is None  # a subclass with its own estimate has no twin: it would ignore the estimate
+    with pytest.raises(ValueError, match="scalar engine"):
+        simulate(c, spy, SOC0, dtype=torch.float64, engine="scalar")
     simulate(c, spy, SOC0[:1], dtype=torch.float64, record_traces=False)
     suffix = demand.flip(0).cumsum(0).flip(0)
     assert np.allclose(seen, suffix.clamp(min=24.4).numpy(), rtol=1e-12)
+    # the plan changes the decisions (the twin reads it: tests/test_simulate_scalar.py holds the engines equal)
     planned = BudgetECMSController(float(n), planned_demand_kJ=total_kJ)
-    assert planned.scalar_twin() is None and BudgetECMSController(float(n)).scalar_twin() is not None
-    with pytest.raises(ValueError, match="scalar engine"):
-        simulate(c, planned, SOC0, dtype=torch.float64, engine="scalar")
+    causal = BudgetECMSController(float(n))
+    assert planned.scalar_twin().params[-1] == total_kJ and causal.scalar_twin().params[-1] == 0.0
+    runs = [simulate(c, ctl, SOC0, dtype=torch.float64, record_traces=False).metrics.charged_oec_MJ
+            for ctl in (planned, causal)]
+    assert not torch.equal(runs[0], runs[1])
     # a plan that falls short leaves one step at the prior rate, never zero or a negative budget
     short = BudgetECMSController(float(n), planned_demand_kJ=0.5 * total_kJ)
     m = simulate(c, short, SOC0, dtype=torch.float64, record_traces=False).metrics
