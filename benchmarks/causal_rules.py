@@ -7,9 +7,12 @@ ECMS tuned in hindsight per cell (``ecms``). Prints a Markdown table of charged 
 of each group, and writes every figure to ``--out`` (JSON).
 
 ``--planned`` adds the planned budget rule (``ecms-budget`` told the shift's whole demand energy in advance, as a
-tow plan would give it: ``planned_demand_kJ``): at each safety of ``PLANNED_SAFETY`` with the exact total, which
-bounds what any estimate of the remaining demand can do for this rule's shape (the cells it misses need the
-demand's timing, not its amount), and at the default safety with the plan off by each factor of ``PLAN_ERRORS``.
+tow plan would give it: ``planned_demand_kJ``): with the exact total (the cycle's own, so not causal) at each
+safety of ``PLANNED_SAFETY`` and, at the default safety, with the ``lowest`` top factor; and at the default safety
+with the plan off by each factor of ``PLAN_ERRORS``. Cells that every one of these misses are not mended by a
+better estimate of how much demand is left, in so far as these variants span it. One diagnostic row more prices
+unmet demand in the rule's decision as the metric prices it (``unmet_penalty``), which a tractor that must deliver
+its traction cannot do: it shows what DP gains by leaving demand unmet.
 
     python benchmarks/causal_rules.py --out runs/causal_rules.json     # about 10 minutes on 2 cores
     python benchmarks/causal_rules.py --planned --dp-cache runs/e7es_dp.json --out runs/causal_planned.json
@@ -29,6 +32,7 @@ import ems.cycles as cycles
 from ems import dp, ecms
 from ems.cycles import Cycle
 from ems.ecms_budget import BudgetECMSController
+from ems.metrics import unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.simulate import simulate
 from experiments.analysis.tables import md_table
@@ -42,15 +46,18 @@ PLAN_ERRORS = (0.8, 0.9, 1.1, 1.2)  # the plan's total over the shift's real dem
 def planned_rules(cycle: Cycle, params: TractorParams) -> dict:
     """The planned budget rule on ``cycle``: the exact plan at each safety (and at the default safety with the
     ``lowest`` top factor), then the default safety with the plan off by each of :data:`PLAN_ERRORS`."""
-    total_kJ = float(torch.as_tensor(cycle.power_demand_kw, dtype=torch.float64).sum()) * cycle.dt_s
-    out = {f"ecms-budget planned (exact plan), safety {k:g}":
-           (BudgetECMSController(cycle.duration_s, safety=k, planned_demand_kJ=total_kJ, params=params), params)
-           for k in PLANNED_SAFETY}
-    out["ecms-budget planned (exact plan), safety 1.5, lowest"] = (
-        BudgetECMSController(cycle.duration_s, planned_demand_kJ=total_kJ, params=params, full_pack="lowest"), params)
-    out.update({f"ecms-budget planned (plan x {f:g}), safety 1.5":
-                (BudgetECMSController(cycle.duration_s, planned_demand_kJ=f * total_kJ, params=params), params)
-                for f in PLAN_ERRORS})
+    total_kJ = cycle.demand_energy_MJ * 1000.0
+
+    def rule(plan_kJ: float, **kwargs) -> tuple:
+        return BudgetECMSController(cycle.duration_s, planned_demand_kJ=plan_kJ, params=params,
+                                    plan_source="cycle" if plan_kJ == total_kJ else "given", **kwargs), params
+
+    default = BudgetECMSController(cycle.duration_s, params=params).safety
+    out = {f"ecms-budget planned (exact plan), safety {k:g}": rule(total_kJ, safety=k) for k in PLANNED_SAFETY}
+    out[f"ecms-budget planned (exact plan), safety {default:g}, lowest"] = rule(total_kJ, full_pack="lowest")
+    out.update({f"ecms-budget planned (plan x {f:g}), safety {default:g}": rule(f * total_kJ) for f in PLAN_ERRORS})
+    out["ecms-budget, unmet demand priced as the metric prices it (diagnostic)"] = (
+        BudgetECMSController(cycle.duration_s, params=params, unmet_penalty=unmet_price_per_kJ(params)), params)
     return out
 
 
@@ -74,10 +81,15 @@ def main(argv=None) -> None:
     parser.add_argument("--planned", action="store_true",
                         help="also the planned budget rule (told the shift's demand energy): module docstring")
     parser.add_argument("--dp-cache", type=Path,
-                        help="DP's charged OEC read from benchmarks/e7_every_start.py's yardstick JSON (its steps)")
+                        help="DP's charged OEC read from benchmarks/e7_every_start.py's yardstick JSON, at its steps "
+                             "(then --dp-step is not used)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     cached = json.loads(args.dp_cache.read_text()) if args.dp_cache else None
+    if cached is not None:
+        missing = [n for n in cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES if n not in cached["charged_MJ"]]
+        if missing or any(len(v) != len(SOC0) for v in cached["charged_MJ"].values()):
+            parser.error(f"{args.dp_cache}: expected DP's figures from SoC0 {SOC0} on every cycle; missing {missing}")
     params = TractorParams()
     soc = torch.tensor(SOC0, dtype=torch.float64)
     names = cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES
@@ -114,7 +126,8 @@ def main(argv=None) -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         steps = cached["step_used"] if cached is not None else {n: args.dp_step for n in names}
-        args.out.write_text(json.dumps({"dp_step": steps, "soc0": SOC0, "pct_of_dp": pct,
+        args.out.write_text(json.dumps({"dp_step": args.dp_step if cached is None else cached["step"],
+                                        "dp_step_used": steps, "soc0": SOC0, "pct_of_dp": pct,
                                         "over_target": {k: misses(v) for k, v in pct.items()}}, indent=1))
 
 

@@ -58,6 +58,7 @@ TABLE_DRAW = ("tow1", "generated:tow1", "generated:tow2", "generated:tow3")
 DQN_DRAW = ("tow1", "generated:tow1", "generated:tow3")  # one length, 3600 s
 RULE, OTHER_RULE = "ecms-budget", "ecms-adaptive"
 GOAL_PCT, P_GOAL = 101.0, 0.01  # issue 25: within 1 % of DP; below the causal rule at paired p < 0.01
+HELD_STARTS = (0.5, 0.7)  # the must-show's starts for the test against the rule on the held-out cycles
 
 
 def cell(name: str, soc: float) -> str:
@@ -211,17 +212,14 @@ def summary(cells: dict) -> dict:
     return out
 
 
-HELD_STARTS = (0.5, 0.7)  # the must-show's starts for the test against the rule on the held-out cycles
-
-
-def held_set(cells: dict, rule_pct: dict, soc: float) -> dict:
-    """The learner against the rule on the held-out cycles as a set, from SoC0 ``soc``: each seed's mean % of DP
-    over held0..held9 against the rule's mean over the same cells (a one-sample test over the seeds, as on one
-    cell), with the two means."""
-    names = [cell(n, soc) for n in cycles.HELDOUT_CYCLES]
+def held_set(cells: dict, rule_pct: dict, soc0: float) -> dict:
+    """The learner against the rule on the held-out cycles as a set, from ``soc0``: each seed's mean % of DP over
+    held0..held9 (unweighted) against the rule's mean over the same cells, a one-sample test over the seeds as on
+    one cell. It speaks for these ten cycles, not for unseen ones in general (a test across cycles would)."""
+    names = [cell(n, soc0) for n in cycles.HELDOUT_CYCLES]
     per_seed = np.mean([cells[c]["pct_per_seed"] for c in names], axis=0)
     rule = float(np.mean([rule_pct[c] for c in names]))
-    return {"learner_mean": float(per_seed.mean()), "rule_mean": rule,
+    return {"learner_mean_pct": float(per_seed.mean()), "rule_mean_pct": rule,
             "vs_rule": against_reference(per_seed, rule).to_dict()}
 
 
@@ -230,8 +228,8 @@ def goals(cells: dict, rule_pct: dict | None = None) -> dict:
 
     The must-show is read on the held-out cycles as a set (``held_set``, needs ``rule_pct``): below the rule at
     p < 0.01 from 50 % and from 70 %, and every cell at 30/50 % within the goal. Cell by cell (the reading of the
-    earlier runs, ``must_show_met_per_cell``) it cannot be met: where the rule is at DP (held2, held3, held6 and
-    held8 from 70 % run on the pack alone) no controller is below it, as none is below DP."""
+    earlier runs, ``must_show_met_per_cell``) it cannot be met: where the rule is at DP (``rule_at_dp``: it runs
+    the shift on the pack alone) no controller is below it but by rounding, as none is below DP."""
     held = [cell(n, s) for n in cycles.HELDOUT_CYCLES for s in HELD_STARTS]
     low = [cell(n, s) for n in JUDGED for s in (0.3, 0.5)]
     every = [cell(n, s) for n in JUDGED for s in SOCS]
@@ -304,7 +302,8 @@ def summary_lines(out: dict) -> list[str]:
     lines = [md_table(head, rows), ""]
     for v in out["configs"].values():
         g = v["goals"]
-        sets = "; ".join(f"held-out set from {s}: {h['learner_mean']:.2f} against the rule's {h['rule_mean']:.2f}, "
+        sets = "; ".join(f"held-out set from {s}: {h['learner_mean_pct']:.2f} against the rule's "
+                         f"{h['rule_mean_pct']:.2f}, "
                          f"p {p_of(h['vs_rule']):.2g}" for s, h in g["held_set"].items())
         lines.append(f"* {v['label']}: must-show {'met' if g['must_show_met'] else 'not met'} ({sets}; over "
                      f"{GOAL_PCT:g} % at 30/50 %: {len(g['over_goal_at_30_50'])} of 28; cell by cell, held 50/70 % "
@@ -319,8 +318,20 @@ def rejudge(out: dict) -> dict:
     per-seed figures, without training: for verdicts added after the run."""
     for v in out["configs"].values():
         v["summary"], v["goals"] = summary(v["cells"]), goals(v["cells"], out["rules"][RULE])
-    out["rejudged"] = True
+    out["rejudged"] = {"by": "benchmarks/e7_every_start.py --rejudge", "commit": _head_commit(),
+                       "must_show_reading": "held-out set"}
     return out
+
+
+def _head_commit() -> str | None:
+    """The checkout's commit, where there is one (what judged a run again)."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
 
 
 def full_page(out: dict) -> str:

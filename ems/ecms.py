@@ -35,9 +35,16 @@ class ECMSController:
     """Greedy minimum of fuel power plus ``s`` times chemical battery power over the EGU levels."""
 
     def __init__(self, equivalence: Tensor | float, *, params: TractorParams = TractorParams(),
-                 levels_kw: Tensor | None = None, n_levels: int = 11, name: str | None = None):
+                 levels_kw: Tensor | None = None, n_levels: int = 11, name: str | None = None,
+                 unmet_penalty: float = UNMET_PENALTY):
         self.equivalence = torch.as_tensor(equivalence, dtype=torch.float64).reshape(-1)
         self.params = params
+        if not unmet_penalty >= 0.0:
+            raise ValueError(f"the unmet-demand penalty must be >= 0 (kW of fuel per kW unmet), got "
+                             f"{unmet_penalty!r}")
+        # kW of fuel the decision charges per kW of demand left unmet: UNMET_PENALTY, so that every rule delivers
+        # what it can; the metric's own price (ems.metrics.unmet_price_per_kJ) is for diagnostics only
+        self.unmet_penalty = float(unmet_penalty)
         self.levels_kw = levels_kw if levels_kw is not None else torch.linspace(0.0, params.egu.max_power_kw,
                                                                                   n_levels, dtype=torch.float64)
         self.name = name or ("ecms" if self.equivalence.numel() > 1 else f"ecms:s={float(self.equivalence[0]):.4f}")
@@ -56,7 +63,7 @@ class ECMSController:
         soc = obs.soc.unsqueeze(-1).expand(b, n)
         flow = pt.step(soc, obs.power_demand_kw.unsqueeze(-1).expand(b, n), levels.expand(b, n))
         s = self.equivalence.to(device=obs.soc.device, dtype=obs.soc.dtype).reshape(-1, 1)
-        cost = flow.fuel_power_kw + s * flow.batt_chem_power_kw + UNMET_PENALTY * flow.unmet_demand_kw
+        cost = flow.fuel_power_kw + s * flow.batt_chem_power_kw + self.unmet_penalty * flow.unmet_demand_kw
         return levels[cost.argmin(-1)]
 
     def scalar_twin(self) -> ScalarTwin | None:
@@ -64,7 +71,7 @@ class ECMSController:
         if not plain(self, ECMSController):
             return None
         s = self.equivalence.reshape(-1)
-        return ScalarTwin("ecms", torch.stack((s, torch.full_like(s, UNMET_PENALTY)), -1), self.levels_kw,
+        return ScalarTwin("ecms", torch.stack((s, torch.full_like(s, self.unmet_penalty)), -1), self.levels_kw,
                           self.params)
 
 
@@ -100,7 +107,7 @@ class AdaptiveECMSController(ECMSController):
     def scalar_twin(self) -> ScalarTwin | None:
         if not plain(self, AdaptiveECMSController):
             return None
-        return ScalarTwin("ecms-adaptive", (self.s0, self.k, UNMET_PENALTY), self.levels_kw, self.params)
+        return ScalarTwin("ecms-adaptive", (self.s0, self.k, self.unmet_penalty), self.levels_kw, self.params)
 
 
 def tune(cycle: Cycle, soc0: Tensor | float, **kwargs) -> tuple[Tensor, Tensor]:

@@ -13,9 +13,10 @@ demand rate (``prior_kw``, the vehicle's typical DC-link demand), blended with t
 
 With ``planned_demand_kJ`` (the *planned* budget rule) it is told one number more about the future: the shift's
 whole DC-link demand energy, as a tow plan (the aircraft, their masses and routes) would give it. It then expects
-that total less the demand delivered so far over the rest of the shift (at least one step at the prior rate, where
-the plan fell short), in place of ``d_hat`` times the time left. It still knows nothing of when that demand
-comes. ``safety`` (> 1) scales ``r`` up: ending
+that total less the demand asked for so far (unmet demand included) over the rest of the shift (at least one step
+at the prior rate, where the plan fell short), in place of ``d_hat`` times the time left. It still knows nothing
+of when that demand comes. ``plan_source`` says where the total came from (``"cycle"``: the cycle's own, known in
+hindsight, so the rule is not causal). ``safety`` (> 1) scales ``r`` up: ending
 with energy left in the pack wastes the fuel burnt to save it, while reaching SoC_ref early costs only the
 guard's round trip through the pack, so the rule errs towards using the pack [decision; the values were chosen
 on tow1..tow4 and ten generated cycles from SoC0 30/50/70 %, see docs/causal_rule.md].
@@ -45,6 +46,9 @@ CALIBRATION_SPAN = (-0.65, 0.35)  # the calibration grid's factors: s0 plus this
 # still runs the EGU (139.8 % of DP), while any factor up to 3.0 drives it on the pack (100.0 %); see
 # docs/causal_rule.md ("The pack's whole share")
 FULL_PACK = ("highest", "lowest")
+# where the planned rule's total came from: a plan given to it, or the cycle's own demand energy (hindsight: the
+# rule is then not causal, and its name says so)
+PLAN_SOURCES = ("given", "cycle")
 
 
 class BudgetECMSController(ECMSController):
@@ -52,7 +56,8 @@ class BudgetECMSController(ECMSController):
 
     def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = DEMAND_PRIOR_S,
                  safety: float = 1.5, calibration: Cycle | str | None = None, params: TractorParams = TractorParams(),
-                 n_levels: int = 11, full_pack: str = "highest", planned_demand_kJ: float | None = None):
+                 n_levels: int = 11, full_pack: str = "highest", planned_demand_kJ: float | None = None,
+                 plan_source: str = "given", unmet_penalty: float = UNMET_PENALTY):
         if not duration_s > 0:
             raise ValueError(f"the budget ECMS needs the shift's duration (s) > 0, got {duration_s!r}")
         if not (tau_s > 0 and safety > 0):
@@ -65,13 +70,19 @@ class BudgetECMSController(ECMSController):
         if planned_demand_kJ is not None and not 0.0 < planned_demand_kJ < float("inf"):
             raise ValueError(f"the planned budget ECMS needs the shift's demand energy (kJ) > 0, got "
                              f"{planned_demand_kJ!r}")
+        if plan_source not in PLAN_SOURCES:
+            raise ValueError(f"plan_source must be one of {PLAN_SOURCES}, got {plan_source!r}")
+        plan = "" if planned_demand_kJ is None else (
+            f",planned={'cycle:' if plan_source == 'cycle' else ''}{planned_demand_kJ / 3600.0:.4g}kWh")
         super().__init__(params.reward.equivalence_s0, params=params, n_levels=n_levels,
+                         unmet_penalty=unmet_penalty,
                          name=f"ecms-budget:prior={prior:g},safety={safety:g}"
                               + (f",full={full_pack}" if full_pack != "highest" else "")
-                              + (f",planned={planned_demand_kJ / 3600.0:.4g}kWh" if planned_demand_kJ else ""))
+                              + plan)
         self.duration_s, self.prior_kw, self.tau_s, self.safety = float(duration_s), prior, float(tau_s), float(safety)
         self.full_pack = full_pack
         self.planned_demand_kJ = None if planned_demand_kJ is None else float(planned_demand_kJ)
+        self.plan_source = plan_source
         share, factor = calibration_table(default_calibration(params) if calibration is None else calibration,
                                           params, n_levels)
         if full_pack == "lowest":  # the pack's whole share at the calibration grid's lowest factor (FULL_PACK)
@@ -105,11 +116,12 @@ class BudgetECMSController(ECMSController):
     def scalar_twin(self) -> ScalarTwin | None:
         """Its decision for :mod:`ems.simulate_scalar` (:func:`ems.scalar_loop._budget_factor`), the calibration
         table in ``source``."""
-        own_estimate = type(self).expected_left_kJ is BudgetECMSController.expected_left_kJ
+        # its own estimate, neither replaced by a subclass nor set on the instance (the twin would ignore either)
+        own_estimate = getattr(self.expected_left_kJ, "__func__", None) is BudgetECMSController.expected_left_kJ
         if not (plain(self, BudgetECMSController) and own_estimate):
             return None
         p = self.params
-        return ScalarTwin("ecms-budget", (self.duration_s, self.prior_kw, self.tau_s, self.safety, UNMET_PENALTY,
+        return ScalarTwin("ecms-budget", (self.duration_s, self.prior_kw, self.tau_s, self.safety, self.unmet_penalty,
                                           p.supervisor.soc_ref, float(p.battery.n_cells), p.battery.cell_capacity_Ah,
                                           self.planned_demand_kJ or 0.0),
                           self.levels_kw, p, source=(self._share, self._factor))

@@ -140,23 +140,54 @@ def test_the_command_line_runs_the_planned_rule(capsys):
     assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller", "ecms-budget:planned", "--json"]) == 0
     bare = json.loads(capsys.readouterr().out)
     assert bare["ecms_planned_demand_kWh"] == pytest.approx(total_kWh, rel=1e-12)
+    assert bare["ecms_planned_source"] == "cycle" and ",planned=cycle:" in bare["controller"]  # hindsight, said so
     assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller",
                  f"ecms-budget:24.4,1.5,planned={total_kWh!r}", "--json"]) == 0
     given = json.loads(capsys.readouterr().out)
     assert given["charged_oec_MJ"] == pytest.approx(bare["charged_oec_MJ"], rel=1e-9)
+    assert given["ecms_planned_source"] == "given" and ",planned=cycle:" not in given["controller"]
     assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller", "ecms-budget", "--json"]) == 0
     causal = json.loads(capsys.readouterr().out)
     assert "ecms_planned_demand_kWh" not in causal and causal["charged_oec_MJ"] != bare["charged_oec_MJ"]
-    for bad in ("ecms-budget:planned=0", "ecms-budget:planned=x", "ecms-budget:24.4,planned"):
+    for bad in ("ecms-budget:planned=0", "ecms-budget:planned=x", "ecms-budget:24.4,planned", "ecms-budget:planned="):
         assert main(["simulate", "--controller", bad]) == 2
         err = capsys.readouterr().err
         assert err.startswith("error: ") and err.count("\n") == 1
 
 
+def test_a_cycle_without_demand_gives_no_plan(tmp_path, capsys):
+    path = tmp_path / "still.csv"
+    path.write_text("time_s,power_demand_kw\n" + "".join(f"{t},0\n" for t in range(100)))
+    assert main(["simulate", "--cycle", str(path), "--controller", "ecms-budget:planned", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "planned=KWH" in err and err.count("\n") == 1
+    assert main(["simulate", "--cycle", str(path), "--controller", "ecms-budget:planned=5", "--json"]) == 0
+
+
+def test_the_unmet_penalty_is_the_decisions_and_both_engines_read_it():
+    """tow3 from 70 %: DP leaves 0.45 kWh unmet where the pack is at its power limit in the last five minutes. The
+    rule delivers it at its default penalty; priced as the metric prices it (a diagnostic), it leaves demand unmet
+    too, on both engines alike."""
+    from ems.metrics import unmet_price_per_kJ
+
+    c = cycles.load("tow3")
+    soc0 = torch.tensor([0.7], dtype=torch.float64)
+    default = BudgetECMSController(c.duration_s)
+    priced = BudgetECMSController(c.duration_s, unmet_penalty=unmet_price_per_kJ(TractorParams()))
+    runs = {k: simulate(c, ctl, soc0, dtype=torch.float64, record_traces=False, engine="scalar").metrics
+            for k, ctl in (("default", default), ("priced", priced))}
+    torch_run = simulate(c, priced, soc0, dtype=torch.float64, record_traces=False, engine="torch").metrics
+    assert float(runs["default"].unmet_demand_kWh[0]) == 0.0 < float(runs["priced"].unmet_demand_kWh[0])
+    assert float(torch_run.charged_oec_MJ[0]) == pytest.approx(float(runs["priced"].charged_oec_MJ[0]), rel=1e-12)
+    with pytest.raises(ValueError, match="unmet-demand penalty"):
+        BudgetECMSController(10.0, unmet_penalty=-1.0)
+
+
 @pytest.mark.parametrize("kwargs", [dict(duration_s=0.0), dict(duration_s=10.0, safety=0.0),
                                     dict(duration_s=10.0, prior_kw=-1.0), dict(duration_s=10.0, tau_s=float("nan")),
                                     dict(duration_s=10.0, planned_demand_kJ=0.0),
-                                    dict(duration_s=10.0, planned_demand_kJ=float("inf"))])
+                                    dict(duration_s=10.0, planned_demand_kJ=float("inf")),
+                                    dict(duration_s=10.0, planned_demand_kJ=5.0, plan_source="guess")])
 def test_impossible_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         BudgetECMSController(**kwargs)

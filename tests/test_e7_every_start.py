@@ -59,6 +59,7 @@ def test_the_must_show_reads_the_held_out_cycles_as_a_set(study):
     assert g["rule_at_dp"] == ["held2@0.7"] and "held2@0.7" in g["held_50_70_not_below_rule"]
     assert g["held_set_below_rule"] and g["must_show_met"] and not g["must_show_met_per_cell"]
     assert g["held_set"]["0.5"]["vs_rule"]["mean_diff"] == pytest.approx(-0.3, abs=0.02)
+    assert g["held_set"]["0.5"]["rule_mean_pct"] == pytest.approx(101.0)
     for n in study.cycles.HELDOUT_CYCLES[:4]:  # four cycles far above the rule outweigh six a little below
         c = cells[study.cell(n, 0.7)]
         c["pct_per_seed"] = (np.asarray(c["pct_per_seed"]) + 2.0).tolist()

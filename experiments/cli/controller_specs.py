@@ -73,9 +73,9 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
 
         form = "ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH]] (or ecms-budget:planned[=KWH])"
         parts = arg.split(",") if arg else []
-        planned_kJ = None
+        planned_kJ, source = None, None
         if parts and parts[-1].partition("=")[0] == "planned":
-            planned_kJ = _planned_kJ(parts.pop().partition("=")[2], cycle, form)
+            planned_kJ, source = _planned_kJ(parts.pop(), cycle, form)
         parts = parts or [params.reward.expected_demand_kw, 1.5]
         full = parts.pop() if len(parts) == 3 and parts[2] in ecms_budget.FULL_PACK else "highest"
         try:
@@ -85,7 +85,8 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         if not (0.0 < prior <= 1e4 and 0.0 < safety <= 100.0):
             raise InputError(f"expected PRIOR_KW in (0, 1e4] and SAFETY in (0, 100], got {arg!r}", field="--controller")
         return ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, prior_kw=prior, safety=safety,
-                                                params=params, full_pack=full, planned_demand_kJ=planned_kJ)
+                                                params=params, full_pack=full, planned_demand_kJ=planned_kJ,
+                                                plan_source=source or "given")
     return parse_rule_controller(spec, params.egu)
 
 
@@ -99,7 +100,9 @@ def equivalence_info(controller) -> dict:
         planned = controller.planned_demand_kJ
         return {"ecms_prior_kw": controller.prior_kw, "ecms_safety": controller.safety,
                 "ecms_full_pack": controller.full_pack,
-                **({"ecms_planned_demand_kWh": planned / 3600.0} if planned is not None else {})}
+                **({"ecms_planned_demand_kWh": planned / 3600.0,
+                    "ecms_planned_source": controller.plan_source}
+                   if planned is not None else {})}
     if isinstance(controller, ecms.AdaptiveECMSController):
         reward = controller.params.reward
         return {"ecms_s0": controller.s0, "ecms_k": controller.k, "ecms_reference": reward.soc_reference,
@@ -109,14 +112,24 @@ def equivalence_info(controller) -> dict:
     return {}
 
 
-def _planned_kJ(value: str, cycle, form: str) -> float:
-    """The planned budget rule's shift demand energy (kJ): ``value`` kWh, or ``cycle``'s own total where empty."""
-    if not value:
-        return float(sum(float(p) for p in cycle.power_demand_kw)) * cycle.dt_s
-    kwh = _float_arg(value, float("nan"), form)
+def _planned_kJ(token: str, cycle, form: str) -> tuple[float, str]:
+    """The planned budget rule's shift demand energy (kJ) and where it came from: ``planned=KWH`` a given plan
+    (``"given"``), bare ``planned`` the cycle's own total, known in hindsight (``"cycle"``)."""
+    _, eq, value = token.partition("=")
+    if not eq:
+        total_kJ = cycle.demand_energy_MJ * 1000.0
+        if not total_kJ > 0.0:
+            raise InputError(f"cycle {cycle.name!r} asks for no demand energy, so it gives the planned budget ECMS no "
+                             "plan; give one as planned=KWH", field="--controller")
+        return total_kJ, "cycle"
+    try:
+        kwh = float(value)
+    except ValueError:
+        raise InputError(f"cannot read {value!r} as the planned demand energy (kWh); expected {form}",
+                         field="--controller") from None
     if not 0.0 < kwh <= 1e5:
         raise InputError(f"the planned demand energy must lie in (0, 1e5] kWh, got {value!r}", field="--controller")
-    return kwh * 3600.0
+    return kwh * 3600.0, "given"
 
 
 def _float_arg(arg: str, default: float, form: str) -> float:
