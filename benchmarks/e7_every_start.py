@@ -21,9 +21,7 @@ differences, :func:`experiments.analysis.stats.against_reference`). DP's converg
 cycles at twice and half the step.
 
     python benchmarks/e7_every_start.py --gamma 0.99 --dp-cache runs/e7es_dp.json --json docs/e7_every_start.json
-
-The must-show's test against the rule is read on the held-out cycles as a set (:func:`goals`); ``--rejudge JSON``
-judges a committed run again without training.
+    python benchmarks/e7_every_start.py --rejudge docs/e7_every_start.json   # the verdicts again, no training
 """
 
 from __future__ import annotations
@@ -213,9 +211,8 @@ def summary(cells: dict) -> dict:
 
 
 def held_set(cells: dict, rule_pct: dict, soc0: float) -> dict:
-    """The learner against the rule on the held-out cycles as a set, from ``soc0``: each seed's mean % of DP over
-    held0..held9 (unweighted) against the rule's mean over the same cells, a one-sample test over the seeds as on
-    one cell. It speaks for these ten cycles, not for unseen ones in general (a test across cycles would)."""
+    """The learner against the rule on the held-out cycles as a set from ``soc0``: each seed's unweighted mean % of
+    DP over held0..held9 against the rule's, a one-sample test over the seeds. It speaks for these ten cycles."""
     names = [cell(n, soc0) for n in cycles.HELDOUT_CYCLES]
     per_seed = np.mean([cells[c]["pct_per_seed"] for c in names], axis=0)
     rule = float(np.mean([rule_pct[c] for c in names]))
@@ -303,8 +300,7 @@ def summary_lines(out: dict) -> list[str]:
     for v in out["configs"].values():
         g = v["goals"]
         sets = "; ".join(f"held-out set from {s}: {h['learner_mean_pct']:.2f} against the rule's "
-                         f"{h['rule_mean_pct']:.2f}, "
-                         f"p {p_of(h['vs_rule']):.2g}" for s, h in g["held_set"].items())
+                         f"{h['rule_mean_pct']:.2f}, p {p_of(h['vs_rule']):.2g}" for s, h in g["held_set"].items())
         lines.append(f"* {v['label']}: must-show {'met' if g['must_show_met'] else 'not met'} ({sets}; over "
                      f"{GOAL_PCT:g} % at 30/50 %: {len(g['over_goal_at_30_50'])} of 28; cell by cell, held 50/70 % "
                      f"not below the rule: {len(g['held_50_70_not_below_rule'])} of 20, {len(g['rule_at_dp'])} of "
@@ -318,20 +314,8 @@ def rejudge(out: dict) -> dict:
     per-seed figures, without training: for verdicts added after the run."""
     for v in out["configs"].values():
         v["summary"], v["goals"] = summary(v["cells"]), goals(v["cells"], out["rules"][RULE])
-    out["rejudged"] = {"by": "benchmarks/e7_every_start.py --rejudge", "commit": _head_commit(),
-                       "must_show_reading": "held-out set"}
+    out["rejudged"] = {"by": "benchmarks/e7_every_start.py --rejudge", "must_show_reading": "held-out set"}
     return out
-
-
-def _head_commit() -> str | None:
-    """The checkout's commit, where there is one (what judged a run again)."""
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def full_page(out: dict) -> str:
