@@ -9,7 +9,9 @@ of each group, and writes every figure to ``--out`` (JSON).
 ``--planned`` adds the planned budget rule (``ecms-budget`` told the shift's whole demand energy in advance, as a
 tow plan would give it: ``planned_demand_kJ``): with the exact total (the cycle's own, so not causal) at each
 safety of ``PLANNED_SAFETY`` and, at the default safety, with the ``lowest`` top factor; and at the default safety
-with the plan off by each factor of ``PLAN_ERRORS``. Cells that every one of these misses are not mended by a
+with the plan off by each factor of ``PLAN_ERRORS``. Then the rule told the plan's demand above the EGU's full power
+too (``planned_peak_kJ``), with either top factor at each reserve of ``PEAK_RESERVES``, and with the plan off by each
+pair of ``PEAK_PLAN_ERRORS``. Cells that every one of these misses are not mended by a
 better estimate of how much demand is left, in so far as these variants span it. One diagnostic row more prices
 unmet demand in the rule's decision as the metric prices it (``unmet_penalty``), which a tractor that must deliver
 its traction cannot do: it shows what DP gains by leaving demand unmet.
@@ -31,7 +33,7 @@ import torch
 import ems.cycles as cycles
 from ems import dp, ecms
 from ems.cycles import Cycle
-from ems.ecms_budget import BudgetECMSController
+from ems.ecms_budget import FULL_PACK, PEAK_RESERVE, BudgetECMSController
 from ems.metrics import unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.simulate import simulate
@@ -41,6 +43,9 @@ SOC0 = (0.3, 0.5, 0.7)
 TARGETS = {0.3: 101.5, 0.5: 101.5, 0.7: 103.0}  # issue 25: within 1.5 % of DP at 30/50 %, 3 % at 70 %
 PLANNED_SAFETY = (1.0, 1.1, 1.25, 1.5, 1.75, 2.0)
 PLAN_ERRORS = (0.8, 0.9, 1.1, 1.2)  # the plan's total over the shift's real demand energy
+PEAK_RESERVES = (0.125, 0.25, 0.375, 0.5, 0.625, 0.75)
+# (total, peak) over the real ones: the plan off in its total, in its peak, or in both
+PEAK_PLAN_ERRORS = ((0.9, 1.0), (1.1, 1.0), (1.0, 0.8), (1.0, 1.2), (0.9, 0.8), (1.1, 1.2))
 
 
 def planned_rules(cycle: Cycle, params: TractorParams) -> dict:
@@ -56,6 +61,14 @@ def planned_rules(cycle: Cycle, params: TractorParams) -> dict:
     out = {f"ecms-budget planned (exact plan), safety {k:g}": rule(total_kJ, safety=k) for k in PLANNED_SAFETY}
     out[f"ecms-budget planned (exact plan), safety {default:g}, lowest"] = rule(total_kJ, full_pack="lowest")
     out.update({f"ecms-budget planned (plan x {f:g}), safety {default:g}": rule(f * total_kJ) for f in PLAN_ERRORS})
+    peak_kJ = cycle.demand_energy_above_MJ(params.egu.max_power_kw) * 1000.0
+    for full in FULL_PACK:
+        for r in PEAK_RESERVES:
+            out[f"ecms-budget planned with peak (exact plan), {full}, reserve {r:g}"] = rule(
+                total_kJ, full_pack=full, planned_peak_kJ=peak_kJ, peak_reserve=r)
+    for f, g in PEAK_PLAN_ERRORS:
+        out[f"ecms-budget planned with peak (plan x {f:g}, peak x {g:g}), lowest, reserve {PEAK_RESERVE:g}"] = rule(
+            f * total_kJ, full_pack="lowest", planned_peak_kJ=g * peak_kJ)
     out["ecms-budget, unmet demand priced as the metric prices it (diagnostic)"] = (
         BudgetECMSController(cycle.duration_s, params=params, unmet_penalty=unmet_price_per_kJ(params)), params)
     return out
@@ -116,10 +129,13 @@ def main(argv=None) -> None:
             marks = ["" if w <= TARGETS[s] else " (over)" for w, s in zip(worst, SOC0)]
             rows.append([label, group, *(f"{w:.2f}{m}" for w, m in zip(worst, marks))])
     print("\n" + md_table(["rule", "cells", *(f"worst from SoC0 {s:g}" for s in SOC0)], rows))
-    print("\ncells over the target (of 42):")
+    print("\ncells over the target (of 42), then per group: cells over, mean % of DP over the group's cells:")
     for label, by_cycle in pct.items():
         over = misses(by_cycle)
-        print(f"  {label}: {len(over)}" + (f" ({', '.join(over)})" if over else ""))
+        groups = "; ".join(f"{g} {sum(c.split('@')[0] in m for c in over)} over, mean "
+                           f"{sum(sum(by_cycle[n]) for n in m) / (3 * len(m)):.3f}"
+                           for g, m in (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES)))
+        print(f"  {label}: {len(over)}" + (f" ({', '.join(over)})" if over else "") + f" [{groups}]")
     print("\nper cell (% of DP from SoC0 30/50/70 %):")
     for label, by_cycle in pct.items():
         print(f"  {label}: " + ", ".join(f"{n} " + "/".join(f"{x:.1f}" for x in v) for n, v in by_cycle.items()))

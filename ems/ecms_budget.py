@@ -16,7 +16,12 @@ whole DC-link demand energy, as a tow plan (the aircraft, their masses and route
 that total less the demand asked for so far (unmet demand included) over the rest of the shift (at least one step
 at the prior rate, where the plan fell short), in place of ``d_hat`` times the time left. It still knows nothing
 of when that demand comes. ``plan_source`` says where the total came from (``"cycle"``: the cycle's own, known in
-hindsight, so the rule is not causal). ``safety`` (> 1) scales ``r`` up: ending
+hindsight, so the rule is not causal).
+
+With ``planned_peak_kJ`` as well (the plan's demand energy above the EGU's full power: what the pack must supply
+whatever the factor) the rule holds ``peak_reserve`` of what of it is still to come out of the usable energy it
+shares out, so that a shift whose heavy tows exceed the EGU keeps the pack for them [decision: the reserve 0.375
+and the ``lowest`` top factor were chosen on tow1..tow4 alone, docs/causal_rule.md]. ``safety`` (> 1) scales ``r`` up: ending
 with energy left in the pack wastes the fuel burnt to save it, while reaching SoC_ref early costs only the
 guard's round trip through the pack, so the rule errs towards using the pack [decision; the values were chosen
 on tow1..tow4 and ten generated cycles from SoC0 30/50/70 %, see docs/causal_rule.md].
@@ -49,6 +54,7 @@ FULL_PACK = ("highest", "lowest")
 # where the planned rule's total came from: a plan given to it, or the cycle's own demand energy (hindsight: the
 # rule is then not causal, and its name says so)
 PLAN_SOURCES = ("given", "cycle")
+PEAK_RESERVE = 0.375  # [decision] the share of the planned demand above the EGU's power held back (module docstring)
 
 
 class BudgetECMSController(ECMSController):
@@ -57,7 +63,8 @@ class BudgetECMSController(ECMSController):
     def __init__(self, duration_s: float, *, prior_kw: float | None = None, tau_s: float = DEMAND_PRIOR_S,
                  safety: float = 1.5, calibration: Cycle | str | None = None, params: TractorParams = TractorParams(),
                  n_levels: int = 11, full_pack: str = "highest", planned_demand_kJ: float | None = None,
-                 plan_source: str = "given", unmet_penalty: float = UNMET_PENALTY):
+                 plan_source: str = "given", unmet_penalty: float = UNMET_PENALTY,
+                 planned_peak_kJ: float | None = None, peak_reserve: float = PEAK_RESERVE):
         if not duration_s > 0:
             raise ValueError(f"the budget ECMS needs the shift's duration (s) > 0, got {duration_s!r}")
         if not (tau_s > 0 and safety > 0):
@@ -72,8 +79,13 @@ class BudgetECMSController(ECMSController):
                              f"{planned_demand_kJ!r}")
         if plan_source not in PLAN_SOURCES:
             raise ValueError(f"plan_source must be one of {PLAN_SOURCES}, got {plan_source!r}")
+        if planned_peak_kJ is not None and (planned_demand_kJ is None or not 0.0 <= planned_peak_kJ < float("inf")
+                                            or not 0.0 <= peak_reserve <= 10.0):
+            raise ValueError(f"the peak reserve needs a planned demand energy, a planned peak energy >= 0 kJ and a "
+                             f"reserve in [0, 10], got {planned_demand_kJ!r}, {planned_peak_kJ!r}, {peak_reserve!r}")
         plan = "" if planned_demand_kJ is None else (
-            f",planned={'cycle:' if plan_source == 'cycle' else ''}{planned_demand_kJ / 3600.0:.4g}kWh")
+            f",planned={'cycle:' if plan_source == 'cycle' else ''}{planned_demand_kJ / 3600.0:.4g}kWh"
+            + ("" if planned_peak_kJ is None else f":{planned_peak_kJ / 3600.0:.4g}kWh,reserve={peak_reserve:g}"))
         super().__init__(params.reward.equivalence_s0, params=params, n_levels=n_levels,
                          unmet_penalty=unmet_penalty,
                          name=f"ecms-budget:prior={prior:g},safety={safety:g}"
@@ -83,6 +95,8 @@ class BudgetECMSController(ECMSController):
         self.full_pack = full_pack
         self.planned_demand_kJ = None if planned_demand_kJ is None else float(planned_demand_kJ)
         self.plan_source = plan_source
+        self.planned_peak_kJ = None if planned_peak_kJ is None else float(planned_peak_kJ)
+        self.peak_reserve = float(peak_reserve)
         share, factor = calibration_table(default_calibration(params) if calibration is None else calibration,
                                           params, n_levels)
         if full_pack == "lowest":  # the pack's whole share at the calibration grid's lowest factor (FULL_PACK)
@@ -93,12 +107,17 @@ class BudgetECMSController(ECMSController):
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
         super().reset(batch_size, device, dtype)
         self._demand_kJ = torch.zeros(batch_size, device=device, dtype=dtype)
+        self._peak_kJ = torch.zeros(batch_size, device=device, dtype=dtype)
 
     def __call__(self, obs: ControlInput) -> Tensor:
         dt = self.params.vehicle.dt_s
-        share = self.safety * usable_energy_kJ(obs.soc, self._pt) / self.expected_left_kJ(obs)
+        usable = usable_energy_kJ(obs.soc, self._pt)
+        if self.planned_peak_kJ is not None:
+            usable = usable - self.peak_reserve * (self.planned_peak_kJ - self._peak_kJ).clamp(min=0.0)
+        share = self.safety * usable / self.expected_left_kJ(obs)
         self.equivalence = _interp_desc(share, self._share.to(share), self._factor.to(share))
         self._demand_kJ = self._demand_kJ + obs.power_demand_kw * dt
+        self._peak_kJ = self._peak_kJ + (obs.power_demand_kw - self.params.egu.max_power_kw).clamp(min=0.0) * dt
         return super().__call__(obs)
 
     def expected_left_kJ(self, obs: ControlInput) -> Tensor:
@@ -123,7 +142,9 @@ class BudgetECMSController(ECMSController):
         p = self.params
         return ScalarTwin("ecms-budget", (self.duration_s, self.prior_kw, self.tau_s, self.safety, self.unmet_penalty,
                                           p.supervisor.soc_ref, float(p.battery.n_cells), p.battery.cell_capacity_Ah,
-                                          self.planned_demand_kJ or 0.0),
+                                          self.planned_demand_kJ or 0.0,
+                                          -1.0 if self.planned_peak_kJ is None else self.planned_peak_kJ,
+                                          self.peak_reserve, p.egu.max_power_kw),
                           self.levels_kw, p, source=(self._share, self._factor))
 
 

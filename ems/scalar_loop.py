@@ -25,11 +25,12 @@ def lookahead_choice(soc, d, row, levels, ocv_pts, res_pts, cell, c, tab):
     raise NotImplementedError("the DP replay runs compiled (ems.scalar_kernel)")
 
 
-def _budget_factor(q, table, soc, t_s, dt, demand_kJ, ocv_pts, res_pts, cell, c, tab):
-    """The budget ECMS's factor at ``soc`` and time ``t_s`` (s), ``demand_kJ`` driven so far: twin of
-    :meth:`ems.ecms_budget.BudgetECMSController.__call__` (``q``: duration, prior, tau, safety, penalty, SoC_ref, cells,
-    cell Ah, planned demand in kJ or 0 for none) with :func:`ems.ecms_budget.usable_energy_kJ` and its table's
-    interpolation, operation for operation."""
+def _budget_factor(q, table, soc, t_s, dt, demand_kJ, peak_kJ, ocv_pts, res_pts, cell, c, tab):
+    """The budget ECMS's factor at ``soc`` and time ``t_s`` (s), ``demand_kJ`` asked so far and ``peak_kJ`` of it above
+    the EGU's full power: twin of :meth:`ems.ecms_budget.BudgetECMSController.__call__` (``q``: duration, prior, tau,
+    safety, penalty, SoC_ref, cells, cell Ah, planned demand in kJ or 0 for none, planned demand above the EGU's
+    power in kJ or -1 for none, peak reserve, the EGU's full power) with :func:`ems.ecms_budget.usable_energy_kJ` and
+    its table's interpolation, operation for operation."""
     if q[8] > 0.0:  # the planned rule: the plan less the demand so far, at least one step at the prior rate
         left = max(q[8] - demand_kJ, q[1] * dt)
     else:
@@ -38,6 +39,8 @@ def _budget_factor(q, table, soc, t_s, dt, demand_kJ, ocv_pts, res_pts, cell, c,
     ref = q[5]
     point_tables64((soc + ref) / 2, ocv_pts, res_pts, cell, c, tab)
     usable = (soc - ref) * q[6] * q[7] * 3.6 * tab[1]
+    if q[9] >= 0.0:  # the pack's reserve for the planned demand above the EGU's power still to come
+        usable = usable - q[10] * max(q[9] - peak_kJ, 0.0)
     share = q[3] * usable / left
     xs, ys = table[0], table[1]
     n = len(xs)
@@ -70,6 +73,7 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_mode, soc0, ocv_
         soc = soc0[b]
         on = False
         demand_kJ = 0.0  # the budget ECMS's demand so far
+        peak_kJ = 0.0  # and its part above the EGU's full power
         row = sums[b]
         for t in range(n_steps):
             d = demand[t]
@@ -96,9 +100,10 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_mode, soc0, ocv_
                 if kind == 3:
                     s, penalty = q[0], q[1]
                 elif kind == 6:  # budget: the factor at which the pack's share of the demand left is the usable one
-                    s, penalty = _budget_factor(q, history, soc, t * dt, dt, demand_kJ, ocv_pts, res_pts, cell, c,
-                                                scratch), q[4]
+                    s, penalty = _budget_factor(q, history, soc, t * dt, dt, demand_kJ, peak_kJ, ocv_pts, res_pts,
+                                                cell, c, scratch), q[4]
                     demand_kJ += d * dt
+                    peak_kJ += max(d - q[11], 0.0) * dt
                 else:
                     if ref_mode == 1.0:
                         ref = target

@@ -124,7 +124,7 @@ def test_the_planned_rule_expects_the_plan_less_the_demand_so_far():
     # the plan changes the decisions (the twin reads it: tests/test_simulate_scalar.py holds the engines equal)
     planned = BudgetECMSController(float(n), planned_demand_kJ=total_kJ)
     causal = BudgetECMSController(float(n))
-    assert planned.scalar_twin().params[-1] == total_kJ and causal.scalar_twin().params[-1] == 0.0
+    assert planned.scalar_twin().params[8] == total_kJ and causal.scalar_twin().params[8:10] == (0.0, -1.0)
     runs = [simulate(c, ctl, SOC0, dtype=torch.float64, record_traces=False).metrics.charged_oec_MJ
             for ctl in (planned, causal)]
     assert not torch.equal(runs[0], runs[1])
@@ -134,6 +134,30 @@ def test_the_planned_rule_expects_the_plan_less_the_demand_so_far():
     assert bool(torch.isfinite(m.charged_oec_MJ).all())
 
 
+def test_the_peak_reserve_holds_back_the_planned_demand_above_the_egu():
+    """``planned_peak_kJ``: the usable energy the rule shares out is less ``peak_reserve`` of the plan's demand above
+    the EGU's full power still to come; with a reserve of 0 it is the plain planned rule, decision for decision."""
+    c = cycles.load("tow4")
+    total_kJ = c.demand_energy_MJ * 1000.0
+    peak_kJ = c.demand_energy_above_MJ(86.2) * 1000.0
+    assert peak_kJ == pytest.approx(float(np.maximum(c.power_demand_kw - 86.2, 0.0).sum()), rel=1e-12) and peak_kJ > 0
+
+    def run(**kwargs):
+        ctl = BudgetECMSController(c.duration_s, planned_demand_kJ=total_kJ, **kwargs)
+        return simulate(c, ctl, SOC0, dtype=torch.float64).traces["egu_command_kw"]
+
+    plain_plan = run()
+    assert torch.equal(run(planned_peak_kJ=peak_kJ, peak_reserve=0.0), plain_plan)
+    held = run(planned_peak_kJ=peak_kJ)  # the default reserve, 0.375
+    assert float(held.sum()) > float(plain_plan.sum())  # less energy to share out: the EGU runs more
+    twin = BudgetECMSController(c.duration_s, planned_demand_kJ=total_kJ, planned_peak_kJ=peak_kJ).scalar_twin()
+    assert twin.params[-3:] == (peak_kJ, 0.375, 86.2)
+    for bad in (dict(planned_peak_kJ=1.0), dict(planned_demand_kJ=10.0, planned_peak_kJ=-1.0),
+                dict(planned_demand_kJ=10.0, planned_peak_kJ=1.0, peak_reserve=11.0)):
+        with pytest.raises(ValueError, match="peak reserve"):
+            BudgetECMSController(10.0, **bad)
+
+
 def test_the_command_line_runs_the_planned_rule(capsys):
     c = cycles.load("tow3")
     total_kWh = float(np.sum(c.power_demand_kw)) * c.dt_s / 3600.0
@@ -141,15 +165,19 @@ def test_the_command_line_runs_the_planned_rule(capsys):
     bare = json.loads(capsys.readouterr().out)
     assert bare["ecms_planned_demand_kWh"] == pytest.approx(total_kWh, rel=1e-12)
     assert bare["ecms_planned_source"] == "cycle" and ",planned=cycle:" in bare["controller"]  # hindsight, said so
+    assert bare["ecms_planned_peak_kWh"] == pytest.approx(c.demand_energy_above_MJ(86.2) / 3.6, rel=1e-12)
+    assert bare["ecms_peak_reserve"] == 0.375
+    peak_kWh = bare["ecms_planned_peak_kWh"]
     assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller",
-                 f"ecms-budget:24.4,1.5,planned={total_kWh!r}", "--json"]) == 0
+                 f"ecms-budget:24.4,1.5,planned={total_kWh!r}:{peak_kWh!r}", "--json"]) == 0
     given = json.loads(capsys.readouterr().out)
     assert given["charged_oec_MJ"] == pytest.approx(bare["charged_oec_MJ"], rel=1e-9)
     assert given["ecms_planned_source"] == "given" and ",planned=cycle:" not in given["controller"]
     assert main(["simulate", "--cycle", "tow3", "--soc0", "0.5", "--controller", "ecms-budget", "--json"]) == 0
     causal = json.loads(capsys.readouterr().out)
     assert "ecms_planned_demand_kWh" not in causal and causal["charged_oec_MJ"] != bare["charged_oec_MJ"]
-    for bad in ("ecms-budget:planned=0", "ecms-budget:planned=x", "ecms-budget:24.4,planned", "ecms-budget:planned="):
+    for bad in ("ecms-budget:planned=0", "ecms-budget:planned=x", "ecms-budget:24.4,planned", "ecms-budget:planned=",
+                "ecms-budget:planned=30:", "ecms-budget:planned=30:40", "ecms-budget:planned=30:-1"):
         assert main(["simulate", "--controller", bad]) == 2
         err = capsys.readouterr().err
         assert err.startswith("error: ") and err.count("\n") == 1

@@ -49,7 +49,8 @@ def assert_same_run(fast, ref):
                                         ("thermostat", "tow4"), ("follower", "tow2"), ("constant:40", "tow3"),
                                         ("ecms-fixed:2.5", "tow4"), ("ecms-adaptive", "tow1"),
                                         ("ecms-adaptive", "tow3"), ("ecms-budget", "tow2"),
-                                        ("ecms-budget:planned", "tow3"), ("ecms-budget:24.4,1.5,planned=20", "tow4")])
+                                        ("ecms-budget:planned", "tow3"), ("ecms-budget:24.4,1.5,planned=20", "tow4"),
+                                        ("ecms-budget:24.4,1.5,lowest,planned", "tow4")])
 def test_the_scalar_engine_equals_the_torch_engine(spec, cycle):
     c = cycles.load(cycle)
     ctl = resolve_controller(spec, c, SOCS)
@@ -107,7 +108,7 @@ def test_a_non_finite_command_is_reported_as_the_torch_path_reports_it(demand_cy
 
 
 @pytest.mark.parametrize("spec", ["thermostat", "follower", "constant:40", "ecms-fixed:2.5", "ecms-adaptive",
-                                  "ecms-budget", "ecms-budget:planned=20"])
+                                  "ecms-budget", "ecms-budget:planned=20", "ecms-budget:planned=30:4"])
 def test_the_interpreted_loop_equals_the_compiled_one(spec):
     c = cycles.load("tow4")
     pt = Powertrain(dtype=torch.float64)

@@ -67,6 +67,11 @@ class Cycle:
         """DC-link traction energy the cycle asks for (MJ)."""
         return float(self.power_demand_kw.sum() * self.dt_s / 1000.0)
 
+    def demand_energy_above_MJ(self, power_kw: float) -> float:
+        """The part of :attr:`demand_energy_MJ` above ``power_kw`` at each step (MJ): with the EGU's full power, what
+        the pack must supply whatever the controller does."""
+        return float(np.maximum(self.power_demand_kw - power_kw, 0.0).sum() * self.dt_s / 1000.0)
+
     @property
     def distance_km(self) -> float:
         return float(self.speed_mps.sum() * self.dt_s / 1000.0) if self.speed_mps is not None else float("nan")

@@ -20,10 +20,11 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     ``dp[:GRID_STEP]`` (solved for ``cycle``), ``ecms[:TARGET_SOC]`` (its factor tuned for ``cycle`` and each
     ``soc0``), ``ecms-fixed:S`` (a given factor), ``ecms-adaptive[:S0,K[,budget[=SHARE]]]`` (SoC feedback on the
     vehicle's time-linear SoC target, or with ``budget`` on the budget reference, no hindsight) and
-    ``ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH]]`` (the pack's share of the shift left, no hindsight:
+    ``ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH[:PEAK_KWH]]]`` (the pack's share of the shift left, no hindsight:
     it knows the shift's duration, here ``cycle``'s, and a prior demand rate; ``lowest``:
     :data:`ems.ecms_budget.FULL_PACK`; ``planned``, also alone as ``ecms-budget:planned``: it is also told the
-    shift's demand energy, ``KWH`` or, bare, ``cycle``'s own total, as a tow plan would give it).
+    shift's demand energy ``KWH`` and, with ``PEAK_KWH``, its part above the EGU's full power, as a tow plan would
+    give them; bare, ``cycle``'s own two totals, known in hindsight).
     """
     name, _, arg = spec.partition(":")
     if name == "policy":
@@ -71,11 +72,11 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
     if name == "ecms-budget":
         from ems import ecms_budget
 
-        form = "ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH]] (or ecms-budget:planned[=KWH])"
+        form = "ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH[:PEAK_KWH]]] (or ecms-budget:planned[=...])"
         parts = arg.split(",") if arg else []
-        planned_kJ, source = None, None
+        planned_kJ, peak_kJ, source = None, None, None
         if parts and parts[-1].partition("=")[0] == "planned":
-            planned_kJ, source = _planned_kJ(parts.pop(), cycle, form)
+            planned_kJ, peak_kJ, source = _planned_kJ(parts.pop(), cycle, params.egu.max_power_kw, form)
         parts = parts or [params.reward.expected_demand_kw, 1.5]
         full = parts.pop() if len(parts) == 3 and parts[2] in ecms_budget.FULL_PACK else "highest"
         try:
@@ -86,7 +87,7 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
             raise InputError(f"expected PRIOR_KW in (0, 1e4] and SAFETY in (0, 100], got {arg!r}", field="--controller")
         return ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, prior_kw=prior, safety=safety,
                                                 params=params, full_pack=full, planned_demand_kJ=planned_kJ,
-                                                plan_source=source or "given")
+                                                plan_source=source or "given", planned_peak_kJ=peak_kJ)
     return parse_rule_controller(spec, params.egu)
 
 
@@ -102,7 +103,10 @@ def equivalence_info(controller) -> dict:
                 "ecms_full_pack": controller.full_pack,
                 **({"ecms_planned_demand_kWh": planned / 3600.0,
                     "ecms_planned_source": controller.plan_source}
-                   if planned is not None else {})}
+                   if planned is not None else {}),
+                **({"ecms_planned_peak_kWh": controller.planned_peak_kJ / 3600.0,
+                    "ecms_peak_reserve": controller.peak_reserve}
+                   if controller.planned_peak_kJ is not None else {})}
     if isinstance(controller, ecms.AdaptiveECMSController):
         reward = controller.params.reward
         return {"ecms_s0": controller.s0, "ecms_k": controller.k, "ecms_reference": reward.soc_reference,
@@ -112,24 +116,27 @@ def equivalence_info(controller) -> dict:
     return {}
 
 
-def _planned_kJ(token: str, cycle, form: str) -> tuple[float, str]:
-    """The planned budget rule's shift demand energy (kJ) and where it came from: ``planned=KWH`` a given plan
-    (``"given"``), bare ``planned`` the cycle's own total, known in hindsight (``"cycle"``)."""
+def _planned_kJ(token: str, cycle, egu_kw: float, form: str) -> tuple[float, float | None, str]:
+    """The planned budget rule's shift demand energy (kJ), its part above the EGU's full power (kJ, None: not
+    planned) and where they came from: ``planned=KWH[:PEAK_KWH]`` a given plan (``"given"``), bare ``planned`` the
+    cycle's own two totals, known in hindsight (``"cycle"``)."""
     _, eq, value = token.partition("=")
     if not eq:
         total_kJ = cycle.demand_energy_MJ * 1000.0
         if not total_kJ > 0.0:
             raise InputError(f"cycle {cycle.name!r} asks for no demand energy, so it gives the planned budget ECMS no "
                              "plan; give one as planned=KWH", field="--controller")
-        return total_kJ, "cycle"
+        return total_kJ, cycle.demand_energy_above_MJ(egu_kw) * 1000.0, "cycle"
+    total, colon, peak = value.partition(":")
     try:
-        kwh = float(value)
+        kwh, peak_kwh = float(total), (float(peak) if colon else None)
     except ValueError:
-        raise InputError(f"cannot read {value!r} as the planned demand energy (kWh); expected {form}",
-                         field="--controller") from None
-    if not 0.0 < kwh <= 1e5:
-        raise InputError(f"the planned demand energy must lie in (0, 1e5] kWh, got {value!r}", field="--controller")
-    return kwh * 3600.0, "given"
+        raise InputError(f"cannot read {value!r} as the planned demand energy (kWh[:kWh above the EGU's power]); "
+                         f"expected {form}", field="--controller") from None
+    if not 0.0 < kwh <= 1e5 or (peak_kwh is not None and not 0.0 <= peak_kwh <= kwh):
+        raise InputError(f"the planned demand energy must lie in (0, 1e5] kWh and its part above the EGU's power in "
+                         f"[0, that], got {value!r}", field="--controller")
+    return kwh * 3600.0, None if peak_kwh is None else peak_kwh * 3600.0, "given"
 
 
 def _float_arg(arg: str, default: float, form: str) -> float:

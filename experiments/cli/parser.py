@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="thermostat",
                    help="thermostat[:LOW,HIGH[,KW]] | follower[:LOW,HIGH] | constant:KW | dp[:GRID_STEP] | "
                         "ecms[:TARGET_SOC] | ecms-fixed:S | ecms-adaptive[:S0,K[,budget[=SHARE]]] | "
-                        "ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH]] | policy:PATH[@RUN]")
+                        "ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH[:PEAK_KWH]]] | policy:PATH[@RUN]")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", type=Path, help="save power-flow and SoC traces to this PNG")
     p.add_argument("--trace", type=Path, help="write every step (time, demand, SoC, EGU and battery power and "
