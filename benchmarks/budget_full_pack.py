@@ -1,7 +1,9 @@
 """``ecms-budget`` with its two ``full_pack`` settings (``ems.ecms_budget.FULL_PACK``), side by side on the tractor's
 42 cells (tow1..tow4 and held0..held9 from SoC0 30/50/70 %, DP at 5e-5) and the car's E8 cells (its training
 cycles and the held-out ones from SoC0 80/50 %, DP at E8's step): charged OEC in % of DP, the worst and mean cell
-of each group. DP's charged replays are cached in ``--dp-cache``.
+of each group. DP's charged replays are cached in ``--dp-cache``. ``--planned`` adds, for each setting, the planned
+rule told both of the cycle's totals (its demand energy and the part above the EGU's full power: hindsight, not
+causal; ``docs/causal_rule.md``).
 
     python benchmarks/budget_full_pack.py      # about 3 minutes on 2 cores the first time (the DP solves)
 """
@@ -36,24 +38,31 @@ def dp_charged(cache: Path, key: str, cycle, params, step: float, socs) -> list[
     return known[key]
 
 
-def percent(vehicle: str, names, socs, step: float, cache: Path) -> dict:
-    """``{full_pack: {cycle: [% of DP per SoC0]}}``."""
+def percent(vehicle: str, names, socs, step: float, cache: Path, planned: bool = False) -> dict:
+    """``{setting: {cycle: [% of DP per SoC0]}}``, a setting a ``full_pack`` (``+ planned``: told both totals)."""
     params, _ = ems.vehicles.load(vehicle)
-    out = {full: {} for full in FULL_PACK}
+    settings = [(full, False) for full in FULL_PACK] + ([(full, True) for full in FULL_PACK] if planned else [])
+    out = {f"{full}{' + planned' if plan else ''}": {} for full, plan in settings}
     for name in names:
         cycle = cycles.load(name, vehicle=params)
         best = dp_charged(cache, f"{vehicle}/{name}/{step:g}", cycle, params, step, socs)
-        for full in FULL_PACK:
-            ctl = BudgetECMSController(len(cycle) * params.vehicle.dt_s, params=params, full_pack=full)
+        plan = dict(planned_demand_kJ=cycle.demand_energy_MJ * 1000.0, plan_source="cycle",
+                    planned_peak_kJ=cycle.demand_energy_above_MJ(params.egu.max_power_kw) * 1000.0)
+        for full, told in settings:
+            ctl = BudgetECMSController(len(cycle) * params.vehicle.dt_s, params=params, full_pack=full,
+                                       **(plan if told else {}))
             m = simulate(cycle, ctl, torch.tensor(socs, dtype=torch.float64), params=params, dtype=torch.float64,
                          record_traces=False).metrics
-            out[full][name] = [100.0 * float(m.charged_oec_MJ[i]) / best[i] for i in range(len(socs))]
+            out[f"{full}{' + planned' if told else ''}"][name] = [100.0 * float(m.charged_oec_MJ[i]) / best[i]
+                                                                  for i in range(len(socs))]
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dp-cache", type=Path, default=Path("runs/budget_full_pack_dp.json"))
+    parser.add_argument("--planned", action="store_true", help="also the planned rule told both of each cycle's "
+                                                                   "totals (not causal)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     groups = (("tractor", "tow1..tow4", cycles.BUILTIN_CYCLES, TRACTOR_SOCS, TRACTOR_STEP),
@@ -63,7 +72,7 @@ def main() -> None:
     results = {}
     print("| vehicle | cells | full_pack | worst per SoC0 | mean per SoC0 |\n|---|---|---|---|---|")
     for vehicle, label, names, socs, step in groups:
-        pct = percent(vehicle, names, socs, step, args.dp_cache)
+        pct = percent(vehicle, names, socs, step, args.dp_cache, args.planned)
         results[f"{vehicle} {label}"] = pct
         for full, by_cycle in pct.items():
             worst = [max(v[i] for v in by_cycle.values()) for i in range(len(socs))]
