@@ -9,7 +9,10 @@ stays off; near SoC_ref ``s`` rises to the charge-sustaining factor.
 
 What it assumes known, and nothing else about the future: the shift's duration (``duration_s``) and a prior
 demand rate (``prior_kw``, the vehicle's typical DC-link demand), blended with the mean demand seen so far,
-``d_hat = (prior_kw * tau_s + sum of demand so far) / (tau_s + t)``.
+``d_hat = (prior_kw * tau_s + sum of demand so far) / (tau_s + t)``. ``safety`` (> 1) scales ``r`` up: ending with
+energy left in the pack wastes the fuel burnt to save it, while reaching SoC_ref early costs only the guard's round
+trip through the pack, so the rule errs towards using the pack [decision; the values were chosen on tow1..tow4 and
+ten generated cycles from SoC0 30/50/70 %, see docs/causal_rule.md].
 
 With ``planned_demand_kJ`` (the *planned* budget rule) it is told one number more about the future: the shift's
 whole DC-link demand energy, as a tow plan (the aircraft, their masses and routes) would give it. It then expects
@@ -21,10 +24,8 @@ hindsight, so the rule is not causal).
 With ``planned_peak_kJ`` as well (the plan's demand energy above the EGU's full power: what the pack must supply
 whatever the factor) the rule holds ``peak_reserve`` of what of it is still to come out of the usable energy it
 shares out, so that a shift whose heavy tows exceed the EGU keeps the pack for them [decision: the reserve 0.375
-and the ``lowest`` top factor were chosen on tow1..tow4 alone, docs/causal_rule.md]. ``safety`` (> 1) scales ``r`` up: ending
-with energy left in the pack wastes the fuel burnt to save it, while reaching SoC_ref early costs only the
-guard's round trip through the pack, so the rule errs towards using the pack [decision; the values were chosen
-on tow1..tow4 and ten generated cycles from SoC0 30/50/70 %, see docs/causal_rule.md].
+and the ``lowest`` top factor, which ``full_pack="lowest"`` selects, were chosen on tow1..tow4 alone,
+docs/causal_rule.md].
 """
 
 from __future__ import annotations
