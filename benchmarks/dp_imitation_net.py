@@ -6,7 +6,9 @@ bootstrap of the rolled-out cycles, to every action's capped regret at each visi
 the table: the SoC and the budget ECMS's expected demand rate ``d_hat``, which tells a heavy shift from a light one.
 Round 0 rolls out the budget ECMS; each DAgger round the first ``ROLLOUT_MEMBERS`` members. Every member is then
 frozen and judged as one seed against DP (``--dp-cache``: the judged cells' figures of
-``benchmarks/e7_every_start.py``) and against ``ecms-budget``, cell by cell and on the held-out cycles as a set.
+``benchmarks/e7_every_start.py``) and against ``ecms-budget``, cell by cell and on the held-out cycles as a set;
+then again with the rule's level wherever the rule expects the pack to cover the rest of the shift
+(:class:`NetController` ``fallback``), from the same fit.
 
     python benchmarks/dp_imitation_net.py --generated 15 --rounds 2 --dp-cache runs/e7es_dp.json \
         --out runs/dp_imitation_net.json                                 # about 20 minutes on 2 cores
@@ -25,7 +27,7 @@ import torch
 import ems.cycles as cycles
 from dp_imitation import SOC0, TAU_S, TRAIN_STARTS, budget_ratio, samples, training_cycles
 from ems import dp
-from ems.ecms_budget import BudgetECMSController
+from ems.ecms_budget import BudgetECMSController, usable_energy_kJ
 from ems.params import TractorParams
 from ems.physics import Powertrain
 from ems.simulate import simulate
@@ -101,21 +103,26 @@ def fit_net(data: list[tuple[np.ndarray, ...]], members: int, steps: int, net: N
 
 class NetController:
     """The fitted members as one controller over a batch of ``members x starts`` vehicles, member-major: vehicle
-    ``i`` acts by member ``i // starts`` (the least predicted regret)."""
+    ``i`` acts by member ``i // starts`` (the least predicted regret). ``fallback``: where the budget ECMS's share
+    reaches its table's top (it expects the pack to cover the rest of the shift, states rare in the rollouts), the
+    vehicle takes the rule's level instead."""
 
     def __init__(self, net: NetEnsemble, duration_s: float, params: TractorParams, members: int | None = None,
-                 n_levels: int = 11):
+                 n_levels: int = 11, fallback: bool = False):
         self.net, self.duration_s, self.params = net, float(duration_s), params
         self.members = members or net.weights[0].shape[0]
         self.prior_kw = params.reward.expected_demand_kw
         self.levels_kw = torch.linspace(0.0, params.egu.max_power_kw, n_levels, dtype=torch.float64)
-        self.name = "dp-imitation network"
+        self.rule = BudgetECMSController(duration_s, params=params, n_levels=n_levels) if fallback else None
+        self.name = "dp-imitation network" + (", the rule where the pack covers the rest" if fallback else "")
 
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
         if batch_size % self.members:
             raise ValueError(f"{batch_size} vehicles for {self.members} members")
         self._pt = Powertrain(self.params, device=device, dtype=dtype)
         self._demand_kJ = torch.zeros(batch_size, device=device, dtype=dtype)
+        if self.rule is not None:
+            self.rule.reset(batch_size, device, dtype)
 
     @torch.no_grad()
     def __call__(self, obs) -> torch.Tensor:
@@ -130,7 +137,13 @@ class NetController:
         if self.members < full:  # the first members only
             x = torch.cat((x, x[:1].expand(full - self.members, -1, -1)))
         pick = self.net(x)[: self.members].argmin(-1).reshape(-1)
-        return self.levels_kw[pick].to(obs.soc)
+        action = self.levels_kw[pick].to(obs.soc)
+        if self.rule is None:
+            return action
+        r = self.rule
+        share = r.safety * usable_energy_kJ(obs.soc, r._pt) / r.expected_left_kJ(obs)  # before its sums move
+        covered = share >= float(r._share[-1])
+        return torch.where(covered, r(obs), action)
 
 
 def run(args, params: TractorParams, train: list, t0: float) -> None:
@@ -152,33 +165,38 @@ def run(args, params: TractorParams, train: list, t0: float) -> None:
     cache = json.loads(args.dp_cache.read_text()) if args.dp_cache else None
     soc = torch.tensor(SOC0, dtype=torch.float64).repeat(args.seeds)  # member-major
     out = {"dp_step": cache["step_used"] if cache else args.dp_step, "generated": args.generated,
-           "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps, "soc0": SOC0, "cells": {}, "rule": {}}
+           "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps, "soc0": SOC0, "rule": {}}
     for name in args.eval or cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES:
         c = cycles.load(name)
         best = (cache["charged_MJ"][name] if cache else
                 [float(x) for x in dp.solve(c, soc_step=args.dp_step).replay(list(SOC0))["charged_oec_MJ"]])
         rule = simulate(c, BudgetECMSController(c.duration_s, params=params), soc[:3], params=params,
                         dtype=torch.float64, record_traces=False).metrics.charged_oec_MJ
-        got = simulate(c, NetController(net, c.duration_s, params), soc, params=params, dtype=torch.float64,
-                       record_traces=False).metrics.charged_oec_MJ.reshape(args.seeds, len(SOC0))
         for i, s0 in enumerate(SOC0):
-            key = f"{name}@{s0:g}"
-            out["rule"][key] = 100.0 * float(rule[i]) / best[i]
-            pct = (100.0 * got[:, i] / best[i]).numpy()
-            out["cells"][key] = {"pct_of_dp": summarize(pct).to_dict(), "pct_per_seed": pct.tolist(),
-                                 "vs_rule": against_reference(pct, out["rule"][key]).to_dict()}
+            out["rule"][f"{name}@{s0:g}"] = 100.0 * float(rule[i]) / best[i]
+        for key, fallback in (("cells", False), ("cells_fallback", True)):
+            got = simulate(c, NetController(net, c.duration_s, params, fallback=fallback), soc, params=params,
+                           dtype=torch.float64, record_traces=False).metrics.charged_oec_MJ.reshape(args.seeds, -1)
+            for i, s0 in enumerate(SOC0):
+                cell = f"{name}@{s0:g}"
+                pct = (100.0 * got[:, i] / best[i]).numpy()
+                out.setdefault(key, {})[cell] = {"pct_of_dp": summarize(pct).to_dict(), "pct_per_seed": pct.tolist(),
+                                                 "vs_rule": against_reference(pct, out["rule"][cell]).to_dict()}
         print(f"judged {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    print_net_summary(out)
+    for key, label in (("cells", "the network"), ("cells_fallback", "the network, the rule where the pack covers "
+                                                                      "the rest")):
+        print(f"\n{label}:")
+        print_net_summary(out[key], out["rule"])
     print(f"\nwall {time.perf_counter() - t0:.0f} s")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=1))
+        torch.save(net.state_dict(), args.out.with_suffix(".pt"))
 
 
-def print_net_summary(out: dict) -> None:
+def print_net_summary(cells: dict, rule: dict) -> None:
     """Per group and start: the members' mean and worst cell against the rule's; the held-out cycles as a set
     against the rule (each member's mean over held0..held9, a one-sample test); cells over 101 % at 30/50 %."""
-    cells, rule = out["cells"], out["rule"]
     print("\n| cells | SoC0 | network: mean / worst cell | ecms-budget: mean / worst cell "
           "| network below the rule, p < 0.01 |")
     print("|---|---|---|---|---|")
