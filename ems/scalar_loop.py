@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+from ems.physics_scalar import REF_BUDGET, REF_CONSTANT
 from ems.physics_scalar64 import flow64, point_tables64
 
 KINDS = ("constant", "thermostat", "follower", "ecms", "ecms-adaptive", "dp", "ecms-budget")
@@ -105,9 +106,9 @@ def run_cycles(kind, cp, levels, history, demand, progress, ref_mode, soc0, ocv_
                     demand_kJ += d * dt
                     peak_kJ += max(d - q[11], 0.0) * dt
                 else:
-                    if ref_mode == 1.0:
+                    if ref_mode == REF_CONSTANT:
                         ref = target
-                    elif ref_mode == 2.0:
+                    elif ref_mode == REF_BUDGET:
                         ref = target + progress[t]
                     else:
                         ref = soc0[b] + (target - soc0[b]) * progress[t]
