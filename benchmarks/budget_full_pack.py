@@ -19,7 +19,7 @@ import torch
 import ems.cycles as cycles
 import ems.vehicles
 from ems import dp
-from ems.ecms_budget import FULL_PACK, BudgetECMSController
+from ems.ecms_budget import FULL_PACK, BudgetECMSController, cycle_plan
 from ems.simulate import simulate
 from experiments.paper import e8
 
@@ -46,8 +46,7 @@ def percent(vehicle: str, names, socs, step: float, cache: Path, planned: bool =
     for name in names:
         cycle = cycles.load(name, vehicle=params)
         best = dp_charged(cache, f"{vehicle}/{name}/{step:g}", cycle, params, step, socs)
-        plan = dict(planned_demand_kJ=cycle.demand_energy_MJ * 1000.0, plan_source="cycle",
-                    planned_peak_kJ=cycle.demand_energy_above_MJ(params.egu.max_power_kw) * 1000.0)
+        plan = cycle_plan(cycle, params)
         for full, told in settings:
             ctl = BudgetECMSController(len(cycle) * params.vehicle.dt_s, params=params, full_pack=full,
                                        **(plan if told else {}))

@@ -33,7 +33,7 @@ import torch
 import ems.cycles as cycles
 from ems import dp, ecms
 from ems.cycles import Cycle
-from ems.ecms_budget import FULL_PACK, PEAK_RESERVE, BudgetECMSController
+from ems.ecms_budget import FULL_PACK, PEAK_RESERVE, BudgetECMSController, cycle_plan
 from ems.metrics import unmet_price_per_kJ
 from ems.params import TractorParams
 from ems.simulate import simulate
@@ -51,24 +51,26 @@ PEAK_PLAN_ERRORS = ((0.9, 1.0), (1.1, 1.0), (1.0, 0.8), (1.0, 1.2), (0.9, 0.8), 
 def planned_rules(cycle: Cycle, params: TractorParams) -> dict:
     """The planned budget rule on ``cycle``: the exact plan at each safety (and at the default safety with the
     ``lowest`` top factor), then the default safety with the plan off by each of :data:`PLAN_ERRORS`."""
-    total_kJ = cycle.demand_energy_MJ * 1000.0
+    exact = cycle_plan(cycle, params)  # both of the cycle's own totals
 
-    def rule(plan_kJ: float, **kwargs) -> tuple:
-        return BudgetECMSController(cycle.duration_s, planned_demand_kJ=plan_kJ, params=params,
-                                    plan_source="cycle" if plan_kJ == total_kJ else "given", **kwargs), params
+    def rule(f: float = 1.0, g: float | None = None, **kwargs) -> tuple:
+        """The rule told the total times ``f`` and, unless ``g`` is None, the peak times ``g``."""
+        plan = {"planned_demand_kJ": f * exact["planned_demand_kJ"],
+                "plan_source": "cycle" if f == 1.0 and g in (None, 1.0) else "given",
+                "planned_peak_kJ": None if g is None else g * exact["planned_peak_kJ"]}
+        return BudgetECMSController(cycle.duration_s, params=params, **plan, **kwargs), params
 
     default = BudgetECMSController(cycle.duration_s, params=params).safety
-    out = {f"ecms-budget planned (exact plan), safety {k:g}": rule(total_kJ, safety=k) for k in PLANNED_SAFETY}
-    out[f"ecms-budget planned (exact plan), safety {default:g}, lowest"] = rule(total_kJ, full_pack="lowest")
-    out.update({f"ecms-budget planned (plan x {f:g}), safety {default:g}": rule(f * total_kJ) for f in PLAN_ERRORS})
-    peak_kJ = cycle.demand_energy_above_MJ(params.egu.max_power_kw) * 1000.0
+    out = {f"ecms-budget planned (exact plan), safety {k:g}": rule(safety=k) for k in PLANNED_SAFETY}
+    out[f"ecms-budget planned (exact plan), safety {default:g}, lowest"] = rule(full_pack="lowest")
+    out.update({f"ecms-budget planned (plan x {f:g}), safety {default:g}": rule(f) for f in PLAN_ERRORS})
     for full in FULL_PACK:
         for r in PEAK_RESERVES:
             out[f"ecms-budget planned with peak (exact plan), {full}, reserve {r:g}"] = rule(
-                total_kJ, full_pack=full, planned_peak_kJ=peak_kJ, peak_reserve=r)
+                g=1.0, full_pack=full, peak_reserve=r)
     for f, g in PEAK_PLAN_ERRORS:
         out[f"ecms-budget planned with peak (plan x {f:g}, peak x {g:g}), lowest, reserve {PEAK_RESERVE:g}"] = rule(
-            f * total_kJ, full_pack="lowest", planned_peak_kJ=g * peak_kJ)
+            f, g, full_pack="lowest")
     out["ecms-budget, unmet demand priced as the metric prices it (diagnostic)"] = (
         BudgetECMSController(cycle.duration_s, params=params, unmet_penalty=unmet_price_per_kJ(params)), params)
     return out

@@ -27,7 +27,7 @@ import torch
 import ems.cycles as cycles
 from dp_imitation import SOC0, TAU_S, TRAIN_STARTS, budget_ratio, samples, training_cycles
 from ems import dp
-from ems.ecms_budget import BudgetECMSController, usable_energy_kJ
+from ems.ecms_budget import BudgetECMSController
 from ems.params import TractorParams
 from ems.physics import Powertrain
 from ems.simulate import simulate
@@ -140,10 +140,8 @@ class NetController:
         action = self.levels_kw[pick].to(obs.soc)
         if self.rule is None:
             return action
-        r = self.rule
-        share = r.safety * usable_energy_kJ(obs.soc, r._pt) / r.expected_left_kJ(obs)  # before its sums move
-        covered = share >= float(r._share[-1])
-        return torch.where(covered, r(obs), action)
+        covered = self.rule.pack_share(obs) >= self.rule.top_share  # read before the rule's call moves its sums
+        return torch.where(covered, self.rule(obs), action)
 
 
 def run(args, params: TractorParams, train: list, t0: float) -> None:

@@ -112,14 +112,25 @@ class BudgetECMSController(ECMSController):
 
     def __call__(self, obs: ControlInput) -> Tensor:
         dt = self.params.vehicle.dt_s
-        usable = usable_energy_kJ(obs.soc, self._pt)
-        if self.planned_peak_kJ is not None:
-            usable = usable - self.peak_reserve * (self.planned_peak_kJ - self._peak_kJ).clamp(min=0.0)
-        share = self.safety * usable / self.expected_left_kJ(obs)
+        share = self.pack_share(obs)
         self.equivalence = _interp_desc(share, self._share.to(share), self._factor.to(share))
         self._demand_kJ = self._demand_kJ + obs.power_demand_kw * dt
         self._peak_kJ = self._peak_kJ + (obs.power_demand_kw - self.params.egu.max_power_kw).clamp(min=0.0) * dt
         return super().__call__(obs)
+
+    def pack_share(self, obs: ControlInput) -> Tensor:
+        """``[B]`` the share of the expected remaining demand the rule asks of the pack at this step, before this
+        step's demand joins the sums: ``safety`` times the usable energy (less the peak reserve, with a planned
+        peak) over :meth:`expected_left_kJ`. At the calibration table's top share the pack covers the rest."""
+        usable = usable_energy_kJ(obs.soc, self._pt)
+        if self.planned_peak_kJ is not None:
+            usable = usable - self.peak_reserve * (self.planned_peak_kJ - self._peak_kJ).clamp(min=0.0)
+        return self.safety * usable / self.expected_left_kJ(obs)
+
+    @property
+    def top_share(self) -> float:
+        """The calibration table's top share: from it on the factor is the pack-only plateau's."""
+        return float(self._share[-1])
 
     def expected_left_kJ(self, obs: ControlInput) -> Tensor:
         """``[B]`` the demand (kJ) the rule expects over the rest of the shift at this step, before this step's
@@ -147,6 +158,13 @@ class BudgetECMSController(ECMSController):
                                           -1.0 if self.planned_peak_kJ is None else self.planned_peak_kJ,
                                           self.peak_reserve, p.egu.max_power_kw),
                           self.levels_kw, p, source=(self._share, self._factor))
+
+
+def cycle_plan(cycle: Cycle, params: TractorParams) -> dict:
+    """The planned rule's keyword arguments for a plan that is ``cycle``'s own (hindsight, so not causal): its
+    demand energy and the part of it above the EGU's full power, in kJ, with ``plan_source="cycle"``."""
+    return {"planned_demand_kJ": cycle.demand_energy_MJ * 1000.0, "plan_source": "cycle",
+            "planned_peak_kJ": cycle.demand_energy_above_MJ(params.egu.max_power_kw) * 1000.0}
 
 
 def usable_energy_kJ(soc: Tensor, powertrain: Powertrain) -> Tensor:

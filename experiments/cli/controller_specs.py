@@ -74,9 +74,9 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
 
         form = "ecms-budget[:PRIOR_KW,SAFETY[,lowest]][,planned[=KWH[:PEAK_KWH]]] (or ecms-budget:planned[=...])"
         parts = arg.split(",") if arg else []
-        planned_kJ, peak_kJ, source = None, None, None
+        plan = {}
         if parts and parts[-1].partition("=")[0] == "planned":
-            planned_kJ, peak_kJ, source = _planned_kJ(parts.pop(), cycle, params.egu.max_power_kw, form)
+            plan = _planned(parts.pop(), cycle, params, form)
         parts = parts or [params.reward.expected_demand_kw, 1.5]
         full = parts.pop() if len(parts) == 3 and parts[2] in ecms_budget.FULL_PACK else "highest"
         try:
@@ -86,8 +86,7 @@ def resolve_controller(spec: str, cycle=None, soc0=None, params: TractorParams =
         if not (0.0 < prior <= 1e4 and 0.0 < safety <= 100.0):
             raise InputError(f"expected PRIOR_KW in (0, 1e4] and SAFETY in (0, 100], got {arg!r}", field="--controller")
         return ecms_budget.BudgetECMSController(len(cycle) * params.vehicle.dt_s, prior_kw=prior, safety=safety,
-                                                params=params, full_pack=full, planned_demand_kJ=planned_kJ,
-                                                plan_source=source or "given", planned_peak_kJ=peak_kJ)
+                                                params=params, full_pack=full, **plan)
     return parse_rule_controller(spec, params.egu)
 
 
@@ -116,17 +115,18 @@ def equivalence_info(controller) -> dict:
     return {}
 
 
-def _planned_kJ(token: str, cycle, egu_kw: float, form: str) -> tuple[float, float | None, str]:
-    """The planned budget rule's shift demand energy (kJ), its part above the EGU's full power (kJ, None: not
-    planned) and where they came from: ``planned=KWH[:PEAK_KWH]`` a given plan (``"given"``), bare ``planned`` the
-    cycle's own two totals, known in hindsight (``"cycle"``)."""
+def _planned(token: str, cycle, params: TractorParams, form: str) -> dict:
+    """The planned budget rule's keyword arguments: ``planned=KWH[:PEAK_KWH]`` a given plan (its shift demand
+    energy and, with ``PEAK_KWH``, the part above the EGU's full power), bare ``planned`` the cycle's own two totals,
+    known in hindsight (:func:`ems.ecms_budget.cycle_plan`)."""
+    from ems.ecms_budget import cycle_plan
+
     _, eq, value = token.partition("=")
     if not eq:
-        total_kJ = cycle.demand_energy_MJ * 1000.0
-        if not total_kJ > 0.0:
+        if not cycle.demand_energy_MJ > 0.0:
             raise InputError(f"cycle {cycle.name!r} asks for no demand energy, so it gives the planned budget ECMS no "
                              "plan; give one as planned=KWH", field="--controller")
-        return total_kJ, cycle.demand_energy_above_MJ(egu_kw) * 1000.0, "cycle"
+        return cycle_plan(cycle, params)
     total, colon, peak = value.partition(":")
     try:
         kwh, peak_kwh = float(total), (float(peak) if colon else None)
@@ -136,7 +136,8 @@ def _planned_kJ(token: str, cycle, egu_kw: float, form: str) -> tuple[float, flo
     if not 0.0 < kwh <= 1e5 or (peak_kwh is not None and not 0.0 <= peak_kwh <= kwh):
         raise InputError(f"the planned demand energy must lie in (0, 1e5] kWh and its part above the EGU's power in "
                          f"[0, that], got {value!r}", field="--controller")
-    return kwh * 3600.0, None if peak_kwh is None else peak_kwh * 3600.0, "given"
+    return {"planned_demand_kJ": kwh * 3600.0, "plan_source": "given",
+            "planned_peak_kJ": None if peak_kwh is None else peak_kwh * 3600.0}
 
 
 def _float_arg(arg: str, default: float, form: str) -> float:
