@@ -38,7 +38,7 @@ from ems import dp
 from ems.cycles import generate as gen
 from ems.dp_kernels import _read, _transition
 from ems.dp_replay import _point_tables, lookahead_args
-from ems.ecms_budget import BudgetECMSController, usable_energy_kJ
+from ems.ecms_budget import PEAK_RESERVE, BudgetECMSController, usable_energy_kJ
 from ems.jit import numba as nb
 from ems.params import TractorParams
 from ems.physics import Powertrain
@@ -126,9 +126,13 @@ def training_cycles(n_generated: int) -> list[cycles.Cycle]:
     return out
 
 
-def samples(cycle, result, controller, params: TractorParams, starts=TRAIN_STARTS) -> tuple[np.ndarray, ...]:
+def samples(cycle, result, controller, params: TractorParams, starts=TRAIN_STARTS,
+            plan: dict | None = None) -> tuple[np.ndarray, ...]:
     """Each visited state's features and every action's regret (kJ), from ``controller`` rolled out from
-    ``starts`` on ``cycle``: ``(demand_kw, ratio, time_fraction, regret, rate_kw, soc)``, one row a state."""
+    ``starts`` on ``cycle``: ``(demand_kw, ratio, time_fraction, regret, rate_kw, soc, peak_left_kJ)``, one row a
+    state. ``plan`` (:func:`ems.ecms_budget.cycle_plan`'s keywords): the ratio and the rate are the planned budget
+    ECMS's (:func:`planned_features`), and ``peak_left_kJ`` the plan's demand above the EGU's power still to come
+    (zero without a plan)."""
     starts = torch.tensor(starts, dtype=torch.float64)
     sim = simulate(cycle, controller, starts, params=params, dtype=torch.float64)
     soc = sim.traces["soc"]  # [T, B], the SoC at the start of each step
@@ -138,7 +142,17 @@ def samples(cycle, result, controller, params: TractorParams, starts=TRAIN_START
     t_s = torch.arange(n_steps, dtype=torch.float64) * dt
     so_far = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(demand, 0)[:-1])) * dt
     pt = Powertrain(params, dtype=torch.float64)
-    ratio = budget_ratio(soc, so_far[:, None], t_s[:, None], cycle.duration_s, params.reward.expected_demand_kw, pt)
+    if plan is None:
+        ratio = budget_ratio(soc, so_far[:, None], t_s[:, None], cycle.duration_s, params.reward.expected_demand_kw,
+                             pt)
+        rate = ((params.reward.expected_demand_kw * TAU_S + so_far) / (TAU_S + t_s))[:, None].expand(n_steps, n_starts)
+        peak_left = torch.zeros_like(soc)
+    else:
+        peak = (demand - params.egu.max_power_kw).clamp(min=0.0)
+        peak_so_far = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(peak, 0)[:-1])) * dt
+        ratio, rate, peak_left = planned_features(soc, so_far[:, None], peak_so_far[:, None], t_s[:, None],
+                                                  cycle.duration_s, plan, pt)
+        rate, peak_left = rate.expand(n_steps, n_starts), peak_left.expand(n_steps, n_starts)
     flat_soc = soc.reshape(-1).numpy().copy()
     flat_demand = demand[:, None].expand(n_steps, n_starts).reshape(-1).numpy().copy()
     flat_step = torch.arange(n_steps)[:, None].expand(n_steps, n_starts).reshape(-1).numpy().astype(np.int64)
@@ -147,8 +161,20 @@ def samples(cycle, result, controller, params: TractorParams, starts=TRAIN_START
     _q_values(flat_soc, flat_demand, flat_step, *args, q)
     regret = np.minimum(q - q.min(1, keepdims=True), REGRET_CAP_KJ)
     frac = (t_s / cycle.duration_s)[:, None].expand(n_steps, n_starts).reshape(-1).numpy()
-    rate = ((params.reward.expected_demand_kw * TAU_S + so_far) / (TAU_S + t_s))[:, None].expand(n_steps, n_starts)
-    return flat_demand, ratio.reshape(-1).numpy(), frac, regret, rate.reshape(-1).numpy(), flat_soc
+    return (flat_demand, ratio.reshape(-1).numpy(), frac, regret, rate.reshape(-1).numpy(), flat_soc,
+            peak_left.reshape(-1).numpy())
+
+
+def planned_features(soc: torch.Tensor, demand_so_far_kJ: torch.Tensor, peak_so_far_kJ: torch.Tensor,
+                     t_s: torch.Tensor, duration_s: float, plan: dict, pt: Powertrain) -> tuple[torch.Tensor, ...]:
+    """What the planned budget ECMS told ``plan`` (its total and peak) sees, no safety: the budget ratio (usable
+    energy less the peak reserve over the planned demand left), the planned demand rate over the time left (kW)
+    and the planned peak energy still to come (kJ)."""
+    dt = pt.params.vehicle.dt_s
+    peak_left = (plan["planned_peak_kJ"] - peak_so_far_kJ).clamp(min=0.0)
+    left = (plan["planned_demand_kJ"] - demand_so_far_kJ).clamp(min=pt.params.reward.expected_demand_kw * dt)
+    usable = usable_energy_kJ(soc, pt) - PEAK_RESERVE * peak_left
+    return usable / left, left / (duration_s - t_s).clamp(min=dt), peak_left
 
 
 def fit(data: list[tuple[np.ndarray, ...]], binning: Binning, monotone: bool = False) -> np.ndarray:

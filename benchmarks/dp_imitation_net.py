@@ -25,9 +25,9 @@ import numpy as np
 import torch
 
 import ems.cycles as cycles
-from dp_imitation import SOC0, TAU_S, TRAIN_STARTS, budget_ratio, samples, training_cycles
+from dp_imitation import SOC0, TAU_S, TRAIN_STARTS, budget_ratio, planned_features, samples, training_cycles
 from ems import dp
-from ems.ecms_budget import BudgetECMSController
+from ems.ecms_budget import BudgetECMSController, cycle_plan
 from ems.params import TractorParams
 from ems.physics import Powertrain
 from ems.simulate import simulate
@@ -39,14 +39,17 @@ NET_SCALE_KJ = 100.0  # the network learns regret / NET_SCALE_KJ
 ROLLOUT_MEMBERS = 4  # DAgger rounds roll out this many members from every training start
 
 
-def net_inputs(demand_kw, ratio, frac, rate_kw, soc) -> torch.Tensor:
+def net_inputs(demand_kw, ratio, frac, rate_kw, soc, peak_left_kJ=None) -> torch.Tensor:
     """``[N, 5]`` float32 inputs: the demand, the budget ratio (clipped to [-0.5, 4]), the time fraction, the expected
-    demand rate of the budget ECMS and the SoC, each scaled to about unit range."""
+    demand rate of the budget ECMS and the SoC, each scaled to about unit range; ``[N, 6]`` with the planned peak
+    energy still to come (``--planned``)."""
     cols = (torch.as_tensor(demand_kw, dtype=torch.float64) / 100.0,
             torch.as_tensor(ratio, dtype=torch.float64).clamp(-0.5, 4.0) / 2.0,
             torch.as_tensor(frac, dtype=torch.float64),
             torch.as_tensor(rate_kw, dtype=torch.float64) / 50.0,
             (torch.as_tensor(soc, dtype=torch.float64) - 0.5) / 0.2)
+    if peak_left_kJ is not None:
+        cols = (*cols, torch.as_tensor(peak_left_kJ, dtype=torch.float64) / 36000.0)  # per 10 kWh
     return torch.stack(cols, -1).float()
 
 
@@ -54,10 +57,10 @@ class NetEnsemble(torch.nn.Module):
     """``members`` MLPs side by side (weights ``[K, in, out]``), member ``k`` initialised from its own seed ``k``, so
     that a member is the same alone or in any ensemble. Maps inputs ``[K, N, 5]`` to predicted regrets ``[K, N, A]``."""
 
-    def __init__(self, members: int, n_actions: int, seeds=None):
+    def __init__(self, members: int, n_actions: int, seeds=None, n_inputs: int = 5):
         super().__init__()
         seeds = list(range(members)) if seeds is None else list(seeds)
-        dims = (5, *NET_HIDDEN, n_actions)
+        dims = (n_inputs, *NET_HIDDEN, n_actions)
         self.weights, self.biases = torch.nn.ParameterList(), torch.nn.ParameterList()
         gens = [torch.Generator().manual_seed(1000 + int(sd)) for sd in seeds]
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -76,14 +79,15 @@ class NetEnsemble(torch.nn.Module):
 
 
 def fit_net(data: list[tuple[np.ndarray, ...]], members: int, steps: int, net: NetEnsemble | None = None,
-            batch: int = 2048) -> NetEnsemble:
+            batch: int = 2048, planned: bool = False) -> NetEnsemble:
     """Each member fitted to the capped regrets of a bootstrap of the training cycles' samples (its own draw of
-    ``data``'s entries, from its own seed), by Adam on the Huber loss; ``net``: continue from it."""
-    x = torch.cat([net_inputs(d[0], d[1], d[2], d[4], d[5]) for d in data])
+    ``data``'s entries, from its own seed), by Adam on the Huber loss; ``net``: continue from it. ``planned``: the
+    sixth input, the planned peak energy still to come."""
+    x = torch.cat([net_inputs(d[0], d[1], d[2], d[4], d[5], d[6] if planned else None) for d in data])
     y = torch.cat([torch.as_tensor(np.minimum(d[3], NET_REGRET_CAP_KJ) / NET_SCALE_KJ, dtype=torch.float32)
                    for d in data])
     bounds = np.cumsum([0] + [len(d[0]) for d in data])
-    net = net or NetEnsemble(members, y.shape[1])
+    net = net or NetEnsemble(members, y.shape[1], n_inputs=x.shape[1])
     gens = [torch.Generator().manual_seed(2000 + k) for k in range(members)]
     pools = []
     for g in gens:  # a bootstrap over the data's entries (each a cycle rolled out by one policy)
@@ -105,22 +109,27 @@ class NetController:
     """The fitted members as one controller over a batch of ``members x starts`` vehicles, member-major: vehicle
     ``i`` acts by member ``i // starts`` (the least predicted regret). ``fallback``: where the budget ECMS's share
     reaches its table's top (it expects the pack to cover the rest of the shift, states rare in the rollouts), the
-    vehicle takes the rule's level instead."""
+    vehicle takes the rule's level instead. ``plan`` (:func:`ems.ecms_budget.cycle_plan`'s keywords): the inputs
+    are the planned rule's (:func:`dp_imitation.planned_features`), and the fallback rule is :func:`planned_rule`."""
 
     def __init__(self, net: NetEnsemble, duration_s: float, params: TractorParams, members: int | None = None,
-                 n_levels: int = 11, fallback: bool = False):
-        self.net, self.duration_s, self.params = net, float(duration_s), params
+                 n_levels: int = 11, fallback: bool = False, plan: dict | None = None):
+        self.net, self.duration_s, self.params, self.plan = net, float(duration_s), params, plan
         self.members = members or net.weights[0].shape[0]
         self.prior_kw = params.reward.expected_demand_kw
         self.levels_kw = torch.linspace(0.0, params.egu.max_power_kw, n_levels, dtype=torch.float64)
-        self.rule = BudgetECMSController(duration_s, params=params, n_levels=n_levels) if fallback else None
-        self.name = "dp-imitation network" + (", the rule where the pack covers the rest" if fallback else "")
+        self.rule = None if not fallback else (
+            BudgetECMSController(duration_s, params=params, n_levels=n_levels) if plan is None
+            else planned_rule(duration_s, plan, params, n_levels))
+        self.name = ("dp-imitation network" + (", told the plan" if plan else "")
+                     + (", the rule where the pack covers the rest" if fallback else ""))
 
     def reset(self, batch_size: int, device=None, dtype=torch.float32) -> None:
         if batch_size % self.members:
             raise ValueError(f"{batch_size} vehicles for {self.members} members")
         self._pt = Powertrain(self.params, device=device, dtype=dtype)
         self._demand_kJ = torch.zeros(batch_size, device=device, dtype=dtype)
+        self._peak_kJ = torch.zeros(batch_size, device=device, dtype=dtype)
         if self.rule is not None:
             self.rule.reset(batch_size, device, dtype)
 
@@ -128,10 +137,16 @@ class NetController:
     def __call__(self, obs) -> torch.Tensor:
         dt = self.params.vehicle.dt_s
         t_s = obs.step.to(obs.soc.dtype) * dt
-        ratio = budget_ratio(obs.soc, self._demand_kJ, t_s, self.duration_s, self.prior_kw, self._pt)
-        rate = (self.prior_kw * TAU_S + self._demand_kJ) / (TAU_S + t_s)
-        x = net_inputs(obs.power_demand_kw, ratio, t_s / self.duration_s, rate, obs.soc)
+        if self.plan is None:
+            ratio = budget_ratio(obs.soc, self._demand_kJ, t_s, self.duration_s, self.prior_kw, self._pt)
+            rate = (self.prior_kw * TAU_S + self._demand_kJ) / (TAU_S + t_s)
+            x = net_inputs(obs.power_demand_kw, ratio, t_s / self.duration_s, rate, obs.soc)
+        else:
+            ratio, rate, peak_left = planned_features(obs.soc, self._demand_kJ, self._peak_kJ, t_s, self.duration_s,
+                                                      self.plan, self._pt)
+            x = net_inputs(obs.power_demand_kw, ratio, t_s / self.duration_s, rate, obs.soc, peak_left)
         self._demand_kJ = self._demand_kJ + obs.power_demand_kw * dt
+        self._peak_kJ = self._peak_kJ + (obs.power_demand_kw - self.params.egu.max_power_kw).clamp(min=0.0) * dt
         full = self.net.weights[0].shape[0]
         x = x.reshape(self.members, -1, x.shape[-1])
         if self.members < full:  # the first members only
@@ -144,58 +159,115 @@ class NetController:
         return torch.where(covered, self.rule(obs), action)
 
 
-def run(args, params: TractorParams, train: list, t0: float) -> None:
-    """DAgger with the network ensemble, then every member frozen on the judged cells."""
+def planned_rule(duration_s: float, plan: dict, params: TractorParams, n_levels: int = 11) -> BudgetECMSController:
+    """The planned budget ECMS that meets issue 25's bars with an exact plan: ``lowest`` top factor, peak reserve
+    (``ecms-budget:24.4,1.5,lowest,planned``)."""
+    return BudgetECMSController(duration_s, params=params, n_levels=n_levels, full_pack="lowest", **plan)
+
+
+def train_net(args, params: TractorParams, train: list, t0: float) -> NetEnsemble:
+    """DAgger with the network ensemble on ``train`` (round 0 rolls out the rule, later rounds the members)."""
     solve = lambda c: dp.solve(c, soc_step=args.dp_step)  # noqa: E731 - re-solved each round: 200 MB a cycle kept
+    plan_of = (lambda c: cycle_plan(c, params)) if args.planned else (lambda c: None)  # noqa: E731
     data = []
     for c in train:
-        data.append(samples(c, solve(c), BudgetECMSController(c.duration_s, params=params), params))
-    net = fit_net(data, args.seeds, args.steps)
+        plan = plan_of(c)
+        first = BudgetECMSController(c.duration_s, params=params) if plan is None else planned_rule(
+            c.duration_s, plan, params)
+        data.append(samples(c, solve(c), first, params, plan=plan))
+    net = fit_net(data, args.seeds, args.steps, planned=args.planned)
     print(f"round 0: {sum(len(d[0]) for d in data)} samples, fitted, {time.perf_counter() - t0:.0f} s", flush=True)
     m = min(ROLLOUT_MEMBERS, args.seeds)
     for k in range(args.rounds):
         for c in train:
-            data.append(samples(c, solve(c), NetController(net, c.duration_s, params, members=m), params,
-                                starts=TRAIN_STARTS * m))
-        net = fit_net(data, args.seeds, args.steps // 2, net=net)
+            data.append(samples(c, solve(c), NetController(net, c.duration_s, params, members=m, plan=plan_of(c)),
+                                params, starts=TRAIN_STARTS * m, plan=plan_of(c)))
+        net = fit_net(data, args.seeds, args.steps // 2, net=net, planned=args.planned)
         print(f"DAgger round {k + 1}: {sum(len(d[0]) for d in data)} samples, {time.perf_counter() - t0:.0f} s",
               flush=True)
+    return net
+
+
+def load_net(path: Path) -> NetEnsemble:
+    """A fitted ensemble saved by an earlier run (``--out``'s ``.pt``), its shape read from the weights."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    members, n_inputs, _ = state["weights.0"].shape
+    net = NetEnsemble(members, state[f"weights.{len(NET_HIDDEN)}"].shape[-1], n_inputs=n_inputs)
+    net.load_state_dict(state)
+    return net
+
+
+def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
+    """Every member frozen on the judged cells, with and without the fallback, against DP and the rules; with
+    ``--plan-errors``, the network and the planned rule again told each erroneous plan."""
+    plan_of = (lambda c: cycle_plan(c, params)) if args.planned else (lambda c: None)  # noqa: E731
     cache = json.loads(args.dp_cache.read_text()) if args.dp_cache else None
     soc = torch.tensor(SOC0, dtype=torch.float64).repeat(args.seeds)  # member-major
     out = {"dp_step": cache["step_used"] if cache else args.dp_step, "generated": args.generated,
-           "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps, "soc0": SOC0, "rule": {}}
+           "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps, "soc0": SOC0, "planned": args.planned,
+           "rule_name": None, "rule": {}, "causal_rule": {}, "plan_errors": {}}
+    errors = args.plan_errors
     for name in args.eval or cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES:
         c = cycles.load(name)
         best = (cache["charged_MJ"][name] if cache else
                 [float(x) for x in dp.solve(c, soc_step=args.dp_step).replay(list(SOC0))["charged_oec_MJ"]])
-        rule = simulate(c, BudgetECMSController(c.duration_s, params=params), soc[:3], params=params,
-                        dtype=torch.float64, record_traces=False).metrics.charged_oec_MJ
-        for i, s0 in enumerate(SOC0):
-            out["rule"][f"{name}@{s0:g}"] = 100.0 * float(rule[i]) / best[i]
-        for key, fallback in (("cells", False), ("cells_fallback", True)):
-            got = simulate(c, NetController(net, c.duration_s, params, fallback=fallback), soc, params=params,
-                           dtype=torch.float64, record_traces=False).metrics.charged_oec_MJ.reshape(args.seeds, -1)
+        plan = plan_of(c)
+        causal = BudgetECMSController(c.duration_s, params=params)
+        reference = causal if plan is None else planned_rule(c.duration_s, plan, params)
+        out["rule_name"] = reference.name.split(",planned=")[0] + (",planned" if plan else "")
+
+        def pct(controller, n: int) -> np.ndarray:
+            """``[n, 3]`` charged OEC in % of DP, member-major."""
+            got = simulate(c, controller, soc[: 3 * n], params=params, dtype=torch.float64,
+                           record_traces=False).metrics.charged_oec_MJ.reshape(n, -1)
+            return (100.0 * got / torch.tensor(best, dtype=torch.float64)).numpy()
+
+        def record(into: dict, rule_pct: np.ndarray, net_pct: np.ndarray) -> None:
             for i, s0 in enumerate(SOC0):
                 cell = f"{name}@{s0:g}"
-                pct = (100.0 * got[:, i] / best[i]).numpy()
-                out.setdefault(key, {})[cell] = {"pct_of_dp": summarize(pct).to_dict(), "pct_per_seed": pct.tolist(),
-                                                 "vs_rule": against_reference(pct, out["rule"][cell]).to_dict()}
+                into.setdefault("rule", {})[cell] = float(rule_pct[i])
+                into.setdefault("cells", {})[cell] = {
+                    "pct_of_dp": summarize(net_pct[:, i]).to_dict(), "pct_per_seed": net_pct[:, i].tolist(),
+                    "vs_rule": against_reference(net_pct[:, i], float(rule_pct[i])).to_dict()}
+
+        rule_pct, causal_pct = pct(reference, 1)[0], pct(causal, 1)[0]
+        for i, s0 in enumerate(SOC0):
+            out["rule"][f"{name}@{s0:g}"], out["causal_rule"][f"{name}@{s0:g}"] = float(rule_pct[i]), float(causal_pct[i])
+        for key, fallback in (("cells", False), ("cells_fallback", True)):
+            got = {}
+            record(got, rule_pct, pct(NetController(net, c.duration_s, params, fallback=fallback, plan=plan),
+                                      args.seeds))
+            out.setdefault(key, {}).update(got["cells"])
+        for f, g in errors:
+            wrong = {**plan, "planned_demand_kJ": f * plan["planned_demand_kJ"],
+                     "planned_peak_kJ": g * plan["planned_peak_kJ"], "plan_source": "given"}
+            record(out["plan_errors"].setdefault(f"{f:g}:{g:g}", {}), pct(planned_rule(c.duration_s, wrong, params), 1)[0],
+                   pct(NetController(net, c.duration_s, params, plan=wrong), args.seeds))
         print(f"judged {name}: {time.perf_counter() - t0:.0f} s", flush=True)
     for key, label in (("cells", "the network"), ("cells_fallback", "the network, the rule where the pack covers "
                                                                       "the rest")):
-        print(f"\n{label}:")
-        print_net_summary(out[key], out["rule"])
-    print(f"\nwall {time.perf_counter() - t0:.0f} s")
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=1))
-        torch.save(net.state_dict(), args.out.with_suffix(".pt"))
+        print(f"\n{label}, against {out['rule_name']}:")
+        print_net_summary(out[key], out["rule"], "the planned rule" if args.planned else "ecms-budget")
+        if args.planned:
+            print(f"\n{label}, against the causal ecms-budget:")
+            print_net_summary(out[key], out["causal_rule"])
+    for err, got in out["plan_errors"].items():
+        print(f"\nthe network told a plan off by {err} (total:peak), against the planned rule told the same plan:")
+        print_net_summary(got["cells"], got["rule"], "the planned rule")
+        print("and against the causal ecms-budget (held-out set only):")
+        print_net_summary(got["cells"], out["causal_rule"], sets_only=True)
+    return out
 
 
-def print_net_summary(cells: dict, rule: dict) -> None:
+def print_net_summary(cells: dict, rule: dict, rule_label: str = "ecms-budget", sets_only: bool = False) -> None:
     """Per group and start: the members' mean and worst cell against the rule's; the held-out cycles as a set
-    against the rule (each member's mean over held0..held9, a one-sample test); cells over 101 % at 30/50 %."""
-    print("\n| cells | SoC0 | network: mean / worst cell | ecms-budget: mean / worst cell "
+    against the rule (each member's mean over held0..held9, a one-sample test); cells over 101 % at 30/50 %.
+    ``sets_only``: the held-out set's lines alone."""
+    for s0 in (0.5, 0.7) if sets_only else ():
+        set_line(cells, rule, s0)
+    if sets_only:
+        return
+    print(f"\n| cells | SoC0 | network: mean / worst cell | {rule_label}: mean / worst cell "
           "| network below the rule, p < 0.01 |")
     print("|---|---|---|---|---|")
     for group, members in (("tow1..tow4", cycles.BUILTIN_CYCLES), ("held0..held9", cycles.HELDOUT_CYCLES)):
@@ -205,19 +277,26 @@ def print_net_summary(cells: dict, rule: dict) -> None:
                 continue
             net = [cells[k]["pct_of_dp"]["mean"] for k in keys]
             ref = [rule[k] for k in keys]
-            below = sum(cells[k]["vs_rule"]["mean_diff"] < 0 and cells[k]["vs_rule"]["p_value"] < 0.01 for k in keys)
+            tests = [against_reference(np.asarray(cells[k]["pct_per_seed"]), rule[k]) for k in keys]
+            below = sum(t.mean_diff < 0 and t.p_value < 0.01 for t in tests)
             print(f"| {group} | {s0:g} | {np.mean(net):.2f} / {max(net):.2f} | {np.mean(ref):.2f} / {max(ref):.2f} "
                   f"| {below} of {len(keys)} |")
     for s0 in (0.5, 0.7):
-        keys = [f"{n}@{s0:g}" for n in cycles.HELDOUT_CYCLES if f"{n}@{s0:g}" in cells]
-        if keys:
-            per_member = np.mean([cells[k]["pct_per_seed"] for k in keys], axis=0)
-            ref = float(np.mean([rule[k] for k in keys]))
-            t = against_reference(per_member, ref)
-            print(f"held-out set from {s0:g}: network {per_member.mean():.2f} against the rule's {ref:.2f}, "
-                  f"difference {t.mean_diff:+.3f}, p {t.p_value:.2g}")
+        set_line(cells, rule, s0)
     low = [k for k in cells if k.endswith(("@0.3", "@0.5"))]
-    print(f"cells over 101 % at 30/50 %: {sum(cells[k]['pct_of_dp']['mean'] > 101.0 for k in low)} of {len(low)}")
+    over = [k for k in low if cells[k]["pct_of_dp"]["mean"] > 101.0]
+    print(f"cells over 101 % at 30/50 %: {len(over)} of {len(low)}" + (f" ({', '.join(over)})" if over else ""))
+
+
+def set_line(cells: dict, rule: dict, s0: float) -> None:
+    """The held-out cycles as a set from ``s0``: each member's mean over held0..held9 against the rule's mean."""
+    keys = [f"{n}@{s0:g}" for n in cycles.HELDOUT_CYCLES if f"{n}@{s0:g}" in cells]
+    if keys:
+        per_member = np.mean([cells[k]["pct_per_seed"] for k in keys], axis=0)
+        ref = float(np.mean([rule[k] for k in keys]))
+        t = against_reference(per_member, ref)
+        print(f"held-out set from {s0:g}: network {per_member.mean():.2f} against the rule's {ref:.2f}, "
+              f"difference {t.mean_diff:+.3f}, p {t.p_value:.2g}")
 
 
 def main(argv=None) -> None:
@@ -229,14 +308,41 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, default=25, help="members, one seed each")
     parser.add_argument("--steps", type=int, default=3000, help="Adam steps of the first fit (half per round)")
     parser.add_argument("--dp-cache", type=Path, help="the judged cells' DP from benchmarks/e7_every_start.py's JSON")
+    parser.add_argument("--planned", action="store_true",
+                        help="tell the network and the rule each cycle's own demand energy and its demand above the "
+                             "EGU's power (hindsight: ecms-budget:24.4,1.5,lowest,planned is the rule it is judged "
+                             "against)")
+    parser.add_argument("--plan-errors", nargs="*", default=[], metavar="TOTAL:PEAK",
+                        help="with --planned, judge the network and the planned rule again told each plan whose total "
+                             "and peak are the cycle's times these factors, e.g. 0.9:1 1:1.2")
+    parser.add_argument("--load", type=Path, help="judge the ensemble saved by an earlier run (its --out's .pt) "
+                                                  "instead of fitting one")
     parser.add_argument("--eval", nargs="*", default=None, help="cycles to judge on (default tow1..tow4 and held0..9)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     if args.seeds < 2:
         parser.error("--seeds must be at least 2 (a CI and a test need two seeds)")
+    try:
+        args.plan_errors = [tuple(float(v) for v in e.split(":", 1)) for e in args.plan_errors]
+    except ValueError:
+        args.plan_errors = None
+    if args.plan_errors is None or any(len(e) != 2 or not all(0 < v < 10 for v in e) for e in args.plan_errors):
+        parser.error("--plan-errors takes TOTAL:PEAK factors in (0, 10), e.g. 0.9:1 1:1.2")
+    if args.plan_errors and not args.planned:
+        parser.error("--plan-errors needs --planned")
     torch.manual_seed(0)
     t0 = time.perf_counter()
-    run(args, TractorParams(), training_cycles(args.generated), t0)
+    params = TractorParams()
+    net = load_net(args.load) if args.load else train_net(args, params, training_cycles(args.generated), t0)
+    if args.load and net.weights[0].shape[0] != args.seeds:
+        parser.error(f"--load {args.load} holds {net.weights[0].shape[0]} members, not --seeds {args.seeds}")
+    out = judge(args, params, net, t0)
+    print(f"\nwall {time.perf_counter() - t0:.0f} s")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(out, indent=1))
+        if not args.load:
+            torch.save(net.state_dict(), args.out.with_suffix(".pt"))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,91 @@
+"""benchmarks/dp_imitation_net.py with ``--planned``: the network sees what the planned budget ECMS sees, the features
+it was fitted on are the features it acts on, and a saved ensemble judges as the fitted one."""
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import ems.cycles as cycles
+from ems import dp
+from ems.ecms_budget import cycle_plan
+from ems.params import TractorParams
+from ems.simulate import simulate
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import dp_imitation as imitation  # noqa: E402 - the benchmarks import each other by their file names
+import dp_imitation_net as net_module  # noqa: E402
+
+PARAMS = TractorParams()
+STARTS = (0.35, 0.6)
+
+
+@pytest.fixture(scope="module")
+def busy():
+    """Ten minutes of tow1 whose demand passes the EGU's full power (so the planned peak is not zero)."""
+    demand = cycles.load("tow1").power_demand_kw[1500:2100]
+    text = "time_s,power_demand_kw\n" + "".join(f"{t},{p}\n" for t, p in enumerate(demand))
+    c = cycles.parse_csv(text, source="slice", name="slice")
+    assert c.demand_energy_above_MJ(PARAMS.egu.max_power_kw) > 0.0
+    return c
+
+
+class Recording:
+    """The planned rule, recording its share of each step and the benchmark's features of the same state."""
+
+    def __init__(self, cycle):
+        self.plan = cycle_plan(cycle, PARAMS)
+        self.rule = net_module.planned_rule(cycle.duration_s, self.plan, PARAMS)
+        self.duration_s, self.name, self.shares, self.ratios = cycle.duration_s, "recording", [], []
+
+    def reset(self, batch_size, device=None, dtype=torch.float32):
+        from ems.physics import Powertrain
+
+        self.rule.reset(batch_size, device, dtype)
+        self.pt = Powertrain(PARAMS, device=device, dtype=dtype)
+        self.demand = torch.zeros(batch_size, dtype=dtype)
+        self.peak = torch.zeros(batch_size, dtype=dtype)
+
+    def __call__(self, obs):
+        t_s = obs.step.to(obs.soc.dtype) * PARAMS.vehicle.dt_s
+        ratio, _, _ = imitation.planned_features(obs.soc, self.demand, self.peak, t_s, self.duration_s, self.plan,
+                                                 self.pt)
+        self.shares.append(self.rule.pack_share(obs))
+        self.ratios.append(ratio)
+        self.demand = self.demand + obs.power_demand_kw * PARAMS.vehicle.dt_s
+        self.peak = self.peak + (obs.power_demand_kw - PARAMS.egu.max_power_kw).clamp(min=0.0) * PARAMS.vehicle.dt_s
+        return self.rule(obs)
+
+
+def test_planned_features_are_the_planned_rules_share_and_the_samples_read_them_along_the_rollout(busy):
+    rec = Recording(busy)
+    simulate(busy, rec, torch.tensor(STARTS, dtype=torch.float64), params=PARAMS, dtype=torch.float64)
+    share, ratio = torch.stack(rec.shares), torch.stack(rec.ratios)
+    assert torch.allclose(share, rec.rule.safety * ratio, rtol=1e-12, atol=0.0)
+    result = dp.solve(busy, soc_step=1e-3)
+    got = imitation.samples(busy, result, net_module.planned_rule(busy.duration_s, rec.plan, PARAMS), PARAMS,
+                            starts=STARTS, plan=rec.plan)
+    assert torch.allclose(torch.from_numpy(got[1]).reshape(share.shape), ratio, rtol=1e-12, atol=0.0)
+    peak_left = torch.from_numpy(got[6]).reshape(share.shape)
+    assert peak_left[0, 0] == pytest.approx(rec.plan["planned_peak_kJ"])
+    assert (peak_left[1:] <= peak_left[:-1]).all() and peak_left[-1, 0] < peak_left[0, 0]
+    causal = imitation.samples(busy, result, net_module.planned_rule(busy.duration_s, rec.plan, PARAMS), PARAMS,
+                               starts=STARTS)
+    assert (causal[6] == 0.0).all() and not torch.allclose(torch.from_numpy(causal[1]), torch.from_numpy(got[1]))
+
+
+def test_the_planned_network_acts_on_the_inputs_it_is_fitted_on_and_reloads_the_same(busy, tmp_path):
+    net = net_module.NetEnsemble(1, 11, n_inputs=6)
+    seen = []
+    forward = net.forward
+    net.forward = lambda x: (seen.append(x.clone()), forward(x))[1]
+    plan = cycle_plan(busy, PARAMS)
+    ctl = net_module.NetController(net, busy.duration_s, PARAMS, plan=plan)
+    got = imitation.samples(busy, dp.solve(busy, soc_step=1e-3), ctl, PARAMS, starts=STARTS, plan=plan)
+    fitted_on = net_module.net_inputs(got[0], got[1], got[2], got[4], got[5], got[6])
+    assert torch.allclose(torch.cat(seen).reshape(-1, 6), fitted_on, rtol=1e-5, atol=1e-6)
+    del net.forward
+    torch.save(net.state_dict(), tmp_path / "net.pt")
+    again = net_module.load_net(tmp_path / "net.pt")
+    assert torch.equal(again(fitted_on[None, :50]), net(fitted_on[None, :50]))
