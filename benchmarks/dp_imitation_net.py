@@ -205,7 +205,9 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
     soc = torch.tensor(SOC0, dtype=torch.float64).repeat(args.seeds)  # member-major
     out = {"dp_step": cache["step_used"] if cache else args.dp_step, "generated": args.generated,
            "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps, "soc0": SOC0, "planned": args.planned,
-           "rule_name": None, "rule": {}, "causal_rule": {}, "plan_errors": {}}
+           "rule_name": None, "rule": {}, "causal_rule": {}, "plan_errors": {},
+           "support_peak_kWh": max(cycle_plan(c, params)["planned_peak_kJ"] for c in training_cycles(args.generated))
+           / 3600.0 if args.planned else None}
     errors = args.plan_errors
     for name in args.eval or cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES:
         c = cycles.load(name)
@@ -238,14 +240,25 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
             record(got, rule_pct, pct(NetController(net, c.duration_s, params, fallback=fallback, plan=plan),
                                       args.seeds))
             out.setdefault(key, {}).update(got["cells"])
+        if plan is not None:  # the plan's peak beyond every training cycle's: the planned rule drives the shift
+            inside = plan["planned_peak_kJ"] <= out["support_peak_kWh"] * 3600.0
+            for i, s0 in enumerate(SOC0):
+                cell = f"{name}@{s0:g}"
+                kept = np.asarray(out["cells"][cell]["pct_per_seed"]) if inside else np.full(args.seeds, rule_pct[i])
+                out.setdefault("cells_support", {})[cell] = {
+                    "pct_of_dp": summarize(kept).to_dict(), "pct_per_seed": kept.tolist(), "network": bool(inside),
+                    "vs_rule": against_reference(kept, float(rule_pct[i])).to_dict()}
         for f, g in errors:
             wrong = {**plan, "planned_demand_kJ": f * plan["planned_demand_kJ"],
                      "planned_peak_kJ": g * plan["planned_peak_kJ"], "plan_source": "given"}
             record(out["plan_errors"].setdefault(f"{f:g}:{g:g}", {}), pct(planned_rule(c.duration_s, wrong, params), 1)[0],
                    pct(NetController(net, c.duration_s, params, plan=wrong), args.seeds))
         print(f"judged {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    for key, label in (("cells", "the network"), ("cells_fallback", "the network, the rule where the pack covers "
-                                                                      "the rest")):
+    labels = [("cells", "the network"), ("cells_fallback", "the network, the rule where the pack covers the rest")]
+    if args.planned:
+        labels.append(("cells_support", f"the network, the planned rule on a shift whose planned peak is above every "
+                                        f"training cycle's ({out['support_peak_kWh']:.2f} kWh)"))
+    for key, label in labels:
         print(f"\n{label}, against {out['rule_name']}:")
         print_net_summary(out[key], out["rule"], "the planned rule" if args.planned else "ecms-budget")
         if args.planned:
@@ -336,13 +349,14 @@ def main(argv=None) -> None:
     net = load_net(args.load) if args.load else train_net(args, params, training_cycles(args.generated), t0)
     if args.load and net.weights[0].shape[0] != args.seeds:
         parser.error(f"--load {args.load} holds {net.weights[0].shape[0]} members, not --seeds {args.seeds}")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        if not args.load:  # the fit is kept before the judging starts
+            torch.save(net.state_dict(), args.out.with_suffix(".pt"))
     out = judge(args, params, net, t0)
     print(f"\nwall {time.perf_counter() - t0:.0f} s")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=1))
-        if not args.load:
-            torch.save(net.state_dict(), args.out.with_suffix(".pt"))
 
 
 if __name__ == "__main__":
