@@ -37,6 +37,7 @@ NET_HIDDEN = (64, 64)
 NET_REGRET_CAP_KJ = 2000.0  # [decision] regrets above this are one "bad action" class to the network's loss
 NET_SCALE_KJ = 100.0  # the network learns regret / NET_SCALE_KJ
 ROLLOUT_MEMBERS = 4  # DAgger rounds roll out this many members from every training start
+PLAN_DRAWS = 2  # with --plan-noise, the plans drawn for each training cycle in each round
 
 
 def net_inputs(demand_kw, ratio, frac, rate_kw, soc, peak_left_kJ=None) -> torch.Tensor:
@@ -166,26 +167,42 @@ def planned_rule(duration_s: float, plan: dict, params: TractorParams, n_levels:
 
 
 def train_net(args, params: TractorParams, train: list, t0: float) -> NetEnsemble:
-    """DAgger with the network ensemble on ``train`` (round 0 rolls out the rule, later rounds the members)."""
+    """DAgger with the network ensemble on ``train`` (round 0 rolls out the rule, later rounds the members). With
+    ``--plan-noise`` each rollout is told :data:`PLAN_DRAWS` plans of its own, off by factors drawn from
+    :func:`noisy_plans`."""
     solve = lambda c: dp.solve(c, soc_step=args.dp_step)  # noqa: E731 - re-solved each round: 200 MB a cycle kept
-    plan_of = (lambda c: cycle_plan(c, params)) if args.planned else (lambda c: None)  # noqa: E731
     data = []
-    for c in train:
-        plan = plan_of(c)
-        first = BudgetECMSController(c.duration_s, params=params) if plan is None else planned_rule(
-            c.duration_s, plan, params)
-        data.append(samples(c, solve(c), first, params, plan=plan))
-    net = fit_net(data, args.seeds, args.steps, planned=args.planned)
-    print(f"round 0: {sum(len(d[0]) for d in data)} samples, fitted, {time.perf_counter() - t0:.0f} s", flush=True)
     m = min(ROLLOUT_MEMBERS, args.seeds)
-    for k in range(args.rounds):
-        for c in train:
-            data.append(samples(c, solve(c), NetController(net, c.duration_s, params, members=m, plan=plan_of(c)),
-                                params, starts=TRAIN_STARTS * m, plan=plan_of(c)))
-        net = fit_net(data, args.seeds, args.steps // 2, net=net, planned=args.planned)
-        print(f"DAgger round {k + 1}: {sum(len(d[0]) for d in data)} samples, {time.perf_counter() - t0:.0f} s",
-              flush=True)
+    for k in range(args.rounds + 1):
+        for j, c in enumerate(train):
+            result = solve(c)
+            for plan in noisy_plans(c, params, args, k, j) if args.planned else [None]:
+                if k == 0:
+                    rollout = BudgetECMSController(c.duration_s, params=params) if plan is None else planned_rule(
+                        c.duration_s, plan, params)
+                else:
+                    rollout = NetController(net, c.duration_s, params, members=m, plan=plan)
+                data.append(samples(c, result, rollout, params, starts=TRAIN_STARTS * (1 if k == 0 else m),
+                                    plan=plan))
+        net = fit_net(data, args.seeds, args.steps if k == 0 else args.steps // 2, net=None if k == 0 else net,
+                      planned=args.planned)
+        print(f"{'round 0' if k == 0 else f'DAgger round {k}'}: {sum(len(d[0]) for d in data)} samples, fitted, "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
     return net
+
+
+def noisy_plans(c, params: TractorParams, args, round_: int, index: int) -> list[dict]:
+    """The plans a training rollout is told: the cycle's own (``--plan-noise`` 0:0), else :data:`PLAN_DRAWS` plans
+    whose total and peak are the cycle's times ``1 + u`` with ``u`` uniform within the half-widths, drawn from a
+    generator seeded by the round and the cycle's index (the same draws in every run)."""
+    exact = cycle_plan(c, params)
+    width_total, width_peak = args.plan_noise
+    if width_total == 0.0 and width_peak == 0.0:
+        return [exact]
+    g = torch.Generator().manual_seed(3000 + 1000 * round_ + index)
+    u = (torch.rand(PLAN_DRAWS, 2, generator=g, dtype=torch.float64) * 2 - 1).tolist()
+    return [{**exact, "plan_source": "given", "planned_demand_kJ": exact["planned_demand_kJ"] * (1 + a * width_total),
+             "planned_peak_kJ": exact["planned_peak_kJ"] * (1 + b * width_peak)} for a, b in u]
 
 
 def load_net(path: Path) -> NetEnsemble:
@@ -204,7 +221,8 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
     cache = json.loads(args.dp_cache.read_text()) if args.dp_cache else None
     soc = torch.tensor(SOC0, dtype=torch.float64).repeat(args.seeds)  # member-major
     out = {"dp_step": cache["step_used"] if cache else args.dp_step, "generated": args.generated,
-           "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps, "soc0": SOC0, "planned": args.planned,
+           "plan_noise": list(args.plan_noise), "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps,
+           "soc0": SOC0, "planned": args.planned,
            "rule_name": None, "rule": {}, "causal_rule": {}, "plan_errors": {},
            "support_peak_kWh": max(cycle_plan(c, params)["planned_peak_kJ"] for c in training_cycles(args.generated))
            / 3600.0 if args.planned else None}
@@ -325,6 +343,9 @@ def main(argv=None) -> None:
                         help="tell the network and the rule each cycle's own demand energy and its demand above the "
                              "EGU's power (hindsight: ecms-budget:24.4,1.5,lowest,planned is the rule it is judged "
                              "against)")
+    parser.add_argument("--plan-noise", default="0:0", metavar="TOTAL:PEAK",
+                        help="with --planned, tell each training rollout plans off by factors uniform in 1 +- these "
+                             "half-widths (e.g. 0.1:0.2), so that the network does not trust the plan exactly")
     parser.add_argument("--plan-errors", nargs="*", default=[], metavar="TOTAL:PEAK",
                         help="with --planned, judge the network and the planned rule again told each plan whose total "
                              "and peak are the cycle's times these factors, e.g. 0.9:1 1:1.2")
@@ -343,6 +364,15 @@ def main(argv=None) -> None:
         parser.error("--plan-errors takes TOTAL:PEAK factors in (0, 10), e.g. 0.9:1 1:1.2")
     if args.plan_errors and not args.planned:
         parser.error("--plan-errors needs --planned")
+    raw = args.plan_noise
+    try:
+        args.plan_noise = tuple(float(v) for v in raw.split(":", 1))
+    except ValueError:
+        args.plan_noise = ()
+    if len(args.plan_noise) != 2 or not all(0 <= v < 1 for v in args.plan_noise):
+        parser.error(f"--plan-noise takes TOTAL:PEAK half-widths in [0, 1), e.g. 0.1:0.2, got {raw!r}")
+    if any(args.plan_noise) and not args.planned:
+        parser.error("--plan-noise needs --planned")
     torch.manual_seed(0)
     t0 = time.perf_counter()
     params = TractorParams()

@@ -89,3 +89,19 @@ def test_the_planned_network_acts_on_the_inputs_it_is_fitted_on_and_reloads_the_
     torch.save(net.state_dict(), tmp_path / "net.pt")
     again = net_module.load_net(tmp_path / "net.pt")
     assert torch.equal(again(fitted_on[None, :50]), net(fitted_on[None, :50]))
+
+
+def test_noisy_plans_are_the_cycles_own_without_noise_and_else_drawn_within_the_widths_the_same_every_run(busy):
+    from types import SimpleNamespace
+
+    exact = cycle_plan(busy, PARAMS)
+    assert net_module.noisy_plans(busy, PARAMS, SimpleNamespace(plan_noise=(0.0, 0.0)), 1, 3) == [exact]
+    noisy = SimpleNamespace(plan_noise=(0.1, 0.2))
+    drawn = net_module.noisy_plans(busy, PARAMS, noisy, 1, 3)
+    assert len(drawn) == net_module.PLAN_DRAWS and drawn == net_module.noisy_plans(busy, PARAMS, noisy, 1, 3)
+    assert drawn != net_module.noisy_plans(busy, PARAMS, noisy, 2, 3) != net_module.noisy_plans(busy, PARAMS, noisy, 1, 4)
+    for plan in drawn:
+        assert plan["plan_source"] == "given"
+        assert abs(plan["planned_demand_kJ"] / exact["planned_demand_kJ"] - 1) <= 0.1
+        assert abs(plan["planned_peak_kJ"] / exact["planned_peak_kJ"] - 1) <= 0.2
+        assert plan["planned_demand_kJ"] != exact["planned_demand_kJ"]
