@@ -38,7 +38,7 @@ from ems import dp
 from ems.cycles import generate as gen
 from ems.dp_kernels import _read, _transition
 from ems.dp_replay import _point_tables, lookahead_args
-from ems.ecms_budget import PEAK_RESERVE, BudgetECMSController, usable_energy_kJ
+from ems.ecms_budget import PEAK_RESERVE, BudgetECMSController, cycle_plan, usable_energy_kJ
 from ems.jit import numba as nb
 from ems.params import TractorParams
 from ems.physics import Powertrain
@@ -52,6 +52,7 @@ TIME_BINS = 4
 DEMAND_BINS = 16
 TAU_S = 1200.0  # the budget ECMS's prior weight (s)
 REGRET_CAP_KJ = 1e5  # an infeasible action's regret, so that one such sample does not swamp a cell
+PLAN_DRAWS = 2  # with dp_imitation_net.py --plan-noise, the plans drawn for each training cycle in each round
 
 
 @nb.njit(cache=True)
@@ -175,6 +176,26 @@ def planned_features(soc: torch.Tensor, demand_so_far_kJ: torch.Tensor, peak_so_
     left = (plan["planned_demand_kJ"] - demand_so_far_kJ).clamp(min=pt.params.reward.expected_demand_kw * dt)
     usable = usable_energy_kJ(soc, pt) - PEAK_RESERVE * peak_left
     return usable / left, left / (duration_s - t_s).clamp(min=dt), peak_left
+
+
+def planned_rule(duration_s: float, plan: dict, params: TractorParams, n_levels: int = 11) -> BudgetECMSController:
+    """The planned budget ECMS that meets issue 25's bars with an exact plan: ``lowest`` top factor, peak reserve
+    (``ecms-budget:24.4,1.5,lowest,planned``)."""
+    return BudgetECMSController(duration_s, params=params, n_levels=n_levels, full_pack="lowest", **plan)
+
+
+def noisy_plans(c, params: TractorParams, args, round_: int, index: int) -> list[dict]:
+    """The plans a training rollout is told: the cycle's own (``--plan-noise`` 0:0), else :data:`PLAN_DRAWS` plans
+    whose total and peak are the cycle's times ``1 + u`` with ``u`` uniform within the half-widths, drawn from a
+    generator seeded by the round and the cycle's index (the same draws in every run)."""
+    exact = cycle_plan(c, params)
+    width_total, width_peak = args.plan_noise
+    if width_total == 0.0 and width_peak == 0.0:
+        return [exact]
+    g = torch.Generator().manual_seed(3000 + 1000 * round_ + index)
+    u = (torch.rand(PLAN_DRAWS, 2, generator=g, dtype=torch.float64) * 2 - 1).tolist()
+    return [{**exact, "plan_source": "given", "planned_demand_kJ": exact["planned_demand_kJ"] * (1 + a * width_total),
+             "planned_peak_kJ": exact["planned_peak_kJ"] * (1 + b * width_peak)} for a, b in u]
 
 
 def fit(data: list[tuple[np.ndarray, ...]], binning: Binning, monotone: bool = False) -> np.ndarray:

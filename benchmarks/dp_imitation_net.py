@@ -12,6 +12,18 @@ then again with the rule's level wherever the rule expects the pack to cover the
 
     python benchmarks/dp_imitation_net.py --generated 15 --rounds 2 --dp-cache runs/e7es_dp.json \
         --out runs/dp_imitation_net.json                                 # about 20 minutes on 2 cores
+
+``--planned`` tells the network and the rule each cycle's own demand energy and its demand above the EGU's power
+(hindsight, as ``ecms-budget:...,planned`` is): the inputs are the planned rule's
+(:func:`dp_imitation.planned_features`, a sixth input the planned peak still to come), round 0 rolls out
+:func:`planned_rule`, and the network is judged against it and against the causal ``ecms-budget``; also with the
+planned rule on every shift whose planned peak is above every training cycle's (``cells_support``).
+``--plan-noise TOTAL:PEAK`` trains it on plans off by up to those fractions, ``--plan-errors`` judges it told wrong
+plans, ``--load`` judges a saved fit:
+
+    python benchmarks/dp_imitation_net.py --planned --plan-noise 0.1:0.2 --generated 30 --rounds 2 \
+        --plan-errors 0.9:1 1.1:1 1:0.8 1:1.2 --dp-cache runs/e7es_dp.json \
+        --out runs/dp_imitation_net_planned_noise30.json                 # about 30 minutes on 2 cores
 """
 
 from __future__ import annotations
@@ -25,7 +37,8 @@ import numpy as np
 import torch
 
 import ems.cycles as cycles
-from dp_imitation import SOC0, TAU_S, TRAIN_STARTS, budget_ratio, planned_features, samples, training_cycles
+from dp_imitation import (SOC0, TAU_S, TRAIN_STARTS, budget_ratio, noisy_plans, planned_features, planned_rule, samples,
+                          training_cycles)
 from ems import dp
 from ems.ecms_budget import BudgetECMSController, cycle_plan
 from ems.params import TractorParams
@@ -37,7 +50,6 @@ NET_HIDDEN = (64, 64)
 NET_REGRET_CAP_KJ = 2000.0  # [decision] regrets above this are one "bad action" class to the network's loss
 NET_SCALE_KJ = 100.0  # the network learns regret / NET_SCALE_KJ
 ROLLOUT_MEMBERS = 4  # DAgger rounds roll out this many members from every training start
-PLAN_DRAWS = 2  # with --plan-noise, the plans drawn for each training cycle in each round
 
 
 def net_inputs(demand_kw, ratio, frac, rate_kw, soc, peak_left_kJ=None) -> torch.Tensor:
@@ -160,16 +172,10 @@ class NetController:
         return torch.where(covered, self.rule(obs), action)
 
 
-def planned_rule(duration_s: float, plan: dict, params: TractorParams, n_levels: int = 11) -> BudgetECMSController:
-    """The planned budget ECMS that meets issue 25's bars with an exact plan: ``lowest`` top factor, peak reserve
-    (``ecms-budget:24.4,1.5,lowest,planned``)."""
-    return BudgetECMSController(duration_s, params=params, n_levels=n_levels, full_pack="lowest", **plan)
-
-
 def train_net(args, params: TractorParams, train: list, t0: float) -> NetEnsemble:
     """DAgger with the network ensemble on ``train`` (round 0 rolls out the rule, later rounds the members). With
-    ``--plan-noise`` each rollout is told :data:`PLAN_DRAWS` plans of its own, off by factors drawn from
-    :func:`noisy_plans`."""
+    ``--plan-noise`` each rollout is told :data:`dp_imitation.PLAN_DRAWS` plans of its own, off by factors
+    drawn from :func:`dp_imitation.noisy_plans`."""
     solve = lambda c: dp.solve(c, soc_step=args.dp_step)  # noqa: E731 - re-solved each round: 200 MB a cycle kept
     data = []
     m = min(ROLLOUT_MEMBERS, args.seeds)
@@ -189,20 +195,6 @@ def train_net(args, params: TractorParams, train: list, t0: float) -> NetEnsembl
         print(f"{'round 0' if k == 0 else f'DAgger round {k}'}: {sum(len(d[0]) for d in data)} samples, fitted, "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
     return net
-
-
-def noisy_plans(c, params: TractorParams, args, round_: int, index: int) -> list[dict]:
-    """The plans a training rollout is told: the cycle's own (``--plan-noise`` 0:0), else :data:`PLAN_DRAWS` plans
-    whose total and peak are the cycle's times ``1 + u`` with ``u`` uniform within the half-widths, drawn from a
-    generator seeded by the round and the cycle's index (the same draws in every run)."""
-    exact = cycle_plan(c, params)
-    width_total, width_peak = args.plan_noise
-    if width_total == 0.0 and width_peak == 0.0:
-        return [exact]
-    g = torch.Generator().manual_seed(3000 + 1000 * round_ + index)
-    u = (torch.rand(PLAN_DRAWS, 2, generator=g, dtype=torch.float64) * 2 - 1).tolist()
-    return [{**exact, "plan_source": "given", "planned_demand_kJ": exact["planned_demand_kJ"] * (1 + a * width_total),
-             "planned_peak_kJ": exact["planned_peak_kJ"] * (1 + b * width_peak)} for a, b in u]
 
 
 def load_net(path: Path) -> NetEnsemble:
@@ -252,7 +244,8 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
 
         rule_pct, causal_pct = pct(reference, 1)[0], pct(causal, 1)[0]
         for i, s0 in enumerate(SOC0):
-            out["rule"][f"{name}@{s0:g}"], out["causal_rule"][f"{name}@{s0:g}"] = float(rule_pct[i]), float(causal_pct[i])
+            out["rule"][f"{name}@{s0:g}"] = float(rule_pct[i])
+            out["causal_rule"][f"{name}@{s0:g}"] = float(causal_pct[i])
         for key, fallback in (("cells", False), ("cells_fallback", True)):
             got = {}
             record(got, rule_pct, pct(NetController(net, c.duration_s, params, fallback=fallback, plan=plan),
@@ -269,7 +262,8 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
         for f, g in errors:
             wrong = {**plan, "planned_demand_kJ": f * plan["planned_demand_kJ"],
                      "planned_peak_kJ": g * plan["planned_peak_kJ"], "plan_source": "given"}
-            record(out["plan_errors"].setdefault(f"{f:g}:{g:g}", {}), pct(planned_rule(c.duration_s, wrong, params), 1)[0],
+            record(out["plan_errors"].setdefault(f"{f:g}:{g:g}", {}),
+                   pct(planned_rule(c.duration_s, wrong, params), 1)[0],
                    pct(NetController(net, c.duration_s, params, plan=wrong), args.seeds))
         print(f"judged {name}: {time.perf_counter() - t0:.0f} s", flush=True)
     labels = [("cells", "the network"), ("cells_fallback", "the network, the rule where the pack covers the rest")]

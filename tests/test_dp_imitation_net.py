@@ -95,11 +95,12 @@ def test_noisy_plans_are_the_cycles_own_without_noise_and_else_drawn_within_the_
     from types import SimpleNamespace
 
     exact = cycle_plan(busy, PARAMS)
-    assert net_module.noisy_plans(busy, PARAMS, SimpleNamespace(plan_noise=(0.0, 0.0)), 1, 3) == [exact]
+    assert imitation.noisy_plans(busy, PARAMS, SimpleNamespace(plan_noise=(0.0, 0.0)), 1, 3) == [exact]
     noisy = SimpleNamespace(plan_noise=(0.1, 0.2))
-    drawn = net_module.noisy_plans(busy, PARAMS, noisy, 1, 3)
-    assert len(drawn) == net_module.PLAN_DRAWS and drawn == net_module.noisy_plans(busy, PARAMS, noisy, 1, 3)
-    assert drawn != net_module.noisy_plans(busy, PARAMS, noisy, 2, 3) != net_module.noisy_plans(busy, PARAMS, noisy, 1, 4)
+    drawn = imitation.noisy_plans(busy, PARAMS, noisy, 1, 3)
+    assert len(drawn) == imitation.PLAN_DRAWS and drawn == imitation.noisy_plans(busy, PARAMS, noisy, 1, 3)
+    assert drawn != imitation.noisy_plans(busy, PARAMS, noisy, 2, 3)
+    assert drawn != imitation.noisy_plans(busy, PARAMS, noisy, 1, 4)
     for plan in drawn:
         assert plan["plan_source"] == "given"
         assert abs(plan["planned_demand_kJ"] / exact["planned_demand_kJ"] - 1) <= 0.1
