@@ -184,12 +184,13 @@ def planned_rule(duration_s: float, plan: dict, params: TractorParams, n_levels:
     return BudgetECMSController(duration_s, params=params, n_levels=n_levels, full_pack="lowest", **plan)
 
 
-def noisy_plans(c, params: TractorParams, args, round_: int, index: int) -> list[dict]:
+def noisy_plans(cycle: cycles.Cycle, params: TractorParams, plan_noise: tuple[float, float], round_: int,
+                index: int) -> list[dict]:
     """The plans a training rollout is told: the cycle's own (``--plan-noise`` 0:0), else :data:`PLAN_DRAWS` plans
     whose total and peak are the cycle's times ``1 + u`` with ``u`` uniform within the half-widths, drawn from a
     generator seeded by the round and the cycle's index (the same draws in every run)."""
-    exact = cycle_plan(c, params)
-    width_total, width_peak = args.plan_noise
+    exact = cycle_plan(cycle, params)
+    width_total, width_peak = plan_noise
     if width_total == 0.0 and width_peak == 0.0:
         return [exact]
     g = torch.Generator().manual_seed(3000 + 1000 * round_ + index)

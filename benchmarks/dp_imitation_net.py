@@ -44,7 +44,7 @@ from ems.ecms_budget import BudgetECMSController, cycle_plan
 from ems.params import TractorParams
 from ems.physics import Powertrain
 from ems.simulate import simulate
-from experiments.analysis.stats import against_reference, summarize
+from experiments.analysis.stats import against_reference, paired, summarize
 
 NET_HIDDEN = (64, 64)
 NET_REGRET_CAP_KJ = 2000.0  # [decision] regrets above this are one "bad action" class to the network's loss
@@ -68,7 +68,8 @@ def net_inputs(demand_kw, ratio, frac, rate_kw, soc, peak_left_kJ=None) -> torch
 
 class NetEnsemble(torch.nn.Module):
     """``members`` MLPs side by side (weights ``[K, in, out]``), member ``k`` initialised from its own seed ``k``, so
-    that a member is the same alone or in any ensemble. Maps inputs ``[K, N, 5]`` to predicted regrets ``[K, N, A]``."""
+    that a member is the same alone or in any ensemble. Maps inputs ``[K, N, n_inputs]`` (5, or 6 with ``--planned``)
+    to predicted regrets ``[K, N, A]``."""
 
     def __init__(self, members: int, n_actions: int, seeds=None, n_inputs: int = 5):
         super().__init__()
@@ -93,9 +94,9 @@ class NetEnsemble(torch.nn.Module):
 
 def fit_net(data: list[tuple[np.ndarray, ...]], members: int, steps: int, net: NetEnsemble | None = None,
             batch: int = 2048, planned: bool = False) -> NetEnsemble:
-    """Each member fitted to the capped regrets of a bootstrap of the training cycles' samples (its own draw of
-    ``data``'s entries, from its own seed), by Adam on the Huber loss; ``net``: continue from it. ``planned``: the
-    sixth input, the planned peak energy still to come."""
+    """Each member fitted to the capped regrets of a bootstrap of the training rollouts' samples (its own draw of
+    ``data``'s entries, each one cycle rolled out by one policy told one plan, from its own seed), by Adam on the
+    Huber loss; ``net``: continue from it. ``planned``: the sixth input, the planned peak energy still to come."""
     x = torch.cat([net_inputs(d[0], d[1], d[2], d[4], d[5], d[6] if planned else None) for d in data])
     y = torch.cat([torch.as_tensor(np.minimum(d[3], NET_REGRET_CAP_KJ) / NET_SCALE_KJ, dtype=torch.float32)
                    for d in data])
@@ -182,7 +183,7 @@ def train_net(args, params: TractorParams, train: list, t0: float) -> NetEnsembl
     for k in range(args.rounds + 1):
         for j, c in enumerate(train):
             result = solve(c)
-            for plan in noisy_plans(c, params, args, k, j) if args.planned else [None]:
+            for plan in noisy_plans(c, params, args.plan_noise, k, j) if args.planned else [None]:
                 if k == 0:
                     rollout = BudgetECMSController(c.duration_s, params=params) if plan is None else planned_rule(
                         c.duration_s, plan, params)
@@ -212,7 +213,8 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
     plan_of = (lambda c: cycle_plan(c, params)) if args.planned else (lambda c: None)  # noqa: E731
     cache = json.loads(args.dp_cache.read_text()) if args.dp_cache else None
     soc = torch.tensor(SOC0, dtype=torch.float64).repeat(args.seeds)  # member-major
-    out = {"dp_step": cache["step_used"] if cache else args.dp_step, "generated": args.generated,
+    out = {"dp_step": cache["step_used"] if cache else args.dp_step, "loaded": str(args.load) if args.load else None,
+           "generated": args.generated,
            "plan_noise": list(args.plan_noise), "rounds": args.rounds, "seeds": args.seeds, "steps": args.steps,
            "soc0": SOC0, "planned": args.planned,
            "rule_name": None, "rule": {}, "causal_rule": {}, "plan_errors": {},
@@ -314,14 +316,32 @@ def print_net_summary(cells: dict, rule: dict, rule_label: str = "ecms-budget", 
 
 
 def set_line(cells: dict, rule: dict, s0: float) -> None:
-    """The held-out cycles as a set from ``s0``: each member's mean over held0..held9 against the rule's mean."""
+    """The held-out cycles as a set from ``s0``: each member's mean over held0..held9 against the rule's mean (a test
+    over the seeds, for these ten cycles), and the members' mean against the rule cycle by cycle (a paired test
+    across the cycles, for cycles like them)."""
     keys = [f"{n}@{s0:g}" for n in cycles.HELDOUT_CYCLES if f"{n}@{s0:g}" in cells]
     if keys:
         per_member = np.mean([cells[k]["pct_per_seed"] for k in keys], axis=0)
         ref = float(np.mean([rule[k] for k in keys]))
         t = against_reference(per_member, ref)
+        across = paired(np.array([cells[k]["pct_of_dp"]["mean"] for k in keys]), np.array([rule[k] for k in keys]))
         print(f"held-out set from {s0:g}: network {per_member.mean():.2f} against the rule's {ref:.2f}, "
-              f"difference {t.mean_diff:+.3f}, p {t.p_value:.2g}")
+              f"difference {t.mean_diff:+.3f}, p {t.p_value:.2g} over the seeds; across the {len(keys)} cycles "
+              f"(members' mean, paired) p {across.p_value:.2g}, Wilcoxon {across.p_wilcoxon:.2g}")
+
+
+def factor_pair(low: float, high: float, low_included: bool):
+    """An argparse type: ``TOTAL:PEAK``, two numbers in ``(low, high)`` (``[low, high)`` with ``low_included``)."""
+    def parse(text: str) -> tuple[float, float]:
+        try:
+            pair = tuple(float(v) for v in text.split(":", 1))
+        except ValueError:
+            pair = ()
+        if len(pair) != 2 or not all((low <= v if low_included else low < v) and v < high for v in pair):
+            raise argparse.ArgumentTypeError(f"takes TOTAL:PEAK, two numbers in {'[' if low_included else '('}"
+                                             f"{low:g}, {high:g}), e.g. 0.9:1.2, got {text!r}")
+        return pair
+    return parse
 
 
 def main(argv=None) -> None:
@@ -337,10 +357,11 @@ def main(argv=None) -> None:
                         help="tell the network and the rule each cycle's own demand energy and its demand above the "
                              "EGU's power (hindsight: ecms-budget:24.4,1.5,lowest,planned is the rule it is judged "
                              "against)")
-    parser.add_argument("--plan-noise", default="0:0", metavar="TOTAL:PEAK",
+    parser.add_argument("--plan-noise", default=(0.0, 0.0), type=factor_pair(0.0, 1.0, True), metavar="TOTAL:PEAK",
                         help="with --planned, tell each training rollout plans off by factors uniform in 1 +- these "
                              "half-widths (e.g. 0.1:0.2), so that the network does not trust the plan exactly")
-    parser.add_argument("--plan-errors", nargs="*", default=[], metavar="TOTAL:PEAK",
+    parser.add_argument("--plan-errors", nargs="*", default=[], type=factor_pair(0.0, 10.0, False),
+                        metavar="TOTAL:PEAK",
                         help="with --planned, judge the network and the planned rule again told each plan whose total "
                              "and peak are the cycle's times these factors, e.g. 0.9:1 1:1.2")
     parser.add_argument("--load", type=Path, help="judge the ensemble saved by an earlier run (its --out's .pt) "
@@ -350,21 +371,8 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.seeds < 2:
         parser.error("--seeds must be at least 2 (a CI and a test need two seeds)")
-    try:
-        args.plan_errors = [tuple(float(v) for v in e.split(":", 1)) for e in args.plan_errors]
-    except ValueError:
-        args.plan_errors = None
-    if args.plan_errors is None or any(len(e) != 2 or not all(0 < v < 10 for v in e) for e in args.plan_errors):
-        parser.error("--plan-errors takes TOTAL:PEAK factors in (0, 10), e.g. 0.9:1 1:1.2")
     if args.plan_errors and not args.planned:
         parser.error("--plan-errors needs --planned")
-    raw = args.plan_noise
-    try:
-        args.plan_noise = tuple(float(v) for v in raw.split(":", 1))
-    except ValueError:
-        args.plan_noise = ()
-    if len(args.plan_noise) != 2 or not all(0 <= v < 1 for v in args.plan_noise):
-        parser.error(f"--plan-noise takes TOTAL:PEAK half-widths in [0, 1), e.g. 0.1:0.2, got {raw!r}")
     if any(args.plan_noise) and not args.planned:
         parser.error("--plan-noise needs --planned")
     torch.manual_seed(0)
@@ -373,6 +381,9 @@ def main(argv=None) -> None:
     net = load_net(args.load) if args.load else train_net(args, params, training_cycles(args.generated), t0)
     if args.load and net.weights[0].shape[0] != args.seeds:
         parser.error(f"--load {args.load} holds {net.weights[0].shape[0]} members, not --seeds {args.seeds}")
+    if args.load and net.weights[0].shape[1] != (6 if args.planned else 5):
+        parser.error(f"--load {args.load} takes {net.weights[0].shape[1]} inputs: it was fitted "
+                     f"{'with' if net.weights[0].shape[1] == 6 else 'without'} --planned")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         if not args.load:  # the fit is kept before the judging starts

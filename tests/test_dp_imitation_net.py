@@ -92,11 +92,9 @@ def test_the_planned_network_acts_on_the_inputs_it_is_fitted_on_and_reloads_the_
 
 
 def test_noisy_plans_are_the_cycles_own_without_noise_and_else_drawn_within_the_widths_the_same_every_run(busy):
-    from types import SimpleNamespace
-
     exact = cycle_plan(busy, PARAMS)
-    assert imitation.noisy_plans(busy, PARAMS, SimpleNamespace(plan_noise=(0.0, 0.0)), 1, 3) == [exact]
-    noisy = SimpleNamespace(plan_noise=(0.1, 0.2))
+    assert imitation.noisy_plans(busy, PARAMS, (0.0, 0.0), 1, 3) == [exact]
+    noisy = (0.1, 0.2)
     drawn = imitation.noisy_plans(busy, PARAMS, noisy, 1, 3)
     assert len(drawn) == imitation.PLAN_DRAWS and drawn == imitation.noisy_plans(busy, PARAMS, noisy, 1, 3)
     assert drawn != imitation.noisy_plans(busy, PARAMS, noisy, 2, 3)
@@ -106,3 +104,27 @@ def test_noisy_plans_are_the_cycles_own_without_noise_and_else_drawn_within_the_
         assert abs(plan["planned_demand_kJ"] / exact["planned_demand_kJ"] - 1) <= 0.1
         assert abs(plan["planned_peak_kJ"] / exact["planned_peak_kJ"] - 1) <= 0.2
         assert plan["planned_demand_kJ"] != exact["planned_demand_kJ"]
+
+
+def test_the_command_fits_saves_and_judges_again_from_the_saved_fit_told_a_wrong_plan(busy, tmp_path):
+    import json
+
+    path = tmp_path / "slice.csv"
+    path.write_text("time_s,power_demand_kw\n" + "".join(f"{t},{p}\n" for t, p in enumerate(busy.power_demand_kw)))
+    small = ["--planned", "--plan-noise", "0.1:0.2", "--generated", "0", "--rounds", "1", "--seeds", "2", "--steps",
+             "5", "--dp-step", "1e-3", "--eval", str(path)]
+    net_module.main(small + ["--out", str(tmp_path / "fit.json")])
+    fitted = json.loads((tmp_path / "fit.json").read_text())
+    net_module.main(small + ["--load", str(tmp_path / "fit.pt"), "--plan-errors", "1.1:1", "--out",
+                             str(tmp_path / "again.json")])
+    again = json.loads((tmp_path / "again.json").read_text())
+    cell = f"{path}@0.5"
+    assert again["cells"][cell]["pct_per_seed"] == fitted["cells"][cell]["pct_per_seed"]
+    assert again["loaded"] == str(tmp_path / "fit.pt") and fitted["plan_noise"] == [0.1, 0.2]
+    assert set(again["plan_errors"]) == {"1.1:1"} and len(again["plan_errors"]["1.1:1"]["cells"]) == 3
+    assert all(v["network"] for v in again["cells_support"].values())  # the slice's peak is below tow1's
+    for bad in (["--plan-noise", "x"], ["--plan-noise", "0.1:1.5"], ["--plan-errors", "0:1"], ["--plan-errors", "1.1"]):
+        with pytest.raises(SystemExit):
+            net_module.main(small[:1] + bad)
+    with pytest.raises(SystemExit):
+        net_module.main(small[3:] + ["--load", str(tmp_path / "fit.pt")])  # fitted with --planned, judged without
