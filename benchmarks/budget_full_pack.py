@@ -42,18 +42,18 @@ def percent(vehicle: str, names, socs, step: float, cache: Path, planned: bool =
     """``{setting: {cycle: [% of DP per SoC0]}}``, a setting a ``full_pack`` (``+ planned``: told both totals)."""
     params, _ = ems.vehicles.load(vehicle)
     settings = [(full, False) for full in FULL_PACK] + ([(full, True) for full in FULL_PACK] if planned else [])
-    out = {f"{full}{' + planned' if plan else ''}": {} for full, plan in settings}
+    settings = [(f"{full}{' + planned' if told else ''}", full, told) for full, told in settings]
+    out = {key: {} for key, _, _ in settings}
     for name in names:
         cycle = cycles.load(name, vehicle=params)
         best = dp_charged(cache, f"{vehicle}/{name}/{step:g}", cycle, params, step, socs)
         plan = cycle_plan(cycle, params)
-        for full, told in settings:
+        for key, full, told in settings:
             ctl = BudgetECMSController(len(cycle) * params.vehicle.dt_s, params=params, full_pack=full,
                                        **(plan if told else {}))
             m = simulate(cycle, ctl, torch.tensor(socs, dtype=torch.float64), params=params, dtype=torch.float64,
                          record_traces=False).metrics
-            out[f"{full}{' + planned' if told else ''}"][name] = [100.0 * float(m.charged_oec_MJ[i]) / best[i]
-                                                                  for i in range(len(socs))]
+            out[key][name] = [100.0 * float(m.charged_oec_MJ[i]) / best[i] for i in range(len(socs))]
     return out
 
 

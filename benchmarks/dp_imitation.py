@@ -141,7 +141,8 @@ def samples(cycle, result, controller, params: TractorParams, starts=TRAIN_START
     dt = params.vehicle.dt_s
     demand = torch.as_tensor(cycle.power_demand_kw, dtype=torch.float64)
     t_s = torch.arange(n_steps, dtype=torch.float64) * dt
-    so_far = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(demand, 0)[:-1])) * dt
+    before = lambda x: torch.cat((x.new_zeros(1), torch.cumsum(x, 0)[:-1])) * dt  # noqa: E731 - kJ before each step
+    so_far = before(demand)
     pt = Powertrain(params, dtype=torch.float64)
     if plan is None:
         ratio = budget_ratio(soc, so_far[:, None], t_s[:, None], cycle.duration_s, params.reward.expected_demand_kw,
@@ -149,8 +150,7 @@ def samples(cycle, result, controller, params: TractorParams, starts=TRAIN_START
         rate = ((params.reward.expected_demand_kw * TAU_S + so_far) / (TAU_S + t_s))[:, None].expand(n_steps, n_starts)
         peak_left = torch.zeros_like(soc)
     else:
-        peak = (demand - params.egu.max_power_kw).clamp(min=0.0)
-        peak_so_far = torch.cat((torch.zeros(1, dtype=torch.float64), torch.cumsum(peak, 0)[:-1])) * dt
+        peak_so_far = before((demand - params.egu.max_power_kw).clamp(min=0.0))
         ratio, rate, peak_left = planned_features(soc, so_far[:, None], peak_so_far[:, None], t_s[:, None],
                                                   cycle.duration_s, plan, pt)
         rate, peak_left = rate.expand(n_steps, n_starts), peak_left.expand(n_steps, n_starts)

@@ -220,7 +220,6 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
            "rule_name": None, "rule": {}, "causal_rule": {}, "plan_errors": {},
            "support_peak_kWh": max(cycle_plan(c, params)["planned_peak_kJ"] for c in training_cycles(args.generated))
            / 3600.0 if args.planned else None}
-    errors = args.plan_errors
     for name in args.eval or cycles.BUILTIN_CYCLES + cycles.HELDOUT_CYCLES:
         c = cycles.load(name)
         best = (cache["charged_MJ"][name] if cache else
@@ -236,37 +235,35 @@ def judge(args, params: TractorParams, net: NetEnsemble, t0: float) -> dict:
                            record_traces=False).metrics.charged_oec_MJ.reshape(n, -1)
             return (100.0 * got / torch.tensor(best, dtype=torch.float64)).numpy()
 
-        def record(into: dict, rule_pct: np.ndarray, net_pct: np.ndarray) -> None:
-            for i, s0 in enumerate(SOC0):
-                cell = f"{name}@{s0:g}"
-                into.setdefault("rule", {})[cell] = float(rule_pct[i])
-                into.setdefault("cells", {})[cell] = {
-                    "pct_of_dp": summarize(net_pct[:, i]).to_dict(), "pct_per_seed": net_pct[:, i].tolist(),
-                    "vs_rule": against_reference(net_pct[:, i], float(rule_pct[i])).to_dict()}
+        def rules_of(rule_pct: np.ndarray) -> dict:
+            return {f"{name}@{s0:g}": float(rule_pct[i]) for i, s0 in enumerate(SOC0)}
 
-        rule_pct, causal_pct = pct(reference, 1)[0], pct(causal, 1)[0]
-        for i, s0 in enumerate(SOC0):
-            out["rule"][f"{name}@{s0:g}"] = float(rule_pct[i])
-            out["causal_rule"][f"{name}@{s0:g}"] = float(causal_pct[i])
-        for key, fallback in (("cells", False), ("cells_fallback", True)):
-            got = {}
-            record(got, rule_pct, pct(NetController(net, c.duration_s, params, fallback=fallback, plan=plan),
-                                      args.seeds))
-            out.setdefault(key, {}).update(got["cells"])
+        def cells_of(net_pct: np.ndarray, rule_pct: np.ndarray, **extra) -> dict:
+            """Each start's cell: the members' figures against the rule's."""
+            return {f"{name}@{s0:g}": {"pct_of_dp": summarize(net_pct[:, i]).to_dict(),
+                                       "pct_per_seed": net_pct[:, i].tolist(), **extra,
+                                       "vs_rule": against_reference(net_pct[:, i], float(rule_pct[i])).to_dict()}
+                    for i, s0 in enumerate(SOC0)}
+
+        rule_pct = pct(reference, 1)[0]
+        out["rule"].update(rules_of(rule_pct))
+        out["causal_rule"].update(rules_of(pct(causal, 1)[0]))
+        alone = pct(NetController(net, c.duration_s, params, plan=plan), args.seeds)
+        out.setdefault("cells", {}).update(cells_of(alone, rule_pct))
+        out.setdefault("cells_fallback", {}).update(cells_of(
+            pct(NetController(net, c.duration_s, params, fallback=True, plan=plan), args.seeds), rule_pct))
         if plan is not None:  # the plan's peak beyond every training cycle's: the planned rule drives the shift
             inside = plan["planned_peak_kJ"] <= out["support_peak_kWh"] * 3600.0
-            for i, s0 in enumerate(SOC0):
-                cell = f"{name}@{s0:g}"
-                kept = np.asarray(out["cells"][cell]["pct_per_seed"]) if inside else np.full(args.seeds, rule_pct[i])
-                out.setdefault("cells_support", {})[cell] = {
-                    "pct_of_dp": summarize(kept).to_dict(), "pct_per_seed": kept.tolist(), "network": bool(inside),
-                    "vs_rule": against_reference(kept, float(rule_pct[i])).to_dict()}
-        for f, g in errors:
+            kept = alone if inside else np.repeat(rule_pct[None], args.seeds, axis=0)
+            out.setdefault("cells_support", {}).update(cells_of(kept, rule_pct, network=bool(inside)))
+        for f, g in args.plan_errors:
             wrong = {**plan, "planned_demand_kJ": f * plan["planned_demand_kJ"],
                      "planned_peak_kJ": g * plan["planned_peak_kJ"], "plan_source": "given"}
-            record(out["plan_errors"].setdefault(f"{f:g}:{g:g}", {}),
-                   pct(planned_rule(c.duration_s, wrong, params), 1)[0],
-                   pct(NetController(net, c.duration_s, params, plan=wrong), args.seeds))
+            wrong_pct = pct(planned_rule(c.duration_s, wrong, params), 1)[0]
+            got = out["plan_errors"].setdefault(f"{f:g}:{g:g}", {"rule": {}, "cells": {}})
+            got["rule"].update(rules_of(wrong_pct))
+            got["cells"].update(cells_of(pct(NetController(net, c.duration_s, params, plan=wrong), args.seeds),
+                                         wrong_pct))
         print(f"judged {name}: {time.perf_counter() - t0:.0f} s", flush=True)
     labels = [("cells", "the network"), ("cells_fallback", "the network, the rule where the pack covers the rest")]
     if args.planned:
@@ -290,9 +287,9 @@ def print_net_summary(cells: dict, rule: dict, rule_label: str = "ecms-budget", 
     """Per group and start: the members' mean and worst cell against the rule's; the held-out cycles as a set
     against the rule (each member's mean over held0..held9, a one-sample test); cells over 101 % at 30/50 %.
     ``sets_only``: the held-out set's lines alone."""
-    for s0 in (0.5, 0.7) if sets_only else ():
-        set_line(cells, rule, s0)
     if sets_only:
+        for s0 in (0.5, 0.7):
+            set_line(cells, rule, s0)
         return
     print(f"\n| cells | SoC0 | network: mean / worst cell | {rule_label}: mean / worst cell "
           "| network below the rule, p < 0.01 |")
